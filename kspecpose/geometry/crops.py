@@ -1,0 +1,211 @@
+"""Square crops around objects, their intrinsics, and depth from box size."""
+
+from __future__ import annotations
+
+import torch
+from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+from kornia.geometry.transform import crop_and_resize as _kornia_crop_and_resize
+
+
+def _size_hw(size: int | tuple[int, int]) -> tuple[int, int]:
+    if isinstance(size, int):
+        return size, size
+    h, w = size
+    return int(h), int(w)
+
+
+def check_boxes(box: torch.Tensor, name: str = "box") -> None:
+    KORNIA_CHECK_SHAPE(box, ["B", "4"])
+    KORNIA_CHECK(bool(torch.isfinite(box).all()), f"{name}: non-finite coordinates")
+    KORNIA_CHECK(
+        bool(((box[:, 2] > box[:, 0]) & (box[:, 3] > box[:, 1])).all()),
+        f"{name}: expected (x1, y1, x2, y2) with x2 > x1 and y2 > y1",
+    )
+
+
+def bop_bbox_to_box(bbox: torch.Tensor) -> torch.Tensor:
+    """BOP integer ``(x, y, w, h)`` boxes (pixels ``x..x+w-1``) -> continuous ``(x1, y1, x2, y2)``.
+
+    Example:
+        >>> bop_bbox_to_box(torch.tensor([[0., 0., 64., 48.]]))
+        tensor([[-0.5000, -0.5000, 63.5000, 47.5000]])
+    """
+    x, y, w, h = bbox.unbind(-1)
+    return torch.stack([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], dim=-1)
+
+
+def box_to_bop_bbox(box: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`bop_bbox_to_box` (no rounding)."""
+    x1, y1, x2, y2 = box.unbind(-1)
+    return torch.stack([x1 + 0.5, y1 + 0.5, x2 - x1, y2 - y1], dim=-1)
+
+
+def square_box(box: torch.Tensor, pad: float = 1.0) -> torch.Tensor:
+    """Square box with the same centre and side ``pad * max(w, h)``.
+
+    Args:
+        box: (B, 4) ``(x1, y1, x2, y2)``.
+
+    Returns:
+        (B, 4) square boxes.
+
+    Example:
+        >>> square_box(torch.tensor([[0., 0., 10., 20.]]), pad=1.5)
+        tensor([[-10.,  -5.,  20.,  25.]])
+    """
+    KORNIA_CHECK_SHAPE(box, ["B", "4"])
+    c = 0.5 * (box[:, :2] + box[:, 2:])
+    side = pad * (box[:, 2:] - box[:, :2]).amax(dim=1, keepdim=True)
+    return torch.cat([c - 0.5 * side, c + 0.5 * side], dim=1)
+
+
+def crop_box_from_pose(t: torch.Tensor, K: torch.Tensor, diameter: torch.Tensor | float, pad: float = 1.5) -> torch.Tensor:
+    """Square box around the projected object centre, sized from its projected diameter.
+
+    ``side = pad * f * diameter / t_z`` with ``f = (fx + fy) / 2``, so that a pad
+    of 1 spans the object's diameter at its centre depth.
+
+    Args:
+        t: (B, 3) object-to-camera translation, mm.
+        K: (B, 3, 3) intrinsics.
+        diameter: scalar or (B,) model diameters, mm.
+        pad: padding factor (>= 1 keeps the whole object in view).
+
+    Returns:
+        (B, 4) square boxes ``(x1, y1, x2, y2)``.
+
+    Example:
+        >>> K = torch.tensor([[[500., 0., 320.], [0., 500., 240.], [0., 0., 1.]]])
+        >>> crop_box_from_pose(torch.tensor([[0., 0., 500.]]), K, 100.0, pad=1.0)
+        tensor([[270., 190., 370., 290.]])
+    """
+    KORNIA_CHECK_SHAPE(t, ["B", "3"])
+    KORNIA_CHECK_SHAPE(K, ["B", "3", "3"])
+    KORNIA_CHECK(bool((t[:, 2] > 0).all()), "crop_box_from_pose: the object centre must be in front of the camera (t_z > 0)")
+    diameter = torch.as_tensor(diameter, dtype=t.dtype, device=t.device).reshape(-1).expand(t.shape[0])
+    uvw = torch.einsum("bij,bj->bi", K, t)
+    c = uvw[:, :2] / uvw[:, 2:3]
+    f = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+    side = (pad * f * diameter / t[:, 2])[:, None]
+    return torch.cat([c - 0.5 * side, c + 0.5 * side], dim=1)
+
+
+def crop_intrinsics(K: torch.Tensor, box: torch.Tensor, size: int | tuple[int, int] = 240) -> torch.Tensor:
+    """Intrinsics of the image that :func:`crop_and_resize` makes from ``box``.
+
+    Convention:
+        Output pixel ``j`` covers ``[x1 + j s, x1 + (j + 1) s]`` in the source,
+        ``s = (x2 - x1) / W_out``; pixel centres stay at integers in both images.
+
+    Args:
+        K: (B, 3, 3) source intrinsics.
+        box: (B, 4) ``(x1, y1, x2, y2)`` source box.
+        size: output side ``S`` or ``(H, W)``.
+
+    Returns:
+        (B, 3, 3) ``K_crop``.
+
+    Example:
+        >>> K = torch.tensor([[[500., 0., 320.], [0., 500., 240.], [0., 0., 1.]]])
+        >>> crop_intrinsics(K, torch.tensor([[270., 190., 370., 290.]]), 200)
+        tensor([[[1000.0000,    0.0000,   99.5000],
+                 [   0.0000, 1000.0000,   99.5000],
+                 [   0.0000,    0.0000,    1.0000]]])
+    """
+    KORNIA_CHECK_SHAPE(K, ["B", "3", "3"])
+    check_boxes(box)
+    h, w = _size_hw(size)
+    sx = (box[:, 2] - box[:, 0]) / w
+    sy = (box[:, 3] - box[:, 1]) / h
+    A = torch.zeros_like(K)
+    A[:, 0, 0] = 1.0 / sx
+    A[:, 1, 1] = 1.0 / sy
+    A[:, 0, 2] = -box[:, 0] / sx - 0.5
+    A[:, 1, 2] = -box[:, 1] / sy - 0.5
+    A[:, 2, 2] = 1.0
+    return A @ K
+
+
+def crop_and_resize(
+    image: torch.Tensor,
+    box: torch.Tensor,
+    size: int | tuple[int, int] = 240,
+    mode: str = "bilinear",
+) -> torch.Tensor:
+    """Crop boxes out of images and resize them, through kornia.
+
+    Pixels outside the source image are zero. Use :func:`crop_intrinsics` for the
+    matching ``K_crop``.
+
+    Args:
+        image: (B, C, H, W) images.
+        box: (B, 4) ``(x1, y1, x2, y2)`` boxes, one per image.
+        size: output side ``S`` or ``(H, W)``.
+        mode: ``'bilinear'`` or ``'nearest'`` (for masks).
+
+    Returns:
+        (B, C, S, S) crops.
+
+    Example:
+        >>> img = torch.arange(16.).reshape(1, 1, 4, 4)
+        >>> torch.allclose(crop_and_resize(img, torch.tensor([[-0.5, -0.5, 3.5, 3.5]]), 4), img, atol=1e-4)
+        True
+    """
+    KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
+    check_boxes(box)
+    KORNIA_CHECK(image.shape[0] == box.shape[0], f"crop_and_resize: {image.shape[0]} images but {box.shape[0]} boxes")
+    h, w = _size_hw(size)
+    sx = (box[:, 2] - box[:, 0]) / w
+    sy = (box[:, 3] - box[:, 1]) / h
+    # kornia maps the centres of the corner output pixels onto these source points.
+    x0 = box[:, 0] + 0.5 * sx
+    y0 = box[:, 1] + 0.5 * sy
+    x1 = box[:, 2] - 0.5 * sx
+    y1 = box[:, 3] - 0.5 * sy
+    corners = torch.stack(
+        [torch.stack([x0, y0], -1), torch.stack([x1, y0], -1), torch.stack([x1, y1], -1), torch.stack([x0, y1], -1)],
+        dim=1,
+    )
+    out = _kornia_crop_and_resize(image, corners.to(image.dtype) if image.is_floating_point() else corners, (h, w), mode=mode)
+    return out
+
+
+def translation_from_box(
+    box: torch.Tensor,
+    offset: torch.Tensor,
+    K: torch.Tensor,
+    diameter: torch.Tensor | float,
+) -> torch.Tensor:
+    """Translation from a box and a 2D offset, with depth from the box size (SSD-6D style).
+
+    Convention:
+        ``box`` is a box whose side ``max(w, h)`` spans the object's projected
+        diameter (a crop box made with ``pad = 1``, or a detection box rescaled
+        to that); ``z = f * diameter / side`` with ``f = (fx + fy) / 2``. The
+        projected object centre is the box centre plus ``offset * side``, so
+        ``offset`` is normalised by the box side (the rough net's output).
+
+    Args:
+        box: (B, 4) ``(x1, y1, x2, y2)``.
+        offset: (B, 2) centre offset / box side.
+        K: (B, 3, 3) intrinsics.
+        diameter: scalar or (B,) diameters, mm.
+
+    Returns:
+        (B, 3) object-to-camera translation, mm.
+
+    Example:
+        >>> K = torch.tensor([[[500., 0., 320.], [0., 500., 240.], [0., 0., 1.]]])
+        >>> translation_from_box(torch.tensor([[270., 190., 370., 290.]]), torch.zeros(1, 2), K, 100.0)
+        tensor([[  0.,   0., 500.]])
+    """
+    check_boxes(box)
+    KORNIA_CHECK_SHAPE(offset, ["B", "2"])
+    KORNIA_CHECK_SHAPE(K, ["B", "3", "3"])
+    diameter = torch.as_tensor(diameter, dtype=box.dtype, device=box.device).reshape(-1).expand(box.shape[0])
+    side = (box[:, 2:] - box[:, :2]).amax(dim=1)
+    f = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+    z = f * diameter / side
+    uv = 0.5 * (box[:, :2] + box[:, 2:]) + offset * side[:, None]
+    ray = torch.linalg.solve(K, torch.cat([uv, torch.ones_like(uv[:, :1])], dim=1).unsqueeze(-1)).squeeze(-1)
+    return ray / ray[:, 2:3] * z[:, None]
