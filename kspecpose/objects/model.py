@@ -1,0 +1,251 @@
+"""``ObjectModel``: one rigid part, loaded from a CAD mesh, in millimetres."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import ConvexHull
+
+# Plausible part sizes (diameter, mm) when guessing units: from a 1 mm screw to a 3 m fixture.
+_MM_RANGE = (1.0, 3000.0)
+
+
+class ObjectModelError(ValueError):
+    """A mesh file or mesh that cannot be used as an object model; the message names the file."""
+
+
+def bop_diameter(vertices: np.ndarray) -> float:
+    """Maximum distance between any two vertices (BOP's ``diameter``), exact via the convex hull."""
+    v = np.asarray(vertices, dtype=np.float64)
+    if len(v) < 2:
+        return 0.0
+    try:
+        pts = v[ConvexHull(v).vertices]
+    except Exception:  # degenerate (flat) point sets: fall back to all points
+        pts = v
+    if len(pts) > 4000:
+        pts = pts[np.random.default_rng(0).choice(len(pts), 4000, replace=False)]
+    best = 0.0
+    for i in range(0, len(pts), 512):
+        d = np.linalg.norm(pts[i : i + 512, None, :] - pts[None, :, :], axis=-1)
+        best = max(best, float(d.max()))
+    return best
+
+
+@dataclass
+class ObjectModel:
+    """A rigid object: triangle mesh in mm plus what pose estimation needs of it.
+
+    Attributes:
+        mesh: the watertight-or-not ``trimesh.Trimesh`` in mm, model frame.
+        obj_id: BOP object id (int >= 1).
+        name: human-readable name.
+        source: the file it came from, if any.
+        symmetries: BOP form, ``{"symmetries_discrete": [...], "symmetries_continuous": [...]}``.
+        origin_offset: (3,) where the file's origin sits in the model frame (mm);
+            zero unless the model was re-centred.
+
+    Convention:
+        Vertices in mm; the model frame is the file's frame (or re-centred with
+        :meth:`centered`); poses map it into the OpenCV camera (BOP ``m2c``).
+    """
+
+    mesh: trimesh.Trimesh
+    obj_id: int = 1
+    name: str = "object"
+    source: str | None = None
+    symmetries: dict[str, Any] = field(default_factory=dict)
+    origin_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    _diameter: float | None = field(default=None, repr=False)
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def from_file(
+        cls,
+        path: str | Path,
+        units: str = "mm",
+        obj_id: int = 1,
+        name: str | None = None,
+        symmetries: dict[str, Any] | None = None,
+    ) -> "ObjectModel":
+        """Load an OBJ, PLY or STL mesh through trimesh.
+
+        Args:
+            path: mesh file.
+            units: ``'mm'``, ``'m'`` (scaled by 1000) or ``'auto'`` (metres if the
+                diameter is below 1, else mm; implausible sizes raise).
+
+        Raises:
+            ObjectModelError: missing, empty, corrupt or non-triangle file, or
+                implausible size with ``units='auto'``; the message names the file.
+        """
+        p = Path(path)
+        if not p.is_file():
+            raise ObjectModelError(f"{p}: mesh file not found")
+        if p.suffix.lower() not in (".obj", ".ply", ".stl"):
+            raise ObjectModelError(f"{p}: unsupported mesh format {p.suffix!r}; expected .obj, .ply or .stl")
+        try:
+            loaded = trimesh.load(p, force="mesh", process=False)
+        except Exception as exc:  # trimesh raises many types on bad files
+            raise ObjectModelError(f"{p}: could not read mesh ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(loaded, trimesh.Trimesh):
+            raise ObjectModelError(f"{p}: no triangle mesh found in the file")
+        return cls.from_trimesh(loaded, units=units, obj_id=obj_id, name=name or p.stem, source=str(p), symmetries=symmetries)
+
+    @classmethod
+    def from_trimesh(
+        cls,
+        mesh: trimesh.Trimesh,
+        units: str = "mm",
+        obj_id: int = 1,
+        name: str = "object",
+        source: str | None = None,
+        symmetries: dict[str, Any] | None = None,
+    ) -> "ObjectModel":
+        """Wrap a trimesh mesh: merges duplicate vertices, validates, converts units."""
+        where = source or name
+        if units not in ("mm", "m", "auto"):
+            raise ObjectModelError(f"{where}: units must be 'mm', 'm' or 'auto', got {units!r}")
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise ObjectModelError(f"{where}: expected a trimesh.Trimesh, got {type(mesh).__name__}")
+        faces = np.asarray(mesh.faces)
+        verts = np.asarray(mesh.vertices, dtype=np.float64)
+        if len(verts) == 0 or len(faces) == 0:
+            raise ObjectModelError(f"{where}: the mesh is empty (no vertices or faces)")
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise ObjectModelError(f"{where}: faces must be triangles, got shape {faces.shape}")
+        if not np.isfinite(verts).all():
+            raise ObjectModelError(f"{where}: vertices contain NaN or infinity")
+        m = trimesh.Trimesh(vertices=verts, faces=faces, process=False)
+        m.merge_vertices()
+        m.update_faces(m.nondegenerate_faces())
+        m.remove_unreferenced_vertices()
+        if len(m.faces) == 0:
+            raise ObjectModelError(f"{where}: every face is degenerate")
+        d = bop_diameter(m.vertices)
+        if units == "auto":
+            if _MM_RANGE[0] / 1000.0 <= d < _MM_RANGE[0]:
+                units = "m"
+            elif _MM_RANGE[0] <= d <= _MM_RANGE[1]:
+                units = "mm"
+            else:
+                raise ObjectModelError(
+                    f"{where}: implausible size for units='auto' (diameter {d:g} in file units); "
+                    f"expected {_MM_RANGE[0]:g}..{_MM_RANGE[1]:g} mm or the same in metres; pass units='mm' or 'm'"
+                )
+        if units == "m":
+            m.apply_scale(1000.0)
+            d *= 1000.0
+        if d <= 0:
+            raise ObjectModelError(f"{where}: the mesh has zero size")
+        return cls(mesh=m, obj_id=int(obj_id), name=name, source=source, symmetries=copy.deepcopy(symmetries or {}), _diameter=d)
+
+    # --------------------------------------------------------------- properties
+    @property
+    def vertices(self) -> np.ndarray:
+        """(V, 3) float64 vertices, mm."""
+        return np.asarray(self.mesh.vertices, dtype=np.float64)
+
+    @property
+    def faces(self) -> np.ndarray:
+        """(F, 3) int64 triangle indices."""
+        return np.asarray(self.mesh.faces, dtype=np.int64)
+
+    @property
+    def diameter(self) -> float:
+        """BOP diameter: the largest vertex-to-vertex distance, mm."""
+        if self._diameter is None:
+            self._diameter = bop_diameter(self.vertices)
+        return self._diameter
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) centre of the axis-aligned bounding box, mm (model frame)."""
+        lo, hi = self.mesh.bounds
+        return 0.5 * (lo + hi)
+
+    def centered(self) -> "ObjectModel":
+        """A copy re-centred on its bounding-box centre (records the old origin in ``origin_offset``)."""
+        c = self.center
+        m = self.mesh.copy()
+        m.apply_translation(-c)
+        out = copy.copy(self)
+        out.mesh = m
+        out.origin_offset = self.origin_offset - c
+        return out
+
+    # ------------------------------------------------------------------ samples
+    def sample_points(self, n: int, seed: int = 0, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """(n, 3) points uniform on the surface (area-weighted), seeded, mm."""
+        if n < 1:
+            raise ValueError(f"sample_points: n must be >= 1, got {n}")
+        rng = np.random.default_rng(seed)
+        tri = self.vertices[self.faces]
+        area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        idx = rng.choice(len(tri), size=n, p=area / area.sum())
+        r1, r2 = rng.random(n), rng.random(n)
+        s = np.sqrt(r1)
+        w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+        pts = np.einsum("nk,nkd->nd", w, tri[idx])
+        return torch.from_numpy(pts).to(dtype)
+
+    def sharp_edges(self, min_angle_deg: float = 40.0) -> np.ndarray:
+        """Edges whose two faces meet at a dihedral angle of at least ``min_angle_deg``.
+
+        Boundary edges (one face only) count as sharp.
+
+        Returns:
+            (E, 2) int64 vertex index pairs.
+        """
+        m = self.mesh
+        adj = m.face_adjacency
+        angles = np.degrees(m.face_adjacency_angles)
+        sharp = m.face_adjacency_edges[angles >= min_angle_deg]
+        # Edges used by exactly one face: open boundaries are visible outlines too.
+        edges = np.sort(m.edges_sorted, axis=1)
+        uniq, counts = np.unique(edges, axis=0, return_counts=True)
+        boundary = uniq[counts == 1]
+        out = np.concatenate([np.sort(sharp, axis=1), boundary], axis=0) if len(adj) else boundary
+        return np.unique(out, axis=0).astype(np.int64)
+
+    def sharp_edge_points(self, min_angle_deg: float = 40.0, spacing: float | None = None) -> torch.Tensor:
+        """(P, 3) points sampled along the sharp edges every ``spacing`` mm (default diameter/200)."""
+        e = self.sharp_edges(min_angle_deg)
+        if len(e) == 0:
+            return torch.zeros(0, 3)
+        spacing = spacing or self.diameter / 200.0
+        a, b = self.vertices[e[:, 0]], self.vertices[e[:, 1]]
+        n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / spacing)).astype(int)
+        pts = [a[i] + (b[i] - a[i]) * np.linspace(0, 1, n[i] + 1)[:, None] for i in range(len(e))]
+        return torch.from_numpy(np.unique(np.concatenate(pts), axis=0)).float()
+
+    # ---------------------------------------------------------------- BOP info
+    @property
+    def models_info(self) -> dict[str, Any]:
+        """The BOP ``models_info.json`` entry: diameter, bounding box and symmetries (mm)."""
+        lo, hi = self.mesh.bounds
+        info: dict[str, Any] = {
+            "diameter": float(self.diameter),
+            "min_x": float(lo[0]),
+            "min_y": float(lo[1]),
+            "min_z": float(lo[2]),
+            "size_x": float(hi[0] - lo[0]),
+            "size_y": float(hi[1] - lo[1]),
+            "size_z": float(hi[2] - lo[2]),
+        }
+        for key in ("symmetries_discrete", "symmetries_continuous"):
+            if self.symmetries.get(key):
+                info[key] = copy.deepcopy(self.symmetries[key])
+        return info
+
+    def __repr__(self) -> str:
+        return (
+            f"ObjectModel(obj_id={self.obj_id}, name={self.name!r}, vertices={len(self.mesh.vertices)}, "
+            f"faces={len(self.mesh.faces)}, diameter={self.diameter:.2f} mm)"
+        )
