@@ -1,0 +1,2 @@
+# PLACEHOLDER owned by the refine-stage helper.
+name: cosine

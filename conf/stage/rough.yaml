@@ -1,0 +1,7 @@
+# @package _global_
+# PLACEHOLDER owned by the rough-stage helper.
+defaults:
+  - override /model: rough
+stage_name: rough
+monitor: val/loss
+monitor_mode: min

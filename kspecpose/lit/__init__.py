@@ -1,0 +1,21 @@
+"""LightningModules and callbacks wrapping each stage; reusable in other projects."""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_LAZY = {
+    "RoughPoseModule": "kspecpose.lit.rough_module",
+    "RefinerModule": "kspecpose.lit.refine_module",
+    "IoUGateCallback": "kspecpose.lit.iou_gate",
+    "DetectorModule": "kspecpose.lit.detector_module",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'kspecpose.lit' has no attribute {name!r}")
