@@ -1,0 +1,618 @@
+"""BOP dataset format: validated JSON and image I/O, and a lazy reader for any BOP split.
+
+The layout (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md)::
+
+    root/models/obj_{obj_id:06d}.ply, models_info.json
+    root/{split}/{scene_id:06d}/rgb|gray/{im_id:06d}.png|jpg|tif
+                               depth/{im_id:06d}.png      (uint16, mm = value * depth_scale)
+                               mask/, mask_visib/{im_id:06d}_{gt_idx:06d}.png
+                               scene_gt.json, scene_camera.json, scene_gt_info.json
+
+Convention:
+    Poses are BOP ``cam_R_m2c`` / ``cam_t_m2c`` (object-to-camera, mm). BOP boxes
+    are integer ``[x, y, w, h]`` with ``w = x_max - x_min`` (bop_toolkit's
+    ``calc_2d_bbox``), ``[-1, -1, -1, -1]`` when empty; :class:`SceneImage` holds
+    them as continuous ``(x1, y1, x2, y2)`` boxes that hug the pixels
+    (:func:`bop_xywh_to_box`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+
+from kspecpose.geometry import bop_bbox_to_box
+
+IMAGE_DIRS = ("rgb", "gray")
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+MODEL_DIRS = ("models", "models_eval", "models_cad")
+
+
+class BopFormatError(ValueError):
+    """A BOP file that is missing, unreadable or malformed; the message names the file and the key."""
+
+
+# --------------------------------------------------------------------------------------------- JSON
+def load_json(path: str | Path) -> Any:
+    """Parse a JSON file; syntax errors name the file, line and column."""
+    p = Path(path)
+    if not p.is_file():
+        raise BopFormatError(f"{p}: file not found")
+    try:
+        with open(p, encoding="utf-8") as f:
+            return json.load(f)
+    except json.JSONDecodeError as exc:
+        raise BopFormatError(f"{p}: invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from exc
+    except UnicodeDecodeError as exc:
+        raise BopFormatError(f"{p}: not UTF-8 text ({exc})") from exc
+
+
+def save_json(path: str | Path, content: Mapping[Any, Any]) -> None:
+    """Write a BOP JSON file atomically, one top-level key per line as bop_toolkit does."""
+    p = Path(path)
+    lines = []
+    for k in sorted(content, key=lambda k: int(k)):
+        lines.append(f'  "{int(k)}": {json.dumps(content[k], sort_keys=True)}')
+    text = "{\n" + ",\n".join(lines) + "\n}\n" if lines else "{}\n"
+    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, p)
+
+
+def _where(path: Path, *keys: Any) -> str:
+    parts = "".join(f"[{k}]" if isinstance(k, int) else f"['{k}']" for k in keys)
+    return f"{path}: key {parts}" if parts else str(path)
+
+
+def _int_keyed(content: Any, path: Path) -> dict[int, Any]:
+    if not isinstance(content, dict):
+        raise BopFormatError(f"{path}: expected a JSON object keyed by integer ids, got {type(content).__name__}")
+    out = {}
+    for k, v in content.items():
+        try:
+            out[int(k)] = v
+        except (TypeError, ValueError):
+            raise BopFormatError(f"{_where(path, k)}: expected an integer id as key") from None
+    return out
+
+
+def _get(entry: Any, key: str, path: Path, *where: Any) -> Any:
+    if not isinstance(entry, dict):
+        raise BopFormatError(f"{_where(path, *where)}: expected a JSON object, got {type(entry).__name__}")
+    if key not in entry:
+        raise BopFormatError(f"{_where(path, *where, key)}: missing (required)")
+    return entry[key]
+
+
+def _numbers(value: Any, n: int, path: Path, *where: Any) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise BopFormatError(f"{_where(path, *where)}: expected {n} numbers, got {value!r:.80}") from None
+    if arr.size != n:
+        raise BopFormatError(f"{_where(path, *where)}: expected {n} numbers, got {arr.size}")
+    if not np.isfinite(arr).all():
+        raise BopFormatError(f"{_where(path, *where)}: contains NaN or infinity")
+    return arr
+
+
+def _integer(value: Any, path: Path, *where: Any, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or float(value) != int(value):
+        raise BopFormatError(f"{_where(path, *where)}: expected an integer, got {value!r:.80}")
+    if minimum is not None and int(value) < minimum:
+        raise BopFormatError(f"{_where(path, *where)}: expected an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+def _number(value: Any, path: Path, *where: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise BopFormatError(f"{_where(path, *where)}: expected a finite number, got {value!r:.80}")
+    return float(value)
+
+
+def _list(value: Any, path: Path, *where: Any) -> list:
+    if not isinstance(value, list):
+        raise BopFormatError(f"{_where(path, *where)}: expected a JSON list, got {type(value).__name__}")
+    return value
+
+
+def load_scene_gt(path: str | Path) -> dict[int, list[dict[str, Any]]]:
+    """Read and validate ``scene_gt.json``.
+
+    Returns:
+        ``{im_id: [{"obj_id": int, "cam_R_m2c": (3, 3) float64, "cam_t_m2c": (3,) float64 mm}, ...]}``.
+
+    Raises:
+        BopFormatError: naming the file and the key (e.g. ``['3'][1]['cam_t_m2c']``).
+    """
+    p = Path(path)
+    out: dict[int, list[dict[str, Any]]] = {}
+    for im_id, gts in _int_keyed(load_json(p), p).items():
+        rows = []
+        for i, gt in enumerate(_list(gts, p, str(im_id))):
+            w = (str(im_id), i)
+            rows.append(
+                {
+                    "obj_id": _integer(_get(gt, "obj_id", p, *w), p, *w, "obj_id", minimum=0),
+                    "cam_R_m2c": _numbers(_get(gt, "cam_R_m2c", p, *w), 9, p, *w, "cam_R_m2c").reshape(3, 3),
+                    "cam_t_m2c": _numbers(_get(gt, "cam_t_m2c", p, *w), 3, p, *w, "cam_t_m2c"),
+                }
+            )
+        out[im_id] = rows
+    return out
+
+
+def load_scene_camera(path: str | Path) -> dict[int, dict[str, Any]]:
+    """Read and validate ``scene_camera.json``.
+
+    Returns:
+        ``{im_id: {"cam_K": (3, 3), "depth_scale": float, ["cam_R_w2c": (3, 3), "cam_t_w2c": (3,)]}}``;
+        ``depth_scale`` defaults to 1.0 when absent, as in bop_toolkit.
+    """
+    p = Path(path)
+    out: dict[int, dict[str, Any]] = {}
+    for im_id, cam in _int_keyed(load_json(p), p).items():
+        w = (str(im_id),)
+        K = _numbers(_get(cam, "cam_K", p, *w), 9, p, *w, "cam_K").reshape(3, 3)
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise BopFormatError(f"{_where(p, *w, 'cam_K')}: focal lengths fx, fy must be > 0, got {K[0, 0]}, {K[1, 1]}")
+        entry: dict[str, Any] = {"cam_K": K, "depth_scale": 1.0}
+        if "depth_scale" in cam:
+            entry["depth_scale"] = _number(cam["depth_scale"], p, *w, "depth_scale")
+            if entry["depth_scale"] <= 0:
+                raise BopFormatError(f"{_where(p, *w, 'depth_scale')}: must be > 0, got {entry['depth_scale']}")
+        if "cam_R_w2c" in cam:
+            entry["cam_R_w2c"] = _numbers(cam["cam_R_w2c"], 9, p, *w, "cam_R_w2c").reshape(3, 3)
+        if "cam_t_w2c" in cam:
+            entry["cam_t_w2c"] = _numbers(cam["cam_t_w2c"], 3, p, *w, "cam_t_w2c")
+        out[im_id] = entry
+    return out
+
+
+_GT_INFO_INT = ("px_count_all", "px_count_valid", "px_count_visib")
+
+
+def load_scene_gt_info(path: str | Path) -> dict[int, list[dict[str, Any]]]:
+    """Read and validate ``scene_gt_info.json``.
+
+    Returns:
+        ``{im_id: [{"bbox_obj": (4,) int64 xywh, "bbox_visib": (4,) int64, "px_count_all": int,
+        "px_count_valid": int, "px_count_visib": int, "visib_fract": float}, ...]}``
+        (``px_count_valid`` defaults to ``px_count_all`` when absent).
+    """
+    p = Path(path)
+    out: dict[int, list[dict[str, Any]]] = {}
+    for im_id, infos in _int_keyed(load_json(p), p).items():
+        rows = []
+        for i, info in enumerate(_list(infos, p, str(im_id))):
+            w = (str(im_id), i)
+            row: dict[str, Any] = {}
+            for key in ("bbox_obj", "bbox_visib"):
+                row[key] = _numbers(_get(info, key, p, *w), 4, p, *w, key).astype(np.int64)
+            for key in _GT_INFO_INT:
+                if key == "px_count_valid" and key not in info:
+                    continue
+                row[key] = _integer(_get(info, key, p, *w), p, *w, key, minimum=0)
+            row.setdefault("px_count_valid", row["px_count_all"])
+            vf = _number(_get(info, "visib_fract", p, *w), p, *w, "visib_fract")
+            if not 0.0 <= vf <= 1.0 + 1e-6:
+                raise BopFormatError(f"{_where(p, *w, 'visib_fract')}: expected a fraction in [0, 1], got {vf}")
+            row["visib_fract"] = vf
+            rows.append(row)
+        out[im_id] = rows
+    return out
+
+
+def load_models_info(path: str | Path) -> dict[int, dict[str, Any]]:
+    """Read and validate ``models_info.json`` (diameter, box and BOP symmetries per obj_id)."""
+    p = Path(path)
+    out: dict[int, dict[str, Any]] = {}
+    for obj_id, info in _int_keyed(load_json(p), p).items():
+        w = (str(obj_id),)
+        entry = dict(info)
+        entry["diameter"] = _number(_get(info, "diameter", p, *w), p, *w, "diameter")
+        for i, s in enumerate(_list(info.get("symmetries_discrete", []), p, *w, "symmetries_discrete")):
+            _numbers(s, 16, p, *w, "symmetries_discrete", i)
+        for i, s in enumerate(_list(info.get("symmetries_continuous", []), p, *w, "symmetries_continuous")):
+            _numbers(_get(s, "axis", p, *w, "symmetries_continuous", i), 3, p, *w, "symmetries_continuous", i, "axis")
+            if "offset" in s:
+                _numbers(s["offset"], 3, p, *w, "symmetries_continuous", i, "offset")
+        out[obj_id] = entry
+    return out
+
+
+def models_info_symmetries(info: Mapping[str, Any]) -> dict[str, Any]:
+    """The symmetry part of a ``models_info`` entry (what :func:`kspecpose.geometry.canonical_pose` takes)."""
+    return {k: info[k] for k in ("symmetries_discrete", "symmetries_continuous") if info.get(k)}
+
+
+def scene_gt_entry(obj_id: int, R: np.ndarray, t: np.ndarray) -> dict[str, Any]:
+    """One ``scene_gt.json`` row from a pose (R (3, 3), t (3,) mm)."""
+    return {
+        "cam_R_m2c": [float(x) for x in np.asarray(R, dtype=np.float64).reshape(9)],
+        "cam_t_m2c": [float(x) for x in np.asarray(t, dtype=np.float64).reshape(3)],
+        "obj_id": int(obj_id),
+    }
+
+
+def scene_camera_entry(K: np.ndarray, depth_scale: float, R_w2c: np.ndarray | None = None, t_w2c: np.ndarray | None = None) -> dict[str, Any]:
+    """One ``scene_camera.json`` row."""
+    out: dict[str, Any] = {"cam_K": [float(x) for x in np.asarray(K, dtype=np.float64).reshape(9)], "depth_scale": float(depth_scale)}
+    if R_w2c is not None and t_w2c is not None:
+        out["cam_R_w2c"] = [float(x) for x in np.asarray(R_w2c, dtype=np.float64).reshape(9)]
+        out["cam_t_w2c"] = [float(x) for x in np.asarray(t_w2c, dtype=np.float64).reshape(3)]
+    return out
+
+
+# ----------------------------------------------------------------------------------------- boxes
+def mask_bbox_xywh(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[int]:
+    """BOP ``[x, y, w, h]`` of a boolean mask (``w = x_max - x_min``), ``[-1] * 4`` if empty.
+
+    Args:
+        mask: (H, W) bool.
+        offset: ``(x0, y0)`` pixel coordinates of ``mask[0, 0]`` (for an enlarged canvas).
+
+    Example:
+        >>> m = np.zeros((4, 5), bool); m[1:3, 2:5] = True
+        >>> mask_bbox_xywh(m)
+        [2, 1, 2, 1]
+    """
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return [-1, -1, -1, -1]
+    x0, y0 = int(xs.min()) + offset[0], int(ys.min()) + offset[1]
+    return [x0, y0, int(xs.max()) + offset[0] - x0, int(ys.max()) + offset[1] - y0]
+
+
+def bop_xywh_to_box(bbox: torch.Tensor) -> torch.Tensor:
+    """BOP ``[x, y, w, h]`` (``w = x_max - x_min``) -> continuous ``(x1, y1, x2, y2)`` hugging the pixels.
+
+    Example:
+        >>> bop_xywh_to_box(torch.tensor([[2., 1., 2., 1.]]))
+        tensor([[1.5000, 0.5000, 4.5000, 2.5000]])
+    """
+    return bop_bbox_to_box(bbox + bbox.new_tensor([0.0, 0.0, 1.0, 1.0]))
+
+
+# ----------------------------------------------------------------------------------------- images
+def _pixels(p: Path, what: str) -> np.ndarray:
+    try:
+        with Image.open(p) as im:
+            return np.asarray(im)
+    except (OSError, ValueError) as exc:
+        raise BopFormatError(f"{p}: could not read {what} ({exc})") from exc
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read an RGB or gray image (png/jpg/tif, 8 or 16 bit) as ``(H, W, 3)`` float32 in [0, 1]."""
+    p = Path(path)
+    arr = _pixels(p, "image")
+    if arr.dtype == np.uint8:
+        img = arr.astype(np.float32) / 255.0
+    elif arr.dtype in (np.uint16, np.int32, np.int16):
+        img = arr.astype(np.float32) / 65535.0
+    elif arr.dtype == bool:
+        img = arr.astype(np.float32)
+    else:
+        img = arr.astype(np.float32)
+        if img.max(initial=0) > 1.0:
+            img = img / img.max()
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise BopFormatError(f"{p}: expected a gray or RGB image, got array of shape {arr.shape}")
+    return np.ascontiguousarray(img[:, :, :3])
+
+
+def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
+    """Read a BOP depth image (uint16 png or tif) as ``(H, W)`` float32 mm (``value * depth_scale``)."""
+    p = Path(path)
+    arr = _pixels(p, "depth image")
+    if arr.ndim != 2:
+        raise BopFormatError(f"{p}: expected a single-channel depth image, got shape {arr.shape}")
+    return arr.astype(np.float32) * np.float32(depth_scale)
+
+
+def read_mask(path: str | Path) -> np.ndarray:
+    """Read a BOP mask png as ``(H, W)`` bool."""
+    arr = _pixels(Path(path), "mask")
+    if arr.ndim == 3:
+        arr = arr[..., 0]
+    return arr > 0
+
+
+def write_image(path: str | Path, image: np.ndarray, jpeg_quality: int = 95) -> None:
+    """Write ``(H, W, 3)`` float [0, 1] or uint8 as png or jpg (by the suffix)."""
+    arr = np.asarray(image)
+    if arr.dtype != np.uint8:
+        arr = np.clip(np.round(arr * 255.0), 0, 255).astype(np.uint8)
+    im = Image.fromarray(arr)
+    if Path(path).suffix.lower() in (".jpg", ".jpeg"):
+        im.save(path, quality=jpeg_quality)
+    else:
+        im.save(path)
+
+
+def write_depth(path: str | Path, depth_mm: np.ndarray, depth_scale: float) -> None:
+    """Write depth in mm as a uint16 png of ``round(depth / depth_scale)``; too-far values raise."""
+    d = np.round(np.asarray(depth_mm, dtype=np.float64) / depth_scale)
+    if d.max(initial=0) > 65535:
+        raise ValueError(f"{path}: depth {d.max() * depth_scale:.1f} mm does not fit uint16 with depth_scale {depth_scale}")
+    Image.fromarray(d.astype(np.uint16)).save(path)
+
+
+def write_mask(path: str | Path, mask: np.ndarray) -> None:
+    """Write a boolean mask as an 8-bit png (0 / 255)."""
+    Image.fromarray(np.asarray(mask, dtype=bool).astype(np.uint8) * 255).save(path)
+
+
+# ----------------------------------------------------------------------------------------- dataset
+@dataclass
+class SceneImage:
+    """One annotated image, as read from a BOP split or rendered on the fly. N = number of GT instances.
+
+    Attributes:
+        image: (3, H, W) float32 RGB in [0, 1] (gray images are repeated to 3 channels).
+        K: (3, 3) float32 intrinsics.
+        obj_ids: (N,) int64.
+        R: (N, 3, 3) float32, t: (N, 3) float32 mm, object-to-camera.
+        bbox_obj: (N, 4) float32 continuous ``(x1, y1, x2, y2)`` of the whole silhouette
+            (may extend past the image), or None without ``scene_gt_info.json``.
+        bbox_visib: (N, 4) float32 box of the visible part, or None. Rows of instances
+            with no visible pixel are ``(-1.5, -1.5, -0.5, -0.5)`` (BOP ``[-1] * 4``).
+        visib_fract: (N,) float32 visible fraction of the silhouette, or None.
+        px_count_visib: (N,) int64 visible pixels, or None.
+        depth: (1, H, W) float32 depth in mm (0 = none), or None if not loaded.
+        masks: (N, H, W) bool silhouettes (occlusion ignored), or None if not loaded.
+        masks_visib: (N, H, W) bool visible masks, or None if not loaded.
+        scene_id, im_id: BOP ids.
+    """
+
+    image: torch.Tensor
+    K: torch.Tensor
+    obj_ids: torch.Tensor
+    R: torch.Tensor
+    t: torch.Tensor
+    bbox_obj: torch.Tensor | None = None
+    bbox_visib: torch.Tensor | None = None
+    visib_fract: torch.Tensor | None = None
+    px_count_visib: torch.Tensor | None = None
+    depth: torch.Tensor | None = None
+    masks: torch.Tensor | None = None
+    masks_visib: torch.Tensor | None = None
+    scene_id: int = 0
+    im_id: int = 0
+
+    @property
+    def num_instances(self) -> int:
+        return int(self.obj_ids.shape[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.image.shape[-2])
+
+    @property
+    def width(self) -> int:
+        return int(self.image.shape[-1])
+
+
+def find_models_dir(root: str | Path) -> Path:
+    """The models folder of a BOP dataset (``models``, else ``models_eval``, else ``models_cad``)."""
+    r = Path(root)
+    for name in MODEL_DIRS:
+        if (r / name / "models_info.json").is_file():
+            return r / name
+    raise BopFormatError(f"{r}: no models folder with models_info.json (looked for {', '.join(MODEL_DIRS)})")
+
+
+def load_bop_models(models_dir: str | Path, obj_ids: Iterable[int] | None = None) -> dict[int, Any]:
+    """Load ``obj_{id:06d}.ply`` meshes with their ``models_info`` symmetries as ObjectModels (mm)."""
+    from kspecpose.objects import ObjectModel
+
+    d = Path(models_dir)
+    info = load_models_info(d / "models_info.json")
+    wanted = sorted(info) if obj_ids is None else [int(i) for i in obj_ids]
+    out = {}
+    for obj_id in wanted:
+        if obj_id not in info:
+            raise BopFormatError(f"{d / 'models_info.json'}: key ['{obj_id}']: missing (object {obj_id} was requested)")
+        out[obj_id] = ObjectModel.from_file(
+            d / f"obj_{obj_id:06d}.ply", units="mm", obj_id=obj_id, name=f"obj_{obj_id:06d}", symmetries=models_info_symmetries(info[obj_id])
+        )
+    return out
+
+
+def _scene_dirs(split_dir: Path) -> list[Path]:
+    return sorted(p for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+class BopDataset(torch.utils.data.Dataset):
+    """Lazy reader of one split of a BOP dataset (ours, T-LESS, ITODD, ...): one item per image.
+
+    At construction only ``scene_camera.json`` of each scene is read (for the image
+    ids); the other JSON files are parsed and validated on first use of a scene
+    and images on ``__getitem__``. RGB or gray images (``rgb/`` or ``gray/``) in
+    png, jpg or tif are accepted.
+
+    Args:
+        root: dataset folder (holding ``models/`` and the split folders).
+        split: split folder name, e.g. ``'train'``, ``'test'``, ``'train_pbr'``, ``'test_primesense'``.
+        scene_ids: restrict to these scenes.
+        obj_ids: keep only GT instances of these objects (images are kept).
+        load_depth: read ``depth/`` into :attr:`SceneImage.depth`.
+        load_masks: read ``mask/`` and ``mask_visib/`` into :attr:`SceneImage.masks` / ``masks_visib``.
+        models_dir: models folder, default: :func:`find_models_dir`.
+
+    Example:
+        >>> import tempfile
+        >>> ds_root = tempfile.mkdtemp()
+        >>> (Path(ds_root) / "test").mkdir()
+        >>> len(BopDataset(ds_root, "test"))
+        0
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str = "train",
+        scene_ids: Sequence[int] | None = None,
+        obj_ids: Sequence[int] | None = None,
+        load_depth: bool = False,
+        load_masks: bool = False,
+        models_dir: str | Path | None = None,
+    ) -> None:
+        self.root = Path(root)
+        self.split = split
+        self.split_dir = self.root / split
+        if not self.split_dir.is_dir():
+            raise BopFormatError(f"{self.split_dir}: split folder not found (root={self.root}, split={split!r})")
+        self.obj_ids = None if obj_ids is None else {int(i) for i in obj_ids}
+        self.load_depth = load_depth
+        self.load_masks = load_masks
+        self._models_dir = Path(models_dir) if models_dir is not None else None
+        self._models: dict[int, Any] | None = None
+        wanted = None if scene_ids is None else {int(s) for s in scene_ids}
+        self.items: list[tuple[int, int]] = []
+        self._cameras: dict[int, dict[int, dict[str, Any]]] = {}
+        for d in _scene_dirs(self.split_dir):
+            sid = int(d.name)
+            if wanted is not None and sid not in wanted:
+                continue
+            cams = load_scene_camera(d / "scene_camera.json")
+            self._cameras[sid] = cams
+            self.items.extend((sid, im_id) for im_id in sorted(cams))
+        # Per-process caches; the dataset object itself stays cheap to pickle into workers.
+        self._gt_cache = lru_cache(maxsize=16)(self._load_scene_annotations)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_gt_cache", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._gt_cache = lru_cache(maxsize=16)(self._load_scene_annotations)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    @property
+    def scene_ids(self) -> list[int]:
+        return sorted(self._cameras)
+
+    @property
+    def models_dir(self) -> Path:
+        return self._models_dir if self._models_dir is not None else find_models_dir(self.root)
+
+    @property
+    def models(self) -> dict[int, Any]:
+        """``{obj_id: ObjectModel}`` from the models folder (loaded once)."""
+        if self._models is None:
+            self._models = load_bop_models(self.models_dir, None if self.obj_ids is None else sorted(self.obj_ids))
+        return self._models
+
+    def scene_dir(self, scene_id: int) -> Path:
+        return self.split_dir / f"{scene_id:06d}"
+
+    def _load_scene_annotations(self, scene_id: int) -> tuple[dict, dict | None]:
+        d = self.scene_dir(scene_id)
+        gt = load_scene_gt(d / "scene_gt.json") if (d / "scene_gt.json").is_file() else {}
+        info = load_scene_gt_info(d / "scene_gt_info.json") if (d / "scene_gt_info.json").is_file() else None
+        if info is not None:
+            for im_id, rows in gt.items():
+                if len(info.get(im_id, [])) != len(rows):
+                    raise BopFormatError(
+                        f"{d / 'scene_gt_info.json'}: key ['{im_id}']: {len(info.get(im_id, []))} entries, "
+                        f"but scene_gt.json has {len(rows)} instances for that image"
+                    )
+        return gt, info
+
+    def _image_path(self, scene_id: int, im_id: int) -> Path:
+        d = self.scene_dir(scene_id)
+        for sub in IMAGE_DIRS:
+            for ext in IMAGE_EXTS:
+                p = d / sub / f"{im_id:06d}{ext}"
+                if p.is_file():
+                    return p
+        raise BopFormatError(f"{d}: no image {im_id:06d} in {'/ or '.join(IMAGE_DIRS)}/ with extension {', '.join(IMAGE_EXTS)}")
+
+    def _depth_path(self, scene_id: int, im_id: int) -> Path:
+        d = self.scene_dir(scene_id) / "depth"
+        for ext in (".png", ".tif", ".tiff"):
+            if (d / f"{im_id:06d}{ext}").is_file():
+                return d / f"{im_id:06d}{ext}"
+        raise BopFormatError(f"{d}: no depth image {im_id:06d}.png or .tif")
+
+    def instances(self, min_visib_fract: float = 0.0, obj_ids: Iterable[int] | None = None) -> list[tuple[int, int]]:
+        """``(item_index, gt_idx)`` of every GT instance of the kept objects with ``visib_fract >= min_visib_fract``.
+
+        ``gt_idx`` indexes the instances of the returned :class:`SceneImage` (after the
+        dataset's own ``obj_ids`` filter); ``obj_ids`` narrows the selection further.
+
+        Reads ``scene_gt.json`` and ``scene_gt_info.json`` of every scene (needed to
+        filter by visibility; a missing gt_info raises when ``min_visib_fract > 0``).
+        """
+        narrow = None if obj_ids is None else {int(i) for i in obj_ids}
+        out = []
+        for idx, (sid, im_id) in enumerate(self.items):
+            gt, info = self._gt_cache(sid)
+            kept = [g for g, row in enumerate(gt.get(im_id, [])) if self.obj_ids is None or row["obj_id"] in self.obj_ids]
+            for k, g in enumerate(kept):
+                if narrow is not None and gt[im_id][g]["obj_id"] not in narrow:
+                    continue
+                if min_visib_fract > 0:
+                    if info is None:
+                        raise BopFormatError(f"{self.scene_dir(sid) / 'scene_gt_info.json'}: file not found (needed for min_visib_fract)")
+                    if info[im_id][g]["visib_fract"] < min_visib_fract:
+                        continue
+                out.append((idx, k))
+        return out
+
+    def __getitem__(self, index: int) -> SceneImage:
+        if not 0 <= index < len(self.items):
+            raise IndexError(f"BopDataset index {index} out of range [0, {len(self.items)})")
+        sid, im_id = self.items[index]
+        cam = self._cameras[sid][im_id]
+        gt_all, info_all = self._gt_cache(sid)
+        gts = gt_all.get(im_id, [])
+        keep = [g for g, row in enumerate(gts) if self.obj_ids is None or row["obj_id"] in self.obj_ids]
+        img = torch.from_numpy(read_image(self._image_path(sid, im_id))).permute(2, 0, 1).contiguous()
+        n = len(keep)
+        out = SceneImage(
+            image=img,
+            K=torch.from_numpy(cam["cam_K"]).float(),
+            obj_ids=torch.tensor([gts[g]["obj_id"] for g in keep], dtype=torch.long),
+            R=torch.from_numpy(np.stack([gts[g]["cam_R_m2c"] for g in keep])).float() if n else torch.zeros(0, 3, 3),
+            t=torch.from_numpy(np.stack([gts[g]["cam_t_m2c"] for g in keep])).float() if n else torch.zeros(0, 3),
+            scene_id=sid,
+            im_id=im_id,
+        )
+        if info_all is not None:
+            info = info_all.get(im_id, [])
+            rows = [info[g] for g in keep]
+            out.bbox_obj = bop_xywh_to_box(torch.tensor(np.array([r["bbox_obj"] for r in rows]).reshape(-1, 4), dtype=torch.float32))
+            out.bbox_visib = bop_xywh_to_box(torch.tensor(np.array([r["bbox_visib"] for r in rows]).reshape(-1, 4), dtype=torch.float32))
+            out.visib_fract = torch.tensor([r["visib_fract"] for r in rows], dtype=torch.float32)
+            out.px_count_visib = torch.tensor([r["px_count_visib"] for r in rows], dtype=torch.long)
+        if self.load_depth:
+            out.depth = torch.from_numpy(read_depth(self._depth_path(sid, im_id), cam["depth_scale"]))[None]
+        if self.load_masks:
+            d = self.scene_dir(sid)
+            h, w = img.shape[-2:]
+            for attr, sub in (("masks", "mask"), ("masks_visib", "mask_visib")):
+                ms = [read_mask(d / sub / f"{im_id:06d}_{g:06d}.png") for g in keep]
+                for g, m in zip(keep, ms):
+                    if m.shape != (h, w):
+                        raise BopFormatError(f"{d / sub / f'{im_id:06d}_{g:06d}.png'}: mask is {m.shape}, image is {(h, w)}")
+                setattr(out, attr, torch.from_numpy(np.stack(ms)) if n else torch.zeros(0, h, w, dtype=torch.bool))
+        return out
