@@ -81,9 +81,15 @@ def circular_neighbours(n: int, radius: int = 1) -> torch.Tensor:
     return (i + steps_t[None]) % n
 
 
+def _full_precision(x: torch.Tensor) -> torch.Tensor:
+    # Half-precision logits (mixed precision) are scored in float32; float64 stays float64 (gradcheck).
+    return x if x.dtype in (torch.float32, torch.float64) else x.float()
+
+
 def _weighted_soft_ce(logits: torch.Tensor, q: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
     # Mean normalised by the targets' total weight, so that hard targets give exactly F.cross_entropy(weight=...).
-    logp = logits.float().log_softmax(dim=1)
+    logp = _full_precision(logits).log_softmax(dim=1)
+    q = q.to(logp.dtype)
     wq = q if weight is None else q * weight.to(q)[None]
     return -(wq * logp).sum() / wq.sum().clamp(min=1e-12)
 
@@ -139,7 +145,8 @@ def rough_pose_loss(
     q_ipr = neighbour_soft_targets(ipr, n_ipr, ipr_neighbours, smoothing)
     l_vp = _weighted_soft_ce(out.vp_logits, q_vp, vp_weights)
     l_ipr = _weighted_soft_ce(out.ipr_logits, q_ipr, ipr_weights)
-    l_off = F.mse_loss(out.offset.float(), offset.float().to(out.offset.device))
+    pred_off = _full_precision(out.offset)
+    l_off = F.mse_loss(pred_off, offset.to(pred_off))
     w_vp, w_ipr, w_off = (float(w) for w in weights)
     return RoughLossOutput(loss=w_vp * l_vp + w_ipr * l_ipr + w_off * l_off, vp=l_vp, ipr=l_ipr, offset=l_off)
 
