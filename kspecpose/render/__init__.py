@@ -1,0 +1,15 @@
+"""Rendering for kspecpose: mask, depth and sharp-edge images, specular-metal RGB, optical-flow targets.
+
+``Renderer(backend='gl')`` uses moderngl with a headless EGL context (created
+lazily per process and torn down before ``fork``, so DataLoader workers are
+safe); ``backend='torch'`` is a pure-PyTorch z-buffer rasteriser that runs on
+the poses' device. Nothing is created at import time.
+"""
+
+from kspecpose.render.flow import optical_flow
+from kspecpose.render.mesh_data import RenderInputError
+from kspecpose.render.output import FlowOutput, RenderOutput, RGBRender
+from kspecpose.render.renderer import Renderer
+
+__all__ = ["FlowOutput", "RGBRender", "RenderInputError", "RenderOutput", "Renderer", "optical_flow"]
+

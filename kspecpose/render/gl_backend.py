@@ -1,0 +1,291 @@
+"""OpenGL (moderngl, headless EGL) backend: mask, depth and edges of many poses per call.
+
+Poses are tiled into one framebuffer and drawn with instancing (one draw call per
+model per pass); the whole batch is read back once.
+
+Passes, per batch:
+1. triangles -> ``RG32F`` (camera z in mm, label), hardware depth test;
+2. edges (geometry shader widens them to quads, keeps sharp ones and this
+   pose's occluding contours) -> ``R8``, visibility tested against pass 1's z
+   texture, so the depth output is untouched;
+3. a full-screen pass adds the silhouette from the labels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from kspecpose.render.edges import silhouette_radius
+from kspecpose.render.gl_context import GLState, get_gl_state, gl_lock
+from kspecpose.render.gl_shaders import (
+    EDGE_FS,
+    EDGE_GS,
+    EDGE_VS,
+    FULLSCREEN_VS,
+    INSTANCE_ATTRS,
+    INSTANCE_FLOATS,
+    INSTANCE_FORMAT,
+    MESH_FS,
+    MESH_VS,
+    SILHOUETTE_FS,
+)
+from kspecpose.render.instances import InstanceParams
+from kspecpose.render.mesh_data import MeshData
+
+_GL_CLIP_DISTANCE0 = 0x3000
+# Framebuffer side limit; llvmpipe and NVIDIA allow 16k, but clears and readbacks grow with area.
+_MAX_FB_SIDE = 4096
+_MAX_GL_MODELS = 64
+
+
+@dataclass
+class _GLMesh:
+    """GL objects for one model: vertex/index/edge buffers, a per-instance buffer and the two VAOs."""
+
+    key: tuple
+    source: MeshData
+    vbo: object
+    ibo: object
+    evbo: object
+    inst: object
+    inst_capacity: int
+    vao_mesh: object
+    vao_edge: object
+    num_edges: int
+
+    def gl_objects(self) -> list:
+        return [self.vao_mesh, self.vao_edge, self.inst, self.evbo, self.ibo, self.vbo]
+
+
+def _programs(st: GLState) -> dict:
+    def make() -> dict:
+        ctx = st.ctx
+        quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], dtype="f4").tobytes())
+        sil = ctx.program(vertex_shader=FULLSCREEN_VS, fragment_shader=SILHOUETTE_FS)
+        return {
+            "mesh": ctx.program(vertex_shader=MESH_VS, fragment_shader=MESH_FS),
+            "edge": ctx.program(vertex_shader=EDGE_VS, geometry_shader=EDGE_GS, fragment_shader=EDGE_FS),
+            "sil": sil,
+            "quad": quad,
+            "vao_sil": ctx.vertex_array(sil, [(quad, "2f", "in_xy")]),
+        }
+
+    return st.get_or_create("programs", "tiles", make)
+
+
+def _instance_content(inst) -> tuple:
+    return (inst, INSTANCE_FORMAT, *INSTANCE_ATTRS)
+
+
+def _gl_mesh(st: GLState, mesh: MeshData, capacity: int) -> _GLMesh:
+    """The cached GL buffers of a mesh, with an instance buffer of at least ``capacity`` poses."""
+    cache = st.cache("meshes")
+    key = (id(mesh), mesh.vertices.shape, mesh.faces.shape, mesh.edge_vertices.shape)
+    g = cache.get(key)
+    if g is not None and g.source is mesh and g.inst_capacity >= capacity:
+        cache[key] = cache.pop(key)  # LRU order
+        return g
+    ctx = st.ctx
+    progs = _programs(st)
+    if g is not None and g.source is mesh:
+        vbo, ibo, evbo, num_edges = g.vbo, g.ibo, g.evbo, g.num_edges
+        for o in (g.vao_mesh, g.vao_edge, g.inst):
+            o.release()
+    else:
+        if g is not None:
+            for o in g.gl_objects():
+                o.release()
+        vbo = ctx.buffer(np.ascontiguousarray(mesh.vertices, dtype="f4").tobytes())
+        ibo = ctx.buffer(np.ascontiguousarray(mesh.faces, dtype="i4").tobytes())
+        ev = mesh.edge_vertices
+        pos = mesh.vertices[ev.reshape(-1)].reshape(-1, 2, 3)
+        nrm = np.repeat(mesh.edge_normals[:, None], 2, axis=1)  # (E, 2 endpoints, 2 faces, 3)
+        sharp = np.repeat(mesh.edge_sharp.astype("f4")[:, None, None], 2, axis=1)
+        data = np.concatenate([pos, nrm[:, :, 0], nrm[:, :, 1], sharp], axis=2).astype("f4")
+        num_edges = len(ev)
+        evbo = ctx.buffer(data.tobytes() if num_edges else np.zeros(10, "f4").tobytes())
+    capacity = max(capacity, 16)
+    inst = ctx.buffer(reserve=capacity * INSTANCE_FLOATS * 4, dynamic=True)
+    vao_mesh = ctx.vertex_array(
+        progs["mesh"], [(vbo, "3f", "in_pos"), _instance_content(inst)], index_buffer=ibo, index_element_size=4,
+        skip_errors=True,
+    )
+    vao_edge = ctx.vertex_array(
+        progs["edge"],
+        [(evbo, "3f 3f 3f 1f", "in_pos", "in_na", "in_nb", "in_sharp"), _instance_content(inst)],
+        skip_errors=True,
+        mode=ctx.LINES,
+    )
+    g = _GLMesh(key, mesh, vbo, ibo, evbo, inst, capacity, vao_mesh, vao_edge, num_edges)
+    cache[key] = g
+    while len(cache) > _MAX_GL_MODELS:
+        old_key = next(iter(cache))
+        for o in cache.pop(old_key).gl_objects():
+            o.release()
+    return g
+
+
+def _targets(st: GLState, fb_w: int, fb_h: int) -> dict:
+    def make() -> dict:
+        ctx = st.ctx
+        z_tex = ctx.texture((fb_w, fb_h), 2, dtype="f4")
+        z_tex.filter = (ctx.NEAREST, ctx.NEAREST)
+        e_tex = ctx.texture((fb_w, fb_h), 1, dtype="f1")
+        depth = ctx.depth_renderbuffer((fb_w, fb_h))
+        return {
+            "z_tex": z_tex,
+            "e_tex": e_tex,
+            "depth": depth,
+            "fbo_z": ctx.framebuffer(color_attachments=[z_tex], depth_attachment=depth),
+            "fbo_e": ctx.framebuffer(color_attachments=[e_tex]),
+        }
+
+    cache = st.cache("targets")
+    if (fb_w, fb_h) not in cache and len(cache) >= 4:
+        _, old = cache.popitem()
+        for o in old.values():
+            o.release()
+    return st.get_or_create("targets", (fb_w, fb_h), make)
+
+
+def tile_grid(n: int, height: int, width: int) -> tuple[int, int, int]:
+    """Columns, rows and tiles per framebuffer for ``n`` images of ``height x width``.
+
+    Example:
+        >>> tile_grid(10, 240, 240)
+        (4, 3, 10)
+    """
+    max_cols = max(1, _MAX_FB_SIDE // width)
+    max_rows = max(1, _MAX_FB_SIDE // height)
+    per_fb = min(n, max_cols * max_rows)
+    cols = min(max_cols, max(1, math.ceil(math.sqrt(per_fb))))
+    rows = math.ceil(per_fb / cols)
+    return cols, rows, per_fb
+
+
+def _pack(p: InstanceParams, idx: torch.Tensor, tile_xy: np.ndarray, height: int, width: int) -> np.ndarray:
+    rt = torch.cat([p.R[idx], p.t[idx, :, None]], dim=2).cpu().numpy()  # (n, 3, 4)
+    K = p.K[idx].cpu().numpy()
+    n = len(idx)
+    out = np.zeros((n, INSTANCE_FLOATS), dtype=np.float64)
+    out[:, 0:12] = rt.reshape(n, 12)
+    out[:, 12:16] = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], 1)
+    out[:, 16] = K[:, 0, 1]
+    out[:, 17] = p.near[idx].cpu().numpy()
+    out[:, 18] = p.far[idx].cpu().numpy()
+    out[:, 19] = p.label[idx].cpu().numpy()
+    out[:, 20:22] = tile_xy
+    out[:, 22] = width
+    out[:, 23] = height
+    out[:, 24] = p.tol[idx].cpu().numpy()
+    return out.astype("f4")
+
+
+def gl_render(
+    meshes: list[MeshData],
+    p: InstanceParams,
+    num_images: int,
+    height: int,
+    width: int,
+    edge_width: float = 1.0,
+    edges: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Rasterise instances into ``num_images`` tiles.
+
+    Args:
+        meshes: N mesh data (one per instance; repeated objects share buffers).
+        p: instance parameters; ``p.tile`` says which image each instance is drawn into.
+        num_images: number of output images.
+        edge_width: line width in px.
+        edges: whether to run the edge passes.
+
+    Returns:
+        z (num_images, H, W) float32 camera depth (0 = empty), labels (num_images, H, W)
+        float32 (0 = empty), edges (num_images, H, W) uint8 in {0, 1} or None.
+    """
+    z_out = np.zeros((num_images, height, width), dtype=np.float32)
+    l_out = np.zeros((num_images, height, width), dtype=np.float32)
+    e_out = np.zeros((num_images, height, width), dtype=np.uint8) if edges else None
+    if num_images == 0:
+        return z_out, l_out, e_out
+    cols, rows, per_fb = tile_grid(num_images, height, width)
+    tiles = p.tile.cpu().numpy()
+    mesh_ids = np.array([id(m) for m in meshes])
+    with gl_lock():
+        st = get_gl_state()
+        ctx = st.ctx
+        progs = _programs(st)
+        fb_w, fb_h = cols * width, rows * height
+        tg = _targets(st, fb_w, fb_h)
+        for i in range(4):
+            ctx.enable_direct(_GL_CLIP_DISTANCE0 + i)
+        for start in range(0, num_images, per_fb):
+            stop = min(num_images, start + per_fb)
+            n_img = stop - start
+            used_rows = math.ceil(n_img / cols)
+            vw, vh = (cols if used_rows > 1 else n_img) * width, used_rows * height
+            sel = np.nonzero((tiles >= start) & (tiles < stop))[0]
+            groups: dict[int, list[int]] = {}
+            for i in sel:
+                groups.setdefault(int(mesh_ids[i]), []).append(int(i))
+            draws = []
+            for members in groups.values():
+                idx = torch.as_tensor(members, dtype=torch.long, device=p.R.device)
+                local = tiles[members] - start
+                tile_xy = np.stack([(local % cols) * width, (local // cols) * height], 1)
+                g = _gl_mesh(st, meshes[members[0]], len(members))
+                g.inst.write(_pack(p, idx, tile_xy, height, width).tobytes())
+                draws.append((g, len(members)))
+
+            fbo_z = tg["fbo_z"]
+            fbo_z.use()
+            fbo_z.viewport = (0, 0, fb_w, fb_h)
+            fbo_z.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=(0, 0, vw, vh))
+            ctx.enable(ctx.DEPTH_TEST)
+            ctx.disable(ctx.CULL_FACE | ctx.BLEND)
+            progs["mesh"]["fb_size"].value = (fb_w, fb_h)
+            for g, n in draws:
+                g.vao_mesh.render(instances=n)
+
+            if edges:
+                fbo_e = tg["fbo_e"]
+                fbo_e.use()
+                fbo_e.viewport = (0, 0, fb_w, fb_h)
+                fbo_e.clear(0.0, 0.0, 0.0, 0.0, viewport=(0, 0, vw, vh))
+                ctx.disable(ctx.DEPTH_TEST)
+                tg["z_tex"].use(location=0)
+                pe = progs["edge"]
+                pe["fb_size"].value = (fb_w, fb_h)
+                pe["half_width"].value = 0.5 * float(edge_width)
+                pe["z_tex"].value = 0
+                for g, n in draws:
+                    if g.num_edges:
+                        g.vao_edge.render(mode=ctx.LINES, vertices=2 * g.num_edges, instances=n)
+                ps = progs["sil"]
+                ps["z_tex"].value = 0
+                ps["tile_size"].value = (width, height)
+                r = silhouette_radius(edge_width)
+                ps["radius"].value = int(r)
+                ps["radius2"].value = r * r + 1e-6
+                fbo_e.viewport = (0, 0, vw, vh)
+                progs["vao_sil"].render(vertices=3)
+
+            zl = np.empty((vh, vw, 2), dtype=np.float32)
+            fbo_z.read_into(zl, viewport=(0, 0, vw, vh), components=2, dtype="f4")
+            zl = _untile(zl, used_rows, vw // width, height, width)[:n_img]
+            z_out[start:stop] = zl[..., 0]
+            l_out[start:stop] = zl[..., 1]
+            if edges:
+                ed = np.empty((vh, vw, 1), dtype=np.uint8)
+                tg["fbo_e"].read_into(ed, viewport=(0, 0, vw, vh), components=1, dtype="f1")
+                e_out[start:stop] = (_untile(ed, used_rows, vw // width, height, width)[:n_img, ..., 0] > 127)
+    return z_out, l_out, e_out
+
+
+def _untile(a: np.ndarray, rows: int, cols: int, height: int, width: int) -> np.ndarray:
+    c = a.shape[-1]
+    return a.reshape(rows, height, cols, width, c).transpose(0, 2, 1, 3, 4).reshape(rows * cols, height, width, c)

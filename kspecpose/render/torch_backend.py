@@ -1,0 +1,243 @@
+"""Pure-PyTorch z-buffer rasteriser: mask, depth and edges, batched on the poses' device.
+
+Same conventions and edge rules as the GL backend (pixel centres at integers,
+visibility at the centreline pixel against the 3x3 farthest surface, silhouette
+from labels), so the two can be cross-checked. Faces with a vertex closer than
+the near plane are skipped rather than clipped (an object crossing the camera
+plane renders with holes there).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from kspecpose.render.edges import silhouette_from_labels
+from kspecpose.render.instances import InstanceParams
+from kspecpose.render.mesh_data import MeshData
+
+# Pixel-face candidate pairs (or edge samples) processed per chunk: bounds peak memory.
+_MAX_PAIRS = 1 << 22
+# Edge samples every this many px along and across a line.
+_SAMPLE_STEP = 0.5
+
+
+def _tensor_cache(mesh: MeshData, device: torch.device) -> dict:
+    cache = mesh.__dict__.setdefault("_torch_cache", {})
+    key = str(device)
+    if key not in cache:
+        cache[key] = {
+            "v": torch.from_numpy(mesh.vertices).to(device=device, dtype=torch.float64),
+            "f": torch.from_numpy(mesh.faces.astype("int64")).to(device),
+            "ev": torch.from_numpy(mesh.edge_vertices.astype("int64")).to(device),
+            "en": torch.from_numpy(mesh.edge_normals).to(device=device, dtype=torch.float64),
+            "es": torch.from_numpy(mesh.edge_sharp).to(device),
+        }
+    return cache[key]
+
+
+def _project(pc: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """(n, M, 3) camera points, (n, 3, 3) K -> (n, M, 2) pixels (z assumed > 0)."""
+    z = pc[..., 2]
+    x, y = pc[..., 0] / z, pc[..., 1] / z
+    u = K[:, None, 0, 0] * x + K[:, None, 0, 1] * y + K[:, None, 0, 2]
+    v = K[:, None, 1, 1] * y + K[:, None, 1, 2]
+    return torch.stack([u, v], -1)
+
+
+def _rasterise_group(
+    tm: dict, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, near: torch.Tensor, img: torch.Tensor,
+    label: torch.Tensor, zbuf: torch.Tensor, lbuf: torch.Tensor, height: int, width: int,
+) -> None:
+    """Z-buffer one model at n poses into flat buffers ``zbuf``/``lbuf`` of (num_images * H * W,)."""
+    pc = torch.einsum("nij,vj->nvi", R, tm["v"]) + t[:, None]  # (n, V, 3)
+    f = tm["f"]
+    tri = pc[:, f]  # (n, F, 3, 3)
+    zt = tri[..., 2]
+    front = (zt > near[:, None, None]).all(-1)
+    safe = torch.cat([tri[..., :2], zt.clamp_min(1e-9)[..., None]], -1)
+    uv = _project(safe.reshape(len(R), -1, 3), K).reshape(len(R), -1, 3, 2)
+    uv = torch.where(front[..., None, None], uv, torch.zeros_like(uv))
+    x0 = uv[..., 0].amin(-1).ceil().clamp(0, width - 1)
+    x1 = uv[..., 0].amax(-1).floor().clamp(-1, width - 1)
+    y0 = uv[..., 1].amin(-1).ceil().clamp(0, height - 1)
+    y1 = uv[..., 1].amax(-1).floor().clamp(-1, height - 1)
+    a = uv[..., 0, :], uv[..., 1, :], uv[..., 2, :]
+    area = (a[1][..., 0] - a[0][..., 0]) * (a[2][..., 1] - a[0][..., 1]) - (a[1][..., 1] - a[0][..., 1]) * (
+        a[2][..., 0] - a[0][..., 0]
+    )
+    bw = (x1 - x0 + 1).clamp_min(0)
+    bh = (y1 - y0 + 1).clamp_min(0)
+    ok = front & (area.abs() > 1e-12) & (bw > 0) & (bh > 0)
+    ii, ff = torch.nonzero(ok, as_tuple=True)
+    if len(ii) == 0:
+        return
+    counts = (bw[ii, ff] * bh[ii, ff]).long()
+    # Chunk the faces so that no chunk enumerates more than _MAX_PAIRS pixels.
+    csum = counts.cumsum(0)
+    bounds = [0]
+    while bounds[-1] < len(counts):
+        base = csum[bounds[-1] - 1] if bounds[-1] > 0 else 0
+        nxt = int(torch.searchsorted(csum, base + _MAX_PAIRS, right=True))
+        bounds.append(max(nxt, bounds[-1] + 1))
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        ci, cf, cc = ii[s:e], ff[s:e], counts[s:e]
+        rep = torch.repeat_interleave(torch.arange(len(ci), device=R.device), cc)
+        start = torch.cumsum(cc, 0) - cc
+        off = torch.arange(len(rep), device=R.device) - start[rep]
+        bwr = bw[ci, cf].long()[rep]
+        px = x0[ci, cf][rep] + (off % bwr).double()
+        py = y0[ci, cf][rep] + torch.div(off, bwr, rounding_mode="floor").double()
+        p = uv[ci, cf][rep]  # (P, 3, 2)
+        ar = area[ci, cf][rep]
+        w0 = ((p[:, 1, 0] - px) * (p[:, 2, 1] - py) - (p[:, 1, 1] - py) * (p[:, 2, 0] - px)) / ar
+        w1 = ((p[:, 2, 0] - px) * (p[:, 0, 1] - py) - (p[:, 2, 1] - py) * (p[:, 0, 0] - px)) / ar
+        w2 = 1.0 - w0 - w1
+        inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
+        if not bool(inside.any()):
+            continue
+        zz = zt[ci, cf][rep]
+        # Perspective-correct depth: 1/z is affine in screen space.
+        z = 1.0 / (w0 / zz[:, 0] + w1 / zz[:, 1] + w2 / zz[:, 2])
+        inside &= z > 0
+        lin = (img[ci][rep] * height + py.long()) * width + px.long()
+        lin, z, lab = lin[inside], z[inside], label[ci][rep][inside]
+        zbuf.scatter_reduce_(0, lin, z, reduce="amin", include_self=True)
+        win = z <= zbuf[lin]
+        lbuf[lin[win]] = lab[win]
+
+
+def _edges_group(
+    tm: dict, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, near: torch.Tensor, tol: torch.Tensor,
+    img: torch.Tensor, zmax: torch.Tensor, ebuf: torch.Tensor, height: int, width: int, edge_width: float,
+) -> None:
+    """Draw the visible sharp edges and contours of one model at n poses into flat ``ebuf``."""
+    if len(tm["ev"]) == 0:
+        return
+    n = len(R)
+    ev = tm["ev"]
+    pc = torch.einsum("nij,ej->nei", R, tm["v"][ev.reshape(-1)]).reshape(n, -1, 2, 3) + t[:, None, None]
+    nc = torch.einsum("nij,ekj->neki", R, tm["en"])  # (n, E, 2, 3)
+    facing = (nc * pc[:, :, :1]).sum(-1)  # (n, E, 2)
+    draw = tm["es"][None] | (facing[..., 0] * facing[..., 1] < 0)
+    a, b = pc[:, :, 0], pc[:, :, 1]
+    zn = near[:, None, None]
+    draw &= (a[..., 2] >= zn[..., 0]) | (b[..., 2] >= zn[..., 0])
+    ii, ee = torch.nonzero(draw, as_tuple=True)
+    if len(ii) == 0:
+        return
+    a, b = a[ii, ee], b[ii, ee]
+    znn = near[ii][:, None]
+    # Clip to the near plane.
+    ta = ((znn[:, 0] - a[:, 2]) / (b[:, 2] - a[:, 2])).clamp(0, 1)
+    tb = ((znn[:, 0] - b[:, 2]) / (a[:, 2] - b[:, 2])).clamp(0, 1)
+    a2 = torch.where((a[:, 2:] < znn), a + ta[:, None] * (b - a), a)
+    b2 = torch.where((b[:, 2:] < znn), b + tb[:, None] * (a - b), b)
+    Ki = K[ii]
+    pa = _project(a2[:, None], Ki)[:, 0]
+    pb = _project(b2[:, None], Ki)[:, 0]
+    za, zb = a2[:, 2], b2[:, 2]
+    d = pb - pa
+    L = d.norm(dim=-1)
+    dirv = torch.where(L[:, None] > 1e-6, d / L.clamp_min(1e-6)[:, None], torch.tensor([1.0, 0.0], device=d.device, dtype=d.dtype))
+    nrm = torch.stack([-dirv[:, 1], dirv[:, 0]], -1)
+    h = 0.5 * float(edge_width)
+    # Keep only lines that can touch the image.
+    lo = torch.minimum(pa, pb) - h - 1
+    hi = torch.maximum(pa, pb) + h + 1
+    vis = (hi[:, 0] >= 0) & (lo[:, 0] <= width - 1) & (hi[:, 1] >= 0) & (lo[:, 1] <= height - 1)
+    keep = torch.nonzero(vis, as_tuple=True)[0]
+    if len(keep) == 0:
+        return
+    ii, pa, pb, za, zb, L, dirv, nrm = ii[keep], pa[keep], pb[keep], za[keep], zb[keep], L[keep], dirv[keep], nrm[keep]
+    # Along-line samples from -h to L + h (square caps, as the GL quads).
+    n_along = ((L + 2 * h) / _SAMPLE_STEP).ceil().clamp(1, 8 * max(height, width)).long() + 1
+    # Candidate pixels around each sample; a pixel is covered when its centre lies within h of the
+    # centreline (GL's quad coverage) and in this sample's slab along the line.
+    rad = math.ceil(h + _SAMPLE_STEP)
+    rng = torch.arange(-rad, rad + 1, device=R.device, dtype=torch.float64)
+    grid = torch.stack(torch.meshgrid(rng, rng, indexing="xy"), -1).reshape(-1, 2)
+    csum = n_along.cumsum(0)
+    bounds = [0]
+    per = max(1, _MAX_PAIRS // len(grid))
+    while bounds[-1] < len(n_along):
+        base = csum[bounds[-1] - 1] if bounds[-1] > 0 else 0
+        nxt = int(torch.searchsorted(csum, base + per, right=True))
+        bounds.append(max(nxt, bounds[-1] + 1))
+    tol_i = tol[ii]
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        cnt = n_along[s:e]
+        rep = torch.repeat_interleave(torch.arange(s, e, device=R.device), cnt)
+        start = torch.cumsum(cnt, 0) - cnt
+        k = torch.arange(len(rep), device=R.device) - (start - 0)[rep - s]
+        step = (L[rep] + 2 * h) / (cnt[rep - s] - 1).clamp_min(1).double()
+        along = -h + k.double() * step
+        sfrac = (along / L[rep].clamp_min(1e-9)).clamp(0, 1)
+        z = 1.0 / ((1 - sfrac) / za[rep] + sfrac / zb[rep])
+        c = pa[rep] + along[:, None] * dirv[rep]
+        cu, cv = torch.round(c[:, 0]), torch.round(c[:, 1])
+        cu_c, cv_c = cu.clamp(0, width - 1).long(), cv.clamp(0, height - 1).long()
+        # Outside the image the GL pass clamps the neighbourhood to the border: same here.
+        lin = (img[ii[rep]] * height + cv_c) * width + cu_c
+        ok = z <= zmax[lin] + tol_i[rep]
+        # Fragments of the widened line.
+        base = torch.stack([cu, cv], -1)
+        q = base[:, None, :] + grid[None]  # (P, G, 2) pixel centres
+        rel = q - c[:, None, :]
+        perp = (rel * nrm[rep][:, None, :]).sum(-1)
+        al = (rel * dirv[rep][:, None, :]).sum(-1)
+        qu, qv = q[..., 0], q[..., 1]
+        qin = (
+            ok[:, None] & (perp.abs() < h) & (al.abs() <= 0.5 * step[:, None] + 1e-9)
+            & (qu >= 0) & (qu <= width - 1) & (qv >= 0) & (qv <= height - 1)
+        )
+        qlin = (img[ii[rep]][:, None] * height + qv.clamp(0, height - 1).long()) * width + qu.clamp(0, width - 1).long()
+        ebuf[qlin[qin]] = 1.0
+
+
+def torch_render(
+    meshes: list[MeshData],
+    p: InstanceParams,
+    num_images: int,
+    height: int,
+    width: int,
+    edge_width: float = 1.0,
+    edges: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Rasterise instances into ``num_images`` images (same contract as ``gl_render``, torch tensors).
+
+    Returns:
+        z (num_images, H, W) float32 (0 = empty), labels (num_images, H, W) float32
+        (0 = empty), edges (num_images, H, W) float32 in {0, 1} or None; on ``p.R``'s device.
+    """
+    dev = p.R.device
+    n_pix = num_images * height * width
+    zbuf = torch.full((n_pix,), math.inf, dtype=torch.float64, device=dev)
+    lbuf = torch.zeros(n_pix, dtype=torch.float64, device=dev)
+    groups: dict[int, list[int]] = {}
+    for i, m in enumerate(meshes):
+        groups.setdefault(id(m), []).append(i)
+    for members in groups.values():
+        idx = torch.as_tensor(members, dtype=torch.long, device=dev)
+        tm = _tensor_cache(meshes[members[0]], dev)
+        _rasterise_group(tm, p.R[idx], p.t[idx], p.K[idx], p.near[idx], p.tile[idx], p.label[idx], zbuf, lbuf, height, width)
+    empty = torch.isinf(zbuf)
+    z = torch.where(empty, torch.zeros_like(zbuf), zbuf).view(num_images, height, width)
+    lab = torch.where(empty, torch.zeros_like(lbuf), lbuf).view(num_images, height, width)
+    e_img = None
+    if edges:
+        zinf = zbuf.view(num_images, 1, height, width)
+        zmax = F.max_pool2d(F.pad(zinf, (1, 1, 1, 1), mode="replicate"), 3, stride=1).reshape(-1)
+        ebuf = torch.zeros(n_pix, dtype=torch.float32, device=dev)
+        for members in groups.values():
+            idx = torch.as_tensor(members, dtype=torch.long, device=dev)
+            tm = _tensor_cache(meshes[members[0]], dev)
+            _edges_group(
+                tm, p.R[idx], p.t[idx], p.K[idx], p.near[idx], p.tol[idx], p.tile[idx], zmax, ebuf, height, width, edge_width
+            )
+        e_img = ebuf.view(num_images, height, width)
+        sil = silhouette_from_labels(lab.round().long(), z, edge_width)
+        e_img = torch.where(sil, torch.ones_like(e_img), e_img)
+    return z.float(), lab.float(), e_img
