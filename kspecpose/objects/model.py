@@ -38,6 +38,24 @@ def bop_diameter(vertices: np.ndarray) -> float:
     return best
 
 
+def sample_surface(triangles: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` points uniform on a triangle soup (area-weighted), and the triangle each lies on.
+
+    Args:
+        triangles: (F, 3, 3) corner coordinates.
+
+    Returns:
+        points (n, 3) float64, face index (n,) int64.
+    """
+    tri = np.asarray(triangles, dtype=np.float64)
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    idx = rng.choice(len(tri), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return np.einsum("nk,nkd->nd", w, tri[idx]), idx.astype(np.int64)
+
+
 @dataclass
 class ObjectModel:
     """A rigid object: triangle mesh in mm plus what pose estimation needs of it.
@@ -185,14 +203,7 @@ class ObjectModel:
         """(n, 3) points uniform on the surface (area-weighted), seeded, mm."""
         if n < 1:
             raise ValueError(f"sample_points: n must be >= 1, got {n}")
-        rng = np.random.default_rng(seed)
-        tri = self.vertices[self.faces]
-        area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        idx = rng.choice(len(tri), size=n, p=area / area.sum())
-        r1, r2 = rng.random(n), rng.random(n)
-        s = np.sqrt(r1)
-        w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-        pts = np.einsum("nk,nkd->nd", w, tri[idx])
+        pts, _ = sample_surface(self.vertices[self.faces], n, np.random.default_rng(seed))
         return torch.from_numpy(pts).to(dtype)
 
     def sharp_edges(self, min_angle_deg: float = 40.0) -> np.ndarray:
