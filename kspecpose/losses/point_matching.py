@@ -20,7 +20,7 @@ from torch import nn
 
 from kspecpose.geometry.camera import transform_points
 from kspecpose.metrics.input_checks import check_points, check_pose_pair
-from kspecpose.metrics.symmetry_sets import batch_symmetries, symmetric_gt_poses
+from kspecpose.metrics.symmetry_sets import batch_symmetries, symmetric_gt_pose_chunks, symmetric_gt_poses
 
 PerSampleLoss = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None], torch.Tensor]
 
@@ -49,6 +49,10 @@ def _check_center(center: torch.Tensor | None, B: int, like: torch.Tensor) -> to
     return center.expand(B, 3)
 
 
+def _repeat(x: torch.Tensor, s: int) -> torch.Tensor:
+    return x.repeat_interleave(s, dim=0)
+
+
 def _point_matching(
     per_sample: PerSampleLoss,
     R_pred: torch.Tensor,
@@ -68,20 +72,14 @@ def _point_matching(
     if sym_R is None and sym_t is None and sym_mask is None:
         return per_sample(R_pred, t_pred, R_gt, t_gt, points, center).mean()
     sR, st, mask = batch_symmetries(sym_R, sym_t, sym_mask, B, R_pred)
-    S, N = sR.shape[1], points.shape[-2]
     # The minimum's gradient is the gradient of the winning branch, so pick the winner without autograd
     # (chunked over S) and differentiate only that one: memory O(B N) instead of O(B S N).
     with torch.no_grad():
-        step = max(1, int(chunk_elements) // max(1, B * N * 3))
         scores = []
-        for s0 in range(0, S, step):
-            R_s, t_s = symmetric_gt_poses(R_gt, t_gt, sR[:, s0 : s0 + step], st[:, s0 : s0 + step])
-            s = R_s.shape[1]
-            rep = lambda x: x.repeat_interleave(s, dim=0)  # noqa: E731
-            pts = points if points.dim() == 2 else rep(points)
-            c = None if center is None else rep(center)
-            loss = per_sample(rep(R_pred), rep(t_pred), R_s.reshape(B * s, 3, 3), t_s.reshape(B * s, 3), pts, c)
-            scores.append(loss.reshape(B, s))
+        for R_s, t_s, s in symmetric_gt_pose_chunks(R_gt, t_gt, sR, st, points.shape[-2], chunk_elements):
+            pts = points if points.dim() == 2 else _repeat(points, s)
+            c = None if center is None else _repeat(center, s)
+            scores.append(per_sample(_repeat(R_pred, s), _repeat(t_pred, s), R_s, t_s, pts, c).reshape(B, s))
         best = torch.cat(scores, dim=1).masked_fill(~mask, math.inf).argmin(dim=1)
     b = torch.arange(B, device=R_pred.device)
     R_best, t_best = symmetric_gt_poses(R_gt, t_gt, sR[b, best][:, None], st[b, best][:, None])

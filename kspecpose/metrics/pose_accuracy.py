@@ -14,6 +14,7 @@ from kspecpose.metrics.input_checks import check_per_sample, check_pose_pair
 from kspecpose.metrics.pose_errors import add, add_s
 
 _STATES = ("count", "add_correct", "add_s_correct", "add_sum", "add_s_sum")
+_PER_OBJECT_FIELDS = ("obj_ids", "count", "add", "add_s", "add_mm", "add_s_mm")
 
 
 @dataclass
@@ -39,6 +40,13 @@ class PoseAccuracyResult:
     add_s_mm: torch.Tensor
     add_all: torch.Tensor
     add_s_all: torch.Tensor
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        # torchmetrics squeezes one-element tensors in compute() results (by setattr on a copy);
+        # keep the per-object fields (O,) even when only one object was seen.
+        if name in _PER_OBJECT_FIELDS and isinstance(value, torch.Tensor):
+            value = torch.atleast_1d(value)
+        super().__setattr__(name, value)
 
     def as_dict(self, prefix: str = "") -> dict[str, float]:
         """Flat ``{name: float}`` for ``LightningModule.log_dict``.
@@ -161,7 +169,7 @@ class PoseAccuracy(Metric):
         B = check_pose_pair(R_est, t_est, R_gt, t_gt)
         R_est, t_est, R_gt, t_gt = (x.detach() for x in (R_est, t_est, R_gt, t_gt))
         obj = torch.as_tensor(obj_id, device=R_est.device).long()
-        obj = obj.expand(B) if obj.dim() == 0 else obj
+        obj = obj.expand(B).contiguous() if obj.dim() == 0 else obj.contiguous()
         KORNIA_CHECK(obj.shape == (B,), f"obj_id: expected shape ({B},) or an int, got {tuple(obj.shape)}")
         pos = self._positions(obj)
         if diameter is None:

@@ -18,7 +18,7 @@ from kornia.core.check import KORNIA_CHECK
 from kspecpose.geometry.camera import check_intrinsics, project_points, transform_points
 from kspecpose.metrics.input_checks import check_points, check_pose_pair
 from kspecpose.metrics.nearest_neighbours import nearest_distances
-from kspecpose.metrics.symmetry_sets import batch_symmetries, symmetric_gt_poses
+from kspecpose.metrics.symmetry_sets import batch_symmetries, symmetric_gt_pose_chunks
 
 
 def add(
@@ -112,21 +112,17 @@ def _symmetric_max_errors(
 ) -> torch.Tensor:
     B = R_est.shape[0]
     sR, st, mask = batch_symmetries(sym_R, sym_t, sym_mask, B, R_est)
-    S, N = sR.shape[1], points.shape[-2]
+    N = points.shape[-2]
     est = transform_points(R_est, t_est, points)  # (B, N, 3)
     if K is not None:
         est = project_points(est, K)
-    step = max(1, int(chunk_elements) // max(1, B * N * 3))
     errs = []
-    for s0 in range(0, S, step):
-        R_s, t_s = symmetric_gt_poses(R_gt, t_gt, sR[:, s0 : s0 + step], st[:, s0 : s0 + step])
-        s = R_s.shape[1]
+    for R_s, t_s, s in symmetric_gt_pose_chunks(R_gt, t_gt, sR, st, N, chunk_elements):
         pts = points if points.dim() == 2 else points.repeat_interleave(s, dim=0)
-        gt = transform_points(R_s.reshape(B * s, 3, 3), t_s.reshape(B * s, 3), pts)
+        gt = transform_points(R_s, t_s, pts)
         if K is not None:
             gt = project_points(gt, K.repeat_interleave(s, dim=0))
-        gt = gt.reshape(B, s, N, -1)
-        errs.append(torch.linalg.vector_norm(est[:, None] - gt, dim=-1).amax(dim=-1))
+        errs.append(torch.linalg.vector_norm(est[:, None] - gt.reshape(B, s, N, -1), dim=-1).amax(dim=-1))
     err = torch.cat(errs, dim=1).masked_fill(~mask, math.inf)
     return err.amin(dim=1)
 

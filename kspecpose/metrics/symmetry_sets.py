@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from kornia.core.check import KORNIA_CHECK
@@ -116,3 +116,25 @@ def symmetric_gt_poses(
     R = R_gt[:, None] @ sym_R
     t = torch.einsum("bij,bsj->bsi", R_gt, sym_t) + t_gt[:, None]
     return R, t
+
+
+def symmetric_gt_pose_chunks(
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    sym_R: torch.Tensor,
+    sym_t: torch.Tensor,
+    num_points: int,
+    chunk_elements: int,
+) -> Iterator[tuple[torch.Tensor, torch.Tensor, int]]:
+    """:func:`symmetric_gt_poses` in chunks over ``S``, sized so ``B * s * num_points * 3 <= chunk_elements``.
+
+    Yields:
+        R: (B * s, 3, 3), t: (B * s, 3) sample-major (sample ``b``'s ``s`` poses are contiguous, as
+        ``repeat_interleave(s, dim=0)`` of a per-sample tensor), and ``s``.
+    """
+    B, S = sym_R.shape[:2]
+    step = max(1, int(chunk_elements) // max(1, B * num_points * 3))
+    for s0 in range(0, S, step):
+        R, t = symmetric_gt_poses(R_gt, t_gt, sym_R[:, s0 : s0 + step], sym_t[:, s0 : s0 + step])
+        s = R.shape[1]
+        yield R.reshape(B * s, 3, 3), t.reshape(B * s, 3), s
