@@ -1,0 +1,78 @@
+import pytest
+import torch
+
+from kspecpose.geometry import (
+    bop_bbox_to_box,
+    box_to_bop_bbox,
+    crop_and_resize,
+    crop_box_from_pose,
+    crop_intrinsics,
+    project_points,
+    square_box,
+    translation_from_box,
+)
+
+K = torch.tensor([[[615.0, 0.0, 320.0], [0.0, 615.0, 240.0], [0.0, 0.0, 1.0]]])
+
+
+def test_crop_intrinsics_consistent_with_pixels():
+    # A point projected with K and with K_crop lands on the same image content.
+    img = torch.zeros(1, 1, 480, 640)
+    pt = torch.tensor([[[12.0, -7.0, 400.0]]])
+    uv = project_points(pt, K)[0, 0]
+    u, v = int(round(uv[0].item())), int(round(uv[1].item()))
+    img[0, 0, v, u] = 1.0
+    box = torch.tensor([[u - 40.3, v - 40.3, u + 39.7, v + 39.7]])
+    crop = crop_and_resize(img, box, 80, mode="nearest")
+    uvc = project_points(pt, crop_intrinsics(K, box, 80))[0, 0]
+    peak = torch.nonzero(crop[0, 0] > 0.5)
+    assert len(peak) == 1
+    assert abs(peak[0, 1].item() - uvc[0].item()) <= 0.5 + 1e-4 and abs(peak[0, 0].item() - uvc[1].item()) <= 0.5 + 1e-4
+
+
+def test_identity_crop_and_downscale():
+    img = torch.arange(16.0).reshape(1, 1, 4, 4)
+    full = torch.tensor([[-0.5, -0.5, 3.5, 3.5]])
+    assert torch.allclose(crop_and_resize(img, full, 4), img, atol=1e-4)
+    half = crop_and_resize(img, full, 2)
+    assert torch.allclose(half, torch.tensor([[[[2.5, 4.5], [10.5, 12.5]]]]), atol=1e-4)
+    Kc = crop_intrinsics(torch.eye(3)[None], full, 2)
+    # Source pixel centre (0.5, 0.5) is the centre of output pixel (0, 0).
+    assert torch.allclose(Kc @ torch.tensor([0.5, 0.5, 1.0]), torch.tensor([[0.0, 0.0, 1.0]]))
+
+
+def test_box_from_pose_and_translation_from_box_are_inverse():
+    t = torch.tensor([[30.0, -20.0, 450.0], [0.0, 0.0, 300.0]])
+    Kb = K.expand(2, 3, 3)
+    box = crop_box_from_pose(t, Kb, torch.tensor([32.0, 54.0]), pad=1.0)
+    t2 = translation_from_box(box, torch.zeros(2, 2), Kb, torch.tensor([32.0, 54.0]))
+    assert torch.allclose(t2, t, rtol=1e-5)
+    # A non-zero offset moves the centre by offset * side pixels.
+    off = torch.tensor([[0.1, -0.05], [0.0, 0.2]])
+    t3 = translation_from_box(box, off, Kb, torch.tensor([32.0, 54.0]))
+    uv = project_points(t3[:, None], Kb)[:, 0]
+    side = box[:, 2] - box[:, 0]
+    centre = 0.5 * (box[:, :2] + box[:, 2:])
+    assert torch.allclose(uv, centre + off * side[:, None], atol=1e-3)
+
+
+def test_box_conversions():
+    b = torch.tensor([[10.0, 20.0, 30.0, 40.0]])
+    assert torch.allclose(box_to_bop_bbox(bop_bbox_to_box(b)), b)
+    sq = square_box(torch.tensor([[0.0, 0.0, 10.0, 20.0]]), pad=1.0)
+    assert torch.allclose(sq[:, 2] - sq[:, 0], sq[:, 3] - sq[:, 1])
+
+
+def test_crop_errors():
+    with pytest.raises(Exception, match="x2 > x1"):
+        crop_and_resize(torch.zeros(1, 3, 8, 8), torch.tensor([[5.0, 0.0, 2.0, 4.0]]), 4)
+    with pytest.raises(Exception, match="2 boxes|images but"):
+        crop_and_resize(torch.zeros(1, 3, 8, 8), torch.tensor([[0.0, 0.0, 2.0, 4.0]] * 2), 4)
+    with pytest.raises(Exception, match="in front of the camera"):
+        crop_box_from_pose(torch.tensor([[0.0, 0.0, -5.0]]), K, 10.0)
+
+
+def test_crop_gradcheck():
+    img = torch.rand(1, 2, 6, 6, dtype=torch.float64, requires_grad=True)
+    box = torch.tensor([[0.3, 0.2, 4.1, 4.6]], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda x: crop_and_resize(x, box, 3), (img,))
