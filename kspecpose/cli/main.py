@@ -1,0 +1,36 @@
+"""The ``kspecpose`` command: ``kspecpose <generate|evaluate|predict|demo> [args or Hydra overrides]``."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS = {
+    "generate": ("kspecpose.cli.generate", "write a synthetic specular dataset in BOP format"),
+    "evaluate": ("kspecpose.cli.evaluate", "evaluate the cascade or one stage on a BOP split"),
+    "predict": ("kspecpose.cli.predict", "estimate poses in one image and draw an overlay"),
+    "demo": ("kspecpose.cli.demo", "the main job: generate built-in data, train cpu_quick, evaluate, draw"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: kspecpose <command> [args]", "", "commands:"]
+    lines += [f"  {name:<10} {doc}" for name, (_, doc) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"kspecpose: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
