@@ -104,7 +104,7 @@ def main() -> None:
     run(f"add_s backend=kdtree (=auto on CPU), {T} threads", n, lambda: add_s(*f32, pts.float(), backend="kdtree").numpy())
     run("add_s backend=kdtree, float64 inputs", n, lambda: add_s(R_e, t_e, R_g, t_g, pts, backend="kdtree").numpy())
     sub = [x[:nb] for x in f32]
-    run(f"add_s backend=torch (chunked brute force), CPU", nb, lambda: add_s(*sub, pts.float(), backend="torch").numpy())
+    run("add_s backend=torch (chunked brute force), CPU", nb, lambda: add_s(*sub, pts.float(), backend="torch").numpy())
     if cuda:
         dev = [x.cuda() for x in f32]
         pts_d = pts.float().cuda()

@@ -78,6 +78,13 @@ class PoseAccuracy(Metric):
         add_s_backend: passed to :func:`add_s`.
         **kwargs: :class:`torchmetrics.Metric` options.
 
+    In a LightningModule (one instance per split; it moves with the module, points follow lazily)::
+
+        self.val_acc = PoseAccuracy.from_models(datamodule.models)          # in __init__ / setup
+        self.val_acc.update(R, t, batch.R, batch.t, batch.obj_id)           # in validation_step
+        self.log_dict(self.val_acc.compute().as_dict("val/"))               # in on_validation_epoch_end
+        self.val_acc.reset()
+
     Example:
         >>> pts = {1: torch.randn(50, 3), 2: torch.randn(50, 3)}
         >>> acc = PoseAccuracy(pts, diameters={1: 10.0, 2: 10.0})
