@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import torch
-from conftest import random_rotations
+from scipy.spatial.transform import Rotation
 
 from kspecpose.geometry import ViewpointBins, canonical_pose, crop_intrinsics, project_points, square_box, transform_points
 from kspecpose.models.rough_decode import extent_points
@@ -14,7 +14,7 @@ K_FULL = torch.tensor([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]
 
 def random_poses(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    R = random_rotations(n, g, dtype=torch.float32)
+    R = torch.from_numpy(Rotation.random(n, random_state=seed).as_matrix()).float()
     xy = (torch.rand(n, 2, generator=g) - 0.5) * 80.0
     z = 300.0 + 300.0 * torch.rand(n, 1, generator=g)
     return R, torch.cat([xy, z], dim=1)

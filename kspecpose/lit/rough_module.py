@@ -15,6 +15,7 @@ import pytorch_lightning as pl
 import torch
 import torchmetrics
 from kornia.core.check import KORNIA_CHECK
+from omegaconf import OmegaConf
 from torch import nn
 
 from kspecpose.geometry import ViewpointBins, symmetry_transforms
@@ -28,6 +29,16 @@ OptimizerFactory = Callable[[Iterable[nn.Parameter]], torch.optim.Optimizer]
 SchedulerFactory = Callable[[torch.optim.Optimizer], Any]
 
 _BATCH_FIELDS = ("image", "box", "K", "R", "t", "R_canon", "t_canon", "vp", "ipr", "offset", "obj_id", "diameter")
+
+
+def _as_models(objects: Mapping[int, Any] | None) -> dict[int, ObjectModel] | None:
+    if not objects:
+        return None
+    out = {}
+    for k, m in objects.items():
+        # hydra.utils.instantiate(cfg, objects=models) turns dataclass kwargs into structured configs.
+        out[int(k)] = OmegaConf.to_object(m) if OmegaConf.is_config(m) else m
+    return out
 
 
 def _field(batch: Any, name: str) -> torch.Tensor:
@@ -161,11 +172,15 @@ class RoughPoseModule(pl.LightningModule):
             ``RoughPoseModule.load_from_checkpoint(path)`` rebuilds the net without being given one.
 
     Checkpoints:
-        ``save_hyperparameters(ignore=['net', 'objects'])`` stores ``net_config`` and all settings; the state dict
-        holds the net's weights. Reload with ``RoughPoseModule.load_from_checkpoint(path, objects=models)``
-        (``objects`` for the pose metrics; ``net=...`` optional, it must have the saved architecture).
-        Optimiser and scheduler factories are stored too; such checkpoints need ``weights_only=False`` when a
-        plain ``torch.load`` reads them (Lightning's ``load_from_checkpoint`` handles this).
+        ``save_hyperparameters(ignore=['net', 'objects', 'optimizer', 'scheduler'])`` stores ``net_config`` and
+        every other setting as plain Python values; the state dict holds the net's weights (the object tables
+        are not stored: they are rebuilt from ``objects``). Reload for inference with
+        ``RoughPoseModule.load_from_checkpoint(path, objects=models)``: the net is rebuilt from ``net_config``
+        (``net=...`` may be given instead; it must have the saved architecture), and ``objects`` is optional
+        (needed for the pose metrics and the extent-based depth). The optimiser and scheduler factories are
+        left out because pickled callables would not load under ``torch.load(weights_only=True)``, which
+        Lightning uses on resume; resuming (``trainer.fit(..., ckpt_path=...)``) builds the module from the
+        config as usual and restores the optimiser and scheduler states from the checkpoint.
 
     Example:
         >>> import trimesh
@@ -230,8 +245,13 @@ class RoughPoseModule(pl.LightningModule):
             ("crop_size", crop_size, net.crop_size),
         ):
             KORNIA_CHECK(int(mine) == int(its), f"RoughPoseModule: {name}={mine} but the net has {name}={its}")
+        # Plain Python values only (no ListConfig from Hydra, no factories): checkpoints must load under
+        # torch.load(weights_only=True), which Lightning uses when resuming with ckpt_path.
         net_config = net.config
-        self.save_hyperparameters(ignore=["net", "objects"])
+        loss_weights = tuple(float(w) for w in loss_weights)
+        vp_class_weights = None if vp_class_weights is None else [float(w) for w in vp_class_weights]
+        ipr_class_weights = None if ipr_class_weights is None else [float(w) for w in ipr_class_weights]
+        self.save_hyperparameters(ignore=["net", "objects", "optimizer", "scheduler"])
         self.net = net
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
@@ -246,7 +266,7 @@ class RoughPoseModule(pl.LightningModule):
             ipr_weights=ipr_class_weights,
             weights=tuple(loss_weights),
         )
-        objects = {int(k): v for k, v in objects.items()} if objects else None
+        objects = _as_models(objects)
         self.objects: ObjectTensors | None = ObjectTensors(objects, sym_step_deg=sym_step_deg) if objects else None
 
         def pose_metric() -> PoseAccuracy | None:

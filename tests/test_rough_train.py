@@ -1,0 +1,58 @@
+"""``stage=rough`` through the real entry point: Hydra config -> PoseDataModule -> RoughPoseModule -> Trainer."""
+
+import importlib
+
+import pytest
+
+from kspecpose.training import CONFIG_DIR, compose_config, train
+
+
+def _missing_pieces() -> list[str]:
+    """What of the data pipeline this end-to-end test needs has not landed (it is written by other helpers)."""
+    missing = [] if (CONFIG_DIR / "data" / "builtin.yaml").is_file() else ["conf/data/builtin.yaml"]
+    for module, name in (("kspecpose.data", "PoseDataModule"), ("kspecpose.render", "render_rgb")):
+        try:
+            getattr(importlib.import_module(module), name)
+        except (ImportError, AttributeError):
+            missing.append(f"{module}.{name}")
+    return missing
+
+
+needs_data = pytest.mark.skipif(bool(_missing_pieces()), reason=f"needs {', '.join(_missing_pieces())}")
+
+TINY = [
+    "stage=rough",
+    "debug=fast_dev_run",
+    "model.net.backbone=resnet18",
+    "data.crop_size=64",
+    "data.image_size=[96,128]",
+    "data.num_train=2",
+    "data.num_val=2",
+    "data.num_test=2",
+    "data.batch_size=2",
+    "data.objects=[nut,shaft]",
+    "model.n_metric_points=100",
+    # LearningRateMonitor needs a logger, which fast_dev_run runs without.
+    "~callbacks.lr_monitor",
+]
+
+
+@needs_data
+def test_fast_dev_run_stage_rough(tmp_path):
+    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}"])
+    assert cfg.model.crop_size == 64 and cfg.model.net.crop_size == 64 and cfg.model.crop_pad == cfg.data.rough_crop_pad
+    result = train(cfg)
+    for key in ("train/loss", "val/loss", "val/vp_acc", "val/ipr_acc", "val/rot_err_median_deg", "val/add_0.1d", "val/add_s_0.01d"):
+        assert key in result.metrics, key
+
+
+@needs_data
+def test_stage_checkpoint_reloads_for_the_pipeline(tmp_path):
+    """`checkpoint_dir` gets rough.ckpt; it reloads without a net (rebuilt from the saved net_config)."""
+    from kspecpose.lit import RoughPoseModule
+
+    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
+    result = train(cfg)
+    assert result.checkpoint is not None and result.checkpoint.name == "rough.ckpt"
+    module = RoughPoseModule.load_from_checkpoint(result.checkpoint)
+    assert module.net.config["backbone"] == "resnet18" and module.hparams.crop_size == 64
