@@ -26,7 +26,8 @@ def test_names_and_ids():
 
 
 def test_unknown_name_lists_valid_names():
-    with pytest.raises(ValueError, match="unknown builtin object 'gear'.*pulley, housing, nut, shaft, pulley_with_screw"):
+    valid = "pulley, housing, nut, shaft, pulley_with_screw"
+    with pytest.raises(ValueError, match=f"unknown builtin object 'gear'.*{valid}"):
         builtin("gear")
 
 

@@ -77,13 +77,15 @@ def test_vertices_without_faces_rejected(tmp_path):
 
 def test_nan_and_wrong_type_rejected():
     with pytest.raises(ObjectModelError, match="NaN"):
-        ObjectModel.from_trimesh(trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]], faces=[[0, 1, 2]], process=False))
+        bad = trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]], faces=[[0, 1, 2]], process=False)
+        ObjectModel.from_trimesh(bad)
     with pytest.raises(ObjectModelError, match="expected a trimesh.Trimesh"):
         ObjectModel.from_trimesh("not a mesh")  # type: ignore[arg-type]
 
 
 def test_duplicate_vertices_merged(box):
-    soup = trimesh.Trimesh(vertices=box.vertices[box.faces].reshape(-1, 3), faces=np.arange(36).reshape(12, 3), process=False)
+    corners = box.vertices[box.faces].reshape(-1, 3)
+    soup = trimesh.Trimesh(vertices=corners, faces=np.arange(36).reshape(12, 3), process=False)
     assert len(soup.vertices) == 36
     m = ObjectModel.from_trimesh(soup)
     assert len(m.vertices) == 8 and len(m.faces) == 12

@@ -86,7 +86,8 @@ def _arc(center: tuple[float, float], radius: float, a0_deg: float, a1_deg: floa
     return [(center[0] + radius * math.cos(t), center[1] + radius * math.sin(t)) for t in a]
 
 
-def _rod(p0: tuple[float, float, float], p1: tuple[float, float, float], radius: float, sections: int) -> trimesh.Trimesh:
+def _rod(p0: tuple[float, ...], p1: tuple[float, ...], radius: float, sections: int) -> trimesh.Trimesh:
+    """Cylinder from ``p0`` to ``p1``."""
     return trimesh.creation.cylinder(radius=radius, segment=np.array([p0, p1], dtype=np.float64), sections=sections)
 
 
@@ -184,9 +185,12 @@ def _nut() -> trimesh.Trimesh:
     r0, slope = 4.75, 1.0 / math.tan(math.radians(30))
     rmax = rcorner + 0.5
     dz = (rmax - r0) / slope
-    bicone = _revolve([(0.0, -h / 2), (r0, -h / 2), (rmax, -h / 2 + dz), (rmax, h / 2 - dz), (r0, h / 2), (0.0, h / 2)], _SEG_LARGE)
+    bicone = _revolve(
+        [(0.0, -h / 2), (r0, -h / 2), (rmax, -h / 2 + dz), (rmax, h / 2 - dz), (r0, h / 2), (0.0, h / 2)], _SEG_LARGE
+    )
     bore = _revolve(
-        [(0.0, -h / 2 - 1), (rb + 0.3 + 1, -h / 2 - 1), (rb, -h / 2 + 0.3), (rb, h / 2 - 0.3), (rb + 0.3 + 1, h / 2 + 1), (0.0, h / 2 + 1)],
+        [(0.0, -h / 2 - 1), (rb + 1.3, -h / 2 - 1), (rb, -h / 2 + 0.3)]
+        + [(rb, h / 2 - 0.3), (rb + 1.3, h / 2 + 1), (0.0, h / 2 + 1)],
         _SEG_SMALL,
     )
     return _centered(_difference(_intersection(prism, bicone), bore))
@@ -195,7 +199,8 @@ def _nut() -> trimesh.Trimesh:
 # Shaft D10 x 75: 0.5 mm chamfers at both ends; a flat 1 mm deep (6 mm wide) along the whole length, normal +x.
 def _shaft() -> trimesh.Trimesh:
     r, L, ch, depth = 5.0, 75.0, 0.5, 1.0
-    body = _revolve([(0.0, -L / 2), (r - ch, -L / 2), (r, -L / 2 + ch), (r, L / 2 - ch), (r - ch, L / 2), (0.0, L / 2)], _SEG_LARGE)
+    profile = [(0.0, -L / 2), (r - ch, -L / 2), (r, -L / 2 + ch), (r, L / 2 - ch), (r - ch, L / 2), (0.0, L / 2)]
+    body = _revolve(profile, _SEG_LARGE)
     cut = trimesh.creation.box(extents=(2 * depth + 2.0, 2 * r + 2.0, L + 2.0))
     cut.apply_translation((r - depth + (depth + 1.0), 0.0, 0.0))
     return _centered(_difference(body, cut))

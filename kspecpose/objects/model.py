@@ -114,7 +114,9 @@ class ObjectModel:
             raise ObjectModelError(f"{p}: could not read mesh ({type(exc).__name__}: {exc})") from exc
         if not isinstance(loaded, trimesh.Trimesh):
             raise ObjectModelError(f"{p}: no triangle mesh found in the file")
-        return cls.from_trimesh(loaded, units=units, obj_id=obj_id, name=name or p.stem, source=str(p), symmetries=symmetries)
+        return cls.from_trimesh(
+            loaded, units=units, obj_id=obj_id, name=name or p.stem, source=str(p), symmetries=symmetries
+        )
 
     @classmethod
     def from_trimesh(
@@ -162,7 +164,8 @@ class ObjectModel:
             d *= 1000.0
         if d <= 0:
             raise ObjectModelError(f"{where}: the mesh has zero size")
-        return cls(mesh=m, obj_id=int(obj_id), name=name, source=source, symmetries=copy.deepcopy(symmetries or {}), _diameter=d)
+        sym = copy.deepcopy(symmetries or {})
+        return cls(mesh=m, obj_id=int(obj_id), name=name, source=source, symmetries=sym, _diameter=d)
 
     # --------------------------------------------------------------- properties
     @property

@@ -176,7 +176,9 @@ def _space_candidates(mesh: trimesh.Trimesh, center: np.ndarray, k: int = 16) ->
     return [_unit(x) for x in out]
 
 
-def _plane_candidates(mesh: trimesh.Trimesh, center: np.ndarray, axis: np.ndarray, period: float, k: int = 12) -> list[np.ndarray]:
+def _plane_candidates(
+    mesh: trimesh.Trimesh, center: np.ndarray, axis: np.ndarray, period: float, k: int = 12
+) -> list[np.ndarray]:
     """Directions perpendicular to ``axis``, from the geometry, as angles modulo ``period`` (flip axes)."""
     e1 = _unit(np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0]))
     e2 = np.cross(axis, e1)
@@ -205,7 +207,9 @@ def _closure(generators: list[np.ndarray], max_size: int, t_tol: float) -> list[
     group = [np.eye(4)]
 
     def known(T: np.ndarray) -> bool:
-        return any(np.abs(T[:3, :3] - G[:3, :3]).max() < 1e-5 and np.abs(T[:3, 3] - G[:3, 3]).max() < t_tol for G in group)
+        return any(
+            np.abs(T[:3, :3] - G[:3, :3]).max() < 1e-5 and np.abs(T[:3, 3] - G[:3, 3]).max() < t_tol for G in group
+        )
 
     frontier = [np.eye(4)]
     while frontier and len(group) < max_size:
@@ -360,17 +364,18 @@ def detect_symmetries(
             if n == 2:
                 flips.append(axes[ai])
 
-    # Main axis: continuous, else highest order, else the inertia's unique axis.
+    # Main axis, whose perpendicular flips the inertia cannot pin down: the continuous axis, else the
+    # inertia's unique axis (with its order, possibly 1), else (isotropic) the highest-order axis.
+    main: np.ndarray | None = None
+    period: float | None = None
     if continuous:
         main = continuous[0]
-        period = None
-    elif orders and max(orders.values()) >= 2 and (close.all() or unique_axis is not None):
+    elif unique_axis is not None:
+        ui = int(np.argmax([abs(float(a @ unique_axis)) for a in axes]))
+        main, period = axes[ui], math.pi / orders[ui]
+    elif close.all() and orders and max(orders.values()) >= 2:
         best = max(orders, key=lambda i: (orders[i], -i))
         main, period = axes[best], math.pi / orders[best]
-    elif unique_axis is not None:
-        main, period = _canonical_sign(unique_axis), math.pi
-    else:
-        main = period = None
 
     if main is not None:
         perpendicular_flips = [f for f in flips if abs(float(f @ main)) < 1e-6]
