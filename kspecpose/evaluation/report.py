@@ -1,0 +1,170 @@
+"""Tables of an evaluation: the paper's Table I per object, the iteration curve and the BOP19 results file."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from kspecpose.evaluation.errors import ObjectErrorTables
+from kspecpose.metrics import auc_curve, success_rate
+
+# BOP19 thresholds: MSSD as fractions of the diameter, MSPD in pixels for a 640-px-wide image.
+MSSD_FRACS = tuple(round(0.05 * i, 2) for i in range(1, 11))
+MSPD_PIXELS = tuple(5.0 * i for i in range(1, 11))
+
+TABLE_COLUMNS = ("object", "obj_id", "instances", "ADD@0.1d", "ADD-S@0.01d", "AUC_ADD", "AUC_ADD-S", "MSSD_recall", "MSPD_recall", "mean_re_deg", "mean_te_mm")
+
+
+@dataclass
+class EvaluationReport:
+    """What ``kspecpose evaluate`` measured. Percentages are 0..100.
+
+    Attributes:
+        rows: one dict per object (and a final ``mean`` row) with :data:`TABLE_COLUMNS`.
+        iteration_rows: ``{"step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d"}`` per step and object
+            (step 0 is the initial pose; the last is the final one).
+        add_threshold, add_s_threshold: fractions of the diameter used.
+    """
+
+    rows: list[dict[str, object]] = field(default_factory=list)
+    iteration_rows: list[dict[str, object]] = field(default_factory=list)
+    add_threshold: float = 0.1
+    add_s_threshold: float = 0.01
+
+    def markdown(self) -> str:
+        cols = list(TABLE_COLUMNS)
+        cols[3] = f"ADD@{self.add_threshold:g}d"
+        cols[4] = f"ADD-S@{self.add_s_threshold:g}d"
+        lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        for r in self.rows:
+            lines.append("| " + " | ".join(_fmt(r[c]) for c in TABLE_COLUMNS) + " |")
+        return "\n".join(lines) + "\n"
+
+
+def _fmt(v: object) -> str:
+    return f"{v:.1f}" if isinstance(v, float) else str(v)
+
+
+def _recall(errors: torch.Tensor, thresholds: torch.Tensor) -> float:
+    """BOP average recall: the mean over thresholds of the fraction of errors below each."""
+    return float((errors[None, :] < thresholds[:, None]).float().mean()) * 100.0
+
+
+def build_report(tables: ObjectErrorTables, names: dict[int, str], add_threshold: float = 0.1, add_s_threshold: float = 0.01) -> EvaluationReport:
+    """Aggregate per-instance errors into the per-object table and the iteration curve."""
+    rep = EvaluationReport(add_threshold=add_threshold, add_s_threshold=add_s_threshold)
+    acc: dict[str, list[float]] = {c: [] for c in TABLE_COLUMNS[3:]}
+    for obj_id, e in tables.items():
+        d = e.diameter
+        add_f, adds_f = e.add[-1].double(), e.add_s[-1].double()
+        row: dict[str, object] = {
+            "object": names.get(obj_id, f"obj_{obj_id:06d}"),
+            "obj_id": obj_id,
+            "instances": e.num_instances,
+            "ADD@0.1d": float(success_rate(add_f, d, add_threshold)) * 100.0,
+            "ADD-S@0.01d": float(success_rate(adds_f, d, add_s_threshold)) * 100.0,
+            "AUC_ADD": float(auc_curve(add_f, d, max_frac=add_threshold).auc) * 100.0,
+            "AUC_ADD-S": float(auc_curve(adds_f, d, max_frac=add_threshold).auc) * 100.0,
+            "MSSD_recall": _recall(e.mssd[-1].double(), torch.tensor(MSSD_FRACS, dtype=torch.float64) * d),
+            "MSPD_recall": _mspd_recall(e),
+            "mean_re_deg": float(e.re_deg[-1][e.found].mean()) if bool(e.found.any()) else float("nan"),
+            "mean_te_mm": float(e.te[-1][e.found].mean()) if bool(e.found.any()) else float("nan"),
+        }
+        rep.rows.append(row)
+        for c in acc:
+            acc[c].append(float(row[c]))  # type: ignore[arg-type]
+        for k in range(e.num_steps):
+            rep.iteration_rows.append(
+                {
+                    "step": k,
+                    "obj_id": obj_id,
+                    "object": row["object"],
+                    "ADD@0.1d": float(success_rate(e.add[k].double(), d, add_threshold)) * 100.0,
+                    "ADD-S@0.01d": float(success_rate(e.add_s[k].double(), d, add_s_threshold)) * 100.0,
+                }
+            )
+    if rep.rows:
+        mean: dict[str, object] = {"object": "mean", "obj_id": "-", "instances": sum(int(r["instances"]) for r in rep.rows)}  # type: ignore[arg-type]
+        mean.update({c: sum(v) / len(v) for c, v in acc.items()})
+        rep.rows.append(mean)
+    return rep
+
+
+def _mspd_recall(e) -> float:
+    # BOP scales the pixel thresholds by image width / 640.
+    thr = torch.tensor(MSPD_PIXELS, dtype=torch.float64)[:, None] * (e.image_width.double()[None, :] / 640.0)
+    return float((e.mspd[-1].double()[None, :] < thr).float().mean()) * 100.0
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _csv_text(rows: list[dict[str, object]], columns: list[str]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({c: (f"{r[c]:.4f}" if isinstance(r[c], float) else r[c]) for c in columns})
+    return buf.getvalue()
+
+
+def write_bop19_csv(path: str | Path, tables: ObjectErrorTables) -> Path:
+    """BOP19 results file ``scene_id,im_id,obj_id,score,R,t,time`` (R row-major, t mm, space-separated)."""
+    lines = ["scene_id,im_id,obj_id,score,R,t,time"]
+    for obj_id, e in tables.items():
+        for i in range(e.num_instances):
+            if not bool(e.found[i]):
+                continue
+            R = " ".join(f"{v:.6f}" for v in e.R[i].reshape(-1).tolist())
+            t = " ".join(f"{v:.4f}" for v in e.t[i].reshape(-1).tolist())
+            lines.append(f"{int(e.scene_id[i])},{int(e.im_id[i])},{obj_id},{float(e.score[i]):.4f},{R},{t},{float(e.time_s[i]):.4f}")
+    p = Path(path)
+    _atomic_write_text(p, "\n".join(lines) + "\n")
+    return p
+
+
+def write_per_instance_csv(path: str | Path, tables: ObjectErrorTables) -> Path:
+    """One row per instance and step: errors for curves (ADD / ADD-S against threshold) in the notebook."""
+    cols = ["obj_id", "scene_id", "im_id", "step", "found", "diameter", "add", "add_s", "mssd", "mspd", "re_deg", "te"]
+    rows = []
+    for obj_id, e in tables.items():
+        for k in range(e.num_steps):
+            for i in range(e.num_instances):
+                rows.append(
+                    {
+                        "obj_id": obj_id, "scene_id": int(e.scene_id[i]), "im_id": int(e.im_id[i]), "step": k,
+                        "found": int(bool(e.found[i])), "diameter": e.diameter,
+                        **{n: float(getattr(e, n)[k, i]) for n in ("add", "add_s", "mssd", "mspd", "re_deg", "te")},
+                    }
+                )
+    p = Path(path)
+    _atomic_write_text(p, _csv_text(rows, cols))
+    return p
+
+
+def write_report(output_dir: str | Path, tables: ObjectErrorTables, names: dict[int, str], add_threshold: float = 0.1, add_s_threshold: float = 0.01, title: str = "") -> EvaluationReport:
+    """Write ``table.md``, ``table.csv``, ``iterations.csv``, ``per_instance.csv`` and ``results_bop19.csv``."""
+    out = Path(output_dir)
+    rep = build_report(tables, names, add_threshold, add_s_threshold)
+    header = f"# {title}\n\n" if title else ""
+    _atomic_write_text(out / "table.md", header + rep.markdown())
+    _atomic_write_text(out / "table.csv", _csv_text(rep.rows, list(TABLE_COLUMNS)))
+    _atomic_write_text(out / "iterations.csv", _csv_text(rep.iteration_rows, ["step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d"]))
+    write_per_instance_csv(out / "per_instance.csv", tables)
+    write_bop19_csv(out / "results_bop19.csv", tables)
+    return rep

@@ -1,0 +1,356 @@
+"""``PoseEstimator``: the whole cascade (detect -> crop -> rough -> N refiner iterations [-> edge alignment])."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from kornia.core.check import KORNIA_CHECK
+
+from kspecpose.geometry import crop_and_resize, square_box
+from kspecpose.geometry.camera import check_intrinsics
+
+log = logging.getLogger(__name__)
+
+
+class PoseEstimatorInputError(ValueError):
+    """An image or camera matrix the cascade cannot use; the message says which and what was expected."""
+
+
+@dataclass
+class PoseEstimate:
+    """One object's pose in one image.
+
+    Attributes:
+        obj_id: BOP object id.
+        R: (3, 3) object-to-camera rotation; t: (3,) translation in mm (BOP ``cam_R_m2c`` / ``cam_t_m2c``).
+        score: detection score in [0, 1] (1.0 for given boxes).
+        box: (4,) the detection box ``(x1, y1, x2, y2)`` in image pixels (pixel centres at integers).
+        R_iters: (N + 1, 3, 3) rotation after each stage step: index 0 the rough pose, then one per
+            refiner iteration (and the edge-alignment post-step, if any); t_iters: (N + 1, 3) likewise.
+        time_s: wall time of the cascade for this image, divided among its detections.
+    """
+
+    obj_id: int
+    R: torch.Tensor
+    t: torch.Tensor
+    score: float
+    box: torch.Tensor
+    R_iters: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3, 3))
+    t_iters: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3))
+    time_s: float = 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain values for JSON output (BOP-style keys, mm)."""
+        return {
+            "obj_id": int(self.obj_id),
+            "score": float(self.score),
+            "cam_R_m2c": [float(v) for v in self.R.reshape(-1).tolist()],
+            "cam_t_m2c": [float(v) for v in self.t.reshape(-1).tolist()],
+            "box_xyxy": [float(v) for v in self.box.reshape(-1).tolist()],
+        }
+
+
+def image_to_tensor(image: Any, name: str = "image") -> torch.Tensor:
+    """A user image as (3, H, W) float32 in [0, 1].
+
+    Accepts an ``H x W x 3`` uint8 array (numpy or torch) or a ``(3, H, W)`` tensor (uint8, or float in [0, 1]).
+
+    Raises:
+        PoseEstimatorInputError: wrong shape, dtype or value range, non-finite values, or an all-black image.
+    """
+    if isinstance(image, np.ndarray):
+        if image.ndim != 3 or image.shape[2] != 3:
+            raise PoseEstimatorInputError(f"{name}: expected an H x W x 3 array, got shape {image.shape}")
+        if image.dtype != np.uint8:
+            raise PoseEstimatorInputError(f"{name}: expected dtype uint8 for an H x W x 3 array, got {image.dtype}")
+        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+    elif torch.is_tensor(image):
+        if image.dim() == 3 and image.shape[0] == 3:
+            x = image
+        elif image.dim() == 3 and image.shape[2] == 3 and image.dtype == torch.uint8:
+            x = image.permute(2, 0, 1)
+        else:
+            raise PoseEstimatorInputError(f"{name}: expected a (3, H, W) tensor or an H x W x 3 uint8 tensor, got shape {tuple(image.shape)}")
+        if x.dtype == torch.uint8:
+            x = x.float() / 255.0
+        elif x.is_floating_point():
+            x = x.float()
+            if not bool(torch.isfinite(x).all()):
+                raise PoseEstimatorInputError(f"{name}: has NaN or infinite values")
+            if float(x.min()) < -1e-3 or float(x.max()) > 1.0 + 1e-3:
+                raise PoseEstimatorInputError(f"{name}: float images must be in [0, 1], got [{float(x.min()):.3g}, {float(x.max()):.3g}]")
+        else:
+            raise PoseEstimatorInputError(f"{name}: expected uint8 or float dtype, got {x.dtype}")
+    else:
+        raise PoseEstimatorInputError(f"{name}: expected a numpy array or torch tensor, got {type(image).__name__}")
+    if x.shape[-1] < 16 or x.shape[-2] < 16:
+        raise PoseEstimatorInputError(f"{name}: image too small ({x.shape[-2]}x{x.shape[-1]}); expected at least 16x16")
+    if float(x.max()) <= 1.0 / 255.0:
+        raise PoseEstimatorInputError(f"{name}: the image is all black")
+    return x.contiguous()
+
+
+def intrinsics_to_tensor(K: Any, height: int | None = None, width: int | None = None) -> torch.Tensor:
+    """A user camera matrix as a validated (3, 3) float32 tensor (``fx, fy > 0``, finite, last row ``0 0 1``)."""
+    try:
+        k = torch.as_tensor(np.asarray(K, dtype=np.float64) if not torch.is_tensor(K) else K, dtype=torch.float32)
+    except (TypeError, ValueError) as exc:
+        raise PoseEstimatorInputError(f"K: expected a 3x3 matrix, could not convert ({exc})") from exc
+    if k.shape != (3, 3):
+        raise PoseEstimatorInputError(f"K: expected shape (3, 3), got {tuple(k.shape)}")
+    if not bool(torch.isfinite(k).all()):
+        raise PoseEstimatorInputError("K: has NaN or infinite values")
+    if k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise PoseEstimatorInputError(f"K: focal lengths must be > 0, got fx={float(k[0, 0])}, fy={float(k[1, 1])}")
+    if not torch.allclose(k[2], torch.tensor([0.0, 0.0, 1.0]), atol=1e-6):
+        raise PoseEstimatorInputError(f"K: the last row must be [0, 0, 1], got {k[2].tolist()}")
+    if height is not None and width is not None:
+        cx, cy = float(k[0, 2]), float(k[1, 2])
+        if not (-width <= cx <= 2 * width and -height <= cy <= 2 * height):
+            raise PoseEstimatorInputError(f"K: principal point ({cx:.1f}, {cy:.1f}) is far outside the {width}x{height} image")
+    return k
+
+
+def _resolve_objects(objects: Any) -> dict[int, Any]:
+    from kspecpose.data.scenes import resolve_models
+
+    if isinstance(objects, (str, Path)) and Path(objects).is_dir():
+        from kspecpose.data.bop import find_models_dir, load_bop_models
+
+        p = Path(objects)
+        return load_bop_models(find_models_dir(p) if not (p / "models_info.json").is_file() else p)
+    return resolve_models(objects)
+
+
+class PoseEstimator:
+    """The full cascade on one RGB image: detect, crop, rough pose, iterative refinement.
+
+    Args:
+        objects: ``obj_id -> ObjectModel``.
+        detector: a ``DetectorModule`` (or any object with ``detect(images) -> list[Detections]``); ``None``
+            means boxes must be given to :meth:`estimate`.
+        rough: a ``RoughPoseModule``, or ``'template'`` / a ``TemplateMatcher`` for the training-free
+            coarse pose.
+        refiner: a :class:`~kspecpose.refine.Refiner` (its net already loaded), or ``None`` to stop at the rough pose.
+        edge_refiner: an :class:`~kspecpose.refine.EdgeAlignRefiner` run after the refiner (or alone).
+        score_threshold: detections below it are dropped.
+        device: where the nets run (default: CUDA when available, else CPU).
+
+    Convention:
+        Poses are object-to-camera, mm; ``K`` is the image's OpenCV intrinsics.
+    """
+
+    def __init__(
+        self,
+        objects: Mapping[int, Any],
+        detector: Any | None = None,
+        rough: Any = None,
+        refiner: Any | None = None,
+        edge_refiner: Any | None = None,
+        score_threshold: float = 0.5,
+        device: str | torch.device | None = None,
+    ) -> None:
+        KORNIA_CHECK(len(objects) > 0, "PoseEstimator: no objects given")
+        KORNIA_CHECK(rough is not None, "PoseEstimator: a rough stage (RoughPoseModule or 'template') is required")
+        self.device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        self.objects = dict(objects)
+        self.detector = detector.to(self.device).eval() if isinstance(detector, torch.nn.Module) else detector
+        if isinstance(rough, str):
+            KORNIA_CHECK(rough == "template", f"rough: expected a RoughPoseModule, a TemplateMatcher or 'template', got {rough!r}")
+            from kspecpose.coarse import TemplateMatcher
+
+            rough = TemplateMatcher(self.objects)
+        self.rough = rough.to(self.device).eval() if isinstance(rough, torch.nn.Module) else rough
+        self.refiner = refiner
+        if refiner is not None and isinstance(getattr(refiner, "net", None), torch.nn.Module):
+            refiner.net.to(self.device).eval()
+        self.edge_refiner = edge_refiner
+        self.score_threshold = float(score_threshold)
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def from_checkpoints(
+        cls,
+        detector: str | Path | None = None,
+        rough: str | Path | None = None,
+        refiner: str | Path | None = None,
+        objects: Any = None,
+        n_iter: int | None = None,
+        edge_align: bool = False,
+        render_backend: str = "torch",
+        device: str | torch.device | None = None,
+        score_threshold: float = 0.5,
+    ) -> "PoseEstimator":
+        """Build the cascade from stage checkpoints written by ``python train.py stage=S checkpoint_dir=DIR``.
+
+        Args:
+            detector, rough, refiner: ``.ckpt`` paths (``rough='template'`` for the training-free coarse stage;
+                ``refiner=None`` stops at the rough pose).
+            objects: ``obj_id -> ObjectModel``, built-in names (default: all five built-in parts), or a BOP
+                models folder.
+            n_iter: refiner iterations (default: the checkpoint's test setting).
+            edge_align: run :class:`~kspecpose.refine.EdgeAlignRefiner` after the refiner.
+        """
+        models = _resolve_objects(objects)
+        map_location = torch.device("cpu")
+        det = None
+        if detector is not None:
+            from kspecpose.lit import DetectorModule
+
+            det = DetectorModule.load_from_checkpoint(_existing(detector, "detector"), map_location=map_location, objects=models)
+        if rough is None:
+            raise PoseEstimatorInputError("rough: give a rough.ckpt path or 'template'")
+        if str(rough) == "template":
+            rough_stage: Any = "template"
+        else:
+            from kspecpose.lit import RoughPoseModule
+
+            rough_stage = RoughPoseModule.load_from_checkpoint(_existing(rough, "rough"), map_location=map_location, objects=models)
+        ref = None
+        if refiner is not None:
+            from kspecpose.lit import RefinerModule
+
+            module = RefinerModule.load_from_checkpoint(_existing(refiner, "refiner"), map_location=map_location, objects=models)
+            ref = module.make_refiner(n_iter=n_iter, render_backend=render_backend)
+        edge = None
+        if edge_align:
+            from kspecpose.refine import EdgeAlignRefiner
+
+            edge = EdgeAlignRefiner(models)
+        return cls(models, detector=det, rough=rough_stage, refiner=ref, edge_refiner=edge, device=device, score_threshold=score_threshold)
+
+    @classmethod
+    def from_checkpoint_dir(cls, checkpoint_dir: str | Path, objects: Any = None, **kwargs: Any) -> "PoseEstimator":
+        """``DIR/detect.ckpt``, ``DIR/rough.ckpt`` and ``DIR/refine.ckpt`` (the last two optional if absent)."""
+        d = Path(checkpoint_dir)
+        if not d.is_dir():
+            raise PoseEstimatorInputError(f"checkpoint dir {d} not found")
+        det = d / "detect.ckpt"
+        rough = kwargs.pop("rough", None) or d / "rough.ckpt"
+        ref = d / "refine.ckpt"
+        return cls.from_checkpoints(
+            detector=det if det.is_file() else None,
+            rough=rough,
+            refiner=ref if ref.is_file() else None,
+            objects=objects,
+            **kwargs,
+        )
+
+    # ---------------------------------------------------------------- inference
+    @torch.no_grad()
+    def detect(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(3, H, W) -> boxes (N, 4), scores (N,), obj_ids (N,) above the score threshold, known objects only."""
+        if self.detector is None:
+            raise PoseEstimatorInputError("no detector: pass boxes= to estimate() or build the estimator with a detector")
+        det = self.detector.detect([image.to(self.device)])[0]
+        keep = det.scores >= self.score_threshold
+        known = torch.tensor([int(i) in self.objects for i in det.labels.tolist()], dtype=torch.bool, device=det.labels.device)
+        keep = keep & known
+        return det.boxes[keep].float(), det.scores[keep].float(), det.labels[keep].long()
+
+    @torch.no_grad()
+    def rough_poses(self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rough poses (N, 3, 3), (N, 3) for N boxes in one image."""
+        N = boxes.shape[0]
+        Kb = K[None].expand(N, 3, 3).to(self.device)
+        if hasattr(self.rough, "match_boxes"):
+            return self.rough.match_boxes(image.to(self.device), Kb, boxes.to(self.device), obj_ids.to(self.device))
+        hp = self.rough.hparams
+        crop_box = square_box(boxes.to(self.device), float(hp.crop_pad))
+        crops = crop_and_resize(image[None].expand(N, -1, -1, -1).to(self.device), crop_box, int(hp.crop_size))
+        out = self.rough(crops)
+        return self.rough.decode(out, crop_box, Kb, obj_ids.to(self.device))
+
+    @torch.no_grad()
+    def estimate(
+        self,
+        image: Any,
+        K: Any,
+        boxes: Any | None = None,
+        obj_ids: Sequence[int] | torch.Tensor | None = None,
+        scores: Sequence[float] | torch.Tensor | None = None,
+    ) -> list[PoseEstimate]:
+        """Poses of the objects in one image.
+
+        Args:
+            image: ``H x W x 3`` uint8 array, or a ``(3, H, W)`` tensor (uint8, or float in [0, 1]).
+            K: (3, 3) intrinsics.
+            boxes: optional (N, 4) external boxes ``(x1, y1, x2, y2)`` (from your own detector); then
+                ``obj_ids`` (N,) is required and the detector is skipped.
+            obj_ids, scores: the external boxes' object ids and scores.
+
+        Returns:
+            one :class:`PoseEstimate` per detection (empty when nothing is detected).
+
+        Raises:
+            PoseEstimatorInputError: bad image or K, or boxes without obj_ids.
+        """
+        import time
+
+        start = time.perf_counter()
+        x = image_to_tensor(image)
+        Km = intrinsics_to_tensor(K, x.shape[-2], x.shape[-1])
+        if boxes is not None:
+            b = torch.as_tensor(boxes, dtype=torch.float32).reshape(-1, 4)
+            if obj_ids is None:
+                raise PoseEstimatorInputError("boxes given without obj_ids: pass one object id per box")
+            ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1)
+            if ids.numel() != b.shape[0]:
+                raise PoseEstimatorInputError(f"obj_ids: {ids.numel()} ids for {b.shape[0]} boxes")
+            unknown = sorted({int(i) for i in ids.tolist()} - set(self.objects))
+            if unknown:
+                raise PoseEstimatorInputError(f"obj_ids: unknown object ids {unknown}; known: {sorted(self.objects)}")
+            if not bool(torch.isfinite(b).all()) or not bool(((b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1])).all()):
+                raise PoseEstimatorInputError("boxes: expected finite (x1, y1, x2, y2) with x2 > x1 and y2 > y1")
+            s = torch.ones(b.shape[0]) if scores is None else torch.as_tensor(scores, dtype=torch.float32).reshape(-1)
+        else:
+            b, s, ids = self.detect(x)
+        if b.shape[0] == 0:
+            return []
+        R, t = self.rough_poses(x, Km, b, ids)
+        R_iters, t_iters = R[None], t[None]
+        N = b.shape[0]
+        Kb = Km[None].expand(N, 3, 3).to(R.device)
+        imgs = x[None].expand(N, -1, -1, -1).to(R.device)
+        if self.refiner is not None:
+            res = self.refiner(imgs, Kb, ids.to(R.device), R, t)
+            R, t = res.R, res.t
+            R_iters, t_iters = res.R_iters, res.t_iters
+        if self.edge_refiner is not None:
+            res = self.edge_refiner(imgs, Kb, ids.to(R.device), R, t)
+            R, t = res.R, res.t
+            R_iters = torch.cat([R_iters, R[None]])
+            t_iters = torch.cat([t_iters, t[None]])
+        elapsed = (time.perf_counter() - start) / N
+        bad = ~(torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1))
+        if bool(bad.any()):
+            raise RuntimeError(f"PoseEstimator: the cascade produced non-finite poses for detections {bad.nonzero().flatten().tolist()}")
+        return [
+            PoseEstimate(
+                obj_id=int(ids[i]),
+                R=R[i].cpu(),
+                t=t[i].cpu(),
+                score=float(s[i]),
+                box=b[i].cpu(),
+                R_iters=R_iters[:, i].cpu(),
+                t_iters=t_iters[:, i].cpu(),
+                time_s=elapsed,
+            )
+            for i in range(N)
+        ]
+
+
+def _existing(path: str | Path, what: str) -> str:
+    p = Path(path)
+    if not p.is_file():
+        raise PoseEstimatorInputError(f"{what} checkpoint {p} not found")
+    return str(p)
+
+
+__all__ = ["PoseEstimate", "PoseEstimator", "PoseEstimatorInputError", "image_to_tensor", "intrinsics_to_tensor"]
