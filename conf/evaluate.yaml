@@ -1,0 +1,26 @@
+# `kspecpose evaluate [overrides]`: score the cascade (or one stage) on a BOP split.
+# mode: cascade (detect -> rough -> refine [-> edge_align]), rough (GT boxes, no refiner),
+#       refine / edge_align / refine+edge_align (the paper's noisy-init protocol, §V-C).
+mode: cascade
+data_root: data/builtin
+split: test
+objects: null            # null: every object of the dataset's models folder
+checkpoint_dir: checkpoints
+boxes: detector          # cascade only: detector | gt
+n_iter: null             # refiner iterations (null: the checkpoint's setting)
+edge_align: false        # cascade only: run EdgeAlignRefiner after the refiner
+render_backend: torch
+noise:
+  rot_sigma: 0.3         # rad
+  xy_sigma: 10.0         # mm
+  z_sigma: 80.0          # mm
+  min_depth_ratio: 0.5
+max_images: null
+min_visib_fract: 0.3
+num_points: 1000
+add_threshold: 0.1
+add_s_threshold: 0.01
+seed: 0
+device: null
+output_dir: eval/${mode}
+title: null

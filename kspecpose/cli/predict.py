@@ -1,0 +1,136 @@
+"""``kspecpose predict IMAGE --K fx,fy,cx,cy --checkpoint-dir DIR --out overlay.png``: poses as JSON and an overlay PNG."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+class PredictError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+def parse_K(value: str) -> np.ndarray:
+    """``fx,fy,cx,cy``, nine numbers (row-major), or a BOP ``scene_camera.json`` (optionally ``FILE:im_id``)."""
+    p = Path(value.rsplit(":", 1)[0] if ":" in value and not Path(value).exists() else value)
+    if p.suffix == ".json":
+        from kspecpose.data.bop import load_scene_camera
+
+        if not p.is_file():
+            raise PredictError(f"--K: camera file {p} not found")
+        cams = load_scene_camera(p)
+        if not cams:
+            raise PredictError(f"--K: {p} holds no cameras")
+        im_id = int(value.rsplit(":", 1)[1]) if ":" in value and not Path(value).exists() else sorted(cams)[0]
+        if im_id not in cams:
+            raise PredictError(f"--K: {p} has no camera for image {im_id}")
+        return np.asarray(cams[im_id]["cam_K"], dtype=np.float64).reshape(3, 3)
+    try:
+        nums = [float(v) for v in value.split(",")]
+    except ValueError as exc:
+        raise PredictError(f"--K: expected fx,fy,cx,cy (4 numbers), 9 numbers, or a scene_camera.json file, got {value!r}") from exc
+    if len(nums) == 4:
+        fx, fy, cx, cy = nums
+        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    if len(nums) == 9:
+        return np.asarray(nums, dtype=np.float64).reshape(3, 3)
+    raise PredictError(f"--K: expected 4 or 9 numbers, got {len(nums)}")
+
+
+def read_image(path: str) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    p = Path(path)
+    if not p.is_file():
+        raise PredictError(f"{p}: image not found")
+    try:
+        with Image.open(p) as im:
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise PredictError(f"{p}: cannot read the image ({exc})") from exc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="kspecpose predict", description="Estimate 6D poses in one RGB image.")
+    ap.add_argument("image", help="RGB image (png, jpg, ...)")
+    ap.add_argument("--K", required=True, help="fx,fy,cx,cy | 9 numbers | a BOP scene_camera.json[:im_id]")
+    ap.add_argument("--checkpoint-dir", default="checkpoints", help="folder with detect.ckpt, rough.ckpt, refine.ckpt")
+    ap.add_argument("--out", default=None, help="overlay PNG to write")
+    ap.add_argument("--objects", default=None, help="comma-separated built-in names/ids, or a BOP models folder (default: all built-ins)")
+    ap.add_argument("--rough", default=None, choices=["net", "template"], help="rough stage: the trained net (default) or edge templates")
+    ap.add_argument("--box", default=None, help="x1,y1,x2,y2 of one object (skips the detector); needs --obj-id")
+    ap.add_argument("--obj-id", type=int, default=None, help="object id of --box")
+    ap.add_argument("--n-iter", type=int, default=None, help="refiner iterations")
+    ap.add_argument("--edge-align", action="store_true", help="run the edge-alignment refiner after the cascade")
+    ap.add_argument("--score-threshold", type=float, default=0.5)
+    ap.add_argument("--device", default=None)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return _run(args)
+    except PredictError as exc:
+        print(f"kspecpose predict: {exc}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"kspecpose predict: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    import torch
+    from PIL import Image
+
+    from kspecpose.pipeline import PoseEstimator, intrinsics_to_tensor
+
+    image = read_image(args.image)
+    K = intrinsics_to_tensor(parse_K(args.K), image.shape[0], image.shape[1])
+    objects = None
+    if args.objects:
+        objects = args.objects if Path(args.objects).is_dir() else [o.strip() for o in args.objects.split(",") if o.strip()]
+    ckpt = Path(args.checkpoint_dir)
+    det = ckpt / "detect.ckpt"
+    boxes = obj_ids = None
+    if args.box:
+        if args.obj_id is None:
+            raise PredictError("--box needs --obj-id")
+        try:
+            boxes = torch.tensor([[float(v) for v in args.box.split(",")]])
+        except ValueError as exc:
+            raise PredictError(f"--box: expected x1,y1,x2,y2, got {args.box!r}") from exc
+        if boxes.shape != (1, 4):
+            raise PredictError(f"--box: expected 4 numbers, got {boxes.numel()}")
+        obj_ids = [args.obj_id]
+    elif not det.is_file():
+        raise PredictError(f"{det} not found: train the detector (python train.py stage=detect checkpoint_dir={ckpt}) or pass --box/--obj-id")
+    rough = "template" if args.rough == "template" else ckpt / "rough.ckpt"
+    refine = ckpt / "refine.ckpt"
+    est = PoseEstimator.from_checkpoints(
+        detector=det if boxes is None else None,
+        rough=rough,
+        refiner=refine if refine.is_file() and args.rough != "template" else None,
+        objects=objects,
+        n_iter=args.n_iter,
+        edge_align=args.edge_align or args.rough == "template",
+        device=args.device,
+        score_threshold=args.score_threshold,
+    )
+    poses = est.estimate(image, K, boxes=boxes, obj_ids=obj_ids)
+    print(json.dumps({"image": str(args.image), "poses": [p.to_json() for p in poses]}, indent=2))
+    if args.out:
+        from kspecpose.viz import draw_pose_overlay
+
+        pic = draw_pose_overlay(image, K, poses, est.objects)
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(f".{out.name}.tmp.png")
+        Image.fromarray(pic).save(tmp)
+        tmp.replace(out)
+        print(f"wrote {out}", file=sys.stderr)
+    return 0
