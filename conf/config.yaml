@@ -10,6 +10,8 @@ defaults:
   - logger: csv
   - paths: default
   - experiment: null
+  # Stage-specific part of an experiment (conf/experiment_stage/<experiment>_<stage>.yaml), when it exists.
+  - optional experiment_stage: ${experiment}_${stage}
   - debug: null
   - _self_
 

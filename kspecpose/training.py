@@ -109,6 +109,9 @@ def train(cfg: DictConfig) -> TrainResult:
     fast = bool(cfg.trainer.get("fast_dev_run", False))
     callbacks = _instantiate_dict(cfg.get("callbacks"))
     loggers = [] if fast else _instantiate_dict(cfg.get("logger"))
+    if not loggers:
+        # LearningRateMonitor refuses to run without a logger (fast_dev_run, logger=none).
+        callbacks = [c for c in callbacks if not isinstance(c, pl.callbacks.LearningRateMonitor)]
     trainer: pl.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
 
     trainer.fit(module, datamodule=datamodule, ckpt_path=_resolve_ckpt_path(cfg))

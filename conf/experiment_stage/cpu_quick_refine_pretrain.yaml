@@ -1,0 +1,14 @@
+# @package _global_
+model:
+  net:
+    width: 0.25
+    pose_hidden: 128
+  optimizer:
+    lr: 5.0e-4
+  n_iter_train: 2
+  n_iter_test: 4
+  n_metric_points: 300
+loss:
+  n_points: 500
+trainer:
+  max_epochs: 8

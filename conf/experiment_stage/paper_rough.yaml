@@ -1,0 +1,6 @@
+# @package _global_
+model:
+  net:
+    backbone: resnet34
+trainer:
+  max_epochs: 60
