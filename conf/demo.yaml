@@ -1,0 +1,18 @@
+# `kspecpose demo [key=value ...]` (the README's main job): generate the built-in data, train the cascade with
+# experiment=cpu_quick, evaluate it and draw an overlay. Every step resumes: rerun to finish an interrupted run.
+data_root: data/builtin
+train_scenes: 60
+test_scenes: 8
+images_per_scene: 4
+num_workers: 2            # generator processes
+checkpoint_dir: checkpoints
+experiment: cpu_quick
+stages: [detect, rough, refine]
+# Extra Hydra overrides per stage, e.g. demo.train_overrides.rough=[trainer.max_epochs=2]
+train_overrides:
+  detect: []
+  rough: []
+  refine: []
+evaluate_images: 16
+output_dir: outputs/demo
+seed: 0

@@ -1,0 +1,129 @@
+"""``kspecpose demo``: the main job end to end on the built-in parts, resumable step by step.
+
+1. generate a synthetic specular BOP dataset of the five built-in parts (train and test splits);
+2. train the detector, the rough stage and the refiner (``experiment=cpu_quick``), writing ``checkpoints/<stage>.ckpt``;
+3. evaluate the cascade on the test split (paper Table I: ADD@0.1d, ADD-S@0.01d, ...);
+4. predict one test image and write an overlay picture.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+log = logging.getLogger("kspecpose.demo")
+
+
+def _generate(cfg: DictConfig) -> None:
+    from kspecpose.cli.generate import compose as compose_generate
+    from kspecpose.cli.generate import run as run_generate
+
+    for split, scenes, seed in (("train", cfg.train_scenes, cfg.seed), ("test", cfg.test_scenes, cfg.seed + 1000)):
+        g = compose_generate(
+            [
+                f"output_dir={cfg.data_root}",
+                f"split={split}",
+                f"num_scenes={scenes}",
+                f"images_per_scene={cfg.images_per_scene}",
+                f"seed={seed}",
+                f"num_workers={cfg.num_workers}",
+            ]
+        )
+        res = run_generate(g)
+        print(f"[demo] {split}: {res.num_scenes} scenes, {res.images} images ({res.generated} scenes new) in {res.seconds:.0f} s")
+
+
+def _train(cfg: DictConfig, stage: str) -> Path:
+    from kspecpose.training import compose_config, train
+
+    ckpt = Path(cfg.checkpoint_dir) / f"{stage}.ckpt"
+    if ckpt.is_file():
+        print(f"[demo] {ckpt} exists: skipping stage {stage} (delete it to retrain)")
+        return ckpt
+    over = [
+        f"stage={stage}",
+        f"experiment={cfg.experiment}",
+        "data=bop",
+        f"data.root={cfg.data_root}",
+        f"checkpoint_dir={cfg.checkpoint_dir}",
+        f"paths.output_dir={Path(cfg.output_dir) / 'runs' / stage}",
+        "ckpt_path=last",
+        f"seed={cfg.seed}",
+        *[str(o) for o in cfg.train_overrides.get(stage, [])],
+    ]
+    start = time.perf_counter()
+    result = train(compose_config(over))
+    shown = {k: round(v, 3) for k, v in sorted(result.metrics.items()) if k.startswith("val/")}
+    print(f"[demo] stage {stage}: {time.perf_counter() - start:.0f} s, {shown}")
+    return ckpt
+
+
+def _evaluate(cfg: DictConfig) -> Path:
+    from kspecpose.cli.evaluate import run as run_evaluate
+    from kspecpose.training import compose_config
+
+    out = Path(cfg.output_dir) / "eval" / "cascade"
+    ecfg = compose_config(
+        [
+            "mode=cascade",
+            f"data_root={cfg.data_root}",
+            "split=test",
+            f"checkpoint_dir={cfg.checkpoint_dir}",
+            f"max_images={cfg.evaluate_images}",
+            f"output_dir={out}",
+        ],
+        config_name="evaluate",
+    )
+    rep = run_evaluate(ecfg)
+    print(rep.markdown())
+    return out
+
+
+def _overlay(cfg: DictConfig) -> Path:
+    import numpy as np
+    from PIL import Image
+
+    from kspecpose.data.bop import BopDataset
+    from kspecpose.pipeline import PoseEstimator
+    from kspecpose.viz import draw_pose_overlay
+
+    ds = BopDataset(cfg.data_root, "test")
+    scene = ds[0]
+    est = PoseEstimator.from_checkpoint_dir(cfg.checkpoint_dir, objects=ds.models)
+    image = (scene.image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    poses = est.estimate(image, scene.K)
+    pic = draw_pose_overlay(image, scene.K, poses, est.objects)
+    out = Path(cfg.output_dir) / "overlay.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(".overlay.tmp.png")
+    Image.fromarray(pic).save(tmp)
+    tmp.replace(out)
+    print(f"[demo] {len(poses)} poses in scene {scene.scene_id} image {scene.im_id}; overlay: {out}")
+    return out
+
+
+def run(cfg: DictConfig) -> None:
+    start = time.perf_counter()
+    _generate(cfg)
+    for stage in cfg.stages:
+        _train(cfg, str(stage))
+    table = _evaluate(cfg)
+    overlay = _overlay(cfg)
+    print(f"[demo] done in {(time.perf_counter() - start) / 60:.1f} min: table {table / 'table.md'}, overlay {overlay}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from kspecpose.training import compose_config
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("-h", "--help"):
+        print(__doc__)
+        print(OmegaConf.to_yaml(compose_config([], config_name="demo")))
+        return 0
+    run(compose_config(argv, config_name="demo"))
+    return 0
