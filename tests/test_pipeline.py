@@ -1,0 +1,115 @@
+"""PoseEstimator end to end on a rendered crop, with tiny in-memory stages, and its input validation."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from kspecpose.geometry import crop_box_from_pose
+from kspecpose.lit import RoughPoseModule
+from kspecpose.models import RefineNet, RoughPoseNet
+from kspecpose.objects import ObjectModel
+from kspecpose.pipeline import PoseEstimate, PoseEstimator, PoseEstimatorInputError, image_to_tensor, intrinsics_to_tensor
+from kspecpose.refine import Refiner
+
+K = torch.tensor([[300.0, 0.0, 63.5], [0.0, 300.0, 47.5], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class _Det:
+    boxes: torch.Tensor
+    scores: torch.Tensor
+    labels: torch.Tensor
+
+
+class FixedDetector:
+    """Stands in for a trained detector: returns the given boxes."""
+
+    def __init__(self, boxes, scores, labels):
+        self.out = _Det(boxes, scores, labels)
+
+    def detect(self, images):
+        return [self.out for _ in images]
+
+
+@pytest.fixture(scope="module")
+def models():
+    m = ObjectModel.from_trimesh(trimesh.creation.cylinder(radius=15.0, height=20.0, sections=24), obj_id=2, name="puck")
+    return {2: m}
+
+
+@pytest.fixture(scope="module")
+def estimator(models):
+    torch.manual_seed(0)
+    rough = RoughPoseModule(RoughPoseNet("resnet18", crop_size=64), objects=models, crop_size=64, crop_pad=1.2)
+    refiner = Refiner(RefineNet(width=0.125, pose_hidden=32), models, n_iter=2, crop_size=64)
+    box = crop_box_from_pose(torch.tensor([[0.0, 0.0, 250.0]]), K[None], models[2].diameter, pad=1.0)
+    det = FixedDetector(box, torch.tensor([0.9]), torch.tensor([2]))
+    return PoseEstimator(models, detector=det, rough=rough, refiner=refiner, device="cpu")
+
+
+def _image():
+    rng = np.random.default_rng(0)
+    return (rng.random((96, 128, 3)) * 255).astype(np.uint8)
+
+
+def test_estimate_returns_well_formed_poses(estimator):
+    out = estimator.estimate(_image(), K)
+    assert len(out) == 1 and isinstance(out[0], PoseEstimate)
+    e = out[0]
+    assert e.obj_id == 2 and e.R.shape == (3, 3) and e.t.shape == (3,) and e.box.shape == (4,)
+    assert torch.allclose(e.R @ e.R.T, torch.eye(3), atol=1e-4) and float(e.t[2]) > 0
+    assert e.R_iters.shape == (3, 3, 3) and e.t_iters.shape == (3, 3)  # rough + 2 refiner iterations
+    assert torch.isfinite(e.t).all() and 0.0 <= e.score <= 1.0
+    js = e.to_json()
+    assert len(js["cam_R_m2c"]) == 9 and len(js["cam_t_m2c"]) == 3
+
+
+def test_external_boxes_replace_the_detector(estimator):
+    boxes = torch.tensor([[30.0, 20.0, 90.0, 80.0], [10.0, 10.0, 50.0, 40.0]])
+    out = estimator.estimate(torch.from_numpy(_image()).permute(2, 0, 1), K, boxes=boxes, obj_ids=[2, 2])
+    assert [e.score for e in out] == [1.0, 1.0]
+    with pytest.raises(PoseEstimatorInputError, match="obj_ids"):
+        estimator.estimate(_image(), K, boxes=boxes)
+    with pytest.raises(PoseEstimatorInputError, match="unknown object ids"):
+        estimator.estimate(_image(), K, boxes=boxes, obj_ids=[2, 9])
+
+
+def test_no_detection_gives_empty_list(models, estimator):
+    empty = FixedDetector(torch.zeros(0, 4), torch.zeros(0), torch.zeros(0, dtype=torch.long))
+    est = PoseEstimator(models, detector=empty, rough=estimator.rough, refiner=estimator.refiner, device="cpu")
+    assert est.estimate(_image(), K) == []
+    low = FixedDetector(torch.tensor([[30.0, 20.0, 90.0, 80.0]]), torch.tensor([0.1]), torch.tensor([2]))
+    assert PoseEstimator(models, detector=low, rough=estimator.rough, device="cpu").estimate(_image(), K) == []
+
+
+@pytest.mark.parametrize(
+    "image, match",
+    [
+        (np.zeros((96, 128, 3), np.uint8), "all black"),
+        (np.ones((96, 128), np.uint8), "H x W x 3"),
+        (np.ones((96, 128, 3), np.float32), "uint8"),
+        (torch.full((3, 96, 128), 2.0), r"\[0, 1\]"),
+        (torch.full((3, 96, 128), float("nan")), "NaN"),
+        ("not an image", "numpy array or torch tensor"),
+    ],
+)
+def test_bad_images(image, match):
+    with pytest.raises(PoseEstimatorInputError, match=match):
+        image_to_tensor(image)
+
+
+@pytest.mark.parametrize(
+    "K_bad, match",
+    [
+        (np.eye(4), r"shape \(3, 3\)"),
+        (np.diag([0.0, 1.0, 1.0]), "focal"),
+        (np.full((3, 3), np.nan), "non-finite|NaN"),
+        (np.array([[300.0, 0, 60], [0, 300, 40], [0, 1, 1]]), "last row"),
+    ],
+)
+def test_bad_K(K_bad, match):
+    with pytest.raises(PoseEstimatorInputError, match=match):
+        intrinsics_to_tensor(K_bad)
