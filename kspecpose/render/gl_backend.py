@@ -24,6 +24,8 @@ from kspecpose.render.gl_context import GLState, get_gl_state, gl_lock
 from kspecpose.render.gl_shaders import (
     EDGE_FS,
     EDGE_GS,
+    EDGE_LINE_FS,
+    EDGE_LINE_VS,
     EDGE_VS,
     FULLSCREEN_VS,
     INSTANCE_ATTRS,
@@ -56,9 +58,11 @@ class _GLMesh:
     vao_mesh: object
     vao_edge: object
     num_edges: int
+    lvbo: object = None
+    vao_line: object = None
 
     def gl_objects(self) -> list:
-        return [self.vao_mesh, self.vao_edge, self.inst, self.evbo, self.ibo, self.vbo]
+        return [self.vao_mesh, self.vao_edge, self.vao_line, self.inst, self.evbo, self.lvbo, self.ibo, self.vbo]
 
 
 def _programs(st: GLState) -> dict:
@@ -69,6 +73,7 @@ def _programs(st: GLState) -> dict:
         return {
             "mesh": ctx.program(vertex_shader=MESH_VS, fragment_shader=MESH_FS),
             "edge": ctx.program(vertex_shader=EDGE_VS, geometry_shader=EDGE_GS, fragment_shader=EDGE_FS),
+            "line": ctx.program(vertex_shader=EDGE_LINE_VS, fragment_shader=EDGE_LINE_FS),
             "sil": sil,
             "quad": quad,
             "vao_sil": ctx.vertex_array(sil, [(quad, "2f", "in_xy")]),
@@ -92,8 +97,8 @@ def _gl_mesh(st: GLState, mesh: MeshData, capacity: int) -> _GLMesh:
     ctx = st.ctx
     progs = _programs(st)
     if g is not None and g.source is mesh:
-        vbo, ibo, evbo, num_edges = g.vbo, g.ibo, g.evbo, g.num_edges
-        for o in (g.vao_mesh, g.vao_edge, g.inst):
+        vbo, ibo, evbo, lvbo, num_edges = g.vbo, g.ibo, g.evbo, g.lvbo, g.num_edges
+        for o in (g.vao_mesh, g.vao_edge, g.vao_line, g.inst):
             o.release()
     else:
         if g is not None:
@@ -108,6 +113,9 @@ def _gl_mesh(st: GLState, mesh: MeshData, capacity: int) -> _GLMesh:
         data = np.concatenate([pos, nrm[:, :, 0], nrm[:, :, 1], sharp], axis=2).astype("f4")
         num_edges = len(ev)
         evbo = ctx.buffer(data.tobytes() if num_edges else np.zeros(10, "f4").tobytes())
+        other = pos[:, ::-1]
+        ldata = np.concatenate([pos, other, nrm[:, :, 0], nrm[:, :, 1], sharp], axis=2).astype("f4")
+        lvbo = ctx.buffer(ldata.tobytes() if num_edges else np.zeros(13, "f4").tobytes())
     capacity = max(capacity, 16)
     inst = ctx.buffer(reserve=capacity * INSTANCE_FLOATS * 4, dynamic=True)
     vao_mesh = ctx.vertex_array(
@@ -120,7 +128,13 @@ def _gl_mesh(st: GLState, mesh: MeshData, capacity: int) -> _GLMesh:
         skip_errors=True,
         mode=ctx.LINES,
     )
-    g = _GLMesh(key, mesh, vbo, ibo, evbo, inst, capacity, vao_mesh, vao_edge, num_edges)
+    vao_line = ctx.vertex_array(
+        progs["line"],
+        [(lvbo, "3f 3f 3f 3f 1f", "in_pos", "in_other", "in_na", "in_nb", "in_sharp"), _instance_content(inst)],
+        skip_errors=True,
+        mode=ctx.LINES,
+    )
+    g = _GLMesh(key, mesh, vbo, ibo, evbo, inst, capacity, vao_mesh, vao_edge, num_edges, lvbo, vao_line)
     cache[key] = g
     while len(cache) > _MAX_GL_MODELS:
         old_key = next(iter(cache))
@@ -185,6 +199,36 @@ def _pack(p: InstanceParams, idx: torch.Tensor, tile_xy: np.ndarray, height: int
     return out.astype("f4")
 
 
+def _wide_lines_work(st: GLState) -> bool:
+    """Probe once whether ``glLineWidth > 1`` draws wide lines (not so in forward-compatible contexts)."""
+
+    def probe() -> bool:
+        ctx = st.ctx
+        try:
+            prog = ctx.program(
+                vertex_shader="#version 330\nin vec2 p; void main() { gl_Position = vec4(p, 0.0, 1.0); }",
+                fragment_shader="#version 330\nout float f; void main() { f = 1.0; }",
+            )
+            buf = ctx.buffer(np.array([-0.8, 0.0, 0.8, 0.0], dtype="f4").tobytes())
+            vao = ctx.vertex_array(prog, [(buf, "2f", "p")], mode=ctx.LINES)
+            tex = ctx.texture((16, 16), 1, dtype="f1")
+            fbo = ctx.framebuffer(color_attachments=[tex])
+            fbo.use()
+            fbo.clear()
+            ctx.line_width = 5.0
+            vao.render()
+            ctx.line_width = 1.0
+            col = np.frombuffer(fbo.read(components=1), dtype=np.uint8).reshape(16, 16)[:, 8]
+            ok = int((col > 127).sum()) >= 4
+            for o in (fbo, tex, vao, buf, prog):
+                o.release()
+            return ok
+        except Exception:
+            return False
+
+    return st.get_or_create("probes", "wide_lines", probe)
+
+
 def gl_render(
     meshes: list[MeshData],
     p: InstanceParams,
@@ -193,7 +237,8 @@ def gl_render(
     width: int,
     edge_width: float = 1.0,
     edges: bool = True,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    labels: bool = False,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Rasterise instances into ``num_images`` tiles.
 
     Args:
@@ -202,14 +247,15 @@ def gl_render(
         num_images: number of output images.
         edge_width: line width in px.
         edges: whether to run the edge passes.
+        labels: whether to read back the label channel.
 
     Returns:
-        z (num_images, H, W) float32 camera depth (0 = empty), labels (num_images, H, W)
-        float32 (0 = empty), edges (num_images, H, W) uint8 in {0, 1} or None.
+        z (num_images, H, W) float32 camera depth (0 = empty); labels (num_images, H, W)
+        float32 (0 = empty) or None; edges (num_images, H, W) bool or None.
     """
     z_out = np.zeros((num_images, height, width), dtype=np.float32)
-    l_out = np.zeros((num_images, height, width), dtype=np.float32)
-    e_out = np.zeros((num_images, height, width), dtype=np.uint8) if edges else None
+    l_out = np.zeros((num_images, height, width), dtype=np.float32) if labels else None
+    e_out = np.zeros((num_images, height, width), dtype=bool) if edges else None
     if num_images == 0:
         return z_out, l_out, e_out
     cols, rows, per_fb = tile_grid(num_images, height, width)
@@ -221,13 +267,16 @@ def gl_render(
         progs = _programs(st)
         fb_w, fb_h = cols * width, rows * height
         tg = _targets(st, fb_w, fb_h)
+        # Native lines are cheaper than geometry-shader quads on llvmpipe; width 1 always works.
+        use_lines = edge_width <= 1.0 or _wide_lines_work(st)
         for i in range(4):
             ctx.enable_direct(_GL_CLIP_DISTANCE0 + i)
         for start in range(0, num_images, per_fb):
             stop = min(num_images, start + per_fb)
             n_img = stop - start
             used_rows = math.ceil(n_img / cols)
-            vw, vh = (cols if used_rows > 1 else n_img) * width, used_rows * height
+            used_cols = cols if used_rows > 1 else n_img
+            vw, vh = used_cols * width, used_rows * height
             sel = np.nonzero((tiles >= start) & (tiles < stop))[0]
             groups: dict[int, list[int]] = {}
             for i in sel:
@@ -246,44 +295,73 @@ def gl_render(
             fbo_z.viewport = (0, 0, fb_w, fb_h)
             fbo_z.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=(0, 0, vw, vh))
             ctx.enable(ctx.DEPTH_TEST)
-            ctx.disable(ctx.CULL_FACE | ctx.BLEND)
+            ctx.disable(ctx.BLEND)
+            # y is not flipped, so faces turned to the camera wind clockwise in window coordinates.
+            ctx.front_face = "cw"
+            ctx.cull_face = "back"
             progs["mesh"]["fb_size"].value = (fb_w, fb_h)
             for g, n in draws:
+                if g.source.closed:
+                    ctx.enable(ctx.CULL_FACE)
+                else:
+                    ctx.disable(ctx.CULL_FACE)
                 g.vao_mesh.render(instances=n)
+            ctx.disable(ctx.CULL_FACE)
 
             if edges:
-                fbo_e = tg["fbo_e"]
-                fbo_e.use()
-                fbo_e.viewport = (0, 0, fb_w, fb_h)
-                fbo_e.clear(0.0, 0.0, 0.0, 0.0, viewport=(0, 0, vw, vh))
-                ctx.disable(ctx.DEPTH_TEST)
-                tg["z_tex"].use(location=0)
-                pe = progs["edge"]
-                pe["fb_size"].value = (fb_w, fb_h)
-                pe["half_width"].value = 0.5 * float(edge_width)
-                pe["z_tex"].value = 0
-                for g, n in draws:
-                    if g.num_edges:
-                        g.vao_edge.render(mode=ctx.LINES, vertices=2 * g.num_edges, instances=n)
-                ps = progs["sil"]
-                ps["z_tex"].value = 0
-                ps["tile_size"].value = (width, height)
-                r = silhouette_radius(edge_width)
-                ps["radius"].value = int(r)
-                ps["radius2"].value = r * r + 1e-6
-                fbo_e.viewport = (0, 0, vw, vh)
-                progs["vao_sil"].render(vertices=3)
+                _edge_passes(ctx, progs, tg, draws, fb_w, fb_h, vw, vh, width, height, edge_width, use_lines)
 
-            zl = np.empty((vh, vw, 2), dtype=np.float32)
-            fbo_z.read_into(zl, viewport=(0, 0, vw, vh), components=2, dtype="f4")
-            zl = _untile(zl, used_rows, vw // width, height, width)[:n_img]
-            z_out[start:stop] = zl[..., 0]
-            l_out[start:stop] = zl[..., 1]
+            if labels:
+                zl = np.empty((vh, vw, 2), dtype=np.float32)
+                fbo_z.read_into(zl, viewport=(0, 0, vw, vh), components=2, dtype="f4")
+                zl = _untile(zl, used_rows, used_cols, height, width)
+                z_out[start:stop] = zl[:n_img, ..., 0]
+                l_out[start:stop] = zl[:n_img, ..., 1]
+            else:
+                zl = np.empty((vh, vw, 1), dtype=np.float32)
+                fbo_z.read_into(zl, viewport=(0, 0, vw, vh), components=1, dtype="f4")
+                z_out[start:stop] = _untile(zl, used_rows, used_cols, height, width)[:n_img, ..., 0]
             if edges:
                 ed = np.empty((vh, vw, 1), dtype=np.uint8)
                 tg["fbo_e"].read_into(ed, viewport=(0, 0, vw, vh), components=1, dtype="f1")
-                e_out[start:stop] = (_untile(ed, used_rows, vw // width, height, width)[:n_img, ..., 0] > 127)
+                e_out[start:stop] = _untile(ed, used_rows, used_cols, height, width)[:n_img, ..., 0] > 127
     return z_out, l_out, e_out
+
+
+def _edge_passes(ctx, progs, tg, draws, fb_w, fb_h, vw, vh, width, height, edge_width, use_lines) -> None:
+    fbo_e = tg["fbo_e"]
+    fbo_e.use()
+    fbo_e.viewport = (0, 0, fb_w, fb_h)
+    fbo_e.clear(0.0, 0.0, 0.0, 0.0, viewport=(0, 0, vw, vh))
+    ctx.disable(ctx.DEPTH_TEST)
+    tg["z_tex"].use(location=0)
+    if use_lines:
+        prog = progs["line"]
+        ctx.line_width = float(edge_width)
+    else:
+        prog = progs["edge"]
+        prog["half_width"].value = 0.5 * float(edge_width)
+    prog["fb_size"].value = (fb_w, fb_h)
+    prog["z_tex"].value = 0
+    for g, n in draws:
+        if g.num_edges:
+            if use_lines:
+                prog["closed"].value = int(g.source.closed)
+            vao = g.vao_line if use_lines else g.vao_edge
+            vao.render(mode=ctx.LINES, vertices=2 * g.num_edges, instances=n)
+    ctx.line_width = 1.0
+    # A closed mesh's silhouette is among its occluding contours, already drawn; open or
+    # inconsistently wound meshes get it from the mask outline.
+    if all(g.source.closed for g, _ in draws):
+        return
+    ps = progs["sil"]
+    ps["z_tex"].value = 0
+    ps["tile_size"].value = (width, height)
+    r = silhouette_radius(edge_width)
+    ps["radius"].value = int(r)
+    ps["radius2"].value = r * r + 1e-6
+    fbo_e.viewport = (0, 0, vw, vh)
+    progs["vao_sil"].render(vertices=3)
 
 
 def _untile(a: np.ndarray, rows: int, cols: int, height: int, width: int) -> np.ndarray:

@@ -184,3 +184,85 @@ void main() {
     discard;
 }
 """
+
+# Edges as native (wide) GL lines: no geometry shader. Each line vertex carries its edge's other
+# endpoint, so both know the whole centreline; edges that are neither sharp nor contours are
+# moved outside the clip volume and dropped by the clipper.
+EDGE_LINE_VS = (
+    "#version 330\n"
+    + _INSTANCE_DECL
+    + """
+in vec3 in_pos; in vec3 in_other; in vec3 in_na; in vec3 in_nb; in float in_sharp;
+uniform vec2 fb_size;
+uniform int closed;
+out float v_z;
+flat out vec4 v_line;
+flat out vec4 v_tile;
+flat out float v_tol;
+
+vec3 cam(vec3 x) { vec4 p = vec4(x, 1.0); return vec3(dot(i_rt0, p), dot(i_rt1, p), dot(i_rt2, p)); }
+vec2 window(vec3 c) {
+    return vec2(i_k.x * c.x / c.z + i_k2.x * c.y / c.z + i_k.z, i_k.y * c.y / c.z + i_k.w) + i_tile.xy + 0.5;
+}
+void main() {
+    vec3 a = cam(in_pos), b = cam(in_other);
+    vec3 na = vec3(dot(i_rt0.xyz, in_na), dot(i_rt1.xyz, in_na), dot(i_rt2.xyz, in_na));
+    vec3 nb = vec3(dot(i_rt0.xyz, in_nb), dot(i_rt1.xyz, in_nb), dot(i_rt2.xyz, in_nb));
+    // n . x is constant over a face's plane, so its sign says whether the face looks at the camera.
+    float fa = dot(na, a), fb = dot(nb, a);
+    // On a closed mesh a sharp edge between two back faces is hidden: skip it early.
+    bool draw = (in_sharp > 0.5 && (closed == 0 || fa < 0.0 || fb < 0.0)) || fa * fb < 0.0;
+    float n = i_k2.y, f = i_k2.z;
+    float U = i_k.x * a.x + i_k2.x * a.y + i_k.z * a.z;
+    float V = i_k.y * a.y + i_k.w * a.z;
+    gl_Position = vec4(2.0 * (U + (i_tile.x + 0.5) * a.z) / fb_size.x - a.z,
+                       2.0 * (V + (i_tile.y + 0.5) * a.z) / fb_size.y - a.z,
+                       (f + n) / (f - n) * a.z - 2.0 * f * n / (f - n),
+                       a.z);
+    if (!draw) gl_Position = vec4(0.0, 0.0, 2.0, 1.0);
+    gl_ClipDistance[0] = U + 0.5 * a.z;
+    gl_ClipDistance[1] = (i_tile.z - 0.5) * a.z - U;
+    gl_ClipDistance[2] = V + 0.5 * a.z;
+    gl_ClipDistance[3] = (i_tile.w - 0.5) * a.z - V;
+    // The centreline, clipped to the near plane, in window coordinates.
+    vec3 ac = a, bc = b;
+    if (ac.z < n) ac = mix(ac, bc, clamp((n - ac.z) / (bc.z - ac.z), 0.0, 1.0));
+    if (bc.z < n) bc = mix(bc, ac, clamp((n - bc.z) / (ac.z - bc.z), 0.0, 1.0));
+    ac.z = max(ac.z, n);
+    bc.z = max(bc.z, n);
+    v_line = vec4(window(ac), window(bc));
+    v_z = a.z;
+    v_tile = i_tile;
+    v_tol = i_misc.x;
+}
+"""
+)
+
+EDGE_LINE_FS = """
+#version 330
+uniform sampler2D z_tex;
+in float v_z;
+flat in vec4 v_line;
+flat in vec4 v_tile;
+flat in float v_tol;
+layout(location = 0) out float f_edge;
+void main() {
+    ivec2 lo = ivec2(v_tile.xy);
+    ivec2 hi = lo + ivec2(v_tile.zw) - 1;
+    ivec2 p = ivec2(floor(gl_FragCoord.xy));
+    if (any(lessThan(p, lo)) || any(greaterThan(p, hi))) discard;  // wide lines may spill over the tile
+    vec2 a = v_line.xy, d = v_line.zw - v_line.xy;
+    float s = clamp(dot(gl_FragCoord.xy - a, d) / max(dot(d, d), 1e-12), 0.0, 1.0);
+    ivec2 ci = ivec2(floor(a + s * d));
+    float zmax = 0.0;
+    bool bg = false;
+    for (int dy = -1; dy <= 1; ++dy)
+        for (int dx = -1; dx <= 1; ++dx) {
+            float z = texelFetch(z_tex, clamp(ci + ivec2(dx, dy), lo, hi), 0).r;
+            bg = bg || (z <= 0.0);
+            zmax = max(zmax, z);
+        }
+    if (!bg && v_z > zmax + v_tol) discard;
+    f_edge = 1.0;
+}
+"""

@@ -39,6 +39,8 @@ class MeshData:
         center: (3,) bounding-sphere centre; radius: its radius (mm).
         diameter: the model's BOP diameter (mm).
         sharp_angle_deg: the dihedral threshold the edges were classified with.
+        closed: watertight, consistently wound with outward normals: back faces can
+            never be visible, so a rasteriser may cull them.
     """
 
     vertices: np.ndarray
@@ -50,6 +52,7 @@ class MeshData:
     radius: float
     diameter: float
     sharp_angle_deg: float
+    closed: bool = False
     _shading: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
@@ -124,7 +127,15 @@ def build_mesh_data(model: ObjectModel, sharp_angle_deg: float) -> MeshData:
         radius=max(radius, 1e-6),
         diameter=diameter,
         sharp_angle_deg=float(sharp_angle_deg),
+        closed=_is_closed(mesh),
     )
+
+
+def _is_closed(mesh: trimesh.Trimesh) -> bool:
+    try:
+        return bool(mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
+    except Exception:  # trimesh can fail on degenerate meshes; then never cull
+        return False
 
 
 class _Entry:

@@ -125,23 +125,23 @@ class Renderer:
         if self.backend == "gl":
             from kspecpose.render.gl_backend import gl_render
 
-            z, lab, e = gl_render(meshes, p, num_images, self.height, self.width, self.edge_width, edges)
+            z, lab, e = gl_render(meshes, p, num_images, self.height, self.width, self.edge_width, edges, labels=scene)
             z_t = torch.from_numpy(z).to(dev)
-            lab_t = torch.from_numpy(lab).to(dev)
-            e_t = torch.from_numpy(e).to(dev, torch.float32) if e is not None else None
+            lab_t = torch.from_numpy(lab).to(dev) if lab is not None else None
+            e_t = torch.from_numpy(e).to(dev) if e is not None else None
         else:
             from kspecpose.render.torch_backend import torch_render
 
             z_t, lab_t, e_t = torch_render(meshes, p, num_images, self.height, self.width, self.edge_width, edges)
-        if e_t is None:
-            e_t = torch.zeros_like(z_t)
-        mask = lab_t > 0
-        z_t = torch.where(mask, z_t, torch.zeros_like(z_t))
-        ids = (lab_t.round().long() - 1) if scene else None
+        mask = z_t > 0
+        e_t = torch.zeros_like(z_t) if e_t is None else e_t.float()
+        ids = None
+        if scene:
+            ids = torch.where(mask, lab_t.round().long() - 1, torch.full_like(z_t, -1, dtype=torch.long))
         return RenderOutput(
             mask=mask[:, None],
-            depth=z_t[:, None].float(),
-            edges=e_t[:, None].float(),
+            depth=z_t[:, None],
+            edges=e_t[:, None],
             instance_ids=None if ids is None else ids[:, None],
         )
 

@@ -49,7 +49,7 @@ def _project(pc: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
 
 def _rasterise_group(
     tm: dict, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, near: torch.Tensor, img: torch.Tensor,
-    label: torch.Tensor, zbuf: torch.Tensor, lbuf: torch.Tensor, height: int, width: int,
+    label: torch.Tensor, zbuf: torch.Tensor, lbuf: torch.Tensor, height: int, width: int, closed: bool = False,
 ) -> None:
     """Z-buffer one model at n poses into flat buffers ``zbuf``/``lbuf`` of (num_images * H * W,)."""
     pc = torch.einsum("nij,vj->nvi", R, tm["v"]) + t[:, None]  # (n, V, 3)
@@ -71,6 +71,9 @@ def _rasterise_group(
     bw = (x1 - x0 + 1).clamp_min(0)
     bh = (y1 - y0 + 1).clamp_min(0)
     ok = front & (area.abs() > 1e-12) & (bw > 0) & (bh > 0)
+    if closed:
+        # Faces turned to the camera have negative signed area in (u, v) (y down); the rest are hidden.
+        ok &= area < 0
     ii, ff = torch.nonzero(ok, as_tuple=True)
     if len(ii) == 0:
         return
@@ -222,7 +225,10 @@ def torch_render(
     for members in groups.values():
         idx = torch.as_tensor(members, dtype=torch.long, device=dev)
         tm = _tensor_cache(meshes[members[0]], dev)
-        _rasterise_group(tm, p.R[idx], p.t[idx], p.K[idx], p.near[idx], p.tile[idx], p.label[idx], zbuf, lbuf, height, width)
+        _rasterise_group(
+            tm, p.R[idx], p.t[idx], p.K[idx], p.near[idx], p.tile[idx], p.label[idx], zbuf, lbuf, height, width,
+            closed=meshes[members[0]].closed,
+        )
     empty = torch.isinf(zbuf)
     z = torch.where(empty, torch.zeros_like(zbuf), zbuf).view(num_images, height, width)
     lab = torch.where(empty, torch.zeros_like(lbuf), lbuf).view(num_images, height, width)
@@ -238,6 +244,8 @@ def torch_render(
                 tm, p.R[idx], p.t[idx], p.K[idx], p.near[idx], p.tol[idx], p.tile[idx], zmax, ebuf, height, width, edge_width
             )
         e_img = ebuf.view(num_images, height, width)
-        sil = silhouette_from_labels(lab.round().long(), z, edge_width)
-        e_img = torch.where(sil, torch.ones_like(e_img), e_img)
+        # As in GL: closed meshes' silhouettes are among their contours; others use the mask outline.
+        if not all(m.closed for m in meshes):
+            sil = silhouette_from_labels(lab.round().long(), z, edge_width)
+            e_img = torch.where(sil, torch.ones_like(e_img), e_img)
     return z.float(), lab.float(), e_img
