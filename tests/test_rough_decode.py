@@ -146,3 +146,35 @@ def test_continuous_symmetry_shares_class():
         Rz = torch.tensor([[math.cos(angle), -math.sin(angle), 0.0], [math.sin(angle), math.cos(angle), 0.0], [0.0, 0.0, 1.0]])
         b2 = fake_rough_batch(cyl, 8, R=R @ Rz, t=t)
         assert torch.equal(b2["vp"], b["vp"]) and torch.equal(b2["ipr"], b["ipr"])
+
+
+def test_ray_rotation_and_allocentric_round_trip():
+    from kspecpose.models.rough_decode import allocentric_to_egocentric, egocentric_to_allocentric, ray_rotation
+
+    R, t = random_poses(16, seed=13)
+    t = torch.cat([t, torch.tensor([[0.0, 0.0, 500.0]])])  # on the optical axis
+    R = torch.cat([R, torch.eye(3)[None]])
+    Rr = ray_rotation(t)
+    torch.testing.assert_close(Rr[:, :, 2], t / t.norm(dim=1, keepdim=True))
+    torch.testing.assert_close(Rr @ Rr.transpose(1, 2), torch.eye(3).expand(17, 3, 3), atol=1e-6, rtol=0)
+    torch.testing.assert_close(Rr[-1], torch.eye(3))
+    # Smallest rotation: its angle is the off-axis angle of the ray.
+    off_axis = torch.rad2deg(torch.atan2(t[:, :2].norm(dim=1), t[:, 2]))
+    torch.testing.assert_close(rotation_error_deg(Rr, torch.eye(3).expand(17, 3, 3)), off_axis, atol=1e-3, rtol=0)
+    torch.testing.assert_close(allocentric_to_egocentric(egocentric_to_allocentric(R, t), t), R, atol=1e-6, rtol=0)
+    # The allocentric rotation of a pose is the camera-frame rotation the same view has when centred.
+    R_allo = egocentric_to_allocentric(R, t)
+    t_centred = (Rr.transpose(1, 2) @ t[:, :, None])[:, :, 0]
+    torch.testing.assert_close(t_centred[:, :2], torch.zeros(17, 2), atol=1e-3, rtol=0)
+    torch.testing.assert_close(R_allo, Rr.transpose(1, 2) @ R)
+
+
+def test_allocentric_gt_class_and_offset_reproduce_gt_pose(block):
+    from kspecpose.models.rough_decode import egocentric_to_allocentric
+
+    b = fake_rough_batch(block, 64, pad=1.2, seed=14)
+    vp, ipr = BINS.encode(egocentric_to_allocentric(b["R_canon"], b["t_canon"]))
+    out = RoughPoseOutput(F.one_hot(vp, 64).float() * 20, F.one_hot(ipr, 60).float() * 20, b["offset"])
+    R, t = decode_rough_pose(out, b["box"], b["K"], block, pad=1.2, allocentric=True)
+    assert float(rotation_error_deg(R, b["R_canon"]).max()) <= _bin_resolution_deg(BINS)
+    assert float((t[:, 2] / b["t_canon"][:, 2] - 1).abs().median()) < 0.05

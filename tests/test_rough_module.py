@@ -7,7 +7,7 @@ import trimesh
 from rough_fakes import FakeRoughDataset, fake_rough_batch
 
 from kspecpose.lit import RoughPoseModule
-from kspecpose.models import RoughPoseNet
+from kspecpose.models import RoughPoseNet, RoughPoseOutput
 from kspecpose.objects import ObjectModel
 
 
@@ -122,3 +122,35 @@ def test_bad_configuration_is_rejected(block):
     del batch["vp"]
     with pytest.raises(KeyError, match="'vp'"):
         module.compute_loss(batch)
+
+
+def test_allocentric_targets_shared_by_symmetric_views_and_decoded_back():
+    from kspecpose.geometry import symmetry_transforms
+    from kspecpose.models.rough_decode import egocentric_to_allocentric
+    from kspecpose.objects.builtin import builtin
+
+    nut = builtin("nut")
+    module = RoughPoseModule(RoughPoseNet("resnet18", crop_size=64), objects={nut.obj_id: nut}, crop_size=64,
+                             crop_pad=1.2, allocentric=True)
+    b = fake_rough_batch(nut, 8, pad=1.2, seed=26)
+    vp, ipr = module.targets(b)
+    # The classes are those of the allocentric rotation of the canonical pose (up to the representative choice).
+    R_allo = egocentric_to_allocentric(b["R"], b["t_canon"])
+    min_err = None
+    sR, _ = symmetry_transforms(nut.symmetries, 1.0)
+    for R_s in sR:
+        e = torch.linalg.matrix_norm(module.bins.decode(vp, ipr) - R_allo @ R_s)
+        min_err = e if min_err is None else torch.minimum(min_err, e)
+    assert float(min_err.max()) < 0.8  # within a bin (Frobenius distance of ~20 deg is ~0.5)
+    for s in range(1, sR.shape[0], 7):
+        b2 = dict(b, R=b["R"] @ sR[s])
+        vp2, ipr2 = module.targets(b2)
+        assert torch.equal(vp2, vp) and torch.equal(ipr2, ipr)
+    # Decoding the allocentric GT classes lands within bin resolution of the GT (symmetric-aware).
+    from kspecpose.lit.rough_module import symmetric_rotation_error_deg
+
+    out = RoughPoseOutput(torch.nn.functional.one_hot(vp, 64).float() * 20, torch.nn.functional.one_hot(ipr, 60).float() * 20,
+                          b["offset"])
+    R, _ = module.decode(out, b["box"], b["K"], b["obj_id"])
+    err, _ = symmetric_rotation_error_deg(R, b["R"], sR.expand(8, -1, -1, -1))
+    assert float(err.max()) < 23.0

@@ -32,8 +32,6 @@ TINY = [
     "data.batch_size=2",
     "data.objects=[nut,shaft]",
     "model.n_metric_points=100",
-    # LearningRateMonitor needs a logger, which fast_dev_run runs without.
-    "~callbacks.lr_monitor",
 ]
 
 

@@ -18,9 +18,17 @@ from kornia.core.check import KORNIA_CHECK
 from omegaconf import OmegaConf
 from torch import nn
 
-from kspecpose.geometry import ViewpointBins, symmetry_transforms
+from kspecpose.geometry import ViewpointBins, canonical_pose, symmetry_transforms
 from kspecpose.metrics import PoseAccuracy, rotation_error_deg
-from kspecpose.models.rough_decode import DECODE_MODES, rotation_from_logits, stack_extent_points, translation_from_rough
+from kspecpose.models.rough_decode import (
+    DECODE_MODES,
+    allocentric_to_egocentric,
+    centre_ray,
+    egocentric_to_allocentric,
+    rotation_from_logits,
+    stack_extent_points,
+    translation_from_rough,
+)
 from kspecpose.models.rough_loss import RoughLossOutput, RoughPoseLoss
 from kspecpose.models.rough_net import RoughPoseNet, RoughPoseOutput
 from kspecpose.objects import ObjectModel
@@ -72,6 +80,7 @@ class ObjectTensors(nn.Module):
         KORNIA_CHECK(len(objects) > 0, "ObjectTensors: needs at least one object model")
         self.obj_ids = sorted(int(k) for k in objects)
         models = [objects[k] for k in sorted(objects, key=int)]
+        self.symmetries = {oid: m.symmetries for oid, m in zip(self.obj_ids, models)}
         for oid, m in zip(self.obj_ids, models):
             KORNIA_CHECK(isinstance(m, ObjectModel), f"objects[{oid}]: expected an ObjectModel, got {type(m).__name__}")
         ext_t = stack_extent_points(models)
@@ -162,6 +171,9 @@ class RoughPoseModule(pl.LightningModule):
         smoothing, n_vp_neighbours, ipr_radius, loss_weights, vp_class_weights, ipr_class_weights:
             :class:`~kspecpose.models.rough_loss.RoughPoseLoss` settings (neighbour label smoothing, class weights,
             ``(w_vp, w_ipr, w_off)``).
+        allocentric: classify the allocentric rotation (what the crop shows, independent of where the object sits
+            in the image; see :mod:`kspecpose.models.rough_decode`). The targets are then derived here from the
+            batch's GT (``R``, ``t_canon``) instead of taken from ``batch.vp`` / ``batch.ipr`` (egocentric).
         decode_mode: ``'argmax'`` or ``'topk_blend'``; decode_k: candidates blended by ``'topk_blend'``.
         refine_depth: refine the box depth by the decoded rotation's projected extent.
         n_metric_points: surface samples per object for ADD / ADD-S.
@@ -197,7 +209,7 @@ class RoughPoseModule(pl.LightningModule):
         ...              R_canon=R, t_canon=t, vp=vp, ipr=ipr, offset=torch.zeros(B, 2),
         ...              obj_id=torch.ones(B, dtype=torch.long), diameter=torch.full((B,), cube.diameter))
         >>> out, loss = module.compute_loss(batch)   # what training_step optimises
-        >>> loss.loss.backward(); float(loss.vp) > 0
+        >>> loss.loss.backward(); float(loss.vp.detach()) > 0
         True
         >>> R_est, t_est = module.predict_pose(batch)
         >>> R_est.shape, t_est.shape
@@ -220,6 +232,7 @@ class RoughPoseModule(pl.LightningModule):
         loss_weights: Sequence[float] = (1.0, 1.0, 1.0),
         vp_class_weights: Sequence[float] | None = None,
         ipr_class_weights: Sequence[float] | None = None,
+        allocentric: bool = False,
         decode_mode: str = "argmax",
         decode_k: int = 4,
         refine_depth: bool = True,
@@ -297,6 +310,8 @@ class RoughPoseModule(pl.LightningModule):
         """
         hp = self.hparams
         R = rotation_from_logits(out.vp_logits, out.ipr_logits, self.bins, hp.decode_mode, hp.decode_k)
+        if hp.allocentric:
+            R = allocentric_to_egocentric(R, centre_ray(box.float(), out.offset, K.float()))
         points = None
         if self.objects is not None and obj_id is not None:
             rows = self.objects.rows(obj_id)
@@ -318,16 +333,35 @@ class RoughPoseModule(pl.LightningModule):
         return self.predict_pose(batch)
 
     # ------------------------------------------------------------------ training
-    def _loss(self, out: RoughPoseOutput, batch: Any) -> RoughLossOutput:
-        return self.criterion(out, _field(batch, "vp"), _field(batch, "ipr"), _field(batch, "offset"))
+    def targets(self, batch: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,) viewpoint and in-plane class targets of a batch, in this module's (ego- or allocentric) bins."""
+        if not self.hparams.allocentric:
+            return _field(batch, "vp"), _field(batch, "ipr")
+        t_c = _field(batch, "t_canon").float()
+        if self.objects is None:
+            R_allo = egocentric_to_allocentric(_field(batch, "R_canon").float(), t_c)
+        else:
+            # Canonicalise in the allocentric frame, so that the symmetric representative is chosen by appearance.
+            R_allo = egocentric_to_allocentric(_field(batch, "R").float(), t_c)
+            obj_id = _field(batch, "obj_id")
+            self.objects.rows(obj_id)  # unknown ids fail here with a clear message
+            for oid in obj_id.unique().tolist():
+                sel = obj_id == oid
+                R_allo[sel] = canonical_pose(R_allo[sel], t_c[sel], self.objects.symmetries[int(oid)])[0]
+        return self.bins.encode(R_allo)
+
+    def _forward_loss(self, batch: Any) -> tuple[RoughPoseOutput, RoughLossOutput, torch.Tensor, torch.Tensor]:
+        out = self(_field(batch, "image"))
+        vp, ipr = self.targets(batch)
+        return out, self.criterion(out, vp, ipr, _field(batch, "offset")), vp, ipr
 
     def compute_loss(self, batch: Any) -> tuple[RoughPoseOutput, RoughLossOutput]:
         """The net's output on ``batch.image`` and the loss against the batch's targets (no logging)."""
-        out = self(_field(batch, "image"))
-        return out, self._loss(out, batch)
+        out, loss, _, _ = self._forward_loss(batch)
+        return out, loss
 
     def training_step(self, batch: Any, batch_idx: int) -> torch.Tensor:
-        out, loss = self.compute_loss(batch)
+        out, loss, vp, ipr = self._forward_loss(batch)
         B = out.offset.shape[0]
         self.log("train/loss", loss.loss, prog_bar=True, batch_size=B)
         self.log_dict(
@@ -335,15 +369,15 @@ class RoughPoseModule(pl.LightningModule):
                 "train/loss_vp": loss.vp,
                 "train/loss_ipr": loss.ipr,
                 "train/loss_offset": loss.offset,
-                "train/vp_acc": (out.vp == _field(batch, "vp")).float().mean(),
-                "train/ipr_acc": (out.ipr == _field(batch, "ipr")).float().mean(),
+                "train/vp_acc": (out.vp == vp).float().mean(),
+                "train/ipr_acc": (out.ipr == ipr).float().mean(),
             },
             batch_size=B,
         )
         return loss.loss
 
     def _eval_step(self, batch: Any, split: str) -> torch.Tensor:
-        out, loss = self.compute_loss(batch)
+        out, loss, vp, ipr = self._forward_loss(batch)
         B = out.offset.shape[0]
         m = self.split_metrics[split]
         self.log(f"{split}/loss", loss.loss, prog_bar=True, batch_size=B, sync_dist=True)
@@ -352,8 +386,8 @@ class RoughPoseModule(pl.LightningModule):
             batch_size=B,
             sync_dist=True,
         )
-        m.vp_acc.update((out.vp == _field(batch, "vp")).float())
-        m.ipr_acc.update((out.ipr == _field(batch, "ipr")).float())
+        m.vp_acc.update((out.vp == vp).float())
+        m.ipr_acc.update((out.ipr == ipr).float())
         self.log(f"{split}/vp_acc", m.vp_acc, batch_size=B)
         self.log(f"{split}/ipr_acc", m.ipr_acc, batch_size=B)
 

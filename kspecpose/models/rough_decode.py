@@ -13,6 +13,13 @@ Convention (depth from the box):
        ``extent / (side(box) / pad)`` (``t`` stays on the same ray), a few fixed-point steps. This is exact when
        the rotation is right and the tight box is the full (amodal) projected box; with a visible-only box of an
        occluded object the depth comes out too large, which the refiner has to absorb.
+
+Convention (egocentric or allocentric bins):
+    A crop looks the same wherever the object sits in the image only up to the rotation that turns the optical
+    axis onto the object's ray (up to ~28 deg off-axis at a RealSense's 640x480). With ``allocentric=False`` (the
+    data module's ``RoughBatch.vp/ipr``) the bins classify the camera-frame rotation ``R``; with
+    ``allocentric=True`` they classify ``R_allo = R_ray^T R`` (:func:`ray_rotation`), what the crop shows, and
+    decoding turns it back with the ray through the predicted centre.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from collections.abc import Sequence
 
 import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from kspecpose.geometry import ViewpointBins, project_points, transform_points, translation_from_box
 from kspecpose.geometry.crops import check_boxes
@@ -51,6 +59,49 @@ def stack_extent_points(models: Sequence[ObjectModel], dtype: torch.dtype = torc
     pts = [extent_points(m, dtype) for m in models]
     n = max(p.shape[0] for p in pts)
     return torch.stack([torch.cat([p, p[:1].expand(n - p.shape[0], 3)]) for p in pts])
+
+
+def ray_rotation(ray: torch.Tensor) -> torch.Tensor:
+    """The smallest rotation that turns the optical axis ``e_z`` onto ``ray``.
+
+    Args:
+        ray: (B, 3) directions in the camera frame (any length, ``z > 0``), e.g. ``t`` or ``K^-1 (u, v, 1)``.
+
+    Returns:
+        (B, 3, 3) rotations ``R_ray`` with ``R_ray e_z = ray / |ray|``.
+
+    Example:
+        >>> R = ray_rotation(torch.tensor([[3., 0., 4.]]))
+        >>> (R @ torch.tensor([0., 0., 1.]))
+        tensor([[0.6000, 0.0000, 0.8000]])
+    """
+    KORNIA_CHECK_SHAPE(ray, ["B", "3"])
+    r = torch.nn.functional.normalize(ray, dim=-1)
+    ez = torch.zeros_like(r)
+    ez[:, 2] = 1.0
+    axis = torch.linalg.cross(ez, r, dim=-1)
+    sin = axis.norm(dim=-1, keepdim=True)
+    angle = torch.atan2(sin, r[:, 2:3])
+    # angle / sin -> 1 on the optical axis, where the axis is undefined but the rotation is the identity.
+    scale = torch.where(sin > 1e-8, angle / sin.clamp(min=1e-8), torch.ones_like(sin))
+    return axis_angle_to_rotation_matrix(axis * scale)
+
+
+def egocentric_to_allocentric(R: torch.Tensor, ray: torch.Tensor) -> torch.Tensor:
+    """``R_allo = R_ray^T R``: the rotation as a camera looking straight at the object would see it. (B, 3, 3)."""
+    return ray_rotation(ray).transpose(-1, -2) @ R
+
+
+def allocentric_to_egocentric(R_allo: torch.Tensor, ray: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`egocentric_to_allocentric`: ``R = R_ray R_allo``. (B, 3, 3)."""
+    return ray_rotation(ray) @ R_allo
+
+
+def centre_ray(box: torch.Tensor, offset: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """(B, 3) camera-frame ray ``K^-1 (u, v, 1)`` through the projected origin ``centre(box) + offset * side``."""
+    side = (box[:, 2:] - box[:, :2]).amax(dim=1, keepdim=True)
+    uv = 0.5 * (box[:, :2] + box[:, 2:]) + offset.to(box) * side
+    return torch.linalg.solve(K.to(box), torch.cat([uv, torch.ones_like(uv[:, :1])], dim=1).unsqueeze(-1)).squeeze(-1)
 
 
 def _project_to_so3(M: torch.Tensor) -> torch.Tensor:
@@ -168,6 +219,7 @@ def decode_rough_pose(
     *,
     bins: ViewpointBins | None = None,
     pad: float = 1.0,
+    allocentric: bool = False,
     refine_depth: bool = True,
     iters: int = 3,
     k: int = 4,
@@ -185,6 +237,8 @@ def decode_rough_pose(
             ``temperature`` are its settings).
         bins: the codec the net was trained with (default ``ViewpointBins(V, I)`` from the logits' sizes).
         pad: the crop box's padding factor around the object's tight box (the data module's crop pad).
+        allocentric: the bins classify the allocentric rotation (see the module docstring); it must match
+            how the net was trained (``RoughPoseModule.hparams.allocentric``).
         refine_depth: scale the depth by the decoded rotation's projected extent (else diameter only).
         iters: depth refinement steps.
 
@@ -219,6 +273,8 @@ def decode_rough_pose(
     if bins is None:
         bins = ViewpointBins(out.vp_logits.shape[1], out.ipr_logits.shape[1])
     R = rotation_from_logits(out.vp_logits, out.ipr_logits, bins.to(out.vp_logits.device), mode, k, max_angle_deg, temperature)
+    if allocentric:
+        R = allocentric_to_egocentric(R, centre_ray(box, out.offset, K))
     diameter = torch.tensor([float(m.diameter) for m in models], dtype=box.dtype, device=box.device)
     points = None
     if refine_depth:
