@@ -10,6 +10,18 @@ from kspecpose.render.flow import optical_flow
 from kspecpose.render.mesh_data import RenderInputError
 from kspecpose.render.output import FlowOutput, RenderOutput, RGBRender
 from kspecpose.render.renderer import Renderer
+from kspecpose.render.rgb import render_rgb
+from kspecpose.render.shading import Light, Material
 
-__all__ = ["FlowOutput", "RGBRender", "RenderInputError", "RenderOutput", "Renderer", "optical_flow"]
+__all__ = [
+    "FlowOutput",
+    "Light",
+    "Material",
+    "RGBRender",
+    "RenderInputError",
+    "RenderOutput",
+    "Renderer",
+    "optical_flow",
+    "render_rgb",
+]
 
