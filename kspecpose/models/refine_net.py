@@ -95,6 +95,8 @@ class RefineNet(nn.Module):
             fully connected layers (4 x 4 is the bottleneck's own size at 240 x 240), so any crop
             size works.
 
+    ``config`` holds the constructor arguments (``RefineNet(**net.config)`` rebuilds the architecture).
+
     The last pose layers start at zero, so an untrained network predicts the identity delta;
     phase 1 of training (flow + mask only) leaves the pose unchanged.
 
@@ -124,6 +126,18 @@ class RefineNet(nn.Module):
         KORNIA_CHECK(rot_repr in ROT_REPRS, f"RefineNet: rot_repr must be one of {ROT_REPRS}, got {rot_repr!r}")
         KORNIA_CHECK(z_repr in Z_REPRS, f"RefineNet: z_repr must be one of {Z_REPRS}, got {z_repr!r}")
         KORNIA_CHECK(int(pose_pool) >= 1 and int(pose_hidden) >= 1, "RefineNet: pose_pool and pose_hidden must be >= 1")
+        self.config = {
+            "in_channels": int(in_channels),
+            "width": float(width),
+            "batch_norm": bool(batch_norm),
+            "use_flow": bool(use_flow),
+            "use_mask": bool(use_mask),
+            "rot_repr": rot_repr,
+            "z_repr": z_repr,
+            "flow_scale": float(flow_scale),
+            "pose_hidden": int(pose_hidden),
+            "pose_pool": int(pose_pool),
+        }
         self.use_flow = bool(use_flow)
         self.use_mask = bool(use_mask)
         self.rot_repr = rot_repr

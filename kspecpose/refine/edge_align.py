@@ -1,0 +1,441 @@
+"""``EdgeAlignRefiner``: training-free pose refinement by aligning the model's edges to image edges.
+
+The cost is a one-sided chamfer distance: the visible sharp-edge points and silhouette points of the
+model, projected at the current pose, look up the distance transform of the crop's Canny edge map
+(kornia ``canny`` and ``distance_transform``). The pose is a DeepIM-style delta (rotation about the
+object centre, image-plane shift, log depth ratio, :func:`~kspecpose.geometry.apply_pose_delta`)
+fitted by Adam. Every outer iteration re-renders the depth at the current pose to decide which
+sharp-edge points are visible and where the silhouette runs, so occluded edges never pull.
+Sharp edges are what stays stable on specular parts (paper §III-D), which makes them a natural
+training-free cost.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from kornia.color import rgb_to_grayscale
+from kornia.contrib import distance_transform
+from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+from kornia.filters import canny, gaussian_blur2d, spatial_gradient
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+from kspecpose.geometry import apply_pose_delta, crop_and_resize, crop_box_from_pose, crop_intrinsics
+from kspecpose.geometry.camera import check_intrinsics, project_points, transform_points
+from kspecpose.refine.refiner import (
+    LazyRenderer,
+    RefinerResult,
+    broadcast_intrinsics,
+    check_initial_pose,
+    model_diameters,
+    model_lookup,
+)
+
+
+def sample_map(dist: torch.Tensor, uv: torch.Tensor, outside: float) -> torch.Tensor:
+    """Bilinear lookup of a (B, 1, H, W) map at (B, P, 2) pixel coordinates; ``outside`` off the image.
+
+    Convention:
+        Pixel centres at integers (pixel ``(u, v)`` covers ``[u - .5, u + .5]``).
+
+    Example:
+        >>> d = torch.arange(4.).reshape(1, 1, 1, 4)
+        >>> sample_map(d, torch.tensor([[[1.5, 0.], [9., 0.]]]), outside=-1.)
+        tensor([[ 1.5000, -1.0000]])
+    """
+    return sample_binned(dist[:, :1], uv, torch.zeros(uv.shape[:2], dtype=torch.long, device=uv.device), outside)
+
+
+def _pixel_lookup(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    # Nearest-pixel read of a (B, 1, H, W) map at (B, P, 2); indices clamped (callers mask out-of-view points).
+    H, W = img.shape[-2:]
+    u = uv[..., 0].round().long().clamp(0, W - 1)
+    v = uv[..., 1].round().long().clamp(0, H - 1)
+    flat = img[:, 0].reshape(img.shape[0], -1)
+    return torch.gather(flat, 1, v * W + u)
+
+
+def edge_orientation(edges: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
+    """(B, 1, H, W) direction of the edge normal in [0, pi), from the structure tensor of an edge map.
+
+    The structure tensor sees a step edge and a one-pixel line alike (the gradients on both
+    sides of a line differ only in sign), so Canny maps and rendered line maps both work.
+
+    Convention:
+        Angle of the normal from +u (x, right) towards +v (y, down); a horizontal edge has pi / 2.
+
+    Example:
+        >>> e = torch.zeros(1, 1, 16, 16); e[..., 8, :] = 1.0   # a horizontal line
+        >>> round(float(edge_orientation(e)[0, 0, 8, 8]), 3)
+        1.571
+    """
+    k = 2 * max(1, math.ceil(2.5 * sigma)) + 1
+    g = spatial_gradient(gaussian_blur2d(edges, (k, k), (sigma, sigma)), mode="sobel")
+    gx, gy = g[:, :, 0], g[:, :, 1]
+    J = gaussian_blur2d(torch.cat([gx * gx, gy * gy, gx * gy], dim=1), (k, k), (sigma, sigma))
+    theta = 0.5 * torch.atan2(2.0 * J[:, 2:3], J[:, 0:1] - J[:, 1:2])
+    return torch.remainder(theta, math.pi)
+
+
+def orientation_bin(theta: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """Nearest of ``n_bins`` orientation centres ``k pi / n_bins`` for angles ``theta`` (any range, mod pi)."""
+    return torch.remainder(torch.round(theta / (math.pi / n_bins)), n_bins).long()
+
+
+def oriented_distance_maps(edges: torch.Tensor, n_bins: int, empty: float) -> torch.Tensor:
+    """Distance transforms of the edge pixels per orientation bin (directional chamfer matching).
+
+    Bin ``k`` holds the edge pixels whose normal lies within ``pi / n_bins`` of ``k pi / n_bins``
+    (neighbouring bins overlap, so an orientation error of up to 1.5 bin widths still matches).
+
+    Args:
+        edges: (B, 1, H, W) binary edge map.
+        n_bins: orientation bins (1: a plain distance transform).
+        empty: the value of a bin without edges (kornia returns zeros there, which would attract).
+
+    Returns:
+        (B, n_bins, H, W) distances in pixels.
+    """
+    on = edges > 0.5
+    if n_bins <= 1:
+        sources = on.to(edges.dtype)
+    else:
+        theta = edge_orientation(on.to(edges.dtype))
+        centres = torch.arange(n_bins, dtype=edges.dtype, device=edges.device).view(1, -1, 1, 1) * (math.pi / n_bins)
+        diff = torch.remainder(theta - centres + 0.5 * math.pi, math.pi) - 0.5 * math.pi
+        sources = (on & (diff.abs() < math.pi / n_bins)).to(edges.dtype)
+    dist = distance_transform(sources)
+    has = sources.flatten(2).amax(dim=2) > 0
+    return torch.where(has[..., None, None], dist, torch.full_like(dist, empty))
+
+
+def sample_binned(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor, outside: float) -> torch.Tensor:
+    """Bilinear lookup of (B, C, H, W) maps at (B, P, 2) pixels, each point in its own channel ``bins`` (B, P)."""
+    H, W = dist.shape[-2:]
+    grid = torch.stack([(2.0 * uv[..., 0] + 1.0) / W - 1.0, (2.0 * uv[..., 1] + 1.0) / H - 1.0], dim=-1)
+    val = F.grid_sample(dist, grid[:, :, None, :].to(dist.dtype), mode="bilinear", padding_mode="border", align_corners=False)
+    val = torch.gather(val[..., 0], 1, bins[:, None, :]).squeeze(1)
+    inside = (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
+    return torch.where(inside, val, torch.full_like(val, outside))
+
+
+def _pad_stack(sets: list[torch.Tensor], width: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    n = max(1, max(len(s) for s in sets))
+    out = like.new_zeros(len(sets), n, width)
+    valid = torch.zeros(len(sets), n, dtype=torch.bool, device=like.device)
+    for i, s in enumerate(sets):
+        out[i, : len(s)] = s
+        valid[i, : len(s)] = True
+    return out, valid
+
+
+class EdgeAlignRefiner:
+    """Fit poses to an image's edges by gradient descent on a chamfer cost; no training.
+
+    Args:
+        models: ``obj_id -> ObjectModel`` mapping, or a sequence of models.
+        renderer: a renderer (``.render(models, obj_ids, R, t, K) -> RenderOutput``) for the depth
+            and mask that give visibility and silhouettes; default a
+            :class:`kspecpose.render.Renderer` (``render_backend``) made on first use.
+        render_backend: ``'torch'`` or ``'gl'``.
+        crop_size: crop side ``S`` for full-image refinement (:meth:`__call__`).
+        pad: crop box side = ``pad`` x projected diameter.
+        n_outer: re-render (visibility, silhouette) iterations.
+        n_steps: Adam steps per outer iteration.
+        lr_rot: rotation step, radians. lr_xy: image shift step as a fraction of the crop side.
+        lr_z: log-depth step.
+        truncate: the distance cap, as a fraction of the crop side, shrinking from
+            ``truncate[0]`` at the first outer iteration to ``truncate[1]`` at the last, so far
+            edges pull first and near ones decide the end.
+        n_edge_points: sharp-edge points per model (subsampled, seeded).
+        n_silhouette: silhouette points per outer iteration.
+        sharp_angle_deg: dihedral angle above which a mesh edge counts as sharp.
+        canny_low, canny_high, canny_sigma: kornia ``canny`` settings for the image edge map.
+        symmetric: ``True`` freezes the rotation about a model's continuous symmetry axis
+            (it cannot be seen, so Adam would only drift along it); ``None`` does so for the models
+            whose ``symmetries`` list a continuous axis; ``False`` never.
+        visibility_tol: depth tolerance of the visibility test, as a fraction of the diameter.
+        orientation_bins: directional chamfer matching: a model point is matched only to image
+            edges of similar orientation (within about 1.5 bins of ``180 / orientation_bins`` degrees);
+            1 turns it off. Dense edge maps (bolt holes, reflections) have far fewer false matches.
+
+    Convention:
+        Poses are object-to-camera, mm; ``K_crop`` is the crop's intrinsics (pixel centres at
+        integers). The cost is in crop pixels, averaged over the points and capped.
+    """
+
+    def __init__(
+        self,
+        models: Mapping[int, Any] | Sequence[Any],
+        renderer: Any | None = None,
+        render_backend: str = "torch",
+        crop_size: int = 240,
+        pad: float = 1.5,
+        n_outer: int = 4,
+        n_steps: int = 30,
+        lr_rot: float = 0.01,
+        lr_xy: float = 0.003,
+        lr_z: float = 0.005,
+        truncate: tuple[float, float] = (0.1, 0.03),
+        n_edge_points: int = 2000,
+        n_silhouette: int = 400,
+        sharp_angle_deg: float = 40.0,
+        canny_low: float = 0.1,
+        canny_high: float = 0.2,
+        canny_sigma: float = 1.0,
+        symmetric: bool | None = None,
+        visibility_tol: float = 0.02,
+        orientation_bins: int = 8,
+    ) -> None:
+        KORNIA_CHECK(int(n_outer) >= 1 and int(n_steps) >= 0, "EdgeAlignRefiner: n_outer must be >= 1 and n_steps >= 0")
+        KORNIA_CHECK(len(truncate) == 2 and min(truncate) > 0, f"EdgeAlignRefiner: truncate must be two fractions > 0, got {truncate}")
+        self.models = model_lookup(models)
+        self.crop_size = int(crop_size)
+        self.pad = float(pad)
+        self.n_outer = int(n_outer)
+        self.n_steps = int(n_steps)
+        self.lr_rot, self.lr_xy, self.lr_z = float(lr_rot), float(lr_xy), float(lr_z)
+        self.truncate = (float(truncate[0]), float(truncate[1]))
+        self.n_edge_points = int(n_edge_points)
+        self.n_silhouette = int(n_silhouette)
+        self.sharp_angle_deg = float(sharp_angle_deg)
+        self.canny_low, self.canny_high, self.canny_sigma = float(canny_low), float(canny_high), float(canny_sigma)
+        self.symmetric = symmetric
+        self.visibility_tol = float(visibility_tol)
+        KORNIA_CHECK(int(orientation_bins) >= 1, f"EdgeAlignRefiner: orientation_bins must be >= 1, got {orientation_bins}")
+        self.orientation_bins = int(orientation_bins)
+        self.renderer = LazyRenderer(self.crop_size, self.crop_size, render_backend, 1.0, self.sharp_angle_deg, renderer)
+        self._edge_points: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    # ------------------------------------------------------------------ inputs
+    def edge_map(self, crop: torch.Tensor) -> torch.Tensor:
+        """(B, 1, S, S) binary Canny edges of an RGB (or grey) crop in [0, 1]."""
+        KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
+        gray = rgb_to_grayscale(crop) if crop.shape[1] == 3 else crop[:, :1]
+        s = self.canny_sigma
+        k = 2 * max(1, math.ceil(2.5 * s)) + 1
+        _, edges = canny(gray, self.canny_low, self.canny_high, kernel_size=(k, k), sigma=(s, s))
+        return edges.to(crop.dtype)
+
+    def model_edge_points(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Points along a model's sharp edges and the edges' unit directions, both (P, 3), mm, model frame.
+
+        Every ``diameter / 200`` mm along each edge, at most ``n_edge_points`` (seeded subsample).
+        """
+        if obj_id not in self._edge_points:
+            m = self.models[obj_id]
+            e = m.sharp_edges(self.sharp_angle_deg)
+            v = torch.from_numpy(m.vertices).float()
+            a, b = v[e[:, 0]], v[e[:, 1]]
+            length = (b - a).norm(dim=1)
+            n = torch.clamp(torch.ceil(length / (m.diameter / 200.0)), min=1).long()
+            seg = torch.repeat_interleave(torch.arange(len(e)), n)
+            # Midpoints of n equal pieces per edge: no point twice at a shared vertex.
+            frac = (torch.arange(int(n.sum())) - torch.repeat_interleave(torch.cumsum(n, 0) - n, n) + 0.5) / n[seg]
+            pts = a[seg] + (b - a)[seg] * frac[:, None]
+            tangents = ((b - a) / length.clamp_min(1e-12)[:, None])[seg]
+            if len(pts) > self.n_edge_points:
+                keep = torch.randperm(len(pts), generator=torch.Generator().manual_seed(int(obj_id)))[: self.n_edge_points]
+                pts, tangents = pts[keep], tangents[keep]
+            self._edge_points[obj_id] = (pts, tangents)
+        return self._edge_points[obj_id]
+
+    def _symmetry_axes(self, ids: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        # (B, 3) unit model-frame axis of the frozen rotation, zeros where none is frozen.
+        axes = like.new_zeros(len(ids), 3)
+        if self.symmetric is False:
+            return axes
+        for i, oid in enumerate(ids.tolist()):
+            cont = (self.models[oid].symmetries or {}).get("symmetries_continuous") or []
+            if cont:
+                a = torch.as_tensor(cont[0]["axis"], dtype=like.dtype, device=like.device).reshape(3)
+                axes[i] = a / a.norm().clamp_min(1e-12)
+        return axes
+
+    def _points(
+        self, ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What to align at this pose: model-frame points (B, M, 3), weights (B, M) summing to 1 per
+        sample, and each point's orientation bin (B, M), fixed until the next re-render."""
+        r = self.renderer.render(self.models, ids, R, t, K, edges=False)
+        depth = r.depth.to(t.dtype)
+        mask = r.mask.to(t.dtype)
+        H, W = depth.shape[-2:]
+        diam = model_diameters(self.models, ids, t)
+        nb = self.orientation_bins
+        # Edge points on a silhouette project half on background: read the nearest object depth there.
+        filled = torch.where(depth > 0, depth, F.max_pool2d(depth, 3, 1, 1))
+        edge_sets, edge_bins = [], []
+        for i, oid in enumerate(ids.tolist()):
+            P, T = (x.to(t) for x in self.model_edge_points(oid))
+            if len(P) == 0:
+                edge_sets.append(P)
+                edge_bins.append(P.new_zeros(0, 1))
+                continue
+            cam = transform_points(R[i : i + 1], t[i : i + 1], P)
+            uv = project_points(cam, K[i : i + 1])
+            inside = (uv[..., 0] > -0.5) & (uv[..., 0] < W - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < H - 0.5)
+            d = _pixel_lookup(filled[i : i + 1], uv)
+            vis = (inside & (d > 0) & (cam[..., 2] <= d + self.visibility_tol * diam[i]))[0]
+            tip = project_points(transform_points(R[i : i + 1], t[i : i + 1], P[vis] + 0.01 * diam[i] * T[vis]), K[i : i + 1])
+            tau = (tip - uv[:, vis])[0]
+            normal = torch.atan2(tau[:, 1], tau[:, 0]) + 0.5 * math.pi
+            edge_sets.append(P[vis])
+            edge_bins.append(orientation_bin(normal, nb).to(t)[:, None])
+        # Silhouette: mask pixels with a background neighbour, moved half a pixel outwards onto the
+        # contour (else the fit grows the object by that much) and back-projected with their depth.
+        g = spatial_gradient(mask, mode="sobel")[:, 0]  # (B, 2, H, W), points into the object
+        border = (mask > 0.5) & (F.max_pool2d(1.0 - mask, 3, 1, 1) > 0)
+        K_inv = torch.linalg.inv(K)
+        sil_sets, sil_bins = [], []
+        for i in range(len(ids)):
+            vu = border[i, 0].nonzero()
+            if len(vu) > self.n_silhouette:
+                vu = vu[torch.linspace(0, len(vu) - 1, self.n_silhouette, device=vu.device).round().long()]
+            z = depth[i, 0][vu[:, 0], vu[:, 1]]
+            n = g[i][:, vu[:, 0], vu[:, 1]].T  # (P, 2) inward normals (u, v)
+            n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
+            uv = torch.stack([vu[:, 1].to(t), vu[:, 0].to(t)], dim=-1) - 0.5 * n
+            cam = (torch.cat([uv, torch.ones_like(z)[:, None]], dim=-1) @ K_inv[i].T) * z[:, None]
+            sil_sets.append((cam - t[i]) @ R[i])  # R^T (x - t), row-vector form
+            sil_bins.append(orientation_bin(torch.atan2(n[:, 1], n[:, 0]), nb).to(t)[:, None])
+        e_pts, e_ok = _pad_stack(edge_sets, 3, t)
+        s_pts, s_ok = _pad_stack(sil_sets, 3, t)
+        e_bin, _ = _pad_stack(edge_bins, 1, t)
+        s_bin, _ = _pad_stack(sil_bins, 1, t)
+        pts = torch.cat([e_pts, s_pts], dim=1)
+        bins = torch.cat([e_bin, s_bin], dim=1)[..., 0].long()
+        # Each non-empty set gets half the weight: a long silhouette should not drown the inner edges.
+        e_w = e_ok.to(t.dtype) / e_ok.sum(1, keepdim=True).clamp_min(1)
+        s_w = s_ok.to(t.dtype) / s_ok.sum(1, keepdim=True).clamp_min(1)
+        w = torch.cat([e_w, s_w], dim=1)
+        return pts, w / w.sum(1, keepdim=True).clamp_min(1e-12), bins
+
+    @staticmethod
+    def _cost(dist, pts, w, bins, R, t, K, cap: float) -> torch.Tensor:
+        uv = project_points(transform_points(R, t, pts), K)
+        d = sample_binned(dist, uv, bins, outside=cap).clamp(max=cap)
+        return (w * d).sum(dim=1)
+
+    # ------------------------------------------------------------------ refine
+    def refine_crop(
+        self,
+        crop: torch.Tensor,
+        K_crop: torch.Tensor,
+        obj_ids: torch.Tensor | Sequence[int] | int,
+        R: torch.Tensor,
+        t: torch.Tensor,
+        edge_map: torch.Tensor | None = None,
+        valid: torch.Tensor | None = None,
+    ) -> RefinerResult:
+        """Refine poses on crops (e.g. the refine data's crops, or the learned refiner's last crop).
+
+        Args:
+            crop: (B, 3, S, S) RGB crop in [0, 1] (ignored where ``edge_map`` is given).
+            K_crop: (B, 3, 3) the crop's intrinsics.
+            obj_ids: (B,) object ids.
+            R: (B, 3, 3), t: (B, 3) initial poses, mm.
+            edge_map: (B, 1, S, S) image edges in [0, 1] to align to, instead of Canny on ``crop``.
+            valid: (B, 1, S, S) where the crop lies inside its source image (> 0.5); edges near the
+                rest (the border of zero padding) are dropped. ``None``: all of the crop.
+
+        Returns:
+            :class:`RefinerResult` with one entry per outer iteration and ``cost`` (N + 1, B),
+            the capped chamfer cost in pixels; ``R, t`` is the pose of lowest cost seen.
+        """
+        ids = check_initial_pose(R, t, obj_ids, self.models)
+        B = R.shape[0]
+        check_intrinsics(K_crop, B)
+        if edge_map is None:
+            KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
+            edge_map = self.edge_map(crop.float())
+        KORNIA_CHECK_SHAPE(edge_map, ["B", "1", "H", "W"])
+        KORNIA_CHECK(edge_map.shape[0] == B, f"EdgeAlignRefiner: {edge_map.shape[0]} edge maps for {B} poses")
+        if valid is not None:
+            KORNIA_CHECK(valid.shape == edge_map.shape, f"valid: expected shape {tuple(edge_map.shape)}, got {tuple(valid.shape)}")
+            # Canny fires on the step into the zero padding: keep only edges well inside the image.
+            inside = -F.max_pool2d(-(valid > 0.5).to(edge_map.dtype), 5, 1, 2)
+            edge_map = edge_map * inside
+        S = float(max(edge_map.shape[-2:]))
+        R, t, K = R.detach().float(), t.detach().float(), K_crop.detach().float()
+        with torch.no_grad():
+            dist = oriented_distance_maps(edge_map.float(), self.orientation_bins, empty=S)
+        axes = self._symmetry_axes(ids, t)
+        cap_end = self.truncate[1] * S
+        Rs, ts, costs = [R], [t], []
+        with torch.enable_grad():
+            for k in range(self.n_outer):
+                frac = k / max(1, self.n_outer - 1)
+                cap = (self.truncate[0] + (self.truncate[1] - self.truncate[0]) * frac) * S
+                with torch.no_grad():
+                    pts, w, bins = self._points(ids, R, t, K)
+                    costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end))
+                R, t = self._descend(dist, pts, w, bins, R, t, K, axes, cap, S)
+                Rs.append(R)
+                ts.append(t)
+        with torch.no_grad():
+            pts, w, bins = self._points(ids, R, t, K)
+            costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end))
+        cost = torch.stack(costs)
+        R_iters, t_iters = torch.stack(Rs), torch.stack(ts)
+        best = cost.argmin(dim=0)
+        b = torch.arange(B, device=R.device)
+        return RefinerResult(R=R_iters[best, b], t=t_iters[best, b], R_iters=R_iters, t_iters=t_iters, cost=cost)
+
+    def _descend(self, dist, pts, w, bins, R0, t0, K, axes, cap: float, S: float) -> tuple[torch.Tensor, torch.Tensor]:
+        B = R0.shape[0]
+        rot = torch.zeros(B, 3, device=R0.device, requires_grad=True)
+        xy = torch.zeros(B, 2, device=R0.device, requires_grad=True)
+        logz = torch.zeros(B, device=R0.device, requires_grad=True)
+        groups = [(rot, self.lr_rot), (xy, self.lr_xy), (logz, self.lr_z)]
+        opt = torch.optim.Adam([{"params": [p], "lr": lr} for p, lr in groups])
+        axes_cam = torch.einsum("bij,bj->bi", R0, axes)
+
+        def pose(rot, xy, logz):
+            r = rot - (rot * axes_cam).sum(-1, keepdim=True) * axes_cam
+            return apply_pose_delta(R0, t0, axis_angle_to_rotation_matrix(r), xy * S, torch.exp(logz), K)
+
+        for i in range(self.n_steps):
+            # Cosine decay: large steps find the basin, small ones settle without Adam's jitter.
+            scale = 0.5 * (1.0 + math.cos(math.pi * i / max(1, self.n_steps)))
+            for g, (_, lr) in zip(opt.param_groups, groups):
+                g["lr"] = lr * scale
+            opt.zero_grad(set_to_none=True)
+            R, t = pose(rot, xy, logz)
+            self._cost(dist, pts, w, bins, R, t, K, cap).sum().backward()
+            opt.step()
+        with torch.no_grad():
+            R, t = pose(rot, xy, logz)
+        return R.detach(), t.detach()
+
+    def __call__(
+        self,
+        image: torch.Tensor,
+        K: torch.Tensor,
+        obj_ids: torch.Tensor | Sequence[int] | int,
+        R: torch.Tensor,
+        t: torch.Tensor,
+    ) -> RefinerResult:
+        """Refine poses in full images: crop around each initial pose, then :meth:`refine_crop`.
+
+        Args:
+            image: (B, 3, H, W) RGB in [0, 1]; K: (B, 3, 3), (1, 3, 3) or (3, 3); obj_ids: (B,);
+            R: (B, 3, 3), t: (B, 3) initial poses, mm.
+
+        Returns:
+            :class:`RefinerResult` (poses are camera-frame, so they hold for the full image).
+        """
+        KORNIA_CHECK_SHAPE(image, ["B", "3", "H", "W"])
+        ids = check_initial_pose(R, t, obj_ids, self.models)
+        B = R.shape[0]
+        K = broadcast_intrinsics(K, B).to(t)
+        box = crop_box_from_pose(t, K, model_diameters(self.models, ids, t), self.pad)
+        crop = crop_and_resize(image.to(t), box, self.crop_size)
+        valid = crop_and_resize(torch.ones_like(image[:, :1], dtype=t.dtype), box, self.crop_size)
+        res = self.refine_crop(crop, crop_intrinsics(K, box, self.crop_size), ids, R, t, valid=valid)
+        res.boxes = box[None]
+        return res

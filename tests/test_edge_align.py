@@ -1,0 +1,131 @@
+"""EdgeAlignRefiner: training-free chamfer alignment of model edges to image edges."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import trimesh
+from kornia.contrib import distance_transform
+from kornia.geometry.conversions import rotation_matrix_to_axis_angle
+from refine_fakes import K_FULL, lambert_images, perturb, random_poses
+
+from kspecpose.geometry import crop_and_resize, crop_box_from_pose, crop_intrinsics
+from kspecpose.metrics import add
+from kspecpose.models import RefineNet
+from kspecpose.objects import ObjectModel, builtin
+from kspecpose.refine import EdgeAlignRefiner, Refiner, RefinerResult
+from kspecpose.refine.edge_align import sample_map
+from kspecpose.render import Renderer
+
+S = 64
+
+
+@pytest.fixture(scope="module")
+def housing():
+    return {2: builtin("housing")}
+
+
+def _trials(models, obj_id: int, n: int, seed: int, rot=0.1, xy=3.0, z=10.0):
+    gen = torch.Generator().manual_seed(seed)
+    R, t = random_poses(n, gen)
+    R0, t0 = perturb(R, t, gen, rot=rot, xy=xy, z=z)
+    ids = torch.full((n,), obj_id)
+    return R, t, R0, t0, ids, lambert_images(models, ids, R, t)
+
+
+def test_sample_map_follows_the_pixel_centre_convention():
+    edges = torch.zeros(1, 1, 32, 32)
+    edges[0, 0, 20, 10] = 1.0  # pixel (u=10, v=20)
+    dist = distance_transform(edges)
+    d = sample_map(dist, torch.tensor([[[10.0, 20.0], [13.0, 24.0], [40.0, 5.0]]]), outside=-1.0)
+    torch.testing.assert_close(d, torch.tensor([[0.0, 5.0, -1.0]]))
+
+
+def test_reduces_add_from_a_noisy_start(housing):
+    """The issue's acceptance test: median ADD improvement on rendered crops, most trials better."""
+    R, t, R0, t0, ids, image = _trials(housing, 2, 12, seed=1)
+    ea = EdgeAlignRefiner(housing, crop_size=S)
+    res = ea(image, K_FULL, ids, R0, t0)
+    pts = housing[2].sample_points(400)
+    before, after = add(R0, t0, R, t, pts), add(res.R, res.t, R, t, pts)
+    assert (before - after).median() > 1.0  # mm; the starts are ~8 mm off
+    assert (after < before).float().mean() >= 0.75
+    assert res.cost.shape == (ea.n_outer + 1, 12) and res.R_iters.shape == (ea.n_outer + 1, 12, 3, 3)
+    # The returned pose is the lowest-cost one seen, so the final cost never exceeds the start's.
+    best = res.cost.argmin(0)
+    torch.testing.assert_close(res.R, res.R_iters[best, torch.arange(12)])
+    assert (res.cost.min(0).values <= res.cost[0]).all()
+
+
+def test_converges_on_a_clean_edge_map(housing):
+    """Aligning to the renderer's own GT edge image (no shading noise) nearly recovers the pose."""
+    R, t, R0, t0, ids, _ = _trials(housing, 2, 6, seed=2, rot=0.05, xy=2.0, z=5.0)
+    K = K_FULL.expand(6, 3, 3)
+    box = crop_box_from_pose(t0, K, housing[2].diameter, 1.5)
+    K_crop = crop_intrinsics(K, box, 96)
+    gt_edges = Renderer(96, 96, backend="torch").render(housing, ids, R, t, K_crop).edges
+    ea = EdgeAlignRefiner(housing, crop_size=96)
+    res = ea.refine_crop(torch.zeros(6, 3, 96, 96), K_crop, ids, R0, t0, edge_map=gt_edges)
+    pts = housing[2].sample_points(400)
+    before, after = add(R0, t0, R, t, pts), add(res.R, res.t, R, t, pts)
+    assert after.median() < 0.5 * before.median()
+
+
+def test_as_a_post_step_of_the_learned_refiner(housing):
+    R, t, R0, t0, ids, image = _trials(housing, 2, 6, seed=3)
+    net = RefineNet(width=0.125).eval()  # untrained: the identity delta
+    refiner = Refiner(net, housing, n_iter=1, crop_size=S, post=EdgeAlignRefiner(housing, crop_size=S, n_outer=2))
+    res = refiner(image, K_FULL, ids, R0, t0)
+    assert res.R_iters.shape[0] == 3
+    pts = housing[2].sample_points(400)
+    assert (add(R0, t0, R, t, pts) - add(res.R, res.t, R, t, pts)).median() > 0
+
+
+def test_symmetric_flag_freezes_the_rotation_about_a_continuous_axis():
+    cyl = trimesh.creation.cylinder(radius=12.0, height=30.0, sections=48)
+    sym = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+    model = ObjectModel.from_trimesh(cyl, obj_id=9, symmetries=sym)
+    models = {9: model}
+    R, t, R0, t0, ids, image = _trials(models, 9, 4, seed=4)
+    for flag in (None, True):
+        res = EdgeAlignRefiner(models, crop_size=S, n_outer=2, n_steps=10, symmetric=flag)(image, K_FULL, ids, R0, t0)
+        d = rotation_matrix_to_axis_angle(res.R @ R0.transpose(-1, -2))  # camera-frame delta, about the centre
+        axis_cam = R0 @ torch.tensor([0.0, 0.0, 1.0])
+        # Frozen per outer iteration about the then-current axis; two iterations keep it near zero.
+        assert (d * axis_cam).sum(-1).abs().max() < 2e-2
+    res = EdgeAlignRefiner(models, crop_size=S, n_outer=1, n_steps=10, symmetric=False)(image, K_FULL, ids, R0, t0)
+    assert isinstance(res, RefinerResult)
+
+
+def test_no_edges_keep_the_start(housing):
+    R, t, R0, t0, ids, _ = _trials(housing, 2, 2, seed=5)
+    ea = EdgeAlignRefiner(housing, crop_size=S, n_outer=1, n_steps=5)
+    res = ea(torch.zeros(2, 3, 128, 128), K_FULL, ids, R0, t0)
+    torch.testing.assert_close(res.R, R0)
+    torch.testing.assert_close(res.t, t0)
+
+
+def test_zero_padding_border_is_not_an_edge(housing):
+    ea = EdgeAlignRefiner(housing, crop_size=S)
+    image = torch.full((1, 3, 128, 128), 0.5)
+    box = torch.tensor([[-40.0, -40.0, 60.0, 60.0]])  # hangs over the top-left corner
+    crop = crop_and_resize(image, box, S)
+    assert ea.edge_map(crop).sum() > 0  # Canny sees the step into the padding ...
+    R, t, R0, t0, ids, _ = _trials(housing, 2, 1, seed=6)
+    K_crop = crop_intrinsics(K_FULL, box, S)
+    valid = crop_and_resize(torch.ones(1, 1, 128, 128), box, S)
+    res = ea.refine_crop(crop, K_crop, ids, R0, t0, valid=valid)
+    torch.testing.assert_close(res.t, t0)  # ... which `valid` removes: nothing left to pull
+
+
+def test_errors(housing):
+    R, t, R0, t0, ids, image = _trials(housing, 2, 2, seed=7)
+    ea = EdgeAlignRefiner(housing, crop_size=S)
+    with pytest.raises(Exception, match="obj_ids"):
+        ea(image, K_FULL, torch.tensor([5, 5]), R0, t0)
+    with pytest.raises(Exception, match="in front of the camera"):
+        ea.refine_crop(torch.zeros(2, 3, S, S), K_FULL.expand(2, 3, 3), ids, R0, -t0)
+    with pytest.raises(Exception, match="valid"):
+        ea.refine_crop(torch.zeros(2, 3, S, S), K_FULL.expand(2, 3, 3), ids, R0, t0, valid=torch.ones(2, 1, 8, 8))
+    with pytest.raises(Exception, match="truncate"):
+        EdgeAlignRefiner(housing, truncate=(0.1, 0.0))
