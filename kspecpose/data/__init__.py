@@ -1,0 +1,49 @@
+"""Data: BOP format I/O, the synthetic scene generator, per-stage samples and the Lightning data module.
+
+- :mod:`~kspecpose.data.bop`: validated BOP JSON/image I/O and :class:`BopDataset` (any BOP split).
+- :mod:`~kspecpose.data.scenes`: synthetic table-top scenes and the on-the-fly :class:`SyntheticScenes` source.
+- :mod:`~kspecpose.data.generate`: :func:`generate_dataset`, writing scenes in the BOP format (resumable).
+- :mod:`~kspecpose.data.samples`: :class:`RoughBatch`, :class:`RefineBatch`, :class:`DetectionBatch` and their datasets.
+- :mod:`~kspecpose.data.augment`: photometric augmentation through kornia.
+- :mod:`~kspecpose.data.datamodules`: :class:`PoseDataModule`.
+
+Nothing renders or touches a GL context at import time.
+"""
+
+from kspecpose.data.augment import PhotometricAugment, seeded_torch_rng
+from kspecpose.data.bop import BopDataset, BopFormatError, SceneImage, load_bop_models
+from kspecpose.data.datamodules import PoseDataModule
+from kspecpose.data.generate import GenerateResult, generate_dataset
+from kspecpose.data.samples import (
+    DetectionBatch,
+    DetectionDataset,
+    RefineBatch,
+    RefinePoseDataset,
+    RoughBatch,
+    RoughPoseDataset,
+    perturb_pose,
+)
+from kspecpose.data.scenes import SceneParams, SceneRenderer, SyntheticScenes, resolve_models
+
+__all__ = [
+    "BopDataset",
+    "BopFormatError",
+    "DetectionBatch",
+    "DetectionDataset",
+    "GenerateResult",
+    "PhotometricAugment",
+    "PoseDataModule",
+    "RefineBatch",
+    "RefinePoseDataset",
+    "RoughBatch",
+    "RoughPoseDataset",
+    "SceneImage",
+    "SceneParams",
+    "SceneRenderer",
+    "SyntheticScenes",
+    "generate_dataset",
+    "load_bop_models",
+    "perturb_pose",
+    "resolve_models",
+    "seeded_torch_rng",
+]

@@ -1,0 +1,32 @@
+# On-the-fly synthetic data on the built-in parts: every item renders a fresh scene (seeded by seed and index).
+_target_: kspecpose.data.PoseDataModule
+stage: ${stage_name}
+source: synthetic
+root: null
+objects: [pulley, housing, nut, shaft, pulley_with_screw]
+crop_size: 240
+batch_size: 16
+num_workers: 4
+pin_memory: false
+num_train: 2000
+num_val: 200
+num_test: 200
+image_size: [480, 640]   # height, width
+scene: {}                # SceneParams overrides, e.g. {distance_range: [200, 400]}
+# Refine initial-pose noise (std): the paper's ablation protocol, 0.3 rad, 10 mm in x/y, 80 mm in depth.
+rot_sigma: 0.3
+xy_sigma: 10.0
+z_sigma: 80.0
+min_depth_ratio: 0.5
+max_depth_ratio: null
+min_visib_fract: 0.3
+augment: true
+augment_params: {}
+n_viewpoints: 64
+n_inplane: 60
+rough_crop_pad: 1.2
+refine_crop_pad: 1.5
+jitter_shift: 0.1
+jitter_scale: 0.15
+render_backend: gl
+seed: ${seed}

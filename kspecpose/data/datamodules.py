@@ -1,0 +1,265 @@
+"""``PoseDataModule``: one Lightning data module for every stage, from on-the-fly renders or a BOP folder."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import pytorch_lightning as pl
+import torch
+from torch.utils.data import DataLoader, Dataset, Subset
+
+from kspecpose.data.augment import PhotometricAugment
+from kspecpose.data.bop import BopDataset, find_models_dir, load_bop_models, load_models_info
+from kspecpose.data.samples import DetectionBatch, DetectionDataset, RefineBatch, RefinePoseDataset, RoughBatch, RoughPoseDataset
+from kspecpose.data.scenes import SceneParams, SyntheticScenes, resolve_models
+
+STAGES = {"detect": "detect", "detection": "detect", "rough": "rough", "refine": "refine", "refine_pretrain": "refine"}
+_VAL_SEED_OFFSET = 1_000_003
+_TEST_SEED_OFFSET = 2_000_003
+
+
+def _bop_obj_ids(objects: Sequence[str | int] | None, models_dir: Path) -> list[int] | None:
+    """Object ids of a BOP dataset from ids or built-in names (our generator keeps the built-in ids)."""
+    if objects is None:
+        return None
+    from kspecpose.objects import BUILTIN_NAMES
+
+    have = sorted(load_models_info(models_dir / "models_info.json"))
+    out = []
+    for o in objects:
+        if isinstance(o, int) or (isinstance(o, str) and o.isdigit()):
+            i = int(o)
+        elif o in BUILTIN_NAMES:
+            i = BUILTIN_NAMES.index(o) + 1
+        else:
+            raise ValueError(f"objects: {o!r} is neither an obj_id nor a built-in part name ({', '.join(BUILTIN_NAMES)})")
+        if i not in have:
+            raise ValueError(f"objects: obj_id {i} ({o!r}) is not in {models_dir / 'models_info.json'} (has {have})")
+        out.append(i)
+    return out
+
+
+def _holdout(ds: Dataset, n_val: int) -> tuple[list[int], list[int]]:
+    """Split a stage dataset into train/val indices at an image boundary (about ``n_val`` val samples).
+
+    Crops of one image never land on both sides, so validation sees unseen images.
+    """
+    index = getattr(ds, "index", None)
+    items = [i for i, _ in index] if index is not None else list(range(len(ds)))  # type: ignore[arg-type]
+    n = len(items)
+    if n_val <= 0 or n < 2:
+        return list(range(n)), []
+    cut_item = items[max(n - n_val, 1)]
+    train = [k for k, i in enumerate(items) if i < cut_item]
+    val = [k for k, i in enumerate(items) if i >= cut_item]
+    return (train, val) if train else (list(range(n)), [])
+
+
+class PoseDataModule(pl.LightningDataModule):
+    """Data for one stage (``'detect'``, ``'rough'``, ``'refine'``), rendered on the fly or read from disk.
+
+    ``source='synthetic'`` renders a new scene per item (seeded by ``(seed, index)``, so
+    the data are the same for any number of workers); ``source='bop'`` reads a BOP
+    folder (ours, T-LESS, ITODD). :attr:`models` is ready right after construction.
+
+    Args:
+        stage: ``'detect'``, ``'rough'``, ``'refine'`` (``'refine_pretrain'`` = refine).
+        source: ``'synthetic'`` or ``'bop'``.
+        root: BOP dataset folder (``source='bop'``).
+        objects: part names or obj_ids (``None`` = all built-in parts / all models of the BOP set).
+        train_split, val_split, test_split: BOP split folders; with ``val_split=None``,
+            ``num_val`` items are held out of the training split.
+        crop_size: crop side ``S`` (rough and refine).
+        batch_size, num_workers, pin_memory: DataLoader settings.
+        num_train, num_val, num_test: dataset sizes (synthetic), or caps (BOP; ``None`` = all).
+        image_size: ``(height, width)`` of synthetic images.
+        scene: extra :class:`~kspecpose.data.scenes.SceneParams` fields for synthetic scenes.
+        rot_sigma, xy_sigma, z_sigma, min_depth_ratio, max_depth_ratio: refine init-pose noise
+            (std in rad and mm; the paper's ablation protocol by default).
+        min_visib_fract: instances less visible than this are not used for training.
+        augment: photometric augmentation of training samples.
+        augment_params: keyword arguments of :class:`~kspecpose.data.augment.PhotometricAugment`.
+        n_viewpoints, n_inplane: rough-stage bins.
+        rough_crop_pad, refine_crop_pad: crop paddings; jitter_shift, jitter_scale: rough box jitter.
+        render_backend: ``'gl'`` or ``'torch'``.
+        seed: base seed (val and test use fixed offsets of it).
+
+    Example:
+        >>> import trimesh
+        >>> from kspecpose.objects import ObjectModel
+        >>> m = ObjectModel.from_trimesh(trimesh.creation.box((20., 20., 20.)), obj_id=7)
+        >>> dm = PoseDataModule("rough", objects={7: m}, num_train=4, num_val=2)
+        >>> sorted(dm.models)
+        [7]
+    """
+
+    def __init__(
+        self,
+        stage: str = "rough",
+        source: str = "synthetic",
+        root: str | None = None,
+        objects: Sequence[str | int] | Mapping[int, Any] | None = None,
+        train_split: str = "train",
+        val_split: str | None = None,
+        test_split: str | None = None,
+        crop_size: int = 240,
+        batch_size: int = 16,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        num_train: int | None = 1000,
+        num_val: int | None = 100,
+        num_test: int | None = 100,
+        image_size: Sequence[int] = (480, 640),
+        scene: Mapping[str, Any] | None = None,
+        rot_sigma: float = 0.3,
+        xy_sigma: float = 10.0,
+        z_sigma: float = 80.0,
+        min_depth_ratio: float = 0.5,
+        max_depth_ratio: float | None = None,
+        min_visib_fract: float = 0.3,
+        augment: bool = True,
+        augment_params: Mapping[str, Any] | None = None,
+        n_viewpoints: int = 64,
+        n_inplane: int = 60,
+        rough_crop_pad: float = 1.2,
+        refine_crop_pad: float = 1.5,
+        jitter_shift: float = 0.1,
+        jitter_scale: float = 0.15,
+        render_backend: str = "gl",
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if stage not in STAGES:
+            raise ValueError(f"PoseDataModule: stage must be one of {sorted(STAGES)}, got {stage!r}")
+        if source not in ("synthetic", "bop"):
+            raise ValueError(f"PoseDataModule: source must be 'synthetic' or 'bop', got {source!r}")
+        if source == "bop" and not root:
+            raise ValueError("PoseDataModule: source='bop' needs root=<BOP dataset folder> (e.g. data.root=/path/to/dataset)")
+        size = [int(image_size)] * 2 if isinstance(image_size, int) else [int(x) for x in image_size]
+        if len(size) != 2:
+            raise ValueError(f"PoseDataModule: image_size must be (height, width), got {image_size!r}")
+        self.stage = STAGES[stage]
+        self.source = source
+        self.root = Path(root) if root else None
+        self.splits = {"train": train_split, "val": val_split, "test": test_split}
+        self.crop_size = int(crop_size)
+        self.batch_size = int(batch_size)
+        self.num_workers = int(num_workers)
+        self.pin_memory = bool(pin_memory)
+        self.sizes = {"train": num_train, "val": num_val, "test": num_test}
+        self.scene_params = SceneParams(height=size[0], width=size[1], **dict(scene or {}))
+        self.noise = dict(rot_sigma=rot_sigma, xy_sigma=xy_sigma, z_sigma=z_sigma, min_depth_ratio=min_depth_ratio, max_depth_ratio=max_depth_ratio)
+        self.min_visib_fract = float(min_visib_fract)
+        self.augment = bool(augment)
+        self.augment_params = dict(augment_params or {})
+        self.bins = (int(n_viewpoints), int(n_inplane))
+        self.rough_crop_pad, self.refine_crop_pad = float(rough_crop_pad), float(refine_crop_pad)
+        self.jitter = (float(jitter_shift), float(jitter_scale))
+        self.render_backend = render_backend
+        self.seed = int(seed)
+        if source == "synthetic":
+            self.models: dict[int, Any] = resolve_models(objects)
+        else:
+            assert self.root is not None
+            mdir = find_models_dir(self.root)
+            self.models = load_bop_models(mdir, _bop_obj_ids(None if isinstance(objects, Mapping) else objects, mdir))
+        self.datasets: dict[str, Dataset] = {}
+
+    # ------------------------------------------------------------------ datasets
+    def _scene_source(self, split: str) -> Dataset:
+        offset = {"train": 0, "val": _VAL_SEED_OFFSET, "test": _TEST_SEED_OFFSET}[split]
+        if self.source == "synthetic":
+            n = self.sizes[split]
+            if not n:
+                raise ValueError(f"PoseDataModule: num_{split} must be >= 1 for the synthetic source")
+            return SyntheticScenes(self.models, int(n), seed=self.seed + offset, params=self.scene_params, backend=self.render_backend)
+        name = self.splits[split] or self.splits["train"]
+        return BopDataset(self.root, name, obj_ids=sorted(self.models), load_masks=self.stage == "refine")  # type: ignore[arg-type]
+
+    def _stage_dataset(self, source: Dataset, split: str) -> Dataset:
+        train = split == "train"
+        aug = PhotometricAugment(**self.augment_params) if (self.augment and train) else None
+        seed = self.seed + {"train": 0, "val": _VAL_SEED_OFFSET, "test": _TEST_SEED_OFFSET}[split]
+        if self.stage == "detect":
+            return DetectionDataset(source, self.models, min_visib_fract=min(self.min_visib_fract, 0.1), augment=aug, seed=seed)
+        if self.stage == "rough":
+            return RoughPoseDataset(
+                source,
+                self.models,
+                crop_size=self.crop_size,
+                n_viewpoints=self.bins[0],
+                n_inplane=self.bins[1],
+                crop_pad=self.rough_crop_pad,
+                jitter_shift=self.jitter[0] if train else 0.0,
+                jitter_scale=self.jitter[1] if train else 0.0,
+                min_visib_fract=self.min_visib_fract,
+                augment=aug,
+                seed=seed,
+            )
+        return RefinePoseDataset(
+            source,
+            self.models,
+            crop_size=self.crop_size,
+            crop_pad=self.refine_crop_pad,
+            min_visib_fract=self.min_visib_fract,
+            augment=aug,
+            seed=seed,
+            render_backend=self.render_backend,
+            **self.noise,
+        )
+
+    def _cap(self, ds: Dataset, n: int | None, start: int = 0) -> Dataset:
+        total = len(ds)  # type: ignore[arg-type]
+        if n is None or self.source == "synthetic" or start + n >= total:
+            return Subset(ds, range(start, total)) if start else ds
+        return Subset(ds, range(start, start + int(n)))
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.datasets:
+            return
+        if self.source == "bop" and self.splits["val"] is None:
+            full = self._stage_dataset(self._scene_source("train"), "train")
+            val_full = self._stage_dataset(self._scene_source("train"), "val")
+            train_idx, val_idx = _holdout(full, int(self.sizes["val"] or 0))
+            self.datasets["train"] = self._cap(Subset(full, train_idx), self.sizes["train"])
+            self.datasets["val"] = Subset(val_full, val_idx)
+        else:
+            for split in ("train", "val"):
+                self.datasets[split] = self._cap(self._stage_dataset(self._scene_source(split), split), self.sizes[split])
+        if self.source == "synthetic" or self.splits["test"] is not None:
+            self.datasets["test"] = self._cap(self._stage_dataset(self._scene_source("test"), "test"), self.sizes["test"])
+
+    @property
+    def collate_fn(self) -> Any:
+        return {"detect": DetectionBatch.collate, "rough": RoughBatch.collate, "refine": RefineBatch.collate}[self.stage]
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        self.setup()
+        if split not in self.datasets:
+            raise ValueError(f"PoseDataModule: no {split} data (set {split}_split for a BOP source)")
+        return DataLoader(
+            self.datasets[split],
+            batch_size=self.batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            collate_fn=self.collate_fn,
+            pin_memory=self.pin_memory,
+            persistent_workers=self.num_workers > 0,
+            drop_last=False,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def transfer_batch_to_device(self, batch: Any, device: torch.device, dataloader_idx: int) -> Any:
+        if hasattr(batch, "to") and hasattr(batch, "__dataclass_fields__"):
+            return batch.to(device)
+        return super().transfer_batch_to_device(batch, device, dataloader_idx)
