@@ -5,5 +5,6 @@ accelerator: auto
 strategy: ddp
 devices: 2
 num_nodes: 1
-sync_batchnorm: true
+# SyncBatchNorm is GPU-only in torch: add trainer.sync_batchnorm=true on GPU nodes.
+sync_batchnorm: false
 use_distributed_sampler: true
