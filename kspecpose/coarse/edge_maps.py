@@ -1,0 +1,143 @@
+"""Edge maps, edge orientations and orientation-split distance transforms, shared by templates and images.
+
+Templates (rendered edge lines) and images (Canny edges) get their orientations from the same
+function, :func:`edge_orientation`, so both sides of the chamfer score measure angles the same way.
+Orientations are taken modulo pi: on specular metal the contrast of an edge flips with the
+reflected environment, so only the line's direction carries information, not its polarity.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from kornia.color import rgb_to_grayscale
+from kornia.contrib import distance_transform
+from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+from kornia.filters import canny, gaussian_blur2d, spatial_gradient
+
+
+def _kernel(sigma: float) -> int:
+    return 2 * max(1, int(math.ceil(2.5 * sigma))) + 1
+
+
+def edge_orientation(edges: torch.Tensor, sigma: float = 1.0, rho: float = 1.5) -> torch.Tensor:
+    """Normal direction of edge lines from the structure tensor of an edge map, modulo pi.
+
+    The map is blurred (``sigma``), its Sobel gradients' outer products averaged (``rho``), and the
+    dominant eigenvector taken: across a line that is the line's normal, whichever side is brighter.
+
+    Args:
+        edges: (B, 1, H, W) edge map (binary or soft, any polarity).
+        sigma: pre-blur in px, so that 1 px lines have a gradient.
+        rho: integration scale of the structure tensor in px.
+
+    Returns:
+        (B, 1, H, W) angle ``atan2(n_v, n_u)`` of the line normal in ``[0, pi)``, pixel axes
+        ``u`` right, ``v`` down (meaningless off the lines).
+
+    Example:
+        >>> e = torch.zeros(1, 1, 9, 9); e[..., 4] = 1.0  # a vertical line: normal along u
+        >>> theta = edge_orientation(e)[0, 0, 4, 4]  # 0 or pi, the same direction modulo pi
+        >>> round(float(torch.cos(2 * theta)), 4)
+        1.0
+    """
+    KORNIA_CHECK_SHAPE(edges, ["B", "1", "H", "W"])
+    x = edges.float()
+    if sigma > 0:
+        x = gaussian_blur2d(x, (_kernel(sigma), _kernel(sigma)), (sigma, sigma), border_type="replicate")
+    g = spatial_gradient(x, mode="sobel", order=1)  # (B, 1, 2, H, W): d/du, d/dv
+    gu, gv = g[:, :, 0], g[:, :, 1]
+    J = torch.cat([gu * gu, gu * gv, gv * gv], dim=1)
+    if rho > 0:
+        J = gaussian_blur2d(J, (_kernel(rho), _kernel(rho)), (rho, rho), border_type="replicate")
+    theta = 0.5 * torch.atan2(2.0 * J[:, 1:2], J[:, 0:1] - J[:, 2:3])
+    return torch.remainder(theta, math.pi)
+
+
+def image_edges(
+    image: torch.Tensor,
+    low_threshold: float = 0.1,
+    high_threshold: float = 0.2,
+    sigma: float = 1.0,
+) -> torch.Tensor:
+    """Binary Canny edges of an image (kornia), on its grey level.
+
+    Args:
+        image: (B, 3, H, W) RGB or (B, 1, H, W) grey, float in [0, 1].
+        low_threshold, high_threshold: hysteresis thresholds on the gradient magnitude.
+        sigma: Gaussian pre-blur in px.
+
+    Returns:
+        (B, 1, H, W) float edge map in {0, 1}.
+
+    Example:
+        >>> img = torch.zeros(1, 1, 16, 16); img[..., 8:] = 1.0
+        >>> e = image_edges(img)
+        >>> e.shape, bool(e[0, 0, :, 8].all()), int(e.sum())
+        (torch.Size([1, 1, 16, 16]), True, 16)
+    """
+    KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
+    KORNIA_CHECK(image.shape[1] in (1, 3), f"image: expected 1 (grey) or 3 (RGB) channels, got {image.shape[1]}")
+    KORNIA_CHECK(image.is_floating_point(), f"image: expected a float image in [0, 1], got {image.dtype}")
+    gray = rgb_to_grayscale(image) if image.shape[1] == 3 else image
+    k = _kernel(sigma)
+    _, edges = canny(gray, low_threshold, high_threshold, kernel_size=(k, k), sigma=(sigma, sigma))
+    return (edges > 0).to(image.dtype)
+
+
+def orientation_channel(theta: torch.Tensor, n_orientations: int) -> torch.Tensor:
+    """Index of the orientation channel whose centre ``c * pi / n`` is nearest to ``theta`` (mod pi)."""
+    step = math.pi / n_orientations
+    return torch.remainder(torch.round(theta / step).long(), n_orientations)
+
+
+def oriented_distance_maps(
+    edges: torch.Tensor,
+    theta: torch.Tensor,
+    n_orientations: int = 8,
+    empty_distance: float | None = None,
+) -> torch.Tensor:
+    """Distance transforms of the edge pixels split by orientation (directional chamfer maps).
+
+    Channel ``c`` holds the distance to the nearest edge pixel whose orientation lies within one
+    channel width (``pi / n_orientations``) of the channel centre ``c * pi / n_orientations``, so a
+    template point read in its nearest channel accepts image edges up to 1.5 channel widths off
+    its own orientation. Distances come from kornia's exact Euclidean ``distance_transform``.
+
+    Args:
+        edges: (B, 1, H, W) binary edge map.
+        theta: (B, 1, H, W) edge normal angles in ``[0, pi)`` (:func:`edge_orientation`).
+        n_orientations: number of orientation channels (>= 1; 1 = plain chamfer).
+        empty_distance: distance written into channels with no edge pixel at all (kornia returns
+            zeros there, which would read as a perfect match); default ``H + W``.
+
+    Returns:
+        (B, n_orientations, H, W) distances in px.
+
+    Example:
+        >>> e = torch.zeros(1, 1, 9, 9); e[..., 4] = 1.0
+        >>> d = oriented_distance_maps(e, edge_orientation(e), 4)
+        >>> float(d[0, 0, 4, 1]), float(d[0, 2, 4, 1])  # a normal-along-u line lives in channel 0
+        (3.0, 18.0)
+    """
+    KORNIA_CHECK_SHAPE(edges, ["B", "1", "H", "W"])
+    KORNIA_CHECK_SHAPE(theta, ["B", "1", "H", "W"])
+    KORNIA_CHECK(int(n_orientations) >= 1, f"n_orientations must be >= 1, got {n_orientations}")
+    n = int(n_orientations)
+    H, W = edges.shape[-2:]
+    on = edges > 0.5
+    if n == 1:
+        channels = on.float()
+    else:
+        step = math.pi / n
+        centres = torch.arange(n, device=edges.device, dtype=theta.dtype) * step
+        diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
+        channels = (on & (diff.abs() <= step * (1.0 + 1e-4))).float()
+    dist = distance_transform(channels)
+    empty = channels.flatten(2).amax(dim=2) == 0  # (B, n)
+    fill = float(H + W) if empty_distance is None else float(empty_distance)
+    return torch.where(empty[..., None, None], torch.full_like(dist, fill), dist)
+
+
+__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_maps"]
