@@ -9,6 +9,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from kspecpose.data import (
+    BopDataset,
     DetectionBatch,
     DetectionDataset,
     PhotometricAugment,
@@ -209,6 +210,10 @@ def test_datamodule_synthetic_stages():
 
 def test_datamodule_from_bop_folder(tmp_path):
     generate_dataset(tmp_path, ["pulley", "nut"], num_scenes=2, images_per_scene=1, params={"width": W, "height": H}, progress=False)
+    # The on-the-fly source renders the same scenes as the generator (image 0 of each scene).
+    disk, live = BopDataset(tmp_path, "train")[1], SyntheticScenes(resolve_models(["pulley", "nut"]), 2, seed=0, params={"width": W, "height": H})[1]
+    assert torch.equal(disk.obj_ids, live.obj_ids) and torch.allclose(disk.R, live.R) and torch.allclose(disk.t, live.t)
+    assert torch.allclose(disk.bbox_visib, live.bbox_visib) and torch.allclose(disk.visib_fract, live.visib_fract)
     dm = PoseDataModule("rough", source="bop", root=str(tmp_path), objects=["nut", "pulley"], crop_size=32, num_val=1, batch_size=8)
     assert sorted(dm.models) == [1, 3] and dm.models[3].symmetries
     dm.setup()

@@ -20,6 +20,7 @@ z_sigma: 80.0
 min_depth_ratio: 0.5
 max_depth_ratio: null
 min_visib_fract: 0.3
+detect_min_visib_fract: 0.1
 augment: true
 augment_params: {}
 n_viewpoints: 64

@@ -74,11 +74,12 @@ class PoseDataModule(pl.LightningDataModule):
         crop_size: crop side ``S`` (rough and refine).
         batch_size, num_workers, pin_memory: DataLoader settings.
         num_train, num_val, num_test: dataset sizes (synthetic), or caps (BOP; ``None`` = all).
-        image_size: ``(height, width)`` of synthetic images.
+        image_size: ``(height, width)`` of synthetic images (BOP images keep their size).
         scene: extra :class:`~kspecpose.data.scenes.SceneParams` fields for synthetic scenes.
         rot_sigma, xy_sigma, z_sigma, min_depth_ratio, max_depth_ratio: refine init-pose noise
             (std in rad and mm; the paper's ablation protocol by default).
-        min_visib_fract: instances less visible than this are not used for training.
+        min_visib_fract: instances less visible than this are not used (rough, refine).
+        detect_min_visib_fract: the same for detection targets.
         augment: photometric augmentation of training samples.
         augment_params: keyword arguments of :class:`~kspecpose.data.augment.PhotometricAugment`.
         n_viewpoints, n_inplane: rough-stage bins.
@@ -119,6 +120,7 @@ class PoseDataModule(pl.LightningDataModule):
         min_depth_ratio: float = 0.5,
         max_depth_ratio: float | None = None,
         min_visib_fract: float = 0.3,
+        detect_min_visib_fract: float = 0.1,
         augment: bool = True,
         augment_params: Mapping[str, Any] | None = None,
         n_viewpoints: int = 64,
@@ -152,6 +154,7 @@ class PoseDataModule(pl.LightningDataModule):
         self.scene_params = SceneParams(height=size[0], width=size[1], **dict(scene or {}))
         self.noise = dict(rot_sigma=rot_sigma, xy_sigma=xy_sigma, z_sigma=z_sigma, min_depth_ratio=min_depth_ratio, max_depth_ratio=max_depth_ratio)
         self.min_visib_fract = float(min_visib_fract)
+        self.detect_min_visib_fract = float(detect_min_visib_fract)
         self.augment = bool(augment)
         self.augment_params = dict(augment_params or {})
         self.bins = (int(n_viewpoints), int(n_inplane))
@@ -183,7 +186,7 @@ class PoseDataModule(pl.LightningDataModule):
         aug = PhotometricAugment(**self.augment_params) if (self.augment and train) else None
         seed = self.seed + {"train": 0, "val": _VAL_SEED_OFFSET, "test": _TEST_SEED_OFFSET}[split]
         if self.stage == "detect":
-            return DetectionDataset(source, self.models, min_visib_fract=min(self.min_visib_fract, 0.1), augment=aug, seed=seed)
+            return DetectionDataset(source, self.models, min_visib_fract=self.detect_min_visib_fract, augment=aug, seed=seed)
         if self.stage == "rough":
             return RoughPoseDataset(
                 source,
