@@ -133,11 +133,12 @@ def test_symmetric_poses_share_rough_targets(models):
 def test_refine_samples(source, models):
     ds = RefinePoseDataset(source, models, crop_size=S)
     b = RefineBatch.collate([ds[i] for i in range(2)])
-    for k in ("image",):
-        assert b.image.shape == (2, 3, S, S)
+    assert b.image.shape == (2, 3, S, S) and len(b) == 2
     for k in ("edges_init", "mask_init", "mask_visib"):
         v = getattr(b, k)
-        assert v.shape == (2, 1, S, S) and v.dtype == torch.float32 and set(v.unique().tolist()) <= set(np.linspace(0, 1, 256).tolist()) | {0.0, 1.0}
+        assert v.shape == (2, 1, S, S) and v.dtype == torch.float32 and float(v.min()) >= 0.0 and float(v.max()) <= 1.0, k
+    assert set(b.mask_init.unique().tolist()) <= {0.0, 1.0} and set(b.mask_visib.unique().tolist()) <= {0.0, 1.0}
+    assert b.mask_init.sum() > 0 and b.mask_visib.sum() > 0 and b.edges_init.sum() > 0
     assert b.flow.shape == (2, 2, S, S) and b.flow_valid.shape == (2, 1, S, S) and b.flow_valid.dtype == torch.bool
     assert (b.t_init[:, 2] >= 0.5 * b.t[:, 2] - 1e-4).all()
     assert torch.allclose(b.box, crop_box_from_pose(b.t_init, b.K, b.diameter, pad=1.5))

@@ -160,7 +160,13 @@ def write_scene(sr: SceneRenderer, split_dir: Path, scene_id: int, seed: int, im
     save_json(tmp / "scene_gt.json", scene_gt)
     save_json(tmp / "scene_camera.json", scene_camera)
     save_json(tmp / "scene_gt_info.json", scene_gt_info)
-    os.rename(tmp, final)
+    try:
+        os.rename(tmp, final)
+    except OSError:
+        if not final.is_dir():
+            raise
+        # Another run finished this scene first; its copy is identical (same seed), keep it.
+        shutil.rmtree(tmp, ignore_errors=True)
     return images_per_scene
 
 

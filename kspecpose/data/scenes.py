@@ -53,6 +53,8 @@ class SceneParams:
         floating_prob: probability that a distractor hovers above the table (an occluder).
         table_prob: probability that the scene has a visible table plane.
         depth_scale: BOP ``depth_scale`` (mm per depth unit) of written depth images.
+        supersample: anti-aliasing factor of the RGB render (3 = 9 shading samples per pixel;
+            1 is about 3x faster, for quick on-the-fly training).
         augment: apply :class:`~kspecpose.data.augment.PhotometricAugment` to the RGB.
         augment_params: keyword arguments of the augmentation.
     """
@@ -75,6 +77,7 @@ class SceneParams:
     floating_prob: float = 0.2
     table_prob: float = 0.8
     depth_scale: float = 0.1
+    supersample: int = 3
     augment: bool = True
     augment_params: dict[str, Any] = field(default_factory=dict)
 
@@ -91,6 +94,7 @@ class SceneParams:
             (1 <= self.num_objects[0] <= self.num_objects[1], f"num_objects must be 1 <= min <= max, got {self.num_objects}"),
             (0 <= self.num_distractors[0] <= self.num_distractors[1], f"num_distractors must be 0 <= min <= max, got {self.num_distractors}"),
             (self.depth_scale > 0, f"depth_scale must be > 0, got {self.depth_scale}"),
+            (1 <= self.supersample <= 8, f"supersample must be in 1..8, got {self.supersample}"),
             (self.fx > 0 and self.fy > 0, f"fx, fy must be > 0, got {self.fx}, {self.fy}"),
         ]
         for ok, msg in checks:
@@ -486,7 +490,7 @@ class SceneRenderer:
         depth = torch.where(torch.isfinite(zmin), zmin, torch.zeros_like(zmin))
 
         mats = scene_materials(ids, np.random.default_rng(np.random.SeedSequence([int(seed), 7])))
-        rgb = render_rgb(self.all_models, ids, R_all, t_all, K, h, w, materials=mats, seed=int(seed))
+        rgb = render_rgb(self.all_models, ids, R_all, t_all, K, h, w, materials=mats, seed=int(seed), supersample=int(p.supersample))
         image = rgb.image.float().clamp(0, 1)
         if p.augment:
             from kspecpose.data.augment import seeded_torch_rng
