@@ -1,0 +1,34 @@
+"""The machine a benchmark ran on, printed with its figures (shared by the scripts in benchmarks/)."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+
+import torch
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def machine_info(device: torch.device | str | None = None) -> str:
+    """One line: date, OS, CPU, cores, torch version and threads, load average, and the GPU if one is used."""
+    device = torch.device(device) if device is not None else torch.device("cpu")
+    info = (
+        f"{datetime.date.today().isoformat()} | {platform.platform()} | {cpu_name()} | {os.cpu_count()} logical CPUs | "
+        f"python {platform.python_version()} | torch {torch.__version__} ({torch.get_num_threads()} threads) | "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
+    if device.type == "cuda":
+        info += f" | GPU {torch.cuda.get_device_name(device)}"
+    return info
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
