@@ -100,3 +100,17 @@ def refine_batch(models, obj_ids, R, t, R0, t0, crop_size: int = 64, pad: float 
         obj_id=ids,
         diameter=diam,
     )
+
+
+def split_batch(batch: RefineBatch) -> list[RefineBatch]:
+    """One-sample RefineBatches (a Dataset's items) from a batch."""
+    fields = batch.__dataclass_fields__
+    return [RefineBatch(**{k: getattr(batch, k)[i : i + 1] for k in fields}) for i in range(batch.image.shape[0])]
+
+
+def make_refine_batch(models, obj_id: int, n: int, seed: int, crop_size: int = 64, rot=0.15, xy=4.0, z=15.0) -> RefineBatch:
+    """``n`` noisy-start refine samples of one object, rendered as the data module would."""
+    gen = torch.Generator().manual_seed(seed)
+    R, t = random_poses(n, gen)
+    R0, t0 = perturb(R, t, gen, rot=rot, xy=xy, z=z)
+    return refine_batch(models, torch.full((n,), obj_id), R, t, R0, t0, crop_size=crop_size)

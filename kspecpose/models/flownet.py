@@ -104,8 +104,20 @@ class FlowNetSimple(nn.Module):
         self.conv6_1 = _conv(c6, c6, 3, 1, bn)
         self.feature_channels = c6
         self.decoder_channels = 0
-        if not self.has_decoder:
-            return
+        if self.has_decoder:
+            self._build_decoder(c2, c3, c4, c5, c6, d5, d4, d3, d2)
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+                nn.init.kaiming_normal_(m.weight, a=0.1)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        if self.predict_flow:
+            # Start near zero flow: Kaiming-sized predictions are hundreds of pixels at flow_scale 20,
+            # which swamps the other losses for the first epochs.
+            for name in ("predict_flow6", "predict_flow5", "predict_flow4", "predict_flow3", "predict_flow2"):
+                nn.init.normal_(getattr(self, name).weight, std=1e-3)
+
+    def _build_decoder(self, c2: int, c3: int, c4: int, c5: int, c6: int, d5: int, d4: int, d3: int, d2: int) -> None:
         f = 2 if self.predict_flow else 0
         self.deconv5 = _deconv(c6, d5)
         self.deconv4 = _deconv(c5 + d5 + f, d4)
@@ -122,11 +134,6 @@ class FlowNetSimple(nn.Module):
             self.up_flow5 = nn.ConvTranspose2d(2, 2, 4, 2, 1, bias=False)
             self.up_flow4 = nn.ConvTranspose2d(2, 2, 4, 2, 1, bias=False)
             self.up_flow3 = nn.ConvTranspose2d(2, 2, 4, 2, 1, bias=False)
-        for m in self.modules():
-            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
-                nn.init.kaiming_normal_(m.weight, a=0.1)
-                if m.bias is not None:
-                    nn.init.zeros_(m.bias)
 
     def _level(
         self, enc: torch.Tensor, coarse: torch.Tensor, flow: torch.Tensor | None, deconv: nn.Module, up: nn.Module | None

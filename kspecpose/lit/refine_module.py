@@ -1,0 +1,503 @@
+"""``RefinerModule``: the refinement stage (paper §III-D, §V) as a self-contained LightningModule.
+
+Training follows the paper's order: phase 1 trains the flow and segmentation heads only, phase 2
+(switched by :class:`~kspecpose.lit.IoUGateCallback` at a validation mask IoU of 85 %) adds the pose
+loss (cosine or L1 point matching, optionally symmetric). Phase 2 unrolls ``n_iter_train``
+DeepIM iterations, detaching the pose between them and re-rendering the edges and mask (and the
+flow target) at each new pose in-loop. Validation and test run ``n_iter_test`` iterations and log
+the accuracy after each one (the paper's iteration figure). The module reads no files: the object
+models come in through the constructor, and it builds its own renderer on first use.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import pytorch_lightning as pl
+import torch
+from kornia.core.check import KORNIA_CHECK
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+
+from kspecpose.lit.rough_module import ObjectTensors, _as_models, symmetric_rotation_error_deg
+from kspecpose.losses import cosine_point_matching_loss, flow_epe_loss, mask_iou, mask_loss, point_matching_l1_loss
+from kspecpose.metrics import PoseAccuracy, add, add_s
+from kspecpose.models.refine_net import RefineNet, RefineOutput
+from kspecpose.objects import ObjectModel
+from kspecpose.refine.refiner import Refiner, RefinerResult
+
+log = logging.getLogger(__name__)
+
+OptimizerFactory = Callable[[Iterable[nn.Parameter]], torch.optim.Optimizer]
+SchedulerFactory = Callable[[torch.optim.Optimizer], Any]
+
+POSE_LOSSES = ("cosine", "l1")
+# FlowNetS multi-scale weights, finest (1/4) first.
+FLOWNET_SCALE_WEIGHTS = (0.005, 0.01, 0.02, 0.08, 0.32)
+_DEFAULT_LOSS: dict[str, Any] = {
+    "name": "cosine",
+    "symmetric": False,
+    "n_points": 1000,
+    "weights": {"pose": 1.0, "flow": 0.1, "mask": 1.0},
+    "mask_kind": "bce",
+    "flow_scale_weights": list(FLOWNET_SCALE_WEIGHTS),
+    "normalize_by_diameter": True,
+    "sym_step_deg": 5.0,
+    "center": "origin",
+}
+
+
+def loss_settings(loss: Mapping[str, Any] | str | None) -> dict[str, Any]:
+    """The loss group's settings merged over the defaults, validated.
+
+    Args:
+        loss: the ``loss`` config (``conf/loss/*.yaml``), a name (``'cosine'`` / ``'l1'``) or None.
+
+    Example:
+        >>> s = loss_settings({"name": "l1", "weights": {"flow": 0.5}})
+        >>> s["name"], s["weights"]
+        ('l1', {'pose': 1.0, 'flow': 0.5, 'mask': 1.0})
+    """
+    if isinstance(loss, DictConfig):
+        loss = OmegaConf.to_container(loss, resolve=True)
+    if isinstance(loss, str):
+        loss = {"name": loss}
+    given = dict(loss or {})
+    unknown = sorted(set(given) - set(_DEFAULT_LOSS))
+    KORNIA_CHECK(not unknown, f"loss config: unknown keys {unknown}; expected some of {sorted(_DEFAULT_LOSS)}")
+    out = {**_DEFAULT_LOSS, **given}
+    out["weights"] = {**_DEFAULT_LOSS["weights"], **dict(given.get("weights") or {})}
+    bad_w = sorted(set(out["weights"]) - {"pose", "flow", "mask"})
+    KORNIA_CHECK(not bad_w, f"loss.weights: unknown keys {bad_w}; expected pose, flow, mask")
+    KORNIA_CHECK(out["name"] in POSE_LOSSES, f"loss.name must be one of {POSE_LOSSES}, got {out['name']!r}")
+    KORNIA_CHECK(out["center"] in ("origin", "bbox"), f"loss.center must be 'origin' or 'bbox', got {out['center']!r}")
+    KORNIA_CHECK(int(out["n_points"]) >= 1, f"loss.n_points must be >= 1, got {out['n_points']}")
+    KORNIA_CHECK(
+        len(out["flow_scale_weights"]) >= 1 and min(out["flow_scale_weights"]) >= 0 and sum(out["flow_scale_weights"]) > 0,
+        "loss.flow_scale_weights: expected non-negative weights, finest scale first, with a positive sum",
+    )
+    return out
+
+
+@dataclass
+class RefineLossOutput:
+    """One iteration's losses (``None`` for a term that is off in this phase or ablation).
+
+    Attributes:
+        total: () weighted sum that is optimised.
+        pose: () point-matching loss; flow: () multi-scale EPE, px; mask: () segmentation loss.
+    """
+
+    total: torch.Tensor
+    pose: torch.Tensor | None = None
+    flow: torch.Tensor | None = None
+    mask: torch.Tensor | None = None
+
+
+def _field(batch: Any, name: str) -> torch.Tensor:
+    value = batch.get(name) if isinstance(batch, Mapping) else getattr(batch, name, None)
+    if value is None:
+        raise KeyError(f"RefinerModule: the batch has no field {name!r} (expected a kspecpose.data.RefineBatch)")
+    return value
+
+
+class RefinerModule(pl.LightningModule):
+    """Train and evaluate the learned refiner.
+
+    Args:
+        net: a :class:`~kspecpose.models.RefineNet`; ``None`` builds one from ``net_config``.
+        optimizer: factory ``params -> Optimizer`` (Hydra ``_partial_: true``); default ``Adam(lr=1e-4)``.
+        scheduler: factory ``optimizer -> LRScheduler`` or ``None``.
+        loss: the ``loss`` group (``conf/loss/cosine.yaml`` / ``l1.yaml``): ``name`` (``cosine`` | ``l1``),
+            ``symmetric``, ``n_points``, ``weights`` (``pose``, ``flow``, ``mask``), ``mask_kind``
+            (``bce`` | ``dice`` | ``bce+dice``), ``flow_scale_weights`` (finest first),
+            ``normalize_by_diameter`` (L1 in diameters, so objects of different sizes weigh alike),
+            ``sym_step_deg``, ``center`` (``origin`` | ``bbox``, the cosine loss's centre).
+        objects: ``obj_id -> ObjectModel`` of the batches' objects (the datamodule's ``.models``).
+        n_iter_train: DeepIM iterations unrolled per phase-2 training step (phase 1 uses one).
+        n_iter_test: iterations in validation and test.
+        phase: the starting phase, 1 (flow + mask) or 2 (pose + aux). Without a mask head the
+            IoU gate cannot open, so such a module starts in phase 2.
+        gate_threshold: the mask IoU that ends phase 1 (read by the stage config's gate callback).
+        render_backend, edge_width, sharp_angle_deg: the in-loop renderer (match the data's).
+        n_metric_points: surface samples per object for ADD / ADD-S.
+        sym_step_deg: continuous-symmetry step of the symmetric-aware metrics.
+        add_threshold, add_s_threshold: success thresholds as fractions of the diameter (0.1, 0.01).
+        scheduler_interval: ``'epoch'`` or ``'step'``; scheduler_monitor: metric for ``ReduceLROnPlateau``.
+        net_config: the net's constructor arguments (filled in from ``net``, saved in checkpoints).
+        init_checkpoint: a checkpoint (e.g. ``refine_pretrain``'s) whose ``net.*`` weights start this run.
+
+    Metrics (``{split}`` is ``val`` or ``test``; ``it{k}`` is after ``k`` iterations, ``it0`` the initial pose):
+        ``{split}/add_0.1d``, ``{split}/add_s_0.01d``, ``{split}/rot_err_deg``, ``{split}/trans_err_mm`` after the
+        last iteration and each with ``_it{k}``; ADD, rotation and translation errors are against the GT's
+        symmetric equivalent nearest in rotation (as the rough stage logs them). ``{split}/mask_iou`` and
+        ``{split}/flow_epe`` of the first iteration (against the batch's targets), ``{split}/loss``, and per
+        object ``{split}/add_0.1d/obj_XX``.
+
+    Checkpoints:
+        The phase is a buffer (``phase_state``) in the state dict, so ``ckpt_path=last`` resumes in the phase
+        the run had reached. Reload with ``RefinerModule.load_from_checkpoint(path, objects=models)``.
+
+    Example:
+        >>> import trimesh
+        >>> cube = ObjectModel.from_trimesh(trimesh.creation.box((30.0, 30.0, 30.0)), obj_id=1)
+        >>> module = RefinerModule(RefineNet(width=0.125), objects={1: cube}, loss={"name": "l1"})
+        >>> module.phase, module.pose_loss_name
+        (1, 'l1')
+        >>> module.set_phase(2); module.phase
+        2
+    """
+
+    phase_state: torch.Tensor
+
+    def __init__(
+        self,
+        net: RefineNet | None = None,
+        optimizer: OptimizerFactory | None = None,
+        scheduler: SchedulerFactory | None = None,
+        loss: Mapping[str, Any] | str | None = None,
+        objects: Mapping[int, ObjectModel] | None = None,
+        n_iter_train: int = 2,
+        n_iter_test: int = 4,
+        phase: int = 1,
+        gate_threshold: float = 0.85,
+        render_backend: str = "torch",
+        edge_width: float = 1.0,
+        sharp_angle_deg: float = 40.0,
+        n_metric_points: int = 500,
+        sym_step_deg: float = 1.0,
+        add_threshold: float = 0.1,
+        add_s_threshold: float = 0.01,
+        scheduler_interval: str = "epoch",
+        scheduler_monitor: str | None = None,
+        net_config: dict[str, Any] | None = None,
+        init_checkpoint: str | None = None,
+    ) -> None:
+        super().__init__()
+        KORNIA_CHECK(int(phase) in (1, 2), f"RefinerModule: phase must be 1 or 2, got {phase}")
+        KORNIA_CHECK(int(n_iter_train) >= 1 and int(n_iter_test) >= 1, "RefinerModule: n_iter_train and n_iter_test must be >= 1")
+        KORNIA_CHECK(scheduler_interval in ("epoch", "step"), f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
+        if net is None:
+            KORNIA_CHECK(net_config is not None, "RefinerModule: give a net or a net_config to build one")
+            net = RefineNet(**dict(net_config))
+        KORNIA_CHECK(isinstance(net, RefineNet), f"net: expected a RefineNet, got {type(net).__name__}")
+        net_config = dict(net.config)
+        self.loss_cfg = loss_settings(loss)
+        loss = self.loss_cfg
+        self.save_hyperparameters(ignore=["net", "objects"])
+        self.net = net
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        if int(phase) == 1 and not net.use_mask:
+            log.warning("RefinerModule: the net has no mask head, so the IoU gate cannot open; starting in phase 2")
+            phase = 2
+        self.register_buffer("phase_state", torch.tensor(int(phase), dtype=torch.long))
+        self.models: dict[int, ObjectModel] = _as_models(objects) or {}
+        self._refiners: dict[int, Refiner] = {}
+        if self.models:
+            self.metric_objects: ObjectTensors | None = ObjectTensors(self.models, sym_step_deg=sym_step_deg)
+            self.loss_objects: ObjectTensors | None = ObjectTensors(self.models, sym_step_deg=float(loss["sym_step_deg"]))
+            ids = self.metric_objects.obj_ids
+            n = int(loss["n_points"])
+            self.register_buffer("loss_points", torch.stack([self.models[i].sample_points(n, seed=1) for i in ids]), persistent=False)
+            self.register_buffer(
+                "metric_points", torch.stack([self.models[i].sample_points(n_metric_points, seed=0) for i in ids]), persistent=False
+            )
+            self.register_buffer(
+                "centers", torch.stack([torch.as_tensor(self.models[i].center, dtype=torch.float32) for i in ids]), persistent=False
+            )
+
+            def accuracy() -> PoseAccuracy:
+                return PoseAccuracy(
+                    {i: self.models[i].sample_points(n_metric_points, seed=0) for i in ids},
+                    {i: float(self.models[i].diameter) for i in ids},
+                    add_threshold=add_threshold,
+                    add_s_threshold=add_s_threshold,
+                )
+
+            self.accuracy = nn.ModuleDict({"val": accuracy(), "test": accuracy()})
+        else:
+            self.metric_objects = self.loss_objects = None
+        if init_checkpoint:
+            self._load_net_weights(init_checkpoint)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def phase(self) -> int:
+        """1: flow + mask only; 2: pose + auxiliary losses."""
+        return int(self.phase_state.item())
+
+    def set_phase(self, phase: int) -> None:
+        """Switch the training phase (what :class:`~kspecpose.lit.IoUGateCallback` calls)."""
+        KORNIA_CHECK(int(phase) in (1, 2), f"RefinerModule.set_phase: phase must be 1 or 2, got {phase}")
+        if int(phase) == 1:
+            KORNIA_CHECK(self.net.use_mask, "RefinerModule.set_phase(1): phase 1 needs the mask head")
+        self.phase_state.fill_(int(phase))
+
+    @property
+    def pose_loss_name(self) -> str:
+        return str(self.loss_cfg["name"])
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Also outside the state dict, so tools can read the phase without building the module.
+        checkpoint["refine_phase"] = self.phase
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        if "refine_phase" in checkpoint:
+            state = checkpoint.get("state_dict", {})
+            state.setdefault("phase_state", torch.tensor(int(checkpoint["refine_phase"])))
+
+    def _load_net_weights(self, path: str) -> None:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        state = {k[len("net.") :]: v for k, v in ckpt.get("state_dict", ckpt).items() if k.startswith("net.")}
+        KORNIA_CHECK(len(state) > 0, f"init_checkpoint {path}: no 'net.*' weights in it")
+        self.net.load_state_dict(state)
+        log.info("RefinerModule: net weights from %s", path)
+
+    def _need_objects(self) -> ObjectTensors:
+        KORNIA_CHECK(
+            self.metric_objects is not None,
+            "RefinerModule: needs objects (obj_id -> ObjectModel) for rendering, the pose loss and the metrics",
+        )
+        return self.metric_objects
+
+    def refiner(self, crop_size: int) -> Refiner:
+        """The :class:`~kspecpose.refine.Refiner` (same net, in-loop renderer) for crops of this size."""
+        self._need_objects()
+        if crop_size not in self._refiners:
+            hp = self.hparams
+            self._refiners[crop_size] = Refiner(
+                self.net,
+                self.models,
+                n_iter=hp.n_iter_test,
+                crop_size=crop_size,
+                render_backend=hp.render_backend,
+                edge_width=hp.edge_width,
+                sharp_angle_deg=hp.sharp_angle_deg,
+            )
+        return self._refiners[crop_size]
+
+    # ------------------------------------------------------------------ losses
+    def _pose_loss(self, R: torch.Tensor, t: torch.Tensor, batch: Any) -> torch.Tensor:
+        objs = self.loss_objects
+        rows = objs.rows(_field(batch, "obj_id"))
+        R_gt, t_gt = _field(batch, "R").to(R), _field(batch, "t").to(t)
+        pts = self.loss_points[rows].to(R)
+        sym = {}
+        if self.loss_cfg["symmetric"]:
+            sym = {"sym_R": objs.sym_R[rows].to(R), "sym_t": objs.sym_t[rows].to(R), "sym_mask": objs.sym_mask[rows]}
+        if self.loss_cfg["name"] == "cosine":
+            center = self.centers[rows].to(R) if self.loss_cfg["center"] == "bbox" else None
+            return cosine_point_matching_loss(R, t, R_gt, t_gt, pts, center, **sym)
+        if self.loss_cfg["normalize_by_diameter"]:
+            # L1 in diameters: the same pose error weighs alike for a nut and a housing.
+            s = 1.0 / objs.diameter[rows].to(R)
+            pts, t, t_gt = pts * s[:, None, None], t * s[:, None], t_gt * s[:, None]
+            if sym:
+                sym["sym_t"] = sym["sym_t"] * s[:, None, None]
+        return point_matching_l1_loss(R, t, R_gt, t_gt, pts, **sym)
+
+    def _flow_loss(self, out: RefineOutput, flow_gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        w = [float(x) for x in self.loss_cfg["flow_scale_weights"]][: len(out.flow)]
+        total = sum(w)
+        return sum(wi / total * flow_epe_loss(f, flow_gt, valid) for wi, f in zip(w, out.flow) if wi > 0)
+
+    def losses(
+        self,
+        out: RefineOutput,
+        R_pred: torch.Tensor,
+        t_pred: torch.Tensor,
+        batch: Any,
+        flow_gt: torch.Tensor,
+        flow_valid: torch.Tensor,
+        phase: int | None = None,
+    ) -> RefineLossOutput:
+        """The weighted losses of one iteration in the given (default: current) phase."""
+        phase = self.phase if phase is None else int(phase)
+        w = self.loss_cfg["weights"]
+        # Zero-weighted outputs keep every head in the graph (DDP without find_unused_parameters).
+        total = 0.0 * (out.d_rot.sum() + out.d_xy.sum() + out.d_z.sum())
+        res = RefineLossOutput(total=total)
+        if phase == 2:
+            res.pose = self._pose_loss(R_pred, t_pred, batch)
+            total = total + float(w["pose"]) * res.pose
+        if out.flow is not None:
+            res.flow = self._flow_loss(out, flow_gt, flow_valid)
+            total = total + float(w["flow"]) * res.flow
+        if out.mask_logits is not None:
+            res.mask = mask_loss(out.mask_logits, _field(batch, "mask_visib"), kind=self.loss_cfg["mask_kind"])
+            total = total + float(w["mask"]) * res.mask
+        res.total = total
+        return res
+
+    def compute_loss(self, batch: Any) -> tuple[RefineLossOutput, list[RefineOutput]]:
+        """Unrolled training loss (mean over iterations) and each iteration's output; no logging."""
+        from kspecpose.render import optical_flow
+
+        image, K_crop, ids = _field(batch, "image"), _field(batch, "K_crop"), _field(batch, "obj_id")
+        refiner = self.refiner(int(image.shape[-1]))
+        R, t = _field(batch, "R_init"), _field(batch, "t_init")
+        R_gt, t_gt = _field(batch, "R"), _field(batch, "t")
+        edges, mask = _field(batch, "edges_init"), _field(batch, "mask_init")
+        flow_gt, flow_valid = _field(batch, "flow"), _field(batch, "flow_valid")
+        n_iter = int(self.hparams.n_iter_train) if self.phase == 2 else 1
+        parts: list[RefineLossOutput] = []
+        outs: list[RefineOutput] = []
+        depth_gt = None
+        for k in range(n_iter):
+            if k > 0:
+                with torch.no_grad():
+                    B = R.shape[0]
+                    if depth_gt is None:
+                        r = refiner.render(torch.cat([ids, ids]), torch.cat([R, R_gt]), torch.cat([t, t_gt]), torch.cat([K_crop, K_crop]))
+                        depth_gt = r.depth[B:]
+                        edges, mask, depth = r.edges[:B], r.mask[:B], r.depth[:B]
+                    else:
+                        r = refiner.render(ids, R, t, K_crop)
+                        edges, mask, depth = r.edges, r.mask, r.depth
+                    if self.net.use_flow:
+                        fo = optical_flow(depth.float(), R, t, R_gt, t_gt, K_crop, depth_tgt=depth_gt.float())
+                        flow_gt, flow_valid = fo.flow, fo.valid
+            out, R_new, t_new = refiner.step(image, K_crop, R, t, edges, mask)
+            parts.append(self.losses(out, R_new, t_new, batch, flow_gt, flow_valid))
+            outs.append(out)
+            R, t = R_new.detach(), t_new.detach()
+
+        def mean(name: str) -> torch.Tensor | None:
+            vals = [getattr(p, name) for p in parts if getattr(p, name) is not None]
+            return torch.stack(vals).mean() if vals else None
+
+        return RefineLossOutput(total=mean("total"), pose=mean("pose"), flow=mean("flow"), mask=mean("mask")), outs
+
+    # ------------------------------------------------------------------ training
+    def training_step(self, batch: Any, batch_idx: int) -> torch.Tensor:
+        self._need_objects()
+        res, _ = self.compute_loss(batch)
+        B = int(_field(batch, "image").shape[0])
+        self.log("train/loss", res.total, prog_bar=True, batch_size=B)
+        logs = {f"train/loss_{k}": getattr(res, k) for k in ("pose", "flow", "mask") if getattr(res, k) is not None}
+        logs["train/phase"] = float(self.phase)
+        self.log_dict(logs, batch_size=B)
+        return res.total
+
+    # ------------------------------------------------------------------ evaluation
+    def pose_errors(self, R: torch.Tensor, t: torch.Tensor, batch: Any) -> dict[str, torch.Tensor]:
+        """Per-sample errors of poses against the batch's GT: ``add``, ``add_s``, ``rot_err_deg``, ``trans_err_mm`` (B,).
+
+        ADD, rotation and translation use the GT's symmetric equivalent nearest in rotation.
+        """
+        objs = self._need_objects()
+        rows = objs.rows(_field(batch, "obj_id"))
+        R_gt, t_gt = _field(batch, "R").to(R), _field(batch, "t").to(t)
+        sR, st = objs.sym_R[rows].to(R), objs.sym_t[rows].to(R)
+        rot_err, best = symmetric_rotation_error_deg(R, R_gt, sR, objs.sym_mask[rows])
+        b = torch.arange(R.shape[0], device=R.device)
+        R_ref = R_gt @ sR[b, best]
+        t_ref = torch.einsum("bij,bj->bi", R_gt, st[b, best]) + t_gt
+        pts = self.metric_points[rows].to(R)
+        return {
+            "add": add(R, t, R_ref, t_ref, pts),
+            "add_s": add_s(R, t, R_gt, t_gt, pts),
+            "rot_err_deg": rot_err,
+            "trans_err_mm": torch.linalg.vector_norm(t - t_ref, dim=-1),
+            "R_ref": R_ref,
+            "t_ref": t_ref,
+        }
+
+    @torch.no_grad()
+    def refine_batch(self, batch: Any, n_iter: int | None = None) -> tuple[RefinerResult, list[RefineOutput]]:
+        """Run the refiner on a :class:`~kspecpose.data.RefineBatch` (fixed crop, starting from ``R_init``)."""
+        image = _field(batch, "image")
+        refiner = self.refiner(int(image.shape[-1]))
+        refiner.keep_outputs = True
+        try:
+            res = refiner.refine_crop(
+                image,
+                _field(batch, "K_crop"),
+                _field(batch, "obj_id"),
+                _field(batch, "R_init"),
+                _field(batch, "t_init"),
+                n_iter=self.hparams.n_iter_test if n_iter is None else n_iter,
+                edges=_field(batch, "edges_init"),
+                mask=_field(batch, "mask_init"),
+            )
+        finally:
+            refiner.keep_outputs = False
+        return res, res.outputs
+
+    def _eval_step(self, batch: Any, split: str) -> None:
+        hp = self.hparams
+        res, outs = self.refine_batch(batch)
+        B = int(res.R.shape[0])
+        diam = self._need_objects().diameter[self.metric_objects.rows(_field(batch, "obj_id"))]
+        a_key, s_key = f"add_{hp.add_threshold:g}d", f"add_s_{hp.add_s_threshold:g}d"
+        logs: dict[str, torch.Tensor] = {}
+        n = res.n_iter
+        for k in range(n + 1):
+            e = self.pose_errors(res.R_iters[k], res.t_iters[k], batch)
+            vals = {
+                a_key: (e["add"] < hp.add_threshold * diam).float().mean(),
+                s_key: (e["add_s"] < hp.add_s_threshold * diam).float().mean(),
+                "rot_err_deg": e["rot_err_deg"].mean(),
+                "trans_err_mm": e["trans_err_mm"].mean(),
+            }
+            for name, v in vals.items():
+                logs[f"{split}/{name}_it{k}"] = v
+                if k == n:
+                    logs[f"{split}/{name}"] = v
+            if k == n:
+                self.accuracy[split].update(res.R_iters[k], res.t_iters[k], e["R_ref"], e["t_ref"], _field(batch, "obj_id"))
+        out = outs[0]
+        first = self.losses(out, res.R_iters[1], res.t_iters[1], batch, _field(batch, "flow"), _field(batch, "flow_valid"))
+        logs[f"{split}/loss"] = first.total
+        if out.mask_logits is not None:
+            logs[f"{split}/mask_iou"] = mask_iou(out.mask_logits, _field(batch, "mask_visib")).mean()
+        if out.flow is not None:
+            logs[f"{split}/flow_epe"] = flow_epe_loss(out.flow[0], _field(batch, "flow"), _field(batch, "flow_valid"))
+        self.log(f"{split}/{a_key}", logs.pop(f"{split}/{a_key}"), prog_bar=True, batch_size=B, sync_dist=True)
+        self.log_dict(logs, batch_size=B, sync_dist=True)
+
+    def _log_per_object(self, split: str) -> None:
+        acc = self.accuracy[split] if self.metric_objects is not None else None
+        if acc is None or acc.update_count == 0:
+            return
+        r = acc.compute()
+        hp = self.hparams
+        out = {}
+        for i, oid in enumerate(r.obj_ids.tolist()):
+            out[f"{split}/add_{hp.add_threshold:g}d/obj_{oid:02d}"] = r.add[i].float()
+            out[f"{split}/add_s_{hp.add_s_threshold:g}d/obj_{oid:02d}"] = r.add_s[i].float()
+        acc.reset()
+        self.log_dict(out)
+
+    def validation_step(self, batch: Any, batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_per_object("val")
+
+    def test_step(self, batch: Any, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_per_object("test")
+
+    def predict_step(self, batch: Any, batch_idx: int, dataloader_idx: int = 0) -> RefinerResult:
+        return self.refine_batch(batch)[0]
+
+    def configure_optimizers(self) -> Any:
+        factory = self.optimizer_factory or functools.partial(torch.optim.Adam, lr=1e-4)
+        opt = factory(self.net.parameters())
+        if self.scheduler_factory is None:
+            return opt
+        sched: dict[str, Any] = {"scheduler": self.scheduler_factory(opt), "interval": self.hparams.scheduler_interval}
+        if self.hparams.scheduler_monitor:
+            sched["monitor"] = self.hparams.scheduler_monitor
+        return {"optimizer": opt, "lr_scheduler": sched}
+
+
+__all__: Sequence[str] = ["RefineLossOutput", "RefinerModule", "loss_settings"]

@@ -1,0 +1,201 @@
+"""RefinerModule and IoUGateCallback: losses per phase, the gate, per-iteration metrics, checkpoint resume."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+import pytorch_lightning as pl
+import torch
+from refine_fakes import make_refine_batch, split_batch
+from torch.utils.data import DataLoader
+
+from kspecpose.data.samples import RefineBatch
+from kspecpose.lit import IoUGateCallback, RefinerModule
+from kspecpose.lit.refine_module import loss_settings
+from kspecpose.models import RefineNet
+from kspecpose.objects import builtin
+
+
+@pytest.fixture(scope="module")
+def models():
+    return {2: builtin("housing")}
+
+
+@pytest.fixture(scope="module")
+def batch(models):
+    return make_refine_batch(models, 2, 4, seed=0)
+
+
+def _module(models, **kw) -> RefinerModule:
+    net_kw = {k: kw.pop(k) for k in ("use_flow", "use_mask") if k in kw}
+    return RefinerModule(RefineNet(width=0.125, **net_kw), objects=models, **kw)
+
+
+def test_loss_settings():
+    s = loss_settings(None)
+    assert s["name"] == "cosine" and s["weights"] == {"pose": 1.0, "flow": 0.1, "mask": 1.0}
+    assert loss_settings("l1")["name"] == "l1"
+    with pytest.raises(Exception, match="unknown keys"):
+        loss_settings({"name": "cosine", "wieghts": {}})
+    with pytest.raises(Exception, match="loss.name"):
+        loss_settings({"name": "l2"})
+    with pytest.raises(Exception, match="loss.weights"):
+        loss_settings({"weights": {"rot": 1.0}})
+
+
+@pytest.mark.parametrize("loss", ["cosine", "l1", {"name": "cosine", "symmetric": True}, {"name": "l1", "symmetric": True}])
+def test_losses_per_phase(models, batch, loss):
+    module = _module(models, loss=loss, n_iter_train=2)
+    assert module.phase == 1
+    res, outs = module.compute_loss(batch)
+    assert len(outs) == 1 and res.pose is None and res.flow is not None and res.mask is not None
+    res.total.backward()
+    # Phase 1: the pose head is in the graph (for DDP) but gets no signal.
+    assert module.net.fc_trans.weight.grad is not None and module.net.fc_trans.weight.grad.abs().max() == 0
+    module.zero_grad()
+    module.set_phase(2)
+    res, outs = module.compute_loss(batch)
+    assert len(outs) == 2 and torch.isfinite(res.total) and res.pose is not None
+    res.total.backward()
+    assert module.net.fc_trans.weight.grad.abs().max() > 0
+    if module.pose_loss_name == "cosine":
+        assert -1.0 <= float(res.pose.detach()) <= 1.0
+
+
+def test_symmetric_loss_ignores_a_symmetry_flip(models, batch):
+    # The housing has a 4-fold symmetry about z: a GT rotated by 90 deg costs nothing with symmetric=True.
+    module = _module(models, loss={"name": "l1", "symmetric": True})
+    Rz = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    R_sym = batch.R @ Rz
+    assert float(module._pose_loss(R_sym, batch.t, batch)) < 1e-4
+    plain = _module(models, loss={"name": "l1"})
+    assert float(plain._pose_loss(R_sym, batch.t, batch)) > 0.1
+
+
+def test_ablation_switches(models, batch):
+    no_mask = _module(models, use_mask=False)
+    assert no_mask.phase == 2  # the gate needs the mask head
+    res, outs = no_mask.compute_loss(batch)
+    assert res.mask is None and outs[0].mask_logits is None and res.pose is not None
+    no_flow = _module(models, use_flow=False)
+    res, outs = no_flow.compute_loss(batch)
+    assert res.flow is None and outs[0].flow is None and res.mask is not None
+    with pytest.raises(Exception, match="phase 1 needs the mask head"):
+        no_mask.set_phase(1)
+
+
+def test_needs_objects(batch):
+    module = RefinerModule(RefineNet(width=0.125))
+    with pytest.raises(Exception, match="needs objects"):
+        module.training_step(batch, 0)
+
+
+def _fake_trainer(value: float | None, sanity: bool = False):
+    metrics = {} if value is None else {"val/mask_iou": torch.tensor(value)}
+    return SimpleNamespace(
+        callback_metrics=metrics, sanity_checking=sanity, global_step=7, current_epoch=1, loggers=[], should_stop=False
+    )
+
+
+def test_gate_switches_at_the_threshold(models):
+    module = _module(models)
+    gate = IoUGateCallback(threshold=0.85)
+    for value in (None, 0.5, 0.849):
+        gate.on_validation_end(_fake_trainer(value), module)
+        assert module.phase == 1
+    gate.on_validation_end(_fake_trainer(0.9, sanity=True), module)  # the sanity check never counts
+    assert module.phase == 1
+    trainer = _fake_trainer(0.85)
+    gate.on_validation_end(trainer, module)
+    assert module.phase == 2 and gate.switched_at_step == 7 and not trainer.should_stop
+    gate.on_validation_end(_fake_trainer(0.1), module)  # no way back
+    assert module.phase == 2
+    # The phase is module state: it travels with the state dict.
+    fresh = _module(models)
+    fresh.load_state_dict(module.state_dict())
+    assert fresh.phase == 2
+
+
+def test_pretrain_gate_stops_instead_of_switching(models):
+    module = _module(models)
+    gate = IoUGateCallback(threshold=0.85, switch=False, stop_when_reached=True)
+    trainer = _fake_trainer(0.95)
+    gate.on_validation_end(trainer, module)
+    assert module.phase == 1 and trainer.should_stop
+    with pytest.raises(Exception, match="threshold"):
+        IoUGateCallback(threshold=0.0)
+
+
+class _PhaseProbe(pl.Callback):
+    def __init__(self) -> None:
+        self.phases: list[int] = []
+        self.ious: list[float] = []
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        self.phases.append(pl_module.phase)
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        self.ious.append(float(trainer.callback_metrics["val/mask_iou"]))
+
+
+def _loader(models) -> DataLoader:
+    items = split_batch(make_refine_batch(models, 2, 4, seed=1))
+    return DataLoader(items, batch_size=2, collate_fn=RefineBatch.collate)
+
+
+def _trainer(tmp_path, **kw) -> pl.Trainer:
+    return pl.Trainer(
+        accelerator="cpu",
+        devices=1,
+        max_epochs=kw.pop("max_epochs", 1),
+        limit_train_batches=1,
+        limit_val_batches=1,
+        num_sanity_val_steps=0,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+        **kw,
+    )
+
+
+def test_fit_logs_per_iteration_metrics_and_resumes_in_phase(models, tmp_path):
+    loader = _loader(models)
+    module = _module(models, n_iter_train=2, n_iter_test=3)
+    trainer = _trainer(tmp_path, enable_checkpointing=False)
+    trainer.fit(module, train_dataloaders=loader, val_dataloaders=loader)
+    m = trainer.callback_metrics
+    for key in ("val/add_0.1d", "val/add_s_0.01d", "val/mask_iou", "val/flow_epe", "val/rot_err_deg", "val/trans_err_mm", "val/loss"):
+        assert key in m, key
+    for k in range(4):
+        assert f"val/add_0.1d_it{k}" in m and f"val/trans_err_mm_it{k}" in m
+    assert "val/add_0.1d/obj_02" in m and "train/phase" in m and float(m["train/phase"]) == 1.0
+
+    module.set_phase(2)
+    ckpt = tmp_path / "phase2.ckpt"
+    trainer.save_checkpoint(ckpt)
+    loaded = RefinerModule.load_from_checkpoint(ckpt, objects=models)
+    assert loaded.phase == 2 and loaded.net.config == module.net.config
+    assert torch.load(ckpt, weights_only=False)["refine_phase"] == 2
+
+    probe = _PhaseProbe()
+    resumed = _module(models, n_iter_train=2, n_iter_test=1)
+    trainer = _trainer(tmp_path, max_epochs=2, enable_checkpointing=False, callbacks=[probe])
+    trainer.fit(resumed, train_dataloaders=loader, val_dataloaders=loader, ckpt_path=ckpt)
+    assert probe.phases == [2]  # epoch 1 only: epoch 0 was done, and it resumed in phase 2
+
+
+def test_gate_in_a_real_fit_switches_and_logs(models, tmp_path):
+    torch.manual_seed(0)
+    loader = _loader(models)
+    module = _module(models)
+    gate = IoUGateCallback(threshold=1e-6)  # any IoU above 0 opens it
+    probe = _PhaseProbe()
+    trainer = _trainer(tmp_path, max_epochs=2, enable_checkpointing=False, callbacks=[gate, probe])
+    trainer.fit(module, train_dataloaders=loader, val_dataloaders=loader)
+    assert len(probe.ious) == 2
+    if probe.ious[0] >= gate.threshold:
+        assert probe.phases == [1, 2] and module.phase == 2 and gate.switched_at_step == 1
+    else:  # an untrained head may predict nothing: then the gate must stay shut
+        assert probe.phases == [1, 1]
