@@ -11,10 +11,11 @@ import torch
 import trimesh
 from PIL import Image
 
+from kspecpose.geometry import bop_bbox_to_box
+
 from kspecpose.data.bop import (
     BopDataset,
     BopFormatError,
-    bop_xywh_to_box,
     load_models_info,
     load_scene_camera,
     load_scene_gt,
@@ -69,7 +70,7 @@ def test_bbox_convention_matches_bop_toolkit():
     m[2:5, 3:7] = True  # pixels x 3..6, y 2..4
     xywh = mask_bbox_xywh(m)
     assert xywh == [3, 2, 3, 2]  # bop_toolkit: w = x_max - x_min
-    box = bop_xywh_to_box(torch.tensor([xywh], dtype=torch.float32))
+    box = bop_bbox_to_box(torch.tensor([xywh], dtype=torch.float32))
     assert torch.allclose(box, torch.tensor([[2.5, 1.5, 6.5, 4.5]]))
     assert mask_bbox_xywh(np.zeros((3, 3), bool)) == [-1, -1, -1, -1]
     assert mask_bbox_xywh(m, offset=(-8, -6)) == [-5, -4, 3, 2]

@@ -58,6 +58,7 @@ def test_box_from_pose_and_translation_from_box_are_inverse():
 
 def test_box_conversions():
     b = torch.tensor([[10.0, 20.0, 30.0, 40.0]])
+    assert torch.allclose(bop_bbox_to_box(b), torch.tensor([[9.5, 19.5, 40.5, 60.5]]))
     assert torch.allclose(box_to_bop_bbox(bop_bbox_to_box(b)), b)
     sq = square_box(torch.tensor([[0.0, 0.0, 10.0, 20.0]]), pad=1.0)
     assert torch.allclose(sq[:, 2] - sq[:, 0], sq[:, 3] - sq[:, 1])

@@ -13,7 +13,7 @@ Convention:
     are integer ``[x, y, w, h]`` with ``w = x_max - x_min`` (bop_toolkit's
     ``calc_2d_bbox``), ``[-1, -1, -1, -1]`` when empty; :class:`SceneImage` holds
     them as continuous ``(x1, y1, x2, y2)`` boxes that hug the pixels
-    (:func:`bop_xywh_to_box`).
+    (:func:`kspecpose.geometry.bop_bbox_to_box`).
 """
 
 from __future__ import annotations
@@ -272,16 +272,6 @@ def mask_bbox_xywh(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[i
         return [-1, -1, -1, -1]
     x0, y0 = int(xs.min()) + offset[0], int(ys.min()) + offset[1]
     return [x0, y0, int(xs.max()) + offset[0] - x0, int(ys.max()) + offset[1] - y0]
-
-
-def bop_xywh_to_box(bbox: torch.Tensor) -> torch.Tensor:
-    """BOP ``[x, y, w, h]`` (``w = x_max - x_min``) -> continuous ``(x1, y1, x2, y2)`` hugging the pixels.
-
-    Example:
-        >>> bop_xywh_to_box(torch.tensor([[2., 1., 2., 1.]]))
-        tensor([[1.5000, 0.5000, 4.5000, 2.5000]])
-    """
-    return bop_bbox_to_box(bbox + bbox.new_tensor([0.0, 0.0, 1.0, 1.0]))
 
 
 # ----------------------------------------------------------------------------------------- images
@@ -600,8 +590,8 @@ class BopDataset(torch.utils.data.Dataset):
         if info_all is not None:
             info = info_all.get(im_id, [])
             rows = [info[g] for g in keep]
-            out.bbox_obj = bop_xywh_to_box(torch.tensor(np.array([r["bbox_obj"] for r in rows]).reshape(-1, 4), dtype=torch.float32))
-            out.bbox_visib = bop_xywh_to_box(torch.tensor(np.array([r["bbox_visib"] for r in rows]).reshape(-1, 4), dtype=torch.float32))
+            out.bbox_obj = bop_bbox_to_box(torch.tensor(np.array([r["bbox_obj"] for r in rows]).reshape(-1, 4), dtype=torch.float32))
+            out.bbox_visib = bop_bbox_to_box(torch.tensor(np.array([r["bbox_visib"] for r in rows]).reshape(-1, 4), dtype=torch.float32))
             out.visib_fract = torch.tensor([r["visib_fract"] for r in rows], dtype=torch.float32)
             out.px_count_visib = torch.tensor([r["px_count_visib"] for r in rows], dtype=torch.long)
         if self.load_depth:

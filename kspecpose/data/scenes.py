@@ -22,7 +22,8 @@ import torch
 import trimesh
 from torch.utils.data import Dataset
 
-from kspecpose.data.bop import SceneImage, bop_xywh_to_box, mask_bbox_xywh
+from kspecpose.data.bop import SceneImage, mask_bbox_xywh
+from kspecpose.geometry import bop_bbox_to_box
 
 # Render-only meshes (never annotated) get ids far above any dataset's objects.
 DISTRACTOR_ID0 = 900_001
@@ -534,8 +535,8 @@ class SceneRenderer:
             obj_ids=torch.tensor(layout.obj_ids, dtype=torch.long),
             R=R_all[:n].clone(),
             t=t_all[:n].clone(),
-            bbox_obj=bop_xywh_to_box(info_t("bbox_obj")),
-            bbox_visib=bop_xywh_to_box(info_t("bbox_visib")),
+            bbox_obj=bop_bbox_to_box(info_t("bbox_obj")),
+            bbox_visib=bop_bbox_to_box(info_t("bbox_visib")),
             visib_fract=torch.tensor([g["visib_fract"] for g in gt_info], dtype=torch.float32),
             px_count_visib=torch.tensor([g["px_count_visib"] for g in gt_info], dtype=torch.long),
             depth=depth[None].float(),

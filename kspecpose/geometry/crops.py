@@ -24,20 +24,24 @@ def check_boxes(box: torch.Tensor, name: str = "box") -> None:
 
 
 def bop_bbox_to_box(bbox: torch.Tensor) -> torch.Tensor:
-    """BOP integer ``(x, y, w, h)`` boxes (pixels ``x..x+w-1``) -> continuous ``(x1, y1, x2, y2)``.
+    """BOP ``(x, y, w, h)`` boxes -> continuous ``(x1, y1, x2, y2)`` hugging the pixels.
+
+    Convention:
+        bop_toolkit's ``calc_2d_bbox`` writes ``w = x_max - x_min`` (not ``+ 1``): the box covers
+        pixels ``x .. x + w`` inclusive, i.e. ``[x - 0.5, x + w + 0.5]`` with pixel centres at integers.
 
     Example:
-        >>> bop_bbox_to_box(torch.tensor([[0., 0., 64., 48.]]))
+        >>> bop_bbox_to_box(torch.tensor([[0., 0., 63., 47.]]))
         tensor([[-0.5000, -0.5000, 63.5000, 47.5000]])
     """
     x, y, w, h = bbox.unbind(-1)
-    return torch.stack([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], dim=-1)
+    return torch.stack([x - 0.5, y - 0.5, x + w + 0.5, y + h + 0.5], dim=-1)
 
 
 def box_to_bop_bbox(box: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`bop_bbox_to_box` (no rounding)."""
     x1, y1, x2, y2 = box.unbind(-1)
-    return torch.stack([x1 + 0.5, y1 + 0.5, x2 - x1, y2 - y1], dim=-1)
+    return torch.stack([x1 + 0.5, y1 + 0.5, x2 - x1 - 1.0, y2 - y1 - 1.0], dim=-1)
 
 
 def square_box(box: torch.Tensor, pad: float = 1.0) -> torch.Tensor:
