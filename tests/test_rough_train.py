@@ -36,21 +36,15 @@ TINY = [
 
 
 @needs_data
-def test_fast_dev_run_stage_rough(tmp_path):
-    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}"])
+def test_fast_dev_run_stage_rough_and_reload_for_the_pipeline(tmp_path):
+    """One train + val batch through train(cfg); `checkpoint_dir` gets rough.ckpt, which reloads without a net."""
+    from kspecpose.lit import RoughPoseModule
+
+    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
     assert cfg.model.crop_size == 64 and cfg.model.net.crop_size == 64 and cfg.model.crop_pad == cfg.data.rough_crop_pad
     result = train(cfg)
     for key in ("train/loss", "val/loss", "val/vp_acc", "val/ipr_acc", "val/rot_err_median_deg", "val/add_0.1d", "val/add_s_0.01d"):
         assert key in result.metrics, key
-
-
-@needs_data
-def test_stage_checkpoint_reloads_for_the_pipeline(tmp_path):
-    """`checkpoint_dir` gets rough.ckpt; it reloads without a net (rebuilt from the saved net_config)."""
-    from kspecpose.lit import RoughPoseModule
-
-    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
-    result = train(cfg)
     assert result.checkpoint is not None and result.checkpoint.name == "rough.ckpt"
     module = RoughPoseModule.load_from_checkpoint(result.checkpoint)
     assert module.net.config["backbone"] == "resnet18" and module.hparams.crop_size == 64

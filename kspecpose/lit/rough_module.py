@@ -183,6 +183,14 @@ class RoughPoseModule(pl.LightningModule):
         net_config: the net's constructor arguments; filled in from ``net`` and saved, so that
             ``RoughPoseModule.load_from_checkpoint(path)`` rebuilds the net without being given one.
 
+    Metrics (``{split}`` is ``val`` or ``test``; each split has its own metric objects):
+        ``train/loss`` (+ ``train/loss_vp``, ``_ipr``, ``_offset``, ``train/vp_acc``, ``train/ipr_acc``);
+        ``{split}/loss`` (+ parts), ``{split}/vp_acc``, ``{split}/ipr_acc`` (against :meth:`targets`);
+        ``{split}/rot_err_median_deg`` (to the GT's nearest symmetric equivalent), ``{split}/t_err_median_mm``;
+        with ``objects``: ``{split}/add_0.1d`` (ADD against that nearest equivalent, i.e. symmetric-aware),
+        ``{split}/add_s_0.01d`` and per object ``{split}/add_0.1d/obj_XX``, ``{split}/add_s_0.01d/obj_XX``
+        (the thresholds in the names follow ``add_threshold`` / ``add_s_threshold``).
+
     Checkpoints:
         ``save_hyperparameters(ignore=['net', 'objects', 'optimizer', 'scheduler'])`` stores ``net_config`` and
         every other setting as plain Python values; the state dict holds the net's weights (the object tables
