@@ -292,3 +292,25 @@ def test_logs_gl_renderer_and_no_context_at_import():
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "OpenGL renderer" in res.stderr
+
+
+def test_geometry_shader_fallback_matches_native_lines(monkeypatch, pulley):
+    # Forward-compatible GL contexts cannot draw wide lines: then quads come from a geometry shader.
+    import kspecpose.render.gl_backend as gb
+
+    R, t = poses(2)
+    lines = Renderer(H, W, edge_width=2.0).render([pulley], [1, 1], R, t, K)
+    monkeypatch.setattr(gb, "_wide_lines_work", lambda st: False)
+    quads = Renderer(H, W, edge_width=2.0).render([pulley], [1, 1], R, t, K)
+    for i in range(2):
+        a, b = lines.edges[i, 0].numpy() > 0.5, quads.edges[i, 0].numpy() > 0.5
+        assert (distance_transform_edt(~a)[b] <= 1.5).mean() > 0.98 and (distance_transform_edt(~b)[a] <= 1.5).mean() > 0.98
+        assert 0.7 < b.sum() / a.sum() < 1.4
+
+
+def test_contact_sheet(tmp_path, pulley, block):
+    from kspecpose.render.contact_sheet import COLUMNS, contact_sheet
+
+    sheet = contact_sheet([pulley, block], size=48)
+    assert sheet.dtype == np.uint8 and sheet.shape[1] > len(COLUMNS) * 48 and sheet.shape[0] > 2 * 48
+    assert sheet.std() > 20

@@ -65,27 +65,27 @@ def optical_flow(
         KORNIA_CHECK_SHAPE(depth_tgt, ["B", "1", "H", "W"])
         KORNIA_CHECK(tuple(depth_tgt.shape) == tuple(depth_src.shape), "depth_tgt must have the shape of depth_src")
 
-    dtype = torch.float64
+    # Float32 is ample here (1e-4 px at 1 m) and halves the memory traffic of this per-pixel map.
+    dtype = torch.float32
     dev = depth_src.device
-    Kd = K.to(dev, dtype)
+    Kd = K.to(dev, torch.float64)
+    R_rel = R_tgt.to(dev, torch.float64) @ R_src.to(dev, torch.float64).transpose(1, 2)
+    t_rel = t_tgt.to(dev, torch.float64) - (R_rel @ t_src.to(dev, torch.float64)[..., None])[..., 0]
+    # Target homogeneous pixel: K (R_rel z K^-1 [u, v, 1] + t_rel) = z M [u, v, 1] + b.
+    M = (Kd @ R_rel @ torch.linalg.inv(Kd)).to(dtype)
+    b = (Kd @ t_rel[..., None])[..., 0].to(dtype)
     z = depth_src[:, 0].to(dtype)
-    v, u = torch.meshgrid(torch.arange(H, device=dev, dtype=dtype), torch.arange(W, device=dev, dtype=dtype), indexing="ij")
-    fx, fy, cx, cy, s = Kd[:, 0, 0, None, None], Kd[:, 1, 1, None, None], Kd[:, 0, 2, None, None], Kd[:, 1, 2, None, None], Kd[:, 0, 1, None, None]
-    y = (v - cy) / fy
-    x = (u - cx - s * y) / fx
-    pts = torch.stack([x * z, y * z, z], -1).reshape(B, -1, 3)  # (B, HW, 3) source camera frame
-    Rs, ts = R_src.to(dev, dtype), t_src.to(dev, dtype)
-    Rt, tt = R_tgt.to(dev, dtype), t_tgt.to(dev, dtype)
-    R_rel = Rt @ Rs.transpose(1, 2)
-    t_rel = tt - (R_rel @ ts[..., None])[..., 0]
-    q = pts @ R_rel.transpose(1, 2) + t_rel[:, None]
-    zq = q[..., 2]
+    u = torch.arange(W, device=dev, dtype=dtype)[None, None, :]
+    v = torch.arange(H, device=dev, dtype=dtype)[None, :, None]
+
+    def row(r: int) -> torch.Tensor:
+        a = M[:, r, 0, None, None] * u + M[:, r, 1, None, None] * v + M[:, r, 2, None, None]
+        return z * a + b[:, r, None, None]
+
+    x2, y2, zq = row(0), row(1), row(2)
     front = zq > 1e-6
     zs = torch.where(front, zq, torch.ones_like(zq))
-    xq, yq = q[..., 0] / zs, q[..., 1] / zs
-    u2 = (Kd[:, None, 0, 0] * xq + Kd[:, None, 0, 1] * yq + Kd[:, None, 0, 2]).reshape(B, H, W)
-    v2 = (Kd[:, None, 1, 1] * yq + Kd[:, None, 1, 2]).reshape(B, H, W)
-    front = front.reshape(B, H, W)
+    u2, v2 = x2 / zs, y2 / zs
     valid = (z > 0) & front & (u2 > -0.5) & (u2 < W - 0.5) & (v2 > -0.5) & (v2 < H - 0.5)
     if depth_tgt is not None:
         ui = u2.round().clamp(0, W - 1).long()
@@ -93,7 +93,7 @@ def optical_flow(
         dt = depth_tgt[:, 0].to(dtype)
         d_at = torch.gather(dt.reshape(B, -1), 1, (vi * W + ui).reshape(B, -1)).reshape(B, H, W)
         tol = 0.01 * z if occlusion_tol is None else torch.full_like(z, float(occlusion_tol))
-        valid &= (d_at > 0) & (zq.reshape(B, H, W) <= d_at + tol)
+        valid &= (d_at > 0) & (zq <= d_at + tol)
     flow = torch.stack([u2 - u, v2 - v], 1)
     flow = torch.where(valid[:, None], flow, torch.zeros_like(flow))
-    return FlowOutput(flow=flow.to(depth_src.dtype if depth_src.is_floating_point() else torch.float32), valid=valid[:, None])
+    return FlowOutput(flow=flow, valid=valid[:, None])

@@ -35,12 +35,12 @@ from kspecpose.render.gl_shaders import (
     MESH_VS,
     SILHOUETTE_FS,
 )
-from kspecpose.render.instances import InstanceParams
+from kspecpose.render.instances import InstanceParams, group_by_mesh
 from kspecpose.render.mesh_data import MeshData
 
 _GL_CLIP_DISTANCE0 = 0x3000
-# Framebuffer side limit; llvmpipe and NVIDIA allow 16k, but clears and readbacks grow with area.
-_MAX_FB_SIDE = 4096
+# Tiles are stacked in one column, so a batch reads back straight into a (B, H, W) array.
+_MAX_FB_SIDE = 16384
 _MAX_GL_MODELS = 64
 
 
@@ -166,19 +166,32 @@ def _targets(st: GLState, fb_w: int, fb_h: int) -> dict:
     return st.get_or_create("targets", (fb_w, fb_h), make)
 
 
-def tile_grid(n: int, height: int, width: int) -> tuple[int, int, int]:
-    """Columns, rows and tiles per framebuffer for ``n`` images of ``height x width``.
+def max_tiles(st: GLState, height: int, width: int) -> int:
+    """How many ``height x width`` tiles fit in one framebuffer column on this GL implementation."""
+    limit = min(int(st.ctx.info.get("GL_MAX_TEXTURE_SIZE", 8192)), _MAX_FB_SIDE)
+    dims = st.ctx.info.get("GL_MAX_VIEWPORT_DIMS", (limit, limit))
+    limit = min(limit, int(dims[1]) if isinstance(dims, (tuple, list)) else limit)
+    if width > limit or height > limit:
+        raise ValueError(f"image size {height}x{width} exceeds this GL implementation's limit of {limit} px")
+    return max(1, limit // height)
 
-    Example:
-        >>> tile_grid(10, 240, 240)
-        (4, 3, 10)
-    """
-    max_cols = max(1, _MAX_FB_SIDE // width)
-    max_rows = max(1, _MAX_FB_SIDE // height)
-    per_fb = min(n, max_cols * max_rows)
-    cols = min(max_cols, max(1, math.ceil(math.sqrt(per_fb))))
-    rows = math.ceil(per_fb / cols)
-    return cols, rows, per_fb
+
+def _inside_tile(meshes: list[MeshData], p: InstanceParams, height: int, width: int) -> np.ndarray:
+    """(N,) bool: the bounding sphere projects strictly inside the image (conservatively)."""
+    c = torch.from_numpy(np.array([m.center for m in meshes], dtype=np.float64).reshape(-1, 3)).to(p.R.device)
+    r = torch.tensor([m.radius for m in meshes], dtype=torch.float64, device=p.R.device)
+    cc = (p.R @ c[..., None])[..., 0] + p.t
+    z = cc[:, 2]
+    ok = z > 1.05 * r
+    zs = torch.where(ok, z, torch.ones_like(z))
+    fx, fy, s = p.K[:, 0, 0], p.K[:, 1, 1], p.K[:, 0, 1]
+    u = fx * cc[:, 0] / zs + s * cc[:, 1] / zs + p.K[:, 0, 2]
+    v = fy * cc[:, 1] / zs + p.K[:, 1, 2]
+    # Off-axis spheres project to ellipses stretched radially by about 1 + tan^2 of the angle.
+    stretch = 1.0 + (cc[:, 0] ** 2 + cc[:, 1] ** 2) / (zs * zs)
+    rad = stretch * (torch.maximum(fx, fy) + s.abs()) * r / torch.sqrt((zs * zs - r * r).clamp_min(1e-12)) + 1.0
+    ok &= (u - rad > -0.5) & (u + rad < width - 0.5) & (v - rad > -0.5) & (v + rad < height - 0.5)
+    return ok.cpu().numpy()
 
 
 def _pack(p: InstanceParams, idx: torch.Tensor, tile_xy: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -258,38 +271,37 @@ def gl_render(
     e_out = np.zeros((num_images, height, width), dtype=bool) if edges else None
     if num_images == 0:
         return z_out, l_out, e_out
-    cols, rows, per_fb = tile_grid(num_images, height, width)
     tiles = p.tile.cpu().numpy()
-    mesh_ids = np.array([id(m) for m in meshes])
     with gl_lock():
         st = get_gl_state()
         ctx = st.ctx
         progs = _programs(st)
-        fb_w, fb_h = cols * width, rows * height
+        per_fb = min(num_images, max_tiles(st, height, width))
+        # Capacity in powers of two, so that batch sizes that vary a little share a framebuffer.
+        cap = min(max_tiles(st, height, width), 1 << max(0, math.ceil(math.log2(per_fb))))
+        fb_w, fb_h = width, cap * height
         tg = _targets(st, fb_w, fb_h)
         # Native lines are cheaper than geometry-shader quads on llvmpipe; width 1 always works.
         use_lines = edge_width <= 1.0 or _wide_lines_work(st)
-        for i in range(4):
-            ctx.enable_direct(_GL_CLIP_DISTANCE0 + i)
+        inside = _inside_tile(meshes, p, height, width)
         for start in range(0, num_images, per_fb):
             stop = min(num_images, start + per_fb)
             n_img = stop - start
-            used_rows = math.ceil(n_img / cols)
-            used_cols = cols if used_rows > 1 else n_img
-            vw, vh = used_cols * width, used_rows * height
+            vw, vh = width, n_img * height
             sel = np.nonzero((tiles >= start) & (tiles < stop))[0]
-            groups: dict[int, list[int]] = {}
-            for i in sel:
-                groups.setdefault(int(mesh_ids[i]), []).append(int(i))
             draws = []
-            for members in groups.values():
+            for members in group_by_mesh(meshes, sel):
                 idx = torch.as_tensor(members, dtype=torch.long, device=p.R.device)
                 local = tiles[members] - start
-                tile_xy = np.stack([(local % cols) * width, (local // cols) * height], 1)
+                tile_xy = np.stack([np.zeros_like(local), local * height], 1)
                 g = _gl_mesh(st, meshes[members[0]], len(members))
                 g.inst.write(_pack(p, idx, tile_xy, height, width).tobytes())
                 draws.append((g, len(members)))
 
+            # Tile clipping costs ~15%; skip it when every object projects inside its own tile.
+            clip = not bool(inside[sel].all())
+            for i in range(4):
+                (ctx.enable_direct if clip else ctx.disable_direct)(_GL_CLIP_DISTANCE0 + i)
             fbo_z = tg["fbo_z"]
             fbo_z.use()
             fbo_z.viewport = (0, 0, fb_w, fb_h)
@@ -311,20 +323,18 @@ def gl_render(
             if edges:
                 _edge_passes(ctx, progs, tg, draws, fb_w, fb_h, vw, vh, width, height, edge_width, use_lines)
 
+            # Window rows are image rows (no y flip) and tiles are stacked: read straight into (n, H, W).
             if labels:
-                zl = np.empty((vh, vw, 2), dtype=np.float32)
+                zl = np.empty((n_img, height, width, 2), dtype=np.float32)
                 fbo_z.read_into(zl, viewport=(0, 0, vw, vh), components=2, dtype="f4")
-                zl = _untile(zl, used_rows, used_cols, height, width)
-                z_out[start:stop] = zl[:n_img, ..., 0]
-                l_out[start:stop] = zl[:n_img, ..., 1]
+                z_out[start:stop] = zl[..., 0]
+                l_out[start:stop] = zl[..., 1]
             else:
-                zl = np.empty((vh, vw, 1), dtype=np.float32)
-                fbo_z.read_into(zl, viewport=(0, 0, vw, vh), components=1, dtype="f4")
-                z_out[start:stop] = _untile(zl, used_rows, used_cols, height, width)[:n_img, ..., 0]
+                fbo_z.read_into(z_out[start:stop], viewport=(0, 0, vw, vh), components=1, dtype="f4")
             if edges:
-                ed = np.empty((vh, vw, 1), dtype=np.uint8)
+                ed = np.empty((n_img, height, width), dtype=np.uint8)
                 tg["fbo_e"].read_into(ed, viewport=(0, 0, vw, vh), components=1, dtype="f1")
-                e_out[start:stop] = _untile(ed, used_rows, used_cols, height, width)[:n_img, ..., 0] > 127
+                e_out[start:stop] = ed > 127
     return z_out, l_out, e_out
 
 
@@ -362,8 +372,3 @@ def _edge_passes(ctx, progs, tg, draws, fb_w, fb_h, vw, vh, width, height, edge_
     ps["radius2"].value = r * r + 1e-6
     fbo_e.viewport = (0, 0, vw, vh)
     progs["vao_sil"].render(vertices=3)
-
-
-def _untile(a: np.ndarray, rows: int, cols: int, height: int, width: int) -> np.ndarray:
-    c = a.shape[-1]
-    return a.reshape(rows, height, cols, width, c).transpose(0, 2, 1, 3, 4).reshape(rows * cols, height, width, c)

@@ -126,11 +126,30 @@ void main() {
 }
 """
 
+# The edge visibility rule (see edges.py): at most tol behind the farthest surface of the 3x3
+# pixels around the centreline pixel, or next to background.
+_EDGE_VISIBLE = """
+uniform sampler2D z_tex;
+bool edge_visible(ivec2 ci, ivec2 lo, ivec2 hi, float z_edge, float tol) {
+    float zmax = 0.0;
+    for (int dy = -1; dy <= 1; ++dy)
+        for (int dx = -1; dx <= 1; ++dx) {
+            float z = texelFetch(z_tex, clamp(ci + ivec2(dx, dy), lo, hi), 0).r;
+            if (z <= 0.0) return true;
+            zmax = max(zmax, z);
+        }
+    return z_edge <= zmax + tol;
+}
+"""
+
 # Visibility is decided at the centreline pixel, not at each fragment of the widened line,
 # so wide lines do not get clipped by the surfaces next to the crease.
-EDGE_FS = """
+EDGE_FS = (
+    """
 #version 330
-uniform sampler2D z_tex;
+"""
+    + _EDGE_VISIBLE
+    + """
 in float v_z;
 noperspective in float v_off;
 flat in vec2 v_n;
@@ -142,18 +161,11 @@ void main() {
     ivec2 ci = ivec2(floor(c));
     ivec2 lo = ivec2(v_tile.xy);
     ivec2 hi = lo + ivec2(v_tile.zw) - 1;
-    float zmax = 0.0;
-    bool bg = false;
-    for (int dy = -1; dy <= 1; ++dy)
-        for (int dx = -1; dx <= 1; ++dx) {
-            float z = texelFetch(z_tex, clamp(ci + ivec2(dx, dy), lo, hi), 0).r;
-            bg = bg || (z <= 0.0);
-            zmax = max(zmax, z);
-        }
-    if (!bg && v_z > zmax + v_tol) discard;
+    if (!edge_visible(ci, lo, hi, v_z, v_tol)) discard;
     f_edge = 1.0;
 }
 """
+)
 
 FULLSCREEN_VS = """
 #version 330
@@ -212,6 +224,15 @@ void main() {
     float fa = dot(na, a), fb = dot(nb, a);
     // On a closed mesh a sharp edge between two back faces is hidden: skip it early.
     bool draw = (in_sharp > 0.5 && (closed == 0 || fa < 0.0 || fb < 0.0)) || fa * fb < 0.0;
+    v_z = a.z;
+    v_tile = i_tile;
+    v_tol = i_misc.x;
+    if (!draw) {
+        // Outside the clip volume: the clipper drops the line.
+        gl_Position = vec4(0.0, 0.0, 2.0, 1.0);
+        v_line = vec4(0.0);
+        return;
+    }
     float n = i_k2.y, f = i_k2.z;
     float U = i_k.x * a.x + i_k2.x * a.y + i_k.z * a.z;
     float V = i_k.y * a.y + i_k.w * a.z;
@@ -219,7 +240,6 @@ void main() {
                        2.0 * (V + (i_tile.y + 0.5) * a.z) / fb_size.y - a.z,
                        (f + n) / (f - n) * a.z - 2.0 * f * n / (f - n),
                        a.z);
-    if (!draw) gl_Position = vec4(0.0, 0.0, 2.0, 1.0);
     gl_ClipDistance[0] = U + 0.5 * a.z;
     gl_ClipDistance[1] = (i_tile.z - 0.5) * a.z - U;
     gl_ClipDistance[2] = V + 0.5 * a.z;
@@ -231,16 +251,16 @@ void main() {
     ac.z = max(ac.z, n);
     bc.z = max(bc.z, n);
     v_line = vec4(window(ac), window(bc));
-    v_z = a.z;
-    v_tile = i_tile;
-    v_tol = i_misc.x;
 }
 """
 )
 
-EDGE_LINE_FS = """
+EDGE_LINE_FS = (
+    """
 #version 330
-uniform sampler2D z_tex;
+"""
+    + _EDGE_VISIBLE
+    + """
 in float v_z;
 flat in vec4 v_line;
 flat in vec4 v_tile;
@@ -254,15 +274,8 @@ void main() {
     vec2 a = v_line.xy, d = v_line.zw - v_line.xy;
     float s = clamp(dot(gl_FragCoord.xy - a, d) / max(dot(d, d), 1e-12), 0.0, 1.0);
     ivec2 ci = ivec2(floor(a + s * d));
-    float zmax = 0.0;
-    bool bg = false;
-    for (int dy = -1; dy <= 1; ++dy)
-        for (int dx = -1; dx <= 1; ++dx) {
-            float z = texelFetch(z_tex, clamp(ci + ivec2(dx, dy), lo, hi), 0).r;
-            bg = bg || (z <= 0.0);
-            zmax = max(zmax, z);
-        }
-    if (!bg && v_z > zmax + v_tol) discard;
+    if (!edge_visible(ci, lo, hi, v_z, v_tol)) discard;
     f_edge = 1.0;
 }
 """
+)

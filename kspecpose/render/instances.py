@@ -72,3 +72,17 @@ def instance_params(
     label = (idx + 1).double() if scene else torch.ones(n, dtype=torch.float64, device=dev)
     tile = torch.zeros(n, dtype=torch.long, device=dev) if scene else idx
     return InstanceParams(R=R, t=t, K=K, near=near, far=far, tol=tol, label=label, tile=tile)
+
+
+def group_by_mesh(meshes: list[MeshData], indices=None) -> list[list[int]]:
+    """Instance indices grouped by mesh (first-seen order): one draw per group.
+
+    Example:
+        >>> a, b = object(), object()
+        >>> group_by_mesh([a, b, a])
+        [[0, 2], [1]]
+    """
+    groups: dict[int, list[int]] = {}
+    for i in range(len(meshes)) if indices is None else indices:
+        groups.setdefault(id(meshes[int(i)]), []).append(int(i))
+    return list(groups.values())

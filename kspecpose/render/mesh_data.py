@@ -112,6 +112,9 @@ def build_mesh_data(model: ObjectModel, sharp_angle_deg: float) -> MeshData:
     edge_vertices = np.concatenate([adj_edges, lone], axis=0)
     edge_normals = np.concatenate([normals, np.zeros((len(lone), 2, 3))], axis=0)
     edge_sharp = np.concatenate([adj_sharp, np.ones(len(lone), dtype=bool)])
+    # Sharp edges first: neighbouring shader invocations then take the same branch.
+    order = np.argsort(~edge_sharp, kind="stable")
+    edge_vertices, edge_normals, edge_sharp = edge_vertices[order], edge_normals[order], edge_sharp[order]
 
     lo, hi = verts.min(0), verts.max(0)
     center = 0.5 * (lo + hi)

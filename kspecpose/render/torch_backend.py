@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from kspecpose.render.edges import silhouette_from_labels
-from kspecpose.render.instances import InstanceParams
+from kspecpose.render.instances import InstanceParams, group_by_mesh
 from kspecpose.render.mesh_data import MeshData
 
 # Pixel-face candidate pairs (or edge samples) processed per chunk: bounds peak memory.
@@ -77,44 +77,71 @@ def _rasterise_group(
     ii, ff = torch.nonzero(ok, as_tuple=True)
     if len(ii) == 0:
         return
-    counts = (bw[ii, ff] * bh[ii, ff]).long()
-    # Chunk the faces so that no chunk enumerates more than _MAX_PAIRS pixels.
+    # Scanline spans: one (face, row) pair per covered row, then only the pixels between the
+    # triangle's edges on that row (bounding boxes of thin triangles are mostly empty).
+    rows = bh[ii, ff].long()
+    for rs, re_ in _chunks(rows, _MAX_PAIRS):
+        rep = _expand(rows[rs:re_])
+        fi, fj = ii[rs:re_][rep[0]], ff[rs:re_][rep[0]]
+        py = y0[fi, fj] + rep[1].double()
+        p = uv[fi, fj]  # (P, 3, 2)
+        pa, pb = p, p.roll(-1, dims=1)
+        dy = pb[..., 1] - pa[..., 1]
+        tt = (py[:, None] - pa[..., 1]) / torch.where(dy == 0, torch.ones_like(dy), dy)
+        cross = (dy != 0) & (tt >= 0) & (tt <= 1)
+        xs = pa[..., 0] + tt * (pb[..., 0] - pa[..., 0])
+        xl = torch.where(cross, xs, torch.full_like(xs, math.inf)).amin(1)
+        xr = torch.where(cross, xs, torch.full_like(xs, -math.inf)).amax(1)
+        sx0 = (xl - 1e-6).ceil().clamp(0, width - 1)
+        sx1 = (xr + 1e-6).floor().clamp(-1, width - 1)
+        span = (sx1 - sx0 + 1).clamp_min(0).long()
+        for ps, pe in _chunks(span, _MAX_PAIRS):
+            prep = _expand(span[ps:pe])
+            k = ps + prep[0]
+            px = sx0[k] + prep[1].double()
+            qy = py[k]
+            q = p[k]
+            ar = area[fi[k], fj[k]]
+            w0 = ((q[:, 1, 0] - px) * (q[:, 2, 1] - qy) - (q[:, 1, 1] - qy) * (q[:, 2, 0] - px)) / ar
+            w1 = ((q[:, 2, 0] - px) * (q[:, 0, 1] - qy) - (q[:, 2, 1] - qy) * (q[:, 0, 0] - px)) / ar
+            w2 = 1.0 - w0 - w1
+            zz = zt[fi[k], fj[k]]
+            # Perspective-correct depth: 1/z is affine in screen space.
+            z = 1.0 / (w0 / zz[:, 0] + w1 / zz[:, 1] + w2 / zz[:, 2])
+            inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & (z > 0)
+            pose = fi[k]
+            lin = (img[pose] * height + qy.long()) * width + px.long()
+            lin, z, lab = lin[inside], z[inside], label[pose][inside]
+            zbuf.scatter_reduce_(0, lin, z, reduce="amin", include_self=True)
+            win = z <= zbuf[lin]
+            lbuf[lin[win]] = lab[win]
+
+
+def _chunks(counts: torch.Tensor, max_total: int) -> list[tuple[int, int]]:
+    """Split ``counts`` into consecutive ranges whose sums stay under ``max_total`` (one item at least)."""
+    if len(counts) == 0:
+        return []
     csum = counts.cumsum(0)
     bounds = [0]
     while bounds[-1] < len(counts):
         base = csum[bounds[-1] - 1] if bounds[-1] > 0 else 0
-        nxt = int(torch.searchsorted(csum, base + _MAX_PAIRS, right=True))
+        nxt = int(torch.searchsorted(csum, base + max_total, right=True))
         bounds.append(max(nxt, bounds[-1] + 1))
-    for s, e in zip(bounds[:-1], bounds[1:]):
-        ci, cf, cc = ii[s:e], ff[s:e], counts[s:e]
-        rep = torch.repeat_interleave(torch.arange(len(ci), device=R.device), cc)
-        start = torch.cumsum(cc, 0) - cc
-        off = torch.arange(len(rep), device=R.device) - start[rep]
-        bwr = bw[ci, cf].long()[rep]
-        px = x0[ci, cf][rep] + (off % bwr).double()
-        py = y0[ci, cf][rep] + torch.div(off, bwr, rounding_mode="floor").double()
-        p = uv[ci, cf][rep]  # (P, 3, 2)
-        ar = area[ci, cf][rep]
-        w0 = ((p[:, 1, 0] - px) * (p[:, 2, 1] - py) - (p[:, 1, 1] - py) * (p[:, 2, 0] - px)) / ar
-        w1 = ((p[:, 2, 0] - px) * (p[:, 0, 1] - py) - (p[:, 2, 1] - py) * (p[:, 0, 0] - px)) / ar
-        w2 = 1.0 - w0 - w1
-        inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
-        if not bool(inside.any()):
-            continue
-        zz = zt[ci, cf][rep]
-        # Perspective-correct depth: 1/z is affine in screen space.
-        z = 1.0 / (w0 / zz[:, 0] + w1 / zz[:, 1] + w2 / zz[:, 2])
-        inside &= z > 0
-        lin = (img[ci][rep] * height + py.long()) * width + px.long()
-        lin, z, lab = lin[inside], z[inside], label[ci][rep][inside]
-        zbuf.scatter_reduce_(0, lin, z, reduce="amin", include_self=True)
-        win = z <= zbuf[lin]
-        lbuf[lin[win]] = lab[win]
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
+def _expand(counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """For counts c_i: (item index, 0..c_i-1 offset) of every one of the sum(c_i) elements."""
+    item = torch.repeat_interleave(torch.arange(len(counts), device=counts.device), counts)
+    start = torch.cumsum(counts, 0) - counts
+    off = torch.arange(len(item), device=counts.device) - start[item]
+    return item, off
 
 
 def _edges_group(
     tm: dict, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, near: torch.Tensor, tol: torch.Tensor,
     img: torch.Tensor, zmax: torch.Tensor, ebuf: torch.Tensor, height: int, width: int, edge_width: float,
+    closed: bool = False,
 ) -> None:
     """Draw the visible sharp edges and contours of one model at n poses into flat ``ebuf``."""
     if len(tm["ev"]) == 0:
@@ -124,7 +151,11 @@ def _edges_group(
     pc = torch.einsum("nij,ej->nei", R, tm["v"][ev.reshape(-1)]).reshape(n, -1, 2, 3) + t[:, None, None]
     nc = torch.einsum("nij,ekj->neki", R, tm["en"])  # (n, E, 2, 3)
     facing = (nc * pc[:, :, :1]).sum(-1)  # (n, E, 2)
-    draw = tm["es"][None] | (facing[..., 0] * facing[..., 1] < 0)
+    sharp = tm["es"][None]
+    if closed:
+        # As in GL: on a closed mesh a sharp edge between two back faces is hidden anyway.
+        sharp = sharp & ((facing[..., 0] < 0) | (facing[..., 1] < 0))
+    draw = sharp | (facing[..., 0] * facing[..., 1] < 0)
     a, b = pc[:, :, 0], pc[:, :, 1]
     zn = near[:, None, None]
     draw &= (a[..., 2] >= zn[..., 0]) | (b[..., 2] >= zn[..., 0])
@@ -162,20 +193,12 @@ def _edges_group(
     rad = math.ceil(h + _SAMPLE_STEP)
     rng = torch.arange(-rad, rad + 1, device=R.device, dtype=torch.float64)
     grid = torch.stack(torch.meshgrid(rng, rng, indexing="xy"), -1).reshape(-1, 2)
-    csum = n_along.cumsum(0)
-    bounds = [0]
-    per = max(1, _MAX_PAIRS // len(grid))
-    while bounds[-1] < len(n_along):
-        base = csum[bounds[-1] - 1] if bounds[-1] > 0 else 0
-        nxt = int(torch.searchsorted(csum, base + per, right=True))
-        bounds.append(max(nxt, bounds[-1] + 1))
     tol_i = tol[ii]
-    for s, e in zip(bounds[:-1], bounds[1:]):
+    for s, e in _chunks(n_along, max(1, _MAX_PAIRS // len(grid))):
         cnt = n_along[s:e]
-        rep = torch.repeat_interleave(torch.arange(s, e, device=R.device), cnt)
-        start = torch.cumsum(cnt, 0) - cnt
-        k = torch.arange(len(rep), device=R.device) - (start - 0)[rep - s]
-        step = (L[rep] + 2 * h) / (cnt[rep - s] - 1).clamp_min(1).double()
+        item, k = _expand(cnt)
+        rep = s + item
+        step = (L[rep] + 2 * h) / (cnt[item] - 1).clamp_min(1).double()
         along = -h + k.double() * step
         sfrac = (along / L[rep].clamp_min(1e-9)).clamp(0, 1)
         z = 1.0 / ((1 - sfrac) / za[rep] + sfrac / zb[rep])
@@ -219,10 +242,8 @@ def torch_render(
     n_pix = num_images * height * width
     zbuf = torch.full((n_pix,), math.inf, dtype=torch.float64, device=dev)
     lbuf = torch.zeros(n_pix, dtype=torch.float64, device=dev)
-    groups: dict[int, list[int]] = {}
-    for i, m in enumerate(meshes):
-        groups.setdefault(id(m), []).append(i)
-    for members in groups.values():
+    groups = group_by_mesh(meshes)
+    for members in groups:
         idx = torch.as_tensor(members, dtype=torch.long, device=dev)
         tm = _tensor_cache(meshes[members[0]], dev)
         _rasterise_group(
@@ -237,11 +258,12 @@ def torch_render(
         zinf = zbuf.view(num_images, 1, height, width)
         zmax = F.max_pool2d(F.pad(zinf, (1, 1, 1, 1), mode="replicate"), 3, stride=1).reshape(-1)
         ebuf = torch.zeros(n_pix, dtype=torch.float32, device=dev)
-        for members in groups.values():
+        for members in groups:
             idx = torch.as_tensor(members, dtype=torch.long, device=dev)
             tm = _tensor_cache(meshes[members[0]], dev)
             _edges_group(
-                tm, p.R[idx], p.t[idx], p.K[idx], p.near[idx], p.tol[idx], p.tile[idx], zmax, ebuf, height, width, edge_width
+                tm, p.R[idx], p.t[idx], p.K[idx], p.near[idx], p.tol[idx], p.tile[idx], zmax, ebuf, height, width, edge_width,
+                closed=meshes[members[0]].closed,
             )
         e_img = ebuf.view(num_images, height, width)
         # As in GL: closed meshes' silhouettes are among their contours; others use the mask outline.

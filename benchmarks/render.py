@@ -1,0 +1,164 @@
+"""Renderer throughput at 240x240: renders/s per mesh size, output, backend, single vs batched.
+
+Also times a trimesh ray-casting baseline (mask + depth) in the same run and
+prints the ratio against the target: GL mask+depth+edges batched on the ~5k-face
+mesh >= 2x the baseline and >= 250 renders/s.
+
+    python benchmarks/render.py            # full table (a few minutes on 2 cores)
+    python benchmarks/render.py --quick    # shorter timing windows
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+from kspecpose.render import Renderer, optical_flow, render_rgb
+from kspecpose.render.sample_meshes import pulley_model
+
+SIZE = 240
+FOCAL = 480.0
+
+
+def machine() -> str:
+    cpu = platform.processor() or "?"
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    from kspecpose.render.gl_context import get_gl_state
+
+    st = get_gl_state()
+    return (
+        f"{platform.platform()} | {cpu} | {os.cpu_count()} logical CPUs | torch {torch.__version__} "
+        f"({torch.get_num_threads()} threads) | GL_RENDERER {st.renderer} | GL {st.ctx.info.get('GL_VERSION')}"
+    )
+
+
+def load() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "?"
+
+
+def random_poses(n: int, diameter: float, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=1, keepdim=True)
+    w, x, y, z = q.unbind(1)
+    R = torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        ],
+        1,
+    ).reshape(n, 3, 3)
+    # The object spans ~60% of the crop, as in a refiner crop.
+    zc = FOCAL * diameter / (0.6 * SIZE)
+    t = torch.zeros(n, 3, dtype=torch.float64)
+    t[:, 2] = zc
+    t[:, :2] = (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * 0.1 * diameter
+    return R, t
+
+
+def rate(fn, per_call: int, budget_s: float, min_calls: int = 2) -> float:
+    fn()  # warm-up (context, buffers, JIT)
+    calls, t0 = 0, time.perf_counter()
+    while calls < min_calls or time.perf_counter() - t0 < budget_s:
+        fn()
+        calls += 1
+    return calls * per_call / (time.perf_counter() - t0)
+
+
+def raycast_fns(mesh, R, t, K):
+    """Two trimesh baselines for mask + depth of one pose: intersects_location, and intersects_first + plane depth."""
+    v, u = np.mgrid[0:SIZE, 0:SIZE]
+    d = (np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(SIZE * SIZE)])).T
+    o = np.zeros_like(d)
+    m = mesh.copy()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    m.apply_transform(T)
+    m.ray.intersects_first(o[:1], d[:1])  # build the BVH outside the timing
+    normals, origins = m.face_normals, m.triangles[:, 0]
+
+    def location():
+        loc, ray, _ = m.ray.intersects_location(o, d, multiple_hits=False)
+        depth = np.zeros(SIZE * SIZE)
+        depth[ray] = loc[:, 2]
+        return depth
+
+    def first():
+        tri = m.ray.intersects_first(o, d)
+        hit = tri >= 0
+        n, p = normals[tri[hit]], origins[tri[hit]]
+        depth = np.zeros(SIZE * SIZE)
+        # Ray o + s d with o = 0 meets the plane n.(x - p) = 0 at s = n.p / n.d; z = s * d_z = s.
+        depth[hit] = (n * p).sum(1) / (n * d[hit]).sum(1)
+        return depth
+
+    # The BVH is reused across calls, as a data pipeline would do for one pose set.
+    location()
+    return location, first
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="shorter timing windows")
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--faces", type=int, nargs="*", default=[1000, 5000, 50000])
+    args = ap.parse_args()
+    budget = 1.0 if args.quick else 3.0
+    B = args.batch
+    K = torch.tensor([[FOCAL, 0.0, (SIZE - 1) / 2], [0.0, FOCAL, (SIZE - 1) / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    print("machine:", machine())
+    print(f"load average at start: {load()}   image {SIZE}x{SIZE}, batch {B}")
+    print(f"{'faces':>7} {'backend':>8} {'output':>18} {'single/s':>10} {'batched/s':>10}")
+    results: dict = {}
+    for nf in args.faces:
+        model = pulley_model(nf)
+        faces = len(model.mesh.faces)
+        R, t = random_poses(B, model.diameter)
+        for backend in ("gl", "torch"):
+            r = Renderer(SIZE, SIZE, backend=backend)
+            for out_name, edges in (("mask+depth", False), ("mask+depth+edges", True)):
+                b_budget = budget if backend == "gl" or faces < 20000 else budget / 2
+                single = rate(lambda: r.render([model], [1], R[:1], t[:1], K, edges=edges), 1, b_budget / 2)
+                batched = rate(lambda: r.render([model], [1] * B, R, t, K, edges=edges), B, b_budget, min_calls=1)
+                results[(faces, backend, out_name)] = (single, batched)
+                print(f"{faces:>7} {backend:>8} {out_name:>18} {single:>10.1f} {batched:>10.1f}", flush=True)
+        rgb = rate(lambda: render_rgb([model], [1], R[:1], t[:1], K, SIZE, SIZE, seed=0), 1, budget / 2)
+        print(f"{faces:>7} {'gl':>8} {'rgb (3x SSAA)':>18} {rgb:>10.1f} {'-':>10}", flush=True)
+        loc, first = raycast_fns(model.mesh, R[0].numpy(), t[0].numpy(), K.numpy())
+        rc_loc = rate(loc, 1, budget / 2)
+        rc_first = rate(first, 1, budget / 2)
+        results[(faces, "raycast")] = max(rc_loc, rc_first)
+        print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {rc_loc:>10.1f} {'-':>10}   (intersects_location)")
+        print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {rc_first:>10.1f} {'-':>10}   (intersects_first + plane depth)")
+    depth = Renderer(SIZE, SIZE).render([model], [1] * B, R, t, K, edges=False).depth
+    R2, t2 = random_poses(B, model.diameter, seed=1)
+    fl = rate(lambda: optical_flow(depth, R, t, R2, t2, K, depth_tgt=depth), B, budget)
+    print(f"{'-':>7} {'torch':>8} {'optical_flow':>18} {'-':>10} {fl:>10.1f}")
+    print(f"load average at end: {load()}")
+    five = min((f for f in {k[0] for k in results if len(k) == 3}), key=lambda f: abs(f - 5000), default=None)
+    if five is not None:
+        gl_b = results[(five, "gl", "mask+depth+edges")][1]
+        base = results[(five, "raycast")]
+        print(
+            f"target ({five} faces): GL mask+depth+edges batched {gl_b:.1f}/s = {gl_b / base:.2f}x the fastest "
+            f"ray-cast mask+depth ({base:.1f}/s); targets >= 2x and >= 250/s: "
+            f"{'met' if gl_b >= 2 * base and gl_b >= 250 else 'NOT met'}"
+        )
+
+
+if __name__ == "__main__":
+    main()
