@@ -1,0 +1,37 @@
+# Stage 1 (detection): a torchvision detector trained from scratch on the synthetic images; nothing is downloaded.
+# Labels are obj_ids (0 = background), so num_classes must exceed the largest obj_id: 6 for the built-in parts 1..5,
+# e.g. 31 for T-LESS. Boxes follow kspecpose's pixel-centre convention; the module converts for torchvision.
+_target_: kspecpose.lit.DetectorModule
+
+net:
+  _target_: kspecpose.models.build_detector
+  # fasterrcnn_mobilenet_v3_large_320_fpn | fasterrcnn_mobilenet_v3_large_fpn | fcos_resnet18_fpn | retinanet_resnet18_fpn
+  # | fcos_resnet50_fpn | retinanet_resnet50_fpn(_v2) | fasterrcnn_resnet50_fpn(_v2)   (see benchmarks/detector.py)
+  arch: fasterrcnn_mobilenet_v3_large_320_fpn
+  num_classes: 6
+  weights: null                     # or a local file: a state dict, {'model': ...}, or a detect.ckpt
+  trainable_backbone_layers: null   # with weights: train only the last N backbone stages
+  min_size: null                    # resize: short side -> min_size, long side <= max_size (null: the arch's own)
+  max_size: null
+  anchor_sizes: null                # Faster R-CNN: e.g. [16, 32, 64, 128, 256] for small parts
+  score_thresh: 0.05                # low, so that mAP sees the whole precision-recall curve
+  nms_thresh: 0.5
+  detections_per_img: 100
+  roi_samples_per_image: 128        # Faster R-CNN box-head samples (torchvision: 512); halves the CPU step
+
+optimizer:
+  _target_: torch.optim.AdamW
+  _partial_: true
+  lr: 1.0e-3
+  weight_decay: 1.0e-4
+
+scheduler:
+  _target_: torch.optim.lr_scheduler.CosineAnnealingLR
+  _partial_: true
+  T_max: ${trainer.max_epochs}
+scheduler_interval: epoch
+
+score_threshold: 0.5      # DetectorModule.detect's default cut for the pipeline (mAP uses every detection)
+min_box_size: 1.0         # GT boxes thinner than this (pixels) are not trained on
+class_metrics: false      # true: also val/map/obj_XX, val/mar_100/obj_XX
+map_backend: pycocotools  # or faster_coco_eval
