@@ -178,6 +178,12 @@ def test_fit_logs_per_iteration_metrics_and_resumes_in_phase(models, tmp_path):
     loaded = RefinerModule.load_from_checkpoint(ckpt, objects=models)
     assert loaded.phase == 2 and loaded.net.config == module.net.config
     assert torch.load(ckpt, weights_only=False)["refine_phase"] == 2
+    # The loaded module makes a full-image refiner (what PoseEstimator and `kspecpose evaluate` use).
+    full = make_refine_batch(models, 2, 2, seed=3)
+    refiner = loaded.make_refiner(n_iter=2, crop_size=64)
+    image = torch.rand(2, 3, 128, 128)
+    res = refiner(image, full.K, full.obj_id, full.R_init, full.t_init)
+    assert res.R_iters.shape == (3, 2, 3, 3) and not loaded.net.training
 
     probe = _PhaseProbe()
     resumed = _module(models, n_iter_train=2, n_iter_test=1)

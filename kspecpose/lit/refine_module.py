@@ -130,6 +130,8 @@ class RefinerModule(pl.LightningModule):
         scheduler_interval: ``'epoch'`` or ``'step'``; scheduler_monitor: metric for ``ReduceLROnPlateau``.
         net_config: the net's constructor arguments (filled in from ``net``, saved in checkpoints).
         init_checkpoint: a checkpoint (e.g. ``refine_pretrain``'s) whose ``net.*`` weights start this run.
+        crop_size, crop_pad: the crops the data were made with (side ``S`` and the box padding around the
+            projected diameter), for :meth:`make_refiner`; training and validation take ``S`` from the batches.
 
     Metrics (``{split}`` is ``val`` or ``test``; ``it{k}`` is after ``k`` iterations, ``it0`` the initial pose):
         ``{split}/add_0.1d``, ``{split}/add_s_0.01d``, ``{split}/rot_err_deg``, ``{split}/trans_err_mm`` after the
@@ -176,6 +178,8 @@ class RefinerModule(pl.LightningModule):
         scheduler_monitor: str | None = None,
         net_config: dict[str, Any] | None = None,
         init_checkpoint: str | None = None,
+        crop_size: int = 240,
+        crop_pad: float = 1.5,
     ) -> None:
         super().__init__()
         KORNIA_CHECK(int(phase) in (1, 2), f"RefinerModule: phase must be 1 or 2, got {phase}")
@@ -275,11 +279,45 @@ class RefinerModule(pl.LightningModule):
                 self.models,
                 n_iter=hp.n_iter_test,
                 crop_size=crop_size,
+                pad=float(hp.crop_pad),
                 render_backend=hp.render_backend,
                 edge_width=hp.edge_width,
                 sharp_angle_deg=hp.sharp_angle_deg,
             )
         return self._refiners[crop_size]
+
+    def make_refiner(
+        self,
+        n_iter: int | None = None,
+        render_backend: str | None = None,
+        post: Any | None = None,
+        crop_size: int | None = None,
+        renderer: Any | None = None,
+    ) -> Refiner:
+        """A stand-alone :class:`~kspecpose.refine.Refiner` for full images with this module's net (in eval mode).
+
+        Args:
+            n_iter: iterations (default ``n_iter_test``).
+            render_backend: default the module's ``render_backend``.
+            post: an optional post-step, e.g. :class:`~kspecpose.refine.EdgeAlignRefiner`.
+            crop_size: default the training crops' ``crop_size``.
+            renderer: a renderer to use instead of a new one.
+        """
+        self._need_objects()
+        hp = self.hparams
+        self.net.eval()
+        return Refiner(
+            self.net,
+            self.models,
+            n_iter=hp.n_iter_test if n_iter is None else int(n_iter),
+            crop_size=int(hp.crop_size if crop_size is None else crop_size),
+            pad=float(hp.crop_pad),
+            renderer=renderer,
+            render_backend=render_backend or hp.render_backend,
+            edge_width=hp.edge_width,
+            sharp_angle_deg=hp.sharp_angle_deg,
+            post=post,
+        )
 
     # ------------------------------------------------------------------ losses
     def _pose_loss(self, R: torch.Tensor, t: torch.Tensor, batch: Any) -> torch.Tensor:
