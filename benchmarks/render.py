@@ -35,7 +35,7 @@ def machine() -> str:
         pass
     from kspecpose.render.gl_context import get_gl_state
 
-    st = get_gl_state()
+    st = get_gl_state()  # renderer name and version strings were read when the context was made
     return (
         f"{platform.platform()} | {cpu} | {os.cpu_count()} logical CPUs | torch {torch.__version__} "
         f"({torch.get_num_threads()} threads) | GL_RENDERER {st.renderer} | GL {st.ctx.info.get('GL_VERSION')}"
@@ -70,13 +70,14 @@ def random_poses(n: int, diameter: float, seed: int = 0) -> tuple[torch.Tensor, 
     return R, t
 
 
-def rate(fn, per_call: int, budget_s: float, min_calls: int = 2) -> float:
+def rate(fn, per_call: int, budget_s: float, min_calls: int = 2) -> tuple[float, float]:
+    """(renders per wall second, renders per CPU second of this process, all threads)."""
     fn()  # warm-up (context, buffers, JIT)
-    calls, t0 = 0, time.perf_counter()
+    calls, t0, c0 = 0, time.perf_counter(), time.process_time()
     while calls < min_calls or time.perf_counter() - t0 < budget_s:
         fn()
         calls += 1
-    return calls * per_call / (time.perf_counter() - t0)
+    return calls * per_call / (time.perf_counter() - t0), calls * per_call / (time.process_time() - c0)
 
 
 def raycast_fns(mesh, R, t, K):
@@ -116,13 +117,23 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="shorter timing windows")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--faces", type=int, nargs="*", default=[1000, 5000, 50000])
+    ap.add_argument(
+        "--torch-threads", type=int, default=1,
+        help="torch intra-op threads (1: on 2 shared cores, more threads mostly spin in OpenMP barriers)",
+    )
     args = ap.parse_args()
+    torch.set_num_threads(args.torch_threads)
     budget = 1.0 if args.quick else 3.0
     B = args.batch
     K = torch.tensor([[FOCAL, 0.0, (SIZE - 1) / 2], [0.0, FOCAL, (SIZE - 1) / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
     print("machine:", machine())
     print(f"load average at start: {load()}   image {SIZE}x{SIZE}, batch {B}")
-    print(f"{'faces':>7} {'backend':>8} {'output':>18} {'single/s':>10} {'batched/s':>10}")
+    print("renders/s: wall clock, and in brackets per CPU-second of this process (less sensitive to other load)")
+    print(f"{'faces':>7} {'backend':>8} {'output':>18} {'single/s':>18} {'batched/s':>18}")
+
+    def fmt(r) -> str:
+        return f"{r[0]:8.1f} [{r[1]:7.1f}]" if r else f"{'-':>18}"
+
     results: dict = {}
     for nf in args.faces:
         model = pulley_model(nf)
@@ -130,34 +141,36 @@ def main() -> None:
         R, t = random_poses(B, model.diameter)
         for backend in ("gl", "torch"):
             r = Renderer(SIZE, SIZE, backend=backend)
+            # The CPU torch rasteriser is slow on big meshes: smaller batches keep the run short.
+            bb = B if backend == "gl" else min(B, 16 if faces < 20000 else 4)
             for out_name, edges in (("mask+depth", False), ("mask+depth+edges", True)):
-                b_budget = budget if backend == "gl" or faces < 20000 else budget / 2
-                single = rate(lambda: r.render([model], [1], R[:1], t[:1], K, edges=edges), 1, b_budget / 2)
-                batched = rate(lambda: r.render([model], [1] * B, R, t, K, edges=edges), B, b_budget, min_calls=1)
+                single = rate(lambda: r.render([model], [1], R[:1], t[:1], K, edges=edges), 1, budget / 2)
+                batched = rate(lambda: r.render([model], [1] * bb, R[:bb], t[:bb], K, edges=edges), bb, budget, min_calls=1)
                 results[(faces, backend, out_name)] = (single, batched)
-                print(f"{faces:>7} {backend:>8} {out_name:>18} {single:>10.1f} {batched:>10.1f}", flush=True)
+                print(f"{faces:>7} {backend:>8} {out_name:>18} {fmt(single)} {fmt(batched)}  (batch {bb})", flush=True)
         rgb = rate(lambda: render_rgb([model], [1], R[:1], t[:1], K, SIZE, SIZE, seed=0), 1, budget / 2)
-        print(f"{faces:>7} {'gl':>8} {'rgb (3x SSAA)':>18} {rgb:>10.1f} {'-':>10}", flush=True)
+        print(f"{faces:>7} {'gl':>8} {'rgb (3x SSAA)':>18} {fmt(rgb)} {fmt(None)}", flush=True)
         loc, first = raycast_fns(model.mesh, R[0].numpy(), t[0].numpy(), K.numpy())
         rc_loc = rate(loc, 1, budget / 2)
         rc_first = rate(first, 1, budget / 2)
         results[(faces, "raycast")] = max(rc_loc, rc_first)
-        print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {rc_loc:>10.1f} {'-':>10}   (intersects_location)")
-        print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {rc_first:>10.1f} {'-':>10}   (intersects_first + plane depth)")
+        print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {fmt(rc_loc)} {fmt(None)}  (intersects_location)")
+        print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {fmt(rc_first)} {fmt(None)}  (intersects_first + plane depth)")
     depth = Renderer(SIZE, SIZE).render([model], [1] * B, R, t, K, edges=False).depth
     R2, t2 = random_poses(B, model.diameter, seed=1)
     fl = rate(lambda: optical_flow(depth, R, t, R2, t2, K, depth_tgt=depth), B, budget)
-    print(f"{'-':>7} {'torch':>8} {'optical_flow':>18} {'-':>10} {fl:>10.1f}")
+    print(f"{'-':>7} {'torch':>8} {'optical_flow':>18} {fmt(None)} {fmt(fl)}")
     print(f"load average at end: {load()}")
     five = min((f for f in {k[0] for k in results if len(k) == 3}), key=lambda f: abs(f - 5000), default=None)
     if five is not None:
         gl_b = results[(five, "gl", "mask+depth+edges")][1]
         base = results[(five, "raycast")]
-        print(
-            f"target ({five} faces): GL mask+depth+edges batched {gl_b:.1f}/s = {gl_b / base:.2f}x the fastest "
-            f"ray-cast mask+depth ({base:.1f}/s); targets >= 2x and >= 250/s: "
-            f"{'met' if gl_b >= 2 * base and gl_b >= 250 else 'NOT met'}"
-        )
+        for i, what in enumerate(("wall clock", "per CPU-second")):
+            ok = gl_b[i] >= 2 * base[i] and gl_b[i] >= 250
+            print(
+                f"target ({five} faces, {what}): GL mask+depth+edges batched {gl_b[i]:.1f}/s = {gl_b[i] / base[i]:.2f}x "
+                f"the faster ray-cast mask+depth ({base[i]:.1f}/s); >= 2x and >= 250/s: {'met' if ok else 'NOT met'}"
+            )
 
 
 if __name__ == "__main__":

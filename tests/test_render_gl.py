@@ -154,9 +154,19 @@ def test_batched_equals_single_and_no_tile_bleed(gl, pulley, block):
         assert torch.equal(one.mask[0], batch.mask[i])
         assert torch.allclose(one.depth[0], batch.depth[i])
         assert torch.equal(one.edges[0], batch.edges[i])
-    # Many poses: several framebuffers' worth would still tile correctly.
-    big = gl.render(models, [1] * 9, R[[0] * 9], t[[0] * 9], K)
-    assert torch.equal(big.mask, batch.mask[:1].expand(9, -1, -1, -1))
+
+def test_batch_larger_than_one_framebuffer(gl, pulley, block, monkeypatch):
+    import kspecpose.render.gl_backend as gb
+
+    R, t = poses()
+    models = {1: pulley, 2: block}
+    ids = [1, 2, 1, 2]
+    ref = gl.render(models, ids, R, t, K)
+    monkeypatch.setattr(gb, "_MAX_FB_SIDE", 3 * H)  # 3 tiles per framebuffer: 4 chunks for 10 images
+    idx = [0, 1, 2, 3, 0, 1, 2, 3, 0, 1]
+    big = gl.render(models, [ids[i] for i in idx], R[idx], t[idx], K)
+    assert torch.equal(big.mask, ref.mask[idx]) and torch.equal(big.edges, ref.edges[idx])
+    assert torch.allclose(big.depth, ref.depth[idx])
 
 
 def test_edges_on_projected_edges_and_contours(gl, pulley):
@@ -314,3 +324,16 @@ def test_contact_sheet(tmp_path, pulley, block):
     sheet = contact_sheet([pulley, block], size=48)
     assert sheet.dtype == np.uint8 and sheet.shape[1] > len(COLUMNS) * 48 and sheet.shape[0] > 2 * 48
     assert sheet.std() > 20
+
+
+def test_render_from_another_thread(gl, pulley):
+    import threading
+
+    R, t = poses(1)
+    ref = gl.render([pulley], [1], R, t, K)
+    got = {}
+    th = threading.Thread(target=lambda: got.setdefault("out", gl.render([pulley], [1], R, t, K)))
+    th.start()
+    th.join(60)
+    assert torch.equal(got["out"].mask, ref.mask) and torch.equal(got["out"].edges, ref.edges)
+    assert torch.equal(gl.render([pulley], [1], R, t, K).mask, ref.mask)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from kspecpose.render.edges import silhouette_radius
-from kspecpose.render.gl_context import GLState, get_gl_state, gl_lock
+from kspecpose.render.gl_context import GLState, gl_session
 from kspecpose.render.gl_shaders import (
     EDGE_FS,
     EDGE_GS,
@@ -272,8 +272,7 @@ def gl_render(
     if num_images == 0:
         return z_out, l_out, e_out
     tiles = p.tile.cpu().numpy()
-    with gl_lock():
-        st = get_gl_state()
+    with gl_session() as st:
         ctx = st.ctx
         progs = _programs(st)
         per_fb = min(num_images, max_tiles(st, height, width))

@@ -15,6 +15,8 @@ import ctypes.util
 import logging
 import os
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, Callable
 
 logger = logging.getLogger(__name__)
@@ -44,7 +46,6 @@ class GLState:
         self.ctx = ctx
         self.display = display
         self.pid = os.getpid()
-        self.thread = threading.get_ident()
         self.renderer = str(ctx.info.get("GL_RENDERER", "unknown"))
         self.caches: dict[str, dict] = {}
 
@@ -68,6 +69,7 @@ def _egl_library() -> Any | None:
         return None
     lib.eglGetCurrentDisplay.restype = ctypes.c_void_p
     lib.eglTerminate.argtypes = [ctypes.c_void_p]
+    lib.eglMakeCurrent.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
     return lib
 
 
@@ -94,7 +96,11 @@ def release_context() -> None:
         st, _state = _state, None
         if st is None or st.pid != os.getpid():
             return
-        _release_objects(st.caches)
+        try:
+            with st.ctx:
+                _release_objects(st.caches)
+        except Exception:
+            pass
         try:
             st.ctx.release()
         except Exception:
@@ -114,6 +120,10 @@ def _install_fork_hook() -> None:
 
 def get_gl_state() -> GLState:
     """The GL state of this process, creating the EGL context on first use.
+
+    Use it inside :func:`gl_session` (which makes the context current on the
+    calling thread); the context is left current on no thread in between, so any
+    thread may render.
 
     Raises:
         GLUnavailableError: EGL/OpenGL 3.3 is not available (missing system packages).
@@ -138,18 +148,21 @@ def get_gl_state() -> GLState:
             lib = _egl_library()
             display = lib.eglGetCurrentDisplay() if lib is not None else None
             _state = GLState(ctx, display)
+            if lib is not None and display:
+                # Creation left it current on this thread; release it so sessions on any thread can take it.
+                lib.eglMakeCurrent(ctypes.c_void_p(display), None, None, None)
             if not _logged_renderer:
                 logger.info("kspecpose.render: OpenGL renderer %r (%s)", _state.renderer, ctx.info.get("GL_VERSION"))
                 _logged_renderer = True
             else:
                 logger.debug("kspecpose.render: recreated the GL context (renderer %r)", _state.renderer)
-        elif _state.thread != threading.get_ident():
-            # EGL contexts are current per thread; make ours current on the calling thread.
-            _state.ctx.__enter__()
-            _state.thread = threading.get_ident()
         return _state
 
 
-def gl_lock() -> threading.RLock:
-    """The lock that serialises GL use within a process."""
-    return _lock
+@contextmanager
+def gl_session() -> Iterator[GLState]:
+    """Hold the process's GL lock with the context current on this thread (re-entrant)."""
+    with _lock:
+        st = get_gl_state()
+        with st.ctx:
+            yield st

@@ -126,18 +126,21 @@ class Renderer:
             from kspecpose.render.gl_backend import gl_render
 
             z, lab, e = gl_render(meshes, p, num_images, self.height, self.width, self.edge_width, edges, labels=scene)
-            z_t = torch.from_numpy(z).to(dev)
-            lab_t = torch.from_numpy(lab).to(dev) if lab is not None else None
-            e_t = torch.from_numpy(e).to(dev) if e is not None else None
+            # Derived images are made in numpy (single-threaded, no per-op thread wake-ups) and
+            # handed to torch without copies.
+            mask_np = z > 0
+            e_np = e.astype(np.float32) if e is not None else np.zeros_like(z)
+            mask, z_t, e_t = (torch.from_numpy(a).to(dev) for a in (mask_np, z, e_np))
+            ids = None
+            if scene:
+                ids = torch.from_numpy(np.where(mask_np, np.rint(lab).astype(np.int64) - 1, -1)).to(dev)
         else:
             from kspecpose.render.torch_backend import torch_render
 
             z_t, lab_t, e_t = torch_render(meshes, p, num_images, self.height, self.width, self.edge_width, edges)
-        mask = z_t > 0
-        e_t = torch.zeros_like(z_t) if e_t is None else e_t.float()
-        ids = None
-        if scene:
-            ids = torch.where(mask, lab_t.round().long() - 1, torch.full_like(z_t, -1, dtype=torch.long))
+            mask = z_t > 0
+            e_t = torch.zeros_like(z_t) if e_t is None else e_t.float()
+            ids = torch.where(mask, lab_t.round().long() - 1, torch.full_like(z_t, -1, dtype=torch.long)) if scene else None
         return RenderOutput(
             mask=mask[:, None],
             depth=z_t[:, None],

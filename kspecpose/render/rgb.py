@@ -11,7 +11,7 @@ import torch
 from kornia.core.check import KORNIA_CHECK
 
 from kspecpose.render.environment import as_background, as_environment
-from kspecpose.render.gl_context import GLState, get_gl_state, gl_lock
+from kspecpose.render.gl_context import GLState, gl_session
 from kspecpose.render.instances import instance_params
 from kspecpose.render.mesh_data import MeshData
 from kspecpose.render.output import RGBRender
@@ -163,8 +163,7 @@ def render_rgb(
     meshes = [renderer.mesh_data(m) for m in objs]
     p = instance_params(meshes, R, t, Kb, scene=True)
 
-    with gl_lock():
-        st = get_gl_state()
+    with gl_session() as st:
         ctx = st.ctx
         prog = _rgb_program(st)
         fw, fh = W * s, H * s
