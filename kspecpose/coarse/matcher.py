@@ -298,6 +298,7 @@ class TemplateMatcher:
             KORNIA_CHECK(image.dim() == 3, f"image: a single box needs a (C, H, W) image, got {tuple(image.shape)}")
             image, box = image[None], box[None]
         KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
+        KORNIA_CHECK(image.is_floating_point(), f"image: expected a float image in [0, 1], got {image.dtype}")
         check_boxes(box)
         B = box.shape[0]
         KORNIA_CHECK(image.shape[0] == B, f"image: {image.shape[0]} images for {B} boxes")
@@ -307,13 +308,13 @@ class TemplateMatcher:
         check_intrinsics(K, B)
         S = int(self.match_settings.match_size)
         crop_box = square_box(box, self.match_settings.crop_pad)
-        crops = crop_and_resize(image, crop_box.to(image.dtype) if image.is_floating_point() else crop_box, S)
+        crops = crop_and_resize(image, crop_box.to(image.dtype), S)
         K_crop = crop_intrinsics(K, crop_box, S)
         side = (crop_box[:, 2] - crop_box[:, 0])[:, None] / S
         # Continuous coordinates map as X' = (X - x1) / s - 0.5 (crop_intrinsics' convention).
         box_crop = (box - crop_box[:, [0, 1, 0, 1]]) / side - 0.5
         res = self.match_crops(crops, box_crop, K_crop, obj_id, k)
-        return _unbatch(res) if single else res
+        return res[0] if single else res
 
     def match_crops(self, crops: torch.Tensor, box: torch.Tensor, K_crop: torch.Tensor, obj_id: Any, k: int = 5) -> TemplateMatch:
         """Match already cut crops (edges by kornia Canny).
@@ -394,10 +395,6 @@ class TemplateMatcher:
             R = ray_rotation(centre_cam) @ R
         t = centre_cam - R @ tpl.model_center.to(R)
         return R.view(b, k, 3, 3), t.view(b, k, 3)
-
-
-def _unbatch(res: TemplateMatch) -> TemplateMatch:
-    return res[0]
 
 
 __all__ = ["MatchSettings", "TemplateMatch", "TemplateMatcher", "chamfer_scores", "ray_rotation"]
