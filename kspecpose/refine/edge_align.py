@@ -166,6 +166,19 @@ class EdgeAlignRefiner:
     Convention:
         Poses are object-to-camera, mm; ``K_crop`` is the crop's intrinsics (pixel centres at
         integers). The cost is in crop pixels, averaged over the points and capped.
+
+    Example:
+        >>> import trimesh
+        >>> from kspecpose.objects import ObjectModel
+        >>> from kspecpose.render import Renderer
+        >>> cube = ObjectModel.from_trimesh(trimesh.creation.box((30.0, 30.0, 30.0)), obj_id=1)
+        >>> K = torch.tensor([[[120.0, 0.0, 31.5], [0.0, 120.0, 31.5], [0.0, 0.0, 1.0]]])
+        >>> R = torch.tensor([[[0.8, 0.0, 0.6], [0.0, 1.0, 0.0], [-0.6, 0.0, 0.8]]]); t = torch.tensor([[0.0, 0.0, 200.0]])
+        >>> edges = Renderer(64, 64, backend="torch").render({1: cube}, [1], R, t, K).edges   # image edges at the true pose
+        >>> ea = EdgeAlignRefiner({1: cube}, crop_size=64, n_outer=2, n_steps=20)
+        >>> res = ea.refine_crop(torch.zeros(1, 3, 64, 64), K, [1], R, t + torch.tensor([[2.0, -1.0, 0.0]]), edge_map=edges)
+        >>> bool((res.t - t)[:, :2].norm() < 1.0), bool(res.cost[-1] < res.cost[0]), res.cost.shape   # x, y: 2.2 mm -> < 1 mm
+        (True, True, torch.Size([3, 1]))
     """
 
     def __init__(

@@ -161,6 +161,17 @@ class Refiner:
         Poses are object-to-camera, mm; ``K`` is the full image's intrinsics. The crops and their
         ``K_crop`` follow :func:`~kspecpose.geometry.crop_box_from_pose`,
         :func:`~kspecpose.geometry.crop_and_resize` and :func:`~kspecpose.geometry.crop_intrinsics`.
+
+    Example:
+        >>> import trimesh
+        >>> from kspecpose.models import RefineNet
+        >>> from kspecpose.objects import ObjectModel
+        >>> cube = ObjectModel.from_trimesh(trimesh.creation.box((30.0, 30.0, 30.0)), obj_id=1)
+        >>> refiner = Refiner(RefineNet(width=0.125).eval(), {1: cube}, n_iter=2, crop_size=32)
+        >>> K = torch.tensor([[300.0, 0.0, 63.5], [0.0, 300.0, 63.5], [0.0, 0.0, 1.0]])
+        >>> res = refiner(torch.rand(1, 3, 128, 128), K, [1], torch.eye(3)[None], torch.tensor([[0.0, 0.0, 300.0]]))
+        >>> res.R_iters.shape, res.boxes.shape
+        (torch.Size([3, 1, 3, 3]), torch.Size([2, 1, 4]))
     """
 
     def __init__(
