@@ -4,11 +4,14 @@ Poses are tiled into one framebuffer and drawn with instancing (one draw call pe
 model per pass); the whole batch is read back once.
 
 Passes, per batch:
-1. triangles -> ``RG32F`` (camera z in mm, label), hardware depth test;
-2. edges (geometry shader widens them to quads, keeps sharp ones and this
-   pose's occluding contours) -> ``R8``, visibility tested against pass 1's z
-   texture, so the depth output is untouched;
-3. a full-screen pass adds the silhouette from the labels.
+1. triangles -> ``RG32F`` (camera z in mm, label), hardware depth test (back
+   faces culled for closed meshes);
+2. edges -> ``R8``: the vertex shader keeps sharp edges and this pose's occluding
+   contours; they are drawn as native (wide) lines, or as quads from a geometry
+   shader where wide lines are unavailable; each fragment is depth-tested against
+   pass 1's z texture at its centreline pixel, so the depth output is untouched;
+3. for open meshes only, a full-screen pass adds the silhouette from the labels
+   (a closed mesh's silhouette is among its contours).
 """
 
 from __future__ import annotations
@@ -46,23 +49,22 @@ _MAX_GL_MODELS = 64
 
 @dataclass
 class _GLMesh:
-    """GL objects for one model: vertex/index/edge buffers, a per-instance buffer and the two VAOs."""
+    """GL objects for one model: vertex/index/edge buffers, a per-instance buffer and the VAOs."""
 
     key: tuple
     source: MeshData
     vbo: object
     ibo: object
-    evbo: object
+    lvbo: object
     inst: object
     inst_capacity: int
     vao_mesh: object
     vao_edge: object
+    vao_line: object
     num_edges: int
-    lvbo: object = None
-    vao_line: object = None
 
     def gl_objects(self) -> list:
-        return [self.vao_mesh, self.vao_edge, self.vao_line, self.inst, self.evbo, self.lvbo, self.ibo, self.vbo]
+        return [self.vao_mesh, self.vao_edge, self.vao_line, self.inst, self.lvbo, self.ibo, self.vbo]
 
 
 def _programs(st: GLState) -> dict:
@@ -97,7 +99,7 @@ def _gl_mesh(st: GLState, mesh: MeshData, capacity: int) -> _GLMesh:
     ctx = st.ctx
     progs = _programs(st)
     if g is not None and g.source is mesh:
-        vbo, ibo, evbo, lvbo, num_edges = g.vbo, g.ibo, g.evbo, g.lvbo, g.num_edges
+        vbo, ibo, lvbo, num_edges = g.vbo, g.ibo, g.lvbo, g.num_edges
         for o in (g.vao_mesh, g.vao_edge, g.vao_line, g.inst):
             o.release()
     else:
@@ -110,9 +112,8 @@ def _gl_mesh(st: GLState, mesh: MeshData, capacity: int) -> _GLMesh:
         pos = mesh.vertices[ev.reshape(-1)].reshape(-1, 2, 3)
         nrm = np.repeat(mesh.edge_normals[:, None], 2, axis=1)  # (E, 2 endpoints, 2 faces, 3)
         sharp = np.repeat(mesh.edge_sharp.astype("f4")[:, None, None], 2, axis=1)
-        data = np.concatenate([pos, nrm[:, :, 0], nrm[:, :, 1], sharp], axis=2).astype("f4")
         num_edges = len(ev)
-        evbo = ctx.buffer(data.tobytes() if num_edges else np.zeros(10, "f4").tobytes())
+        # Each line vertex also carries its edge's other endpoint (the native-line shader needs both).
         other = pos[:, ::-1]
         ldata = np.concatenate([pos, other, nrm[:, :, 0], nrm[:, :, 1], sharp], axis=2).astype("f4")
         lvbo = ctx.buffer(ldata.tobytes() if num_edges else np.zeros(13, "f4").tobytes())
@@ -122,19 +123,11 @@ def _gl_mesh(st: GLState, mesh: MeshData, capacity: int) -> _GLMesh:
         progs["mesh"], [(vbo, "3f", "in_pos"), _instance_content(inst)], index_buffer=ibo, index_element_size=4,
         skip_errors=True,
     )
-    vao_edge = ctx.vertex_array(
-        progs["edge"],
-        [(evbo, "3f 3f 3f 1f", "in_pos", "in_na", "in_nb", "in_sharp"), _instance_content(inst)],
-        skip_errors=True,
-        mode=ctx.LINES,
+    edge_content = [(lvbo, "3f 3f 3f 3f 1f", "in_pos", "in_other", "in_na", "in_nb", "in_sharp"), _instance_content(inst)]
+    vao_edge, vao_line = (
+        ctx.vertex_array(progs[name], edge_content, skip_errors=True, mode=ctx.LINES) for name in ("edge", "line")
     )
-    vao_line = ctx.vertex_array(
-        progs["line"],
-        [(lvbo, "3f 3f 3f 3f 1f", "in_pos", "in_other", "in_na", "in_nb", "in_sharp"), _instance_content(inst)],
-        skip_errors=True,
-        mode=ctx.LINES,
-    )
-    g = _GLMesh(key, mesh, vbo, ibo, evbo, inst, capacity, vao_mesh, vao_edge, num_edges, lvbo, vao_line)
+    g = _GLMesh(key, mesh, vbo, ibo, lvbo, inst, capacity, vao_mesh, vao_edge, vao_line, num_edges)
     cache[key] = g
     while len(cache) > _MAX_GL_MODELS:
         old_key = next(iter(cache))
@@ -160,7 +153,7 @@ def _targets(st: GLState, fb_w: int, fb_h: int) -> dict:
 
     cache = st.cache("targets")
     if (fb_w, fb_h) not in cache and len(cache) >= 4:
-        _, old = cache.popitem()
+        old = cache.pop(next(iter(cache)))  # the oldest size
         for o in old.values():
             o.release()
     return st.get_or_create("targets", (fb_w, fb_h), make)

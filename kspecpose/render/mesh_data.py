@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import weakref
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
@@ -54,6 +54,8 @@ class MeshData:
     sharp_angle_deg: float
     closed: bool = False
     _shading: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    # Per-device tensors of the torch backend, filled on first use.
+    torch_cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def num_faces(self) -> int:

@@ -25,7 +25,7 @@ _SAMPLE_STEP = 0.5
 
 
 def _tensor_cache(mesh: MeshData, device: torch.device) -> dict:
-    cache = mesh.__dict__.setdefault("_torch_cache", {})
+    cache = mesh.torch_cache
     key = str(device)
     if key not in cache:
         cache[key] = {
