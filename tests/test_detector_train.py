@@ -1,0 +1,90 @@
+"""Detector training: a CPU overfit on drawn shapes, and ``stage=detect`` through the real entry point."""
+
+import pytest
+import torch
+from torchvision.ops import box_iou
+
+from kspecpose.lit.detector_module import DetectorModule
+from kspecpose.models.detector import build_detector
+from kspecpose.training import compose_config, train
+
+
+def drawn_scene(seed: int, height: int = 96, width: int = 128) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """A noisy grey image with a yellow rectangle (obj_id 1) on the left and a blue ellipse (obj_id 2) on the right.
+
+    Boxes hug the drawn pixels in kspecpose's convention: pixels ``x0 .. x0 + w - 1`` give ``[x0 - .5, x0 + w - .5]``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    image = 0.3 + 0.1 * torch.rand(3, height, width, generator=g)
+    yy, xx = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    boxes = []
+    for k, colour in enumerate(([0.9, 0.8, 0.2], [0.1, 0.2, 0.9])):
+        w, h = (int(v) for v in torch.randint(18, 36, (2,), generator=g))
+        x0 = int(torch.randint(k * width // 2, (k + 1) * width // 2 - w, (1,), generator=g))
+        y0 = int(torch.randint(0, height - h, (1,), generator=g))
+        if k == 0:
+            inside = (xx >= x0) & (xx < x0 + w) & (yy >= y0) & (yy < y0 + h)
+        else:
+            inside = ((xx - (x0 + (w - 1) / 2)) / (w / 2)) ** 2 + ((yy - (y0 + (h - 1) / 2)) / (h / 2)) ** 2 <= 1
+        image[:, inside] = torch.tensor(colour)[:, None]
+        ys, xs = torch.nonzero(inside, as_tuple=True)
+        boxes.append([float(xs.min()) - 0.5, float(ys.min()) - 0.5, float(xs.max()) + 0.5, float(ys.max()) + 0.5])
+    return image, {"boxes": torch.tensor(boxes, dtype=torch.float32), "labels": torch.tensor([1, 2])}
+
+
+def test_overfit_drawn_shapes_on_cpu():
+    """A few dozen steps on fixed images: the loss falls and both objects are found with the right obj_id.
+
+    FCOS is used because a one-stage head overfits in few steps; the module code path is the same for every arch.
+    """
+    torch.manual_seed(0)
+    scenes = [drawn_scene(s) for s in range(2)]
+    images, targets = [s[0] for s in scenes], [s[1] for s in scenes]
+    module = DetectorModule(build_detector("fcos_resnet18_fpn", num_classes=3, min_size=96, max_size=128))
+    opt = module.configure_optimizers()
+    losses = []
+    for _ in range(30):
+        loss = sum(module.compute_loss(images, targets).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert sum(losses[-5:]) / 5 < 0.75 * losses[0]
+    for det, target in zip(module.detect(images, score_threshold=0.2), targets):
+        iou = box_iou(target["boxes"], det.boxes)
+        for j, label in enumerate(target["labels"].tolist()):
+            assert bool(((iou[j] > 0.5) & (det.labels == label)).any()), (j, det)
+
+
+TINY = [
+    "stage=detect",
+    "debug=fast_dev_run",
+    "data.image_size=[96,128]",
+    "data.num_train=2",
+    "data.num_val=2",
+    "data.num_test=2",
+    "data.batch_size=2",
+    "data.objects=[nut,shaft]",
+    "model.net.min_size=96",
+    "model.net.max_size=128",
+    # LearningRateMonitor needs a logger, which fast_dev_run runs without.
+    "~callbacks.lr_monitor",
+]
+
+
+def test_fast_dev_run_stage_detect_writes_a_reloadable_checkpoint(tmp_path):
+    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
+    assert cfg.stage_name == "detect" and cfg.monitor == "val/map_50" and cfg.data.stage == "detect"
+    result = train(cfg)
+    for key in ("train/loss", "train/loss_classifier", "train/loss_objectness", "val/map", "val/map_50"):
+        assert key in result.metrics, key
+    assert result.checkpoint is not None and result.checkpoint.name == "detect.ckpt"
+    # What the pipeline does: reload without a net (rebuilt from the saved net_config) and detect.
+    checkpoint = torch.load(result.checkpoint, map_location="cpu", weights_only=True)
+    assert checkpoint["hyper_parameters"]["net_config"]["min_size"] == 96
+    module = DetectorModule.load_from_checkpoint(result.checkpoint)
+    dets = module.detect([torch.rand(3, 96, 128)], score_threshold=0.0)
+    assert len(dets) == 1 and dets[0].boxes.shape[1] == 4
+    # The checkpoint is also a weights file for build_detector (fine-tuning, other class counts).
+    net = build_detector(num_classes=9, weights=result.checkpoint, min_size=96, max_size=128)
+    assert net.roi_heads.box_predictor.cls_score.out_features == 9
