@@ -3,6 +3,7 @@
     python benchmarks/template_matching.py              # 64 x 60 bins, 100 poses per part, 1 thread
     python benchmarks/template_matching.py --quick      # 30 poses per part, fewer timing repeats
     python benchmarks/template_matching.py --refine     # also ADD after EdgeAlignRefiner on the top-1 pose
+    python benchmarks/template_matching.py --skip speed build --grid 256x60   # accuracy of a finer template grid
 
 Speed: one crop against 3840 templates (64 x 60 bins, no symmetric sharing) on the CPU, the whole
 ``TemplateMatcher.match`` call and its parts (crop + Canny, orientations, oriented distance transforms,
@@ -188,7 +189,7 @@ def evaluate(matchers: dict, images: torch.Tensor, box: torch.Tensor, R: torch.T
     return row
 
 
-def bench_accuracy(n: int, refine_on: bool) -> None:
+def bench_accuracy(n: int, refine_on: bool, grid: tuple[int, int] = (64, 60), parts: list[str] | None = None) -> None:
     try:
         from kspecpose.render import render_rgb
     except ImportError:
@@ -203,11 +204,15 @@ def bench_accuracy(n: int, refine_on: bool) -> None:
     header = f"{'part':18s} {'images':9s} {'templates':>9s} {'top-1 bin':>9s} {'top-5 bin':>9s} {'rot err med':>11s} {'<=15 deg':>8s} {'spin-free <=15':>14s} {'depth err':>9s}"
     if refine_on:
         header += f" {'ADD(sym)<0.1d top-1':>19s} {'after EdgeAlign':>15s}"
-    print(f"\n## Accuracy, {n} random poses per part, 64 x 60 bins (within one bin = same or one of 6 neighbouring viewpoints, in-plane +-1)")
+    print(
+        f"\n## Accuracy, {n} random poses per part, templates on a {grid[0]} x {grid[1]} grid, bin hits in 64 x 60 bins "
+        "(within one bin = same or one of 6 neighbouring viewpoints, in-plane +-1)"
+    )
     print(header)
-    for name in BUILTIN_NAMES:
+    for name in parts or BUILTIN_NAMES:
         model = builtin(name)
-        matchers[model.obj_id] = TemplateMatcher([model], TemplateSettings(), MatchSettings(), cache_dir=cache)
+        settings = TemplateSettings(n_viewpoints=grid[0], n_inplane=grid[1])
+        matchers[model.obj_id] = TemplateMatcher([model], settings, MatchSettings(), cache_dir=cache)
         T = matchers[model.obj_id].templates(model.obj_id).num_templates
         R, t = scene_poses(model, n, seed=1 + model.obj_id)
         out = Renderer(H, W).render([model], [model.obj_id] * n, R, t, K_FULL)
@@ -237,6 +242,8 @@ def main() -> None:
     p.add_argument("--n", type=int, default=None, help="poses per part (default 100, 30 with --quick)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0 = torch's default)")
     p.add_argument("--refine", action="store_true", help="also ADD after EdgeAlignRefiner on the top-1 pose (slow)")
+    p.add_argument("--grid", default="64x60", help="template grid of the accuracy section, VIEWPOINTSxINPLANE (e.g. 256x60)")
+    p.add_argument("--parts", nargs="*", default=list(BUILTIN_NAMES), choices=list(BUILTIN_NAMES))
     p.add_argument("--skip", nargs="*", default=[], choices=["speed", "build", "accuracy"])
     a = p.parse_args()
     if a.threads > 0:
@@ -248,7 +255,8 @@ def main() -> None:
     if "build" not in a.skip:
         bench_build()
     if "accuracy" not in a.skip:
-        bench_accuracy(a.n or (30 if a.quick else 100), a.refine)
+        grid = tuple(int(x) for x in a.grid.lower().split("x"))
+        bench_accuracy(a.n or (30 if a.quick else 100), a.refine, grid, a.parts)
 
 
 if __name__ == "__main__":

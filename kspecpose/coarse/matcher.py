@@ -10,6 +10,7 @@ the translation from the box size and the template's centre offset, as ``transla
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +48,7 @@ class MatchSettings:
 
     match_size: int = 96
     crop_pad: float = 1.25
-    n_orientations: int = 8
+    n_orientations: int = 6
     truncate: float = 0.1
     canny_low: float = 0.1
     canny_high: float = 0.2
@@ -61,6 +62,13 @@ class MatchSettings:
         KORNIA_CHECK(int(self.n_orientations) >= 1, f"MatchSettings.n_orientations must be >= 1, got {self.n_orientations}")
         KORNIA_CHECK(float(self.truncate) > 0, f"MatchSettings.truncate must be > 0, got {self.truncate}")
         KORNIA_CHECK(float(self.aspect_weight) >= 0, f"MatchSettings.aspect_weight must be >= 0, got {self.aspect_weight}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "MatchSettings":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        KORNIA_CHECK(not unknown, f"MatchSettings: unknown field(s) {unknown}")
+        return cls(**dict(d))
 
 
 @dataclass
@@ -210,8 +218,9 @@ class TemplateMatcher:
 
     Args:
         models: ``Mapping[int, ObjectModel]`` (obj_id -> model), a sequence of models, or one model.
-        settings: :class:`TemplateSettings` (grid, template size, points per template).
-        match_settings: :class:`MatchSettings`.
+        settings: :class:`TemplateSettings` (grid, template size, points per template), or a dict
+            of its fields (as from a Hydra config).
+        match_settings: :class:`MatchSettings` or a dict of its fields.
         cache_dir: template cache folder (default ``~/.cache/kspecpose/templates`` or
             ``$KSPECPOSE_CACHE_DIR/templates``).
         use_cache: False never reads or writes cache files.
@@ -239,14 +248,18 @@ class TemplateMatcher:
     def __init__(
         self,
         models: Any,
-        settings: TemplateSettings | None = None,
-        match_settings: MatchSettings | None = None,
+        settings: TemplateSettings | Mapping[str, Any] | None = None,
+        match_settings: MatchSettings | Mapping[str, Any] | None = None,
         cache_dir: str | Path | None = None,
         use_cache: bool = True,
         backend: str = "gl",
     ) -> None:
         self.models = _model_table(models)
         KORNIA_CHECK(len(self.models) > 0, "TemplateMatcher: models is empty")
+        if isinstance(settings, Mapping):
+            settings = TemplateSettings.from_dict(settings)
+        if isinstance(match_settings, Mapping):
+            match_settings = MatchSettings.from_dict(match_settings)
         self.settings = settings or TemplateSettings()
         self.match_settings = match_settings or MatchSettings()
         self.cache_dir = cache_dir
