@@ -7,7 +7,7 @@ weights:
   flow: 0.1
   mask: 1.0
 mask_kind: bce
-flow_scale_weights: [0.005, 0.01, 0.02, 0.08, 0.32]
+flow_scale_weights: [0.32, 0.08, 0.02, 0.01, 0.005]
 normalize_by_diameter: true   # point distances in diameters, so parts of all sizes weigh alike
 sym_step_deg: 5.0
 center: origin

@@ -10,7 +10,7 @@ net:
   use_mask: true          # Table II ablation: model.net.use_mask=false (then training starts in phase 2)
   rot_repr: axis_angle    # or quaternion
   z_repr: log             # d_z = exp(out); or scale (d_z = 1 + out)
-  flow_scale: 20.0
+  flow_scale: 1.0         # flow head unit, px (FlowNetS: 20; see RefineNet)
   pose_hidden: 256
   pose_pool: 4
 optimizer:

@@ -36,15 +36,18 @@ OptimizerFactory = Callable[[Iterable[nn.Parameter]], torch.optim.Optimizer]
 SchedulerFactory = Callable[[torch.optim.Optimizer], Any]
 
 POSE_LOSSES = ("cosine", "l1")
-# FlowNetS multi-scale weights, finest (1/4) first.
-FLOWNET_SCALE_WEIGHTS = (0.005, 0.01, 0.02, 0.08, 0.32)
+# Multi-scale flow weights, finest (1/4) first: FlowNetS's weights in reverse. FlowNetS scores each level at
+# its own resolution and weighs the coarsest most; here every level is upsampled to the crop and scored
+# against the full-resolution target, and the finest flow is the one used, so it weighs most (it also
+# learns markedly faster that way in short CPU runs).
+FLOW_SCALE_WEIGHTS = (0.32, 0.08, 0.02, 0.01, 0.005)
 _DEFAULT_LOSS: dict[str, Any] = {
     "name": "cosine",
     "symmetric": False,
     "n_points": 1000,
     "weights": {"pose": 1.0, "flow": 0.1, "mask": 1.0},
     "mask_kind": "bce",
-    "flow_scale_weights": list(FLOWNET_SCALE_WEIGHTS),
+    "flow_scale_weights": list(FLOW_SCALE_WEIGHTS),
     "normalize_by_diameter": True,
     "sym_step_deg": 5.0,
     "center": "origin",

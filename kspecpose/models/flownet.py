@@ -112,7 +112,7 @@ class FlowNetSimple(nn.Module):
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
         if self.predict_flow:
-            # Start near zero flow: Kaiming-sized predictions are hundreds of pixels at flow_scale 20,
+            # Start near zero flow: Kaiming-sized predictions are tens to hundreds of pixels once scaled,
             # which swamps the other losses for the first epochs.
             for name in ("predict_flow6", "predict_flow5", "predict_flow4", "predict_flow3", "predict_flow2"):
                 nn.init.normal_(getattr(self, name).weight, std=1e-3)

@@ -89,7 +89,9 @@ class RefineNet(nn.Module):
         use_mask: build the segmentation head (Table II ablation switch).
         rot_repr: ``'axis_angle'`` (3 numbers) or ``'quaternion'`` (4, normalised).
         z_repr: ``'log'`` (``d_z = exp(out)``) or ``'scale'`` (``d_z = 1 + out``, floored at 0.1).
-        flow_scale: the flow head's output unit in pixels (FlowNetS divides flow by 20).
+        flow_scale: the flow head's output unit in pixels. FlowNetS divides its (large) flows by 20;
+            the refiner's flows are tens of pixels, and at 20 Adam's first steps throw the predictions
+            to hundreds of pixels, so the default is 1.
         pose_hidden: width of the two fully connected pose layers (DeepIM: 256).
         pose_pool: the bottleneck is average-pooled to ``pose_pool x pose_pool`` before the
             fully connected layers (4 x 4 is the bottleneck's own size at 240 x 240), so any crop
@@ -118,7 +120,7 @@ class RefineNet(nn.Module):
         use_mask: bool = True,
         rot_repr: str = "axis_angle",
         z_repr: str = "log",
-        flow_scale: float = 20.0,
+        flow_scale: float = 1.0,
         pose_hidden: int = 256,
         pose_pool: int = 4,
     ) -> None:
