@@ -27,6 +27,7 @@ def test_overfit_eight_crops_to_full_accuracy(block):
     """8 fixed crops of a tiny config: train-step updates reach 100 % vp and ipr accuracy within 150 steps."""
     module = _module({3: block})
     batch = fake_rough_batch(block, 8, pad=1.2, seed=21)
+    vp, ipr = module.targets(batch)
     opt = module.configure_optimizers()
     acc = (0.0, 0.0)
     for step in range(150):
@@ -39,13 +40,18 @@ def test_overfit_eight_crops_to_full_accuracy(block):
             module.eval()
             with torch.no_grad():
                 out, _ = module.compute_loss(batch)
-            acc = (float((out.vp == batch["vp"]).float().mean()), float((out.ipr == batch["ipr"]).float().mean()))
+            acc = (float((out.vp == vp).float().mean()), float((out.ipr == ipr).float().mean()))
             if acc == (1.0, 1.0):
                 break
     assert acc == (1.0, 1.0), f"after {step + 1} steps vp/ipr accuracy is {acc}"
-    # With the right classes the decoded pose is the bin-centre pose.
-    R, t = module.predict_pose(batch)
-    torch.testing.assert_close(R, module.bins.decode(batch["vp"], batch["ipr"]))
+    # With the right classes the decoded pose is the bin-centre pose (egocentric: with the batch's own targets).
+    ego = _module({3: block}, allocentric=False)
+    ego.load_state_dict(module.state_dict())
+    ego.eval()
+    with torch.no_grad():
+        out = ego(batch["image"])
+    R, _ = ego.decode(out, batch["box"], batch["K"], batch["obj_id"])
+    torch.testing.assert_close(R, ego.bins.decode(out.vp, out.ipr))
 
 
 def _trainer(tmp_path, **kw) -> pl.Trainer:
@@ -119,8 +125,9 @@ def test_bad_configuration_is_rejected(block):
     batch["obj_id"] = torch.tensor([3, 9])
     with pytest.raises(KeyError, match=r"obj_id \[9\]"):
         module.predict_pose(batch)
-    del batch["vp"]
-    with pytest.raises(KeyError, match="'vp'"):
+    batch["obj_id"] = torch.tensor([3, 3])
+    del batch["offset"]
+    with pytest.raises(KeyError, match="'offset'"):
         module.compute_loss(batch)
 
 

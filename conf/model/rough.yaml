@@ -39,6 +39,10 @@ ipr_radius: 1
 vp_class_weights: null
 ipr_class_weights: null
 
+# Classify the allocentric rotation (what the crop shows) instead of the camera-frame one (the paper's,
+# RoughBatch.vp/ipr): a crop does not show where in the image it was cut from.
+allocentric: true
+
 # Decoding and metrics.
 decode_mode: argmax         # argmax | topk_blend
 decode_k: 4

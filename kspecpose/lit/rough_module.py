@@ -173,7 +173,9 @@ class RoughPoseModule(pl.LightningModule):
             ``(w_vp, w_ipr, w_off)``).
         allocentric: classify the allocentric rotation (what the crop shows, independent of where the object sits
             in the image; see :mod:`kspecpose.models.rough_decode`). The targets are then derived here from the
-            batch's GT (``R``, ``t_canon``) instead of taken from ``batch.vp`` / ``batch.ipr`` (egocentric).
+            batch's GT (``R``, ``t_canon``) instead of taken from ``batch.vp`` / ``batch.ipr`` (egocentric, the
+            paper's choice: ``allocentric=False``). The default because a crop cannot show where it was cut from:
+            egocentric labels of one appearance differ by the off-axis angle of the object (up to ~28 deg).
         decode_mode: ``'argmax'`` or ``'topk_blend'``; decode_k: candidates blended by ``'topk_blend'``.
         refine_depth: refine the box depth by the decoded rotation's projected extent.
         n_metric_points: surface samples per object for ADD / ADD-S.
@@ -240,7 +242,7 @@ class RoughPoseModule(pl.LightningModule):
         loss_weights: Sequence[float] = (1.0, 1.0, 1.0),
         vp_class_weights: Sequence[float] | None = None,
         ipr_class_weights: Sequence[float] | None = None,
-        allocentric: bool = False,
+        allocentric: bool = True,
         decode_mode: str = "argmax",
         decode_k: int = 4,
         refine_depth: bool = True,
@@ -310,13 +312,19 @@ class RoughPoseModule(pl.LightningModule):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Poses from the net's output with this module's codec, crop pad and decode mode.
 
+        Args:
+            out: the net's output for B crops; box: (B, 4) the square crop boxes (``square_box(det_box, crop_pad)``);
+            K: (B, 3, 3) or (3, 3) full-image intrinsics; obj_id: (B,) long; diameter: (B,) mm.
+
         Uses the object table for diameters and the projected-extent depth when ``objects`` were given, else
-        ``diameter`` (B,) with the diameter-only depth.
+        ``diameter`` with the diameter-only depth.
 
         Returns:
             R: (B, 3, 3), t: (B, 3) mm.
         """
         hp = self.hparams
+        if K.dim() == 2:
+            K = K.expand(out.offset.shape[0], 3, 3)
         R = rotation_from_logits(out.vp_logits, out.ipr_logits, self.bins, hp.decode_mode, hp.decode_k)
         if hp.allocentric:
             R = allocentric_to_egocentric(R, centre_ray(box.float(), out.offset, K.float()))
