@@ -131,6 +131,20 @@ def test_batch_of_mixed_objects_equals_single_calls(matcher):
     assert isinstance(both[0], TemplateMatch) and len(both) == 2
 
 
+def test_gathers_in_chunks_give_the_same_result(matcher, monkeypatch):
+    import numpy as np
+
+    import kspecpose.coarse.matcher as mm
+
+    nut = builtin("nut")
+    R = random_rotations(5, torch.Generator().manual_seed(5)).float()
+    image, box, _, _ = clean_scene(nut, R, seed=5)
+    whole = matcher.match(image, box, camera(5), np.int64(nut.obj_id), k=3)
+    monkeypatch.setattr(mm, "_POINTS_PER_GATHER", 1)  # one crop per gather
+    chunked = matcher.match(image, box, camera(5), nut.obj_id, k=3)
+    assert torch.equal(whole.template, chunked.template) and torch.allclose(whole.t, chunked.t)
+
+
 def test_k_is_capped_by_the_number_of_templates(matcher):
     nut = builtin("nut")
     image, box, _, _ = clean_scene(nut, torch.eye(3)[None])

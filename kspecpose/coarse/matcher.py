@@ -11,6 +11,7 @@ the translation from the box size and the template's centre offset, as ``transla
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -185,10 +186,13 @@ def ray_rotation(direction: torch.Tensor) -> torch.Tensor:
     return axis_angle_to_rotation_matrix(cross * (angle / sin.clamp(min=1e-12)))
 
 
+_POINTS_PER_GATHER = 1 << 22
+
+
 def _as_id_list(obj_id: Any, n: int) -> list[int]:
     if isinstance(obj_id, torch.Tensor):
         ids = [int(i) for i in obj_id.reshape(-1).tolist()]
-    elif isinstance(obj_id, int):
+    elif isinstance(obj_id, numbers.Integral):
         ids = [int(obj_id)]
     else:
         ids = [int(i) for i in obj_id]
@@ -382,14 +386,18 @@ class TemplateMatcher:
         vp = torch.empty(B, k, dtype=torch.long, device=dev)
         ipr = torch.empty_like(vp)
         tix = torch.empty_like(vp)
+        ms = self.match_settings
         for i, rows in groups.items():
-            sel = torch.tensor(rows, device=dev)
             tpl = tpls[i]
-            s_all, scale_all = chamfer_scores(dist[sel], box[sel], tpl, self.match_settings.truncate, self.match_settings.aspect_weight)
-            top_s, top_j = s_all.topk(k, dim=1)
-            R[sel], t[sel] = self._poses(tpl, top_j, scale_all.gather(1, top_j), box[sel], K_crop[sel])
-            scores[sel], tix[sel] = top_s, top_j
-            vp[sel], ipr[sel] = tpl.vp[top_j], tpl.ipr[top_j]
+            # Crops per gather: a few million template points at a time bounds the temporaries.
+            step = max(1, _POINTS_PER_GATHER // (tpl.num_templates * tpl.points.shape[1]))
+            for a in range(0, len(rows), step):
+                sel = torch.tensor(rows[a : a + step], device=dev)
+                s_all, scale_all = chamfer_scores(dist[sel], box[sel], tpl, ms.truncate, ms.aspect_weight)
+                top_s, top_j = s_all.topk(k, dim=1)
+                R[sel], t[sel] = self._poses(tpl, top_j, scale_all.gather(1, top_j), box[sel], K_crop[sel])
+                scores[sel], tix[sel] = top_s, top_j
+                vp[sel], ipr[sel] = tpl.vp[top_j], tpl.ipr[top_j]
         return TemplateMatch(R, t, scores, vp, ipr, tix, torch.tensor(ids, dtype=torch.long, device=dev))
 
     def _poses(
