@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 import trimesh
@@ -14,7 +16,7 @@ from kspecpose.metrics import add
 from kspecpose.models import RefineNet
 from kspecpose.objects import ObjectModel, builtin
 from kspecpose.refine import EdgeAlignRefiner, Refiner, RefinerResult
-from kspecpose.refine.edge_align import sample_map
+from kspecpose.refine.edge_align import orientation_bin, oriented_distance_maps, sample_binned, sample_map
 from kspecpose.render import Renderer
 
 S = 64
@@ -39,6 +41,27 @@ def test_sample_map_follows_the_pixel_centre_convention():
     dist = distance_transform(edges)
     d = sample_map(dist, torch.tensor([[[10.0, 20.0], [13.0, 24.0], [40.0, 5.0]]]), outside=-1.0)
     torch.testing.assert_close(d, torch.tensor([[0.0, 5.0, -1.0]]))
+
+
+def test_binned_lookup_matches_grid_sample_and_gradchecks():
+    gen = torch.Generator().manual_seed(0)
+    d = torch.rand(2, 8, 12, 16, generator=gen, dtype=torch.float64)
+    uv = torch.rand(2, 40, 2, generator=gen, dtype=torch.float64) * torch.tensor([15.0, 11.0], dtype=torch.float64)
+    bins = torch.randint(0, 8, (2, 40), generator=gen)
+    grid = torch.stack([(2 * uv[..., 0] + 1) / 16 - 1, (2 * uv[..., 1] + 1) / 12 - 1], dim=-1)
+    ref = torch.nn.functional.grid_sample(d, grid[:, :, None], align_corners=False)[..., 0]
+    torch.testing.assert_close(sample_binned(d, uv, bins, -1.0), ref.gather(1, bins[:, None])[:, 0])
+    assert torch.autograd.gradcheck(lambda x: sample_binned(d, x, bins, -1.0), (uv.requires_grad_(True),))
+
+
+def test_oriented_distance_maps():
+    edges = torch.zeros(1, 1, 32, 32)
+    edges[0, 0, 16, 4:28] = 1.0  # a horizontal line: its normal is vertical (pi / 2)
+    dist = oriented_distance_maps(edges, 8, empty=99.0)
+    assert dist.shape == (1, 8, 32, 32)
+    assert dist[0, 4, 20, 16] == 4.0  # the pi / 2 bin sees the line 4 px away
+    assert (dist[0, 0] == 99.0).all()  # the horizontal-normal bin has no edges
+    assert orientation_bin(torch.tensor([math.pi / 2, math.pi - 0.01, -0.01]), 8).tolist() == [4, 0, 0]
 
 
 def test_reduces_add_from_a_noisy_start(housing):

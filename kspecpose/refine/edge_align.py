@@ -114,11 +114,25 @@ def oriented_distance_maps(edges: torch.Tensor, n_bins: int, empty: float) -> to
 
 
 def sample_binned(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor, outside: float) -> torch.Tensor:
-    """Bilinear lookup of (B, C, H, W) maps at (B, P, 2) pixels, each point in its own channel ``bins`` (B, P)."""
-    H, W = dist.shape[-2:]
-    grid = torch.stack([(2.0 * uv[..., 0] + 1.0) / W - 1.0, (2.0 * uv[..., 1] + 1.0) / H - 1.0], dim=-1)
-    val = F.grid_sample(dist, grid[:, :, None, :].to(dist.dtype), mode="bilinear", padding_mode="border", align_corners=False)
-    val = torch.gather(val[..., 0], 1, bins[:, None, :]).squeeze(1)
+    """Bilinear lookup of (B, C, H, W) maps at (B, P, 2) pixels, each point in its own channel ``bins`` (B, P).
+
+    Four gathers per point instead of ``grid_sample`` over all channels: the cost is one channel's, whatever ``C``.
+    Differentiable in ``uv``; values past the border are the border's (``outside`` beyond half a pixel).
+    """
+    B, C, H, W = dist.shape
+    u = uv[..., 0].clamp(0, W - 1)
+    v = uv[..., 1].clamp(0, H - 1)
+    u0 = u.detach().floor().clamp(max=W - 2 if W > 1 else 0)
+    v0 = v.detach().floor().clamp(max=H - 2 if H > 1 else 0)
+    fu, fv = (u - u0).to(dist.dtype), (v - v0).to(dist.dtype)
+    base = bins * (H * W) + v0.long() * W + u0.long()
+    flat = dist.reshape(B, C * H * W)
+    du, dv = (1 if W > 1 else 0), (W if H > 1 else 0)
+
+    def at(off: int) -> torch.Tensor:
+        return torch.gather(flat, 1, base + off)
+
+    val = (1 - fv) * ((1 - fu) * at(0) + fu * at(du)) + fv * ((1 - fu) * at(dv) + fu * at(dv + du))
     inside = (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
     return torch.where(inside, val, torch.full_like(val, outside))
 
