@@ -113,6 +113,22 @@ def test_ray_correction_for_off_axis_objects(matcher):
     assert float(((c_est - centre).norm(dim=1) / centre.norm(dim=1)).max()) < 0.05
 
 
+def test_model_with_an_offset_origin(tmp_path):
+    """t is the model origin's translation: a part whose origin lies outside it still lands right."""
+    from kspecpose.objects import ObjectModel
+
+    mesh = builtin("housing").mesh.copy().apply_translation([40.0, -25.0, 10.0])
+    model = ObjectModel.from_trimesh(mesh, obj_id=9, symmetries=builtin("housing").symmetries)
+    matcher = TemplateMatcher([model], SETTINGS, MATCH, cache_dir=tmp_path)
+    R = random_rotations(6, torch.Generator().manual_seed(6)).float()
+    image, box, t, _ = clean_scene(model, R, seed=6)
+    res = matcher.match(image, box, camera(6), 9, k=1)
+    centre = torch.as_tensor(model.center).float()
+    c_est = res.t[:, 0] + res.R[:, 0] @ centre
+    c_gt = t + R @ centre
+    assert float(((c_est - c_gt).norm(dim=1) / c_gt[:, 2]).median()) < 0.05
+
+
 def test_batch_of_mixed_objects_equals_single_calls(matcher):
     housing, nut = builtin("housing"), builtin("nut")
     R = random_rotations(2, torch.Generator().manual_seed(3)).float()

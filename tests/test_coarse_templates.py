@@ -35,9 +35,9 @@ def housing_templates(housing):
     return build_templates(housing, SMALL)
 
 
-def template_pixels(tpl, j, settings, diameter):
+def template_pixels(tpl, j, settings, model):
     """Template j's points back in template-image pixels."""
-    K, z0 = template_camera(diameter, settings)
+    K, z0 = template_camera(model, settings)
     side = tpl.extent_mm[j] * K[0, 0].float() / z0
     centre = K[:2, 2].float() - tpl.center_offset[j] * side
     return centre + side * tpl.points[j]
@@ -60,7 +60,7 @@ def test_shapes_and_ranges(housing_templates):
 def test_inplane_templates_match_direct_renders(housing, housing_templates):
     """Rotating a view's points about the principal point equals rendering the in-plane-rotated pose."""
     tpl, S = housing_templates, SMALL.template_size
-    K, z0 = template_camera(housing.diameter, SMALL)
+    K, z0 = template_camera(housing, SMALL)
     rows = [j for j in range(tpl.num_templates) if int(tpl.ipr[j]) not in (0,)][:: max(1, tpl.num_templates // 12)][:12]
     j = torch.tensor(rows)
     R = tpl.R[j].double()
@@ -71,7 +71,7 @@ def test_inplane_templates_match_direct_renders(housing, housing_templates):
     dist = distance_transform(out.edges)
     theta = edge_orientation(out.edges)
     for n, jj in enumerate(rows):
-        uv = template_pixels(tpl, jj, SMALL, housing.diameter).round().long().clamp(0, S - 1)
+        uv = template_pixels(tpl, jj, SMALL, housing).round().long().clamp(0, S - 1)
         d = dist[n, 0, uv[:, 1], uv[:, 0]]
         assert float((d <= 1.5).float().mean()) > 0.9, f"template {jj}: points off the rendered edges"
         dth = torch.remainder(theta[n, 0, uv[:, 1], uv[:, 0]] - tpl.normals[jj] + math.pi / 2, math.pi) - math.pi / 2
@@ -143,3 +143,22 @@ def test_image_edges_checks():
         image_edges(torch.zeros(1, 2, 8, 8))
     with pytest.raises(BaseError, match="float"):
         image_edges(torch.zeros(1, 3, 8, 8, dtype=torch.uint8))
+
+
+def test_views_are_never_clipped_even_with_an_offset_origin():
+    """The template camera frames the bounding sphere about the model centre, wherever the origin is."""
+    import trimesh
+
+    from kspecpose.objects import ObjectModel
+
+    mesh = trimesh.creation.box((60.0, 8.0, 8.0))
+    mesh.apply_translation([100.0, 0.0, 0.0])  # origin far outside the part
+    model = ObjectModel.from_trimesh(mesh, obj_id=7)
+    settings = TemplateSettings(8, 4, template_size=48, n_points=16)
+    tpl = build_templates(model, settings)
+    K, z0 = template_camera(model, settings)
+    side_px = tpl.extent_mm * K[0, 0].float() / z0
+    assert float(side_px.max()) < settings.template_size - 2
+    for j in range(tpl.num_templates):
+        uv = template_pixels(tpl, j, settings, model)
+        assert float(uv.min()) > 0.0 and float(uv.max()) < settings.template_size - 1

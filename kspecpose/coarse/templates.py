@@ -24,7 +24,7 @@ from kornia.core.check import KORNIA_CHECK
 from kspecpose.coarse.edge_maps import edge_orientation, orientation_channel
 from kspecpose.geometry import ViewpointBins, canonical_pose
 
-TEMPLATE_FORMAT_VERSION = 1
+TEMPLATE_FORMAT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ class TemplateSettings:
         n_inplane: in-plane bins; 60 as in the paper. A grid finer than the rough net's is fine:
             the match returns rotations, which any :class:`~kspecpose.geometry.ViewpointBins` can encode.
         template_size: side of the rendered template image in px.
-        fill: fraction of the template side that the model's diameter spans.
+        fill: fraction of the template side that the model's bounding sphere (about its centre) spans.
         distance_ratio: canonical depth of the model centre in diameters (sets the perspective).
         n_points: edge points kept per template.
         sharp_angle_deg: dihedral angle from which a mesh edge counts as sharp (renderer setting).
@@ -192,11 +192,19 @@ def farthest_point_sampling(points: torch.Tensor, n: int) -> torch.Tensor:
     return idx
 
 
-def template_camera(model_diameter: float, settings: TemplateSettings) -> tuple[torch.Tensor, float]:
-    """Template intrinsics ``K (3, 3)`` float64 and the canonical depth ``z0`` (mm) of the model centre."""
+def template_camera(model: Any, settings: TemplateSettings) -> tuple[torch.Tensor, float]:
+    """Template intrinsics ``K (3, 3)`` float64 and the canonical depth ``z0`` (mm) of the model centre.
+
+    ``z0 = distance_ratio * diameter``; the focal length makes the model's bounding sphere about its
+    centre span ``fill * template_size``, so no view is clipped (the sphere's image is at most
+    ``fill / sqrt(1 - 1 / (2 distance_ratio)^2)`` of the side).
+    """
     S = int(settings.template_size)
-    z0 = float(settings.distance_ratio) * float(model_diameter)
-    f = float(settings.fill) * S * z0 / float(model_diameter)
+    v = np.asarray(model.vertices, dtype=np.float64)
+    radius = float(np.linalg.norm(v - np.asarray(model.center, dtype=np.float64), axis=1).max())
+    KORNIA_CHECK(radius > 0, f"template_camera: model {getattr(model, 'name', '')!r} has zero size")
+    z0 = float(settings.distance_ratio) * float(model.diameter)
+    f = float(settings.fill) * 0.5 * S * z0 / radius
     c = 0.5 * (S - 1)
     K = torch.tensor([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]], dtype=torch.float64)
     return K, z0
@@ -341,7 +349,7 @@ def build_templates(
     settings = settings or TemplateSettings()
     V, I, S = int(settings.n_viewpoints), int(settings.n_inplane), int(settings.template_size)
     bins = ViewpointBins(V, I)
-    K, z0 = template_camera(model.diameter, settings)
+    K, z0 = template_camera(model, settings)
     centre = torch.as_tensor(np.asarray(model.center, dtype=np.float64))
     R0 = bins.bin_rotations.double()
     t0 = torch.tensor([0.0, 0.0, z0], dtype=torch.float64) - R0 @ centre
@@ -384,6 +392,7 @@ __all__ = [
     "EdgeTemplates",
     "TemplateSettings",
     "build_templates",
+    "canonical_bins",
     "deduplicate_bins",
     "farthest_point_sampling",
     "template_camera",
