@@ -206,3 +206,10 @@ def test_input_errors(matcher):
         TemplateMatcher("housing")
     with pytest.raises(BaseError, match="match_size"):
         MatchSettings(match_size=4)
+
+
+def test_settings_from_config_dicts(tmp_path):
+    m = TemplateMatcher(builtin("nut"), {"n_viewpoints": 4, "n_inplane": 4, "template_size": 32}, {"match_size": 32}, cache_dir=tmp_path)
+    assert m.settings == TemplateSettings(4, 4, template_size=32) and m.match_settings == MatchSettings(match_size=32)
+    with pytest.raises(BaseError, match="MatchSettings: unknown"):
+        TemplateMatcher(builtin("nut"), None, {"match_sise": 32})

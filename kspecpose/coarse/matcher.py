@@ -10,7 +10,6 @@ the translation from the box size and the template's centre offset, as ``transla
 
 from __future__ import annotations
 
-import dataclasses
 import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -23,7 +22,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from kspecpose.coarse.edge_maps import edge_orientation, image_edges, oriented_distance_maps
 from kspecpose.coarse.template_cache import load_or_build_templates
-from kspecpose.coarse.templates import EdgeTemplates, TemplateSettings
+from kspecpose.coarse.templates import EdgeTemplates, TemplateSettings, settings_from_dict
 from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box, translation_from_box
 from kspecpose.geometry.camera import check_intrinsics
 from kspecpose.geometry.crops import check_boxes
@@ -66,10 +65,7 @@ class MatchSettings:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "MatchSettings":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        KORNIA_CHECK(not unknown, f"MatchSettings: unknown field(s) {unknown}")
-        return cls(**dict(d))
+        return settings_from_dict(cls, d)
 
 
 @dataclass
@@ -133,7 +129,7 @@ def chamfer_scores(
         scores: (B, T), higher is better; scale: (B, T) template side in px of ``dist``.
 
     Example:
-        >>> from kspecpose.coarse.templates import EdgeTemplates, TemplateSettings
+        >>> from kspecpose.coarse.templates import EdgeTemplates, TemplateSettings, settings_from_dict
         >>> pts = torch.tensor([[[-0.5, 0.0], [0.5, 0.0]]])  # two points, left and right edge
         >>> tpl = EdgeTemplates(pts, torch.zeros(1, 2), torch.ones(1, 2, dtype=torch.bool), torch.ones(1, 2),
         ...     torch.zeros(1, 2), torch.ones(1), torch.eye(3)[None], torch.zeros(1, dtype=torch.long),

@@ -27,6 +27,13 @@ from kspecpose.geometry import ViewpointBins, canonical_pose
 TEMPLATE_FORMAT_VERSION = 2
 
 
+def settings_from_dict(cls: type, d: Mapping[str, Any]) -> Any:
+    """A settings dataclass from a mapping (e.g. a Hydra config node); unknown keys are an error."""
+    unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+    KORNIA_CHECK(not unknown, f"{cls.__name__}: unknown field(s) {unknown}")
+    return cls(**dict(d))
+
+
 @dataclass(frozen=True)
 class TemplateSettings:
     """What a template set is made of; every field is part of the cache key.
@@ -68,10 +75,7 @@ class TemplateSettings:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TemplateSettings":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        KORNIA_CHECK(not unknown, f"TemplateSettings: unknown field(s) {unknown}")
-        return cls(**dict(d))
+        return settings_from_dict(cls, d)
 
     @property
     def num_bins(self) -> int:
