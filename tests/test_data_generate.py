@@ -31,7 +31,7 @@ def tiny(tmp_path_factory) -> Path:
 
 
 def test_layout_is_bop(tiny):
-    assert sorted(p.name for p in (tiny / "models").iterdir()) == ["models_info.json", "obj_000001.ply", "obj_000003.ply"]
+    assert sorted(p.name for p in (tiny / "models").iterdir()) == ["kspecpose_model_names.json", "models_info.json", "obj_000001.ply", "obj_000003.ply"]
     for s in ("000000", "000001"):
         d = tiny / "train" / s
         assert sorted(p.name for p in d.iterdir()) == ["depth", "mask", "mask_visib", "rgb", "scene_camera.json", "scene_gt.json", "scene_gt_info.json"]
@@ -46,6 +46,7 @@ def test_masks_equal_fresh_render_and_info_consistent(tiny):
     assert len(ds) == 4
     models = ds.models
     assert sorted(models) == [1, 3] and models[3].symmetries["symmetries_discrete"]
+    assert models[1].name == "pulley" and models[3].name == "nut"
     renderer = Renderer(H, W, backend="gl")
     seen_occlusion = False
     for i in range(len(ds)):

@@ -36,6 +36,8 @@ from kspecpose.geometry import bop_bbox_to_box
 IMAGE_DIRS = ("rgb", "gray")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 MODEL_DIRS = ("models", "models_eval", "models_cad")
+# kspecpose-written part names beside models_info.json (optional; not part of the BOP format).
+MODEL_NAMES = "kspecpose_model_names.json"
 
 
 class BopFormatError(ValueError):
@@ -411,13 +413,14 @@ def load_bop_models(models_dir: str | Path, obj_ids: Iterable[int] | None = None
 
     d = Path(models_dir)
     info = load_models_info(d / "models_info.json")
+    names = {int(k): str(v) for k, v in load_json(d / MODEL_NAMES).items()} if (d / MODEL_NAMES).is_file() else {}
     wanted = sorted(info) if obj_ids is None else [int(i) for i in obj_ids]
     out = {}
     for obj_id in wanted:
         if obj_id not in info:
             raise BopFormatError(f"{d / 'models_info.json'}: key ['{obj_id}']: missing (object {obj_id} was requested)")
         out[obj_id] = ObjectModel.from_file(
-            d / f"obj_{obj_id:06d}.ply", units="mm", obj_id=obj_id, name=f"obj_{obj_id:06d}", symmetries=models_info_symmetries(info[obj_id])
+            d / f"obj_{obj_id:06d}.ply", units="mm", obj_id=obj_id, name=names.get(obj_id, f"obj_{obj_id:06d}"), symmetries=models_info_symmetries(info[obj_id])
         )
     return out
 

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from kspecpose.data.bop import (
+    MODEL_NAMES,
     save_json,
     scene_camera_entry,
     scene_gt_entry,
@@ -70,11 +71,14 @@ def write_models(models_dir: Path, models: Mapping[int, Any]) -> None:
     tmp = models_dir.with_name(f".{models_dir.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    info = {}
+    info, names = {}, {}
     for obj_id, m in sorted(models.items()):
         m.mesh.export(tmp / f"obj_{obj_id:06d}.ply", encoding="binary")
         info[obj_id] = m.models_info
+        names[obj_id] = m.name
     save_json(tmp / "models_info.json", info)
+    # Not a BOP file: human-readable part names for reports (BOP readers ignore it).
+    save_json(tmp / MODEL_NAMES, names)
     shutil.rmtree(models_dir, ignore_errors=True)
     os.rename(tmp, models_dir)
 

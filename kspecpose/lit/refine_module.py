@@ -195,7 +195,9 @@ class RefinerModule(pl.LightningModule):
         net_config = dict(net.config)
         self.loss_cfg = loss_settings(loss)
         loss = self.loss_cfg
-        self.save_hyperparameters(ignore=["net", "objects"])
+        # The optimiser / scheduler factories are Hydra partials: pickled into the hparams they would stop the
+        # checkpoint loading under torch.load(weights_only=True), which Lightning and the pipeline use.
+        self.save_hyperparameters(ignore=["net", "objects", "optimizer", "scheduler"])
         self.net = net
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler

@@ -1,0 +1,111 @@
+"""The product path on tiny data: generate -> train every stage (fast_dev_run) -> evaluate and predict CLIs."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from kspecpose.cli.main import main as kspecpose_main
+from kspecpose.training import compose_config, train
+
+COMMON = ["debug=fast_dev_run", "data.num_val=2", "data.num_test=2", "data.batch_size=2", "data.num_workers=0"]
+STAGE_TINY = {
+    "detect": ["model.net.min_size=96", "model.net.max_size=128"],
+    "rough": ["model.net.backbone=resnet18", "data.crop_size=64", "model.n_metric_points=50"],
+    "refine": ["model.net.width=0.125", "data.crop_size=64", "model.n_iter_test=2", "data.render_backend=torch", "model.n_metric_points=50"],
+}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2e")
+    data = root / "data"
+    for split, seed in (("train", 0), ("test", 1)):
+        rc = kspecpose_main(
+            ["generate", f"output_dir={data}", f"split={split}", "num_scenes=2", "images_per_scene=2", "width=128", "height=96",
+             "objects=[nut,shaft]", f"seed={seed}", "progress=false", "scene.distance_range=[120,200]"]
+        )
+        assert rc == 0
+    ckpt = root / "ckpt"
+    for stage, tiny in STAGE_TINY.items():
+        cfg = compose_config([f"stage={stage}", "data=bop", f"data.root={data}", *COMMON, *tiny,
+                              f"paths.output_dir={root / 'runs' / stage}", f"checkpoint_dir={ckpt}"])
+        assert train(cfg).checkpoint == ckpt / f"{stage}.ckpt"
+    return data, ckpt, root
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_evaluate_cascade_writes_tables(trained):
+    data, ckpt, root = trained
+    out = root / "eval_cascade"
+    rc = kspecpose_main(["evaluate", "mode=cascade", f"data_root={data}", "split=test", f"checkpoint_dir={ckpt}",
+                         "boxes=gt", "num_points=100", f"output_dir={out}"])
+    assert rc == 0
+    table = _rows(out / "table.csv")
+    assert table[-1]["object"] == "mean" and {r["object"] for r in table[:-1]} <= {"nut", "shaft"}
+    for r in table:
+        assert 0.0 <= float(r["ADD@0.1d"]) <= 100.0 and 0.0 <= float(r["MSSD_recall"]) <= 100.0
+    bop = _rows(out / "results_bop19.csv")
+    assert bop and all(len(r["R"].split()) == 9 for r in bop)
+    steps = {int(r["step"]) for r in _rows(out / "iterations.csv")}
+    assert steps == {0, 1, 2}  # rough pose + 2 refiner iterations
+    assert (out / "table.md").read_text().startswith("# ")
+
+
+def test_evaluate_noisy_init_refine(trained):
+    data, ckpt, root = trained
+    out = root / "eval_refine"
+    rc = kspecpose_main(["evaluate", "mode=refine", f"data_root={data}", "split=test", f"checkpoint_dir={ckpt}",
+                         "num_points=100", "n_iter=3", f"output_dir={out}", "min_visib_fract=0.0"])
+    assert rc == 0
+    assert {int(r["step"]) for r in _rows(out / "iterations.csv")} == {0, 1, 2, 3}
+
+
+def test_predict_cli_writes_json_and_overlay(trained, tmp_path):
+    data, ckpt, _ = trained
+    img = sorted((data / "test" / "000000" / "rgb").iterdir())[0]
+    out = tmp_path / "overlay.png"
+    cam = data / "test" / "000000" / "scene_camera.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "kspecpose.cli.main", "predict", str(img), "--K", f"{cam}:0", "--checkpoint-dir", str(ckpt),
+         "--out", str(out), "--objects", "nut,shaft", "--score-threshold", "0.0"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    poses = json.loads(proc.stdout)["poses"]
+    for p in poses:
+        assert len(p["cam_R_m2c"]) == 9 and len(p["cam_t_m2c"]) == 3 and p["obj_id"] in (3, 4)
+    pic = np.asarray(Image.open(out))
+    assert pic.shape == np.asarray(Image.open(img)).shape
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["missing.png", "--K", "600,600,64,48"], "image not found"),
+        (["BAD", "--K", "600,600,64,48"], "cannot read the image"),
+        (["GOOD", "--K", "600,600"], "expected 4 or 9 numbers"),
+        (["GOOD", "--K", "0,600,64,48"], "focal lengths"),
+    ],
+)
+def test_predict_cli_bad_input_is_one_line(args, message, tmp_path, trained):
+    _, ckpt, _ = trained
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    good = tmp_path / "good.png"
+    Image.fromarray((np.random.default_rng(0).random((96, 128, 3)) * 255).astype(np.uint8)).save(good)
+    args = [str(bad) if a == "BAD" else str(good) if a == "GOOD" else a for a in args]
+    proc = subprocess.run([sys.executable, "-m", "kspecpose.cli.main", "predict", *args, "--checkpoint-dir", str(ckpt)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
