@@ -136,7 +136,8 @@ class PoseEstimator:
         detector: a ``DetectorModule`` (or any object with ``detect(images) -> list[Detections]``); ``None``
             means boxes must be given to :meth:`estimate`.
         rough: a ``RoughPoseModule``, or ``'template'`` / a ``TemplateMatcher`` for the training-free
-            coarse pose.
+            coarse pose (``'template'`` without a refiner adds an ``EdgeAlignRefiner``: detect -> template
+            match -> edge alignment, no trained pose network).
         refiner: a :class:`~kspecpose.refine.Refiner` (its net already loaded), or ``None`` to stop at the rough pose.
         edge_refiner: an :class:`~kspecpose.refine.EdgeAlignRefiner` run after the refiner (or alone).
         score_threshold: detections below it are dropped.
@@ -166,6 +167,11 @@ class PoseEstimator:
             from kspecpose.coarse import TemplateMatcher
 
             rough = TemplateMatcher(self.objects)
+            if refiner is None and edge_refiner is None:
+                # Templates alone are only bin-accurate: the training-free path always ends with edge alignment.
+                from kspecpose.refine import EdgeAlignRefiner
+
+                edge_refiner = EdgeAlignRefiner(self.objects)
         self.rough = rough.to(self.device).eval() if isinstance(rough, torch.nn.Module) else rough
         self.refiner = refiner
         if refiner is not None and isinstance(getattr(refiner, "net", None), torch.nn.Module):
@@ -259,8 +265,11 @@ class PoseEstimator:
         """Rough poses (N, 3, 3), (N, 3) for N boxes in one image."""
         N = boxes.shape[0]
         Kb = K[None].expand(N, 3, 3).to(self.device)
-        if hasattr(self.rough, "match_boxes"):
-            return self.rough.match_boxes(image.to(self.device), Kb, boxes.to(self.device), obj_ids.to(self.device))
+        if not isinstance(self.rough, torch.nn.Module):
+            # A TemplateMatcher: the best template per box.
+            imgs = image[None].expand(N, -1, -1, -1).to(self.device)
+            res = self.rough.match(imgs, boxes.to(self.device), Kb, obj_ids.to(self.device), k=1)
+            return res.R[:, 0], res.t[:, 0]
         hp = self.rough.hparams
         crop_box = square_box(boxes.to(self.device), float(hp.crop_pad))
         crops = crop_and_resize(image[None].expand(N, -1, -1, -1).to(self.device), crop_box, int(hp.crop_size))

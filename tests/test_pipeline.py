@@ -113,3 +113,14 @@ def test_bad_images(image, match):
 def test_bad_K(K_bad, match):
     with pytest.raises(PoseEstimatorInputError, match=match):
         intrinsics_to_tensor(K_bad)
+
+
+def test_training_free_path_with_templates(models, tmp_path):
+    from kspecpose.coarse import TemplateMatcher
+    from kspecpose.refine import EdgeAlignRefiner
+
+    matcher = TemplateMatcher(models, settings={"n_viewpoints": 8, "n_inplane": 6, "template_size": 64}, cache_dir=tmp_path)
+    est = PoseEstimator(models, rough=matcher, edge_refiner=EdgeAlignRefiner(models), device="cpu")
+    out = est.estimate(_image(), K, boxes=torch.tensor([[30.0, 20.0, 90.0, 80.0]]), obj_ids=[2])
+    assert len(out) == 1 and out[0].R_iters.shape[0] == 2  # template pose, then edge alignment
+    assert torch.allclose(out[0].R @ out[0].R.T, torch.eye(3), atol=1e-4) and float(out[0].t[2]) > 0
