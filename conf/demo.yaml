@@ -1,7 +1,7 @@
 # `kspecpose demo [key=value ...]` (the README's main job): generate the built-in data, train the cascade with
 # experiment=cpu_quick, evaluate it and draw an overlay. Every step resumes: rerun to finish an interrupted run.
 data_root: data/builtin
-train_scenes: 60
+train_scenes: 40
 test_scenes: 8
 images_per_scene: 4
 num_workers: 2            # generator processes

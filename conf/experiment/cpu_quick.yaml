@@ -10,3 +10,5 @@ data:
   crop_size: 96
   batch_size: 16
   num_workers: 2
+  # A whole-image hold-out of about this many samples for validation (on-disk data).
+  num_val: 40
