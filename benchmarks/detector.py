@@ -1,7 +1,7 @@
 """Detector candidates' speed at 640x480: inference ms per image (batch 1 and 8) and a training step's ms per image.
 
     python benchmarks/detector.py                         # CPU, every candidate, 1 thread
-    python benchmarks/detector.py --archs fasterrcnn_mobilenet_v3_large_320_fpn --batch-sizes 1 8 --threads 2
+    python benchmarks/detector.py --archs fcos_resnet18_fpn --batch-sizes 1 8 --threads 2
     python benchmarks/detector.py --device cuda --threads 0 --train
 
 Inference is ``DetectorModule.detect`` (torchvision resize + net + post-processing + box conversion) on random
@@ -28,6 +28,7 @@ from kspecpose.models import build_detector  # noqa: E402
 
 CANDIDATES = [
     "fasterrcnn_mobilenet_v3_large_320_fpn",
+    "fasterrcnn_mobilenet_v3_large_320_s16_fpn",
     "fasterrcnn_mobilenet_v3_large_fpn",
     "fcos_resnet18_fpn",
     "retinanet_resnet18_fpn",

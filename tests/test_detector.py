@@ -17,10 +17,13 @@ from kspecpose.models.detector import (
 TINY = dict(min_size=64, max_size=96)
 
 
+MOBILE = "fasterrcnn_mobilenet_v3_large_320_fpn"
+
+
 @pytest.fixture(scope="module")
 def net():
     torch.manual_seed(0)
-    return build_detector(num_classes=4, **TINY)
+    return build_detector(MOBILE, num_classes=4, **TINY)
 
 
 def _fake_forward(module: DetectorModule, boxes_tv: torch.Tensor, label: int = 2):
@@ -122,9 +125,9 @@ def test_builder_errors(tmp_path):
     with pytest.raises(Exception, match="arch must be one of"):
         build_detector("yolo")
     with pytest.raises(Exception, match="unknown keyword"):
-        build_detector(batch_size_per_image=64)  # torchvision would silently ignore this misspelling
+        build_detector(MOBILE, batch_size_per_image=64)  # torchvision would silently ignore this misspelling
     with pytest.raises(Exception, match="set \\['box_score_thresh'\\] through"):
-        build_detector(box_score_thresh=0.3)
+        build_detector(MOBILE, box_score_thresh=0.3)
     with pytest.raises(Exception, match="needs weights"):
         build_detector(trainable_backbone_layers=2)
     with pytest.raises(Exception, match="Faster R-CNN only"):
@@ -140,14 +143,14 @@ def test_builder_errors(tmp_path):
 
 
 def test_anchor_sizes_flat_and_per_level():
-    flat = build_detector(anchor_sizes=[16, 32, 64, 128, 256], **TINY)
+    flat = build_detector(MOBILE, anchor_sizes=[16, 32, 64, 128, 256], **TINY)
     assert flat.rpn.anchor_generator.sizes[0] == (16, 32, 64, 128, 256)
-    per_level = build_detector(anchor_sizes=[[16, 32], [32, 64], [64, 128]], **TINY)
+    per_level = build_detector(MOBILE, anchor_sizes=[[16, 32], [32, 64], [64, 128]], **TINY)
     assert per_level.rpn.anchor_generator.sizes == ((16, 32), (32, 64), (64, 128))
     assert per_level.rpn.head.cls_logits.out_channels == 6  # 2 sizes x 3 aspect ratios
     per_level.eval()([torch.rand(3, 48, 64)])
     with pytest.raises(Exception, match="anchor_sizes"):
-        build_detector(anchor_sizes=[[16], [32]], **TINY)
+        build_detector(MOBILE, anchor_sizes=[[16], [32]], **TINY)
 
 
 def test_weights_file_round_trip_other_class_count_and_frozen_backbone(tmp_path, net):
@@ -155,12 +158,12 @@ def test_weights_file_round_trip_other_class_count_and_frozen_backbone(tmp_path,
 
     path = tmp_path / "det.pt"
     torch.save(net.state_dict(), path)
-    same = build_detector(num_classes=4, weights=path, **TINY)
+    same = build_detector(MOBILE, num_classes=4, weights=path, **TINY)
     for (k, a), b in zip(net.state_dict().items(), same.state_dict().values()):
         assert torch.equal(a, b), k
     # A Lightning checkpoint of DetectorModule and a class head of another size (COCO-style fine-tuning).
     torch.save({"state_dict": {f"net.{k}": v for k, v in net.state_dict().items()}}, tmp_path / "det.ckpt")
-    other = build_detector(num_classes=9, weights=tmp_path / "det.ckpt", trainable_backbone_layers=2, **TINY)
+    other = build_detector(MOBILE, num_classes=9, weights=tmp_path / "det.ckpt", trainable_backbone_layers=2, **TINY)
     assert detector_num_classes(other) == 9
     assert torch.equal(other.state_dict()["rpn.head.conv.0.0.weight"], net.state_dict()["rpn.head.conv.0.0.weight"])
     body = other.backbone.body
@@ -170,6 +173,18 @@ def test_weights_file_round_trip_other_class_count_and_frozen_backbone(tmp_path,
     # Weights of another architecture are refused, naming the file.
     with pytest.raises(ValueError, match="det.pt"):
         build_detector("fcos_resnet18_fpn", num_classes=4, weights=path, **TINY)
+
+
+def test_resnet_stages_freeze_for_fine_tuning(tmp_path):
+    torch.manual_seed(0)
+    fcos = build_detector("fcos_resnet18_fpn", num_classes=4, **TINY)
+    torch.save(fcos.state_dict(), tmp_path / "fcos.pt")
+    tuned = build_detector("fcos_resnet18_fpn", num_classes=4, weights=tmp_path / "fcos.pt", trainable_backbone_layers=3, **TINY)
+    grad = {name.split(".")[0]: p.requires_grad for name, p in tuned.backbone.body.named_parameters()}
+    assert grad == {"conv1": False, "layer1": False, "layer2": True, "layer3": True, "layer4": True}
+    assert all(p.requires_grad for p in tuned.head.parameters())
+    with pytest.raises(Exception, match="unknown keyword"):
+        build_detector("fcos_resnet18_fpn", box_batch_size_per_image=64)  # a Faster R-CNN keyword
 
 
 # ------------------------------------------------------------------------------ module checks
@@ -217,7 +232,7 @@ def test_map_per_split_from_perfect_and_from_no_detections(net):
 def test_optimizer_sees_only_trainable_parameters(tmp_path, net):
     path = tmp_path / "det.pt"
     torch.save(net.state_dict(), path)
-    frozen = build_detector(num_classes=4, weights=path, trainable_backbone_layers=0, **TINY)
+    frozen = build_detector(MOBILE, num_classes=4, weights=path, trainable_backbone_layers=0, **TINY)
     opt = DetectorModule(frozen).configure_optimizers()
     n_opt = sum(p.numel() for g in opt.param_groups for p in g["params"])
     assert n_opt == sum(p.numel() for p in frozen.parameters() if p.requires_grad) < sum(p.numel() for p in frozen.parameters())

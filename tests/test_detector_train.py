@@ -35,7 +35,7 @@ def drawn_scene(seed: int, height: int = 96, width: int = 128) -> tuple[torch.Te
 def test_overfit_drawn_shapes_on_cpu():
     """A few dozen steps on fixed images: the loss falls and both objects are found with the right obj_id.
 
-    FCOS is used because a one-stage head overfits in few steps; the module code path is the same for every arch.
+    The default arch, FCOS; the module's code path is the same for every arch (Faster R-CNN: the DetectorModule tests).
     """
     torch.manual_seed(0)
     scenes = [drawn_scene(s) for s in range(2)]
@@ -65,8 +65,6 @@ TINY = [
     "data.num_test=2",
     "data.batch_size=2",
     "data.objects=[nut,shaft]",
-    "model.net.min_size=96",
-    "model.net.max_size=128",
     # LearningRateMonitor needs a logger, which fast_dev_run runs without.
     "~callbacks.lr_monitor",
 ]
@@ -76,7 +74,8 @@ def test_fast_dev_run_stage_detect_writes_a_reloadable_checkpoint(tmp_path):
     cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
     assert cfg.stage_name == "detect" and cfg.monitor == "val/map_50" and cfg.data.stage == "detect"
     result = train(cfg)
-    for key in ("train/loss", "train/loss_classifier", "train/loss_objectness", "val/map", "val/map_50"):
+    assert cfg.model.net.arch == "fcos_resnet18_fpn" and cfg.model.net.min_size == 96 and cfg.model.net.max_size == 128
+    for key in ("train/loss", "train/loss_classification", "train/loss_bbox_regression", "train/loss_bbox_ctrness", "val/map", "val/map_50"):
         assert key in result.metrics, key
     assert result.checkpoint is not None and result.checkpoint.name == "detect.ckpt"
     # What the pipeline does: reload without a net (rebuilt from the saved net_config) and detect.
@@ -87,4 +86,4 @@ def test_fast_dev_run_stage_detect_writes_a_reloadable_checkpoint(tmp_path):
     assert len(dets) == 1 and dets[0].boxes.shape[1] == 4
     # The checkpoint is also a weights file for build_detector (fine-tuning, other class counts).
     net = build_detector(num_classes=9, weights=result.checkpoint, min_size=96, max_size=128)
-    assert net.roi_heads.box_predictor.cls_score.out_features == 9
+    assert net.head.classification_head.num_classes == 9

@@ -3,15 +3,18 @@
 Nothing is ever downloaded: every torchvision builder is called with ``weights=None`` and
 ``weights_backbone=None``; pretrained weights, if wanted, come from a local file.
 
-Candidates (``python benchmarks/detector.py`` measures them; figures in ``build_detector``):
+Candidates (speed: ``python benchmarks/detector.py``; the choice of the default: :func:`build_detector`):
 
-* ``fasterrcnn_mobilenet_v3_large_320_fpn`` (default): MobileNetV3 FPN Faster R-CNN run at 320 px short side
-  with 150 proposals. The fastest on a CPU by a wide margin, and it trains from scratch in CPU minutes.
-* ``fasterrcnn_mobilenet_v3_large_fpn``: the same net at full resolution with 1000 proposals.
-* ``fcos_resnet18_fpn``, ``retinanet_resnet18_fpn``: one-stage detectors on a ResNet18 FPN (P3-P7, so
-  stride-8 features for small parts); built here from torchvision parts.
+* ``fcos_resnet18_fpn`` (default): FCOS, anchor-free, on a ResNet18 FPN with P3-P7 (stride-8 features for small
+  parts); built here from torchvision parts, as ``fcos_resnet50_fpn`` but on the lighter backbone.
+* ``retinanet_resnet18_fpn``: RetinaNet on the same backbone.
+* ``fasterrcnn_mobilenet_v3_large_320_s16_fpn``: the fastest useful one: torchvision's mobile Faster R-CNN at
+  320 px short side with 150 proposals, plus a stride-16 FPN level and anchors from 16 px (torchvision's reads
+  only the two stride-32 stages, with anchors from 32 px).
+* ``fasterrcnn_mobilenet_v3_large_320_fpn``, ``fasterrcnn_mobilenet_v3_large_fpn``: torchvision's mobile nets
+  (320 px / full resolution with 1000 proposals).
 * ``fcos_resnet50_fpn``, ``retinanet_resnet50_fpn``, ``retinanet_resnet50_fpn_v2``, ``fasterrcnn_resnet50_fpn``,
-  ``fasterrcnn_resnet50_fpn_v2``: torchvision's own, several times slower on a CPU.
+  ``fasterrcnn_resnet50_fpn_v2``: torchvision's own, slow on a CPU.
 
 Convention:
     The rest of kspecpose puts pixel centres at integer coordinates: pixel ``(u, v)`` covers
@@ -37,7 +40,7 @@ from torch import nn
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ARCH = "fasterrcnn_mobilenet_v3_large_320_fpn"
+DEFAULT_ARCH = "fcos_resnet18_fpn"
 
 
 # ----------------------------------------------------------------------------------------- results
@@ -174,6 +177,21 @@ def _resnet18_p3p7(one_stage: str) -> Callable[..., nn.Module]:
     return build
 
 
+def _mobilenet_320_s16(num_classes: int, **kwargs: Any) -> nn.Module:
+    import torchvision.models.detection as tvd
+    from torchvision.models.detection.anchor_utils import AnchorGenerator
+    from torchvision.models.detection.backbone_utils import mobilenet_backbone
+
+    # torchvision's mobile FPN reads the two stride-32 stages only; adding the stride-16 stage (returned layer 3)
+    # gives small parts finer anchors at little cost (the FPN level is 1/4 the size of a stride-8 one).
+    backbone = mobilenet_backbone(
+        backbone_name="mobilenet_v3_large", weights=None, fpn=True, norm_layer=nn.BatchNorm2d, trainable_layers=6, returned_layers=[3, 5]
+    )
+    anchors = AnchorGenerator(((16, 32, 64), (64, 128, 256), (128, 256, 512)), ((0.5, 1.0, 2.0),) * 3)
+    defaults = {"rpn_pre_nms_top_n_test": 150, "rpn_post_nms_top_n_test": 150, "rpn_score_thresh": 0.05}  # as the _320 net
+    return tvd.FasterRCNN(backbone, num_classes, rpn_anchor_generator=anchors, **{**defaults, **kwargs})
+
+
 @dataclass(frozen=True)
 class _Arch:
     build: Callable[..., nn.Module]
@@ -185,6 +203,7 @@ class _Arch:
 
 _ARCHS: dict[str, _Arch] = {
     "fasterrcnn_mobilenet_v3_large_320_fpn": _Arch(_torchvision_builder("fasterrcnn_mobilenet_v3_large_320_fpn"), "fasterrcnn", "mobilenet", 320, 640),
+    "fasterrcnn_mobilenet_v3_large_320_s16_fpn": _Arch(_mobilenet_320_s16, "fasterrcnn", "mobilenet", 320, 640),
     "fasterrcnn_mobilenet_v3_large_fpn": _Arch(_torchvision_builder("fasterrcnn_mobilenet_v3_large_fpn"), "fasterrcnn", "mobilenet", 480, 640),
     "fasterrcnn_resnet50_fpn": _Arch(_torchvision_builder("fasterrcnn_resnet50_fpn"), "fasterrcnn", "resnet", 480, 640),
     "fasterrcnn_resnet50_fpn_v2": _Arch(_torchvision_builder("fasterrcnn_resnet50_fpn_v2"), "fasterrcnn", "resnet", 480, 640),
@@ -339,14 +358,17 @@ def build_detector(
 ) -> nn.Module:
     """A torchvision detection model, randomly initialised or loaded from a local file; never downloads.
 
-    The default, ``fasterrcnn_mobilenet_v3_large_320_fpn``, was chosen for CPU speed: at 640x480 it runs at
-    about 0.2 s per image on one CPU thread, where the ResNet18 FCOS/RetinaNet take about 4-5x and the ResNet50
-    ones 6-10x longer (``python benchmarks/detector.py``). The cascade only needs a box good enough to crop
-    around (the rough and refine stages fix the rest), and in the benchmark's fixed-CPU-time training on
-    synthetic images the mobile Faster R-CNN reached a higher mAP@0.5 than FCOS-ResNet18, which sees
-    far fewer images in the same time. For small parts far from the camera use
-    ``fasterrcnn_mobilenet_v3_large_fpn`` (full resolution) or smaller ``anchor_sizes``; FCOS/RetinaNet
-    on ResNet18 have stride-8 features and suit a GPU.
+    Why ``fcos_resnet18_fpn`` is the default: the detector is trained from scratch, often on a CPU, so what counts
+    is the accuracy reached for the CPU time spent, then the inference speed. Trained for the same 400 CPU
+    seconds (one thread; batch 4, AdamW 1e-3, flips) on the same 240 synthetic 320x240 images of the five
+    built-in parts, and evaluated on 40 others, mAP@0.5 / recall@100 were: FCOS-ResNet18 0.100 / 0.145 (576 images
+    seen), mobile Faster R-CNN with the stride-16 level 0.048 / 0.100 (1032 images), torchvision's mobile
+    Faster R-CNN 0.011 / 0.011 (1064 images). Most parts there are small (64% of the boxes under 32x32 px), where
+    stride-8 features and dense one-stage training pay off. The price is speed: at 640x480, one CPU thread,
+    FCOS-ResNet18 takes about 0.8 s per image against 0.13 s for the mobile Faster R-CNN (train step 2.5 s
+    against 0.6 s per image); the ResNet50 nets take 1.2-1.5 s (``python benchmarks/detector.py``, figures in
+    its docstring). With little CPU for inference, ``fasterrcnn_mobilenet_v3_large_320_s16_fpn`` is the fast
+    choice.
 
     Args:
         arch: one of :data:`DETECTOR_ARCHS`.
@@ -356,8 +378,8 @@ def build_detector(
             a torchvision reference-script checkpoint (``{'model': ...}``) or a ``DetectorModule`` Lightning
             checkpoint. A class head of another size (e.g. COCO's 91) is left at random.
         min_size, max_size: torchvision's resize (the short side to ``min_size`` unless the long side would
-            exceed ``max_size``); ``None`` = the arch's default (320/640 for the ``_320`` net, else 480/640:
-            640x480 images unscaled).
+            exceed ``max_size``; torchvision also enlarges smaller images); ``None`` = the arch's default (320/640
+            for the ``_320`` nets, else 480/640: 640x480 images unscaled).
         trainable_backbone_layers: with ``weights``: train only the last this-many backbone stages (0..5 for a
             ResNet, 0..6 for MobileNetV3) and freeze the batch norms of the backbone; ``None`` trains all.
             Without weights it must be ``None`` (freezing random layers helps nothing).
@@ -382,7 +404,7 @@ def build_detector(
         >>> net = build_detector(num_classes=3, min_size=64, max_size=96).eval()
         >>> out = net([torch.rand(3, 48, 64)])
         >>> sorted(out[0]), net.build_config["arch"]
-        (['boxes', 'labels', 'scores'], 'fasterrcnn_mobilenet_v3_large_320_fpn')
+        (['boxes', 'labels', 'scores'], 'fcos_resnet18_fpn')
     """
     KORNIA_CHECK(arch in _ARCHS, f"build_detector: arch must be one of {', '.join(DETECTOR_ARCHS)}, got {arch!r}")
     KORNIA_CHECK(int(num_classes) >= 2, f"build_detector: num_classes must be >= 2 (background + obj_ids), got {num_classes}")
