@@ -3,6 +3,12 @@
     python benchmarks/detector.py                         # CPU, every candidate, 1 thread
     python benchmarks/detector.py --archs fcos_resnet18_fpn --batch-sizes 1 8 --threads 2
     python benchmarks/detector.py --device cuda --threads 0 --train
+    python benchmarks/detector.py --accuracy --archs fcos_resnet18_fpn fasterrcnn_mobilenet_v3_large_320_s16_fpn
+
+``--accuracy`` is how the default arch was chosen: it renders a fixed synthetic set (``--height/--width``, default
+320x240 then, 240 train / 40 val images of the built-in parts), trains every arch from scratch for the same CPU time
+(``--cpu-seconds``, batch 4, AdamW 1e-3, random horizontal flips, gradient norm clipped at 10) and prints COCO mAP,
+mAP@0.5 and recall@100 on the val images (about 10 minutes of CPU per arch plus the renders).
 
 Inference is ``DetectorModule.detect`` (torchvision resize + net + post-processing + box conversion) on random
 images with randomly initialised nets: a Faster R-CNN's cost depends on its proposal count, not on the content, and
@@ -63,12 +69,57 @@ def fake_targets(B: int, device: torch.device) -> list[dict[str, torch.Tensor]]:
     return [{"boxes": boxes.to(device), "labels": torch.tensor([1, 3, 4], device=device)} for _ in range(B)]
 
 
+def render_set(height: int, width: int, n_train: int, n_val: int) -> dict[str, list]:
+    from kspecpose.data import PoseDataModule
+
+    dm = PoseDataModule("detect", num_train=n_train, num_val=n_val, num_test=1, image_size=(height, width), augment=False, batch_size=1)
+    dm.setup()
+    return {split: [(b.images[0], b.targets[0]) for b in (dm.datasets[split][i] for i in range(n))] for split, n in (("train", n_train), ("val", n_val))}
+
+
+def hflip(image: torch.Tensor, target: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Mirror an image and its boxes: pixel u -> W - 1 - u, so [x1, x2] -> [W - 1 - x2, W - 1 - x1]."""
+    boxes = target["boxes"].clone()
+    boxes[:, [0, 2]] = (image.shape[-1] - 1) - target["boxes"][:, [2, 0]]
+    return image.flip(-1), {"boxes": boxes, "labels": target["labels"]}
+
+
+def accuracy_for_cpu_time(arch: str, data: dict[str, list], cpu_seconds: float, min_size: int, max_size: int, device: torch.device) -> str:
+    import random
+
+    torch.manual_seed(0)
+    rng = random.Random(0)
+    module = DetectorModule(build_detector(arch, num_classes=6, min_size=min_size, max_size=max_size)).to(device)
+    opt = module.configure_optimizers()
+    start, steps = time.process_time(), 0
+    while time.process_time() - start < cpu_seconds:
+        batch = [hflip(*s) if rng.random() < 0.5 else s for s in rng.sample(data["train"], 4)]
+        loss = sum(module.compute_loss([b[0].to(device) for b in batch], [{k: v.to(device) for k, v in b[1].items()} for b in batch]).values())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(module.parameters(), 10.0)
+        opt.step()
+        steps += 1
+    module.eval()
+    for image, target in data["val"]:
+        module.validation_step(([image.to(device)], [target]), 0)
+    res = module.split_metrics["val"].compute()
+    return (
+        f"{arch:<42s} {steps * 4:5d} images in {cpu_seconds:g}+ CPU s | "
+        f"mAP {float(res['map']):.3f}  mAP@0.5 {float(res['map_50']):.3f}  recall@100 {float(res['mar_100']):.3f}"
+    )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--archs", nargs="+", default=CANDIDATES)
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8])
-    p.add_argument("--height", type=int, default=480)
-    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=None, help="image height (default 480, 240 with --accuracy)")
+    p.add_argument("--width", type=int, default=None, help="image width (default 640, 320 with --accuracy)")
+    p.add_argument("--accuracy", action="store_true", help="train each arch for --cpu-seconds and print val mAP instead")
+    p.add_argument("--cpu-seconds", type=float, default=400.0)
+    p.add_argument("--n-train", type=int, default=240)
+    p.add_argument("--n-val", type=int, default=40)
     p.add_argument("--train", action="store_true", help="also time a training step (loss + backward + AdamW)")
     p.add_argument("--train-batch", type=int, default=2)
     p.add_argument("--iters", type=int, default=3)
@@ -78,7 +129,15 @@ def main() -> None:
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     device = torch.device(a.device) if a.device else default_device()
+    a.height = a.height or (240 if a.accuracy else 480)
+    a.width = a.width or (320 if a.accuracy else 640)
     print(machine_info(device))
+    if a.accuracy:
+        data = render_set(a.height, a.width, a.n_train, a.n_val)
+        print(f"{a.n_train} train / {a.n_val} val synthetic images {a.width}x{a.height}, {a.cpu_seconds:g} CPU s of training per arch")
+        for arch in a.archs:
+            print(accuracy_for_cpu_time(arch, data, a.cpu_seconds, min(a.height, a.width), max(a.height, a.width), device), flush=True)
+        return
     print(f"images {a.width}x{a.height}; ms per image: median / min wall, CPU (process time)")
     g = torch.Generator().manual_seed(0)
     images = [torch.rand(3, a.height, a.width, generator=g).to(device) for _ in range(max(a.batch_sizes + [a.train_batch]))]

@@ -274,7 +274,9 @@ class DetectorModule(pl.LightningModule):
                 for oid, v in zip(classes, res[f"{key}_per_class"].reshape(-1)):
                     out[f"{split}/{key}/obj_{int(oid):02d}"] = v.float()
         metric.reset()
-        self.log_dict(out)
+        # compute() already gathered every rank's detections: the values agree, and the (no-op) mean keeps Lightning
+        # from warning about unsynced epoch-level logs under DDP.
+        self.log_dict(out, sync_dist=True)
 
     def validation_step(self, batch: Any, batch_idx: int) -> None:
         self._eval_step(batch, "val")

@@ -363,11 +363,11 @@ def build_detector(
     seconds (one thread; batch 4, AdamW 1e-3, flips) on the same 240 synthetic 320x240 images of the five
     built-in parts, and evaluated on 40 others, mAP@0.5 / recall@100 were: FCOS-ResNet18 0.100 / 0.145 (576 images
     seen), mobile Faster R-CNN with the stride-16 level 0.048 / 0.100 (1032 images), torchvision's mobile
-    Faster R-CNN 0.011 / 0.011 (1064 images). Most parts there are small (64% of the boxes under 32x32 px), where
+    Faster R-CNN 0.011 / 0.011 (1064 images); one run each, so trust the factors of 2 and 9, not the digits.
+    Most parts there are small (64% of the boxes under 32x32 px), where
     stride-8 features and dense one-stage training pay off. The price is speed: at 640x480, one CPU thread,
     FCOS-ResNet18 takes about 0.8 s per image against 0.13 s for the mobile Faster R-CNN (train step 2.5 s
-    against 0.6 s per image); the ResNet50 nets take 1.2-1.5 s (``python benchmarks/detector.py``, figures in
-    its docstring). With little CPU for inference, ``fasterrcnn_mobilenet_v3_large_320_s16_fpn`` is the fast
+    against 0.6 s per image); the ResNet50 nets take 1.2-1.5 s (``python benchmarks/detector.py``). With little CPU for inference, ``fasterrcnn_mobilenet_v3_large_320_s16_fpn`` is the fast
     choice.
 
     Args:
@@ -384,7 +384,8 @@ def build_detector(
             ResNet, 0..6 for MobileNetV3) and freeze the batch norms of the backbone; ``None`` trains all.
             Without weights it must be ``None`` (freezing random layers helps nothing).
         anchor_sizes: Faster R-CNN only: anchor sides in (resized) pixels, one list used on every feature
-            level or one list per level; default torchvision's ``(32, 64, 128, 256, 512)``.
+            level or one list per level; default the arch's own (torchvision's ``(32, 64, 128, 256, 512)`` on every
+            level; ``(16, 32, 64)``, ``(64, 128, 256)``, ``(128, 256, 512)`` for the ``_s16`` net).
         score_thresh, nms_thresh, detections_per_img: post-processing of the detections (per-class NMS);
             mapped onto each family's own keyword names.
         roi_samples_per_image: Faster R-CNN only (one-stage archs ignore it): proposals sampled per image for
