@@ -63,6 +63,7 @@ def main() -> None:
     from kspecpose.geometry import crop_and_resize, crop_box_from_pose, crop_intrinsics, square_box
     from kspecpose.lit import DetectorModule, RoughPoseModule
     from kspecpose.models import RefineNet, RoughPoseNet, build_detector
+    from kspecpose.models.detector import DEFAULT_ARCH
     from kspecpose.pipeline import PoseEstimator
     from kspecpose.refine import Refiner
 
@@ -76,7 +77,7 @@ def main() -> None:
         batch = [img] * B
         with torch.no_grad():
             ms = 1e3 * timed(lambda: det.net(batch), reps, device) / B
-        print(f"detector fasterrcnn_mobilenet_v3_large_320_fpn 640x480, batch {B}: {ms:7.1f} ms/image")
+        print(f"detector {DEFAULT_ARCH} (the default) 640x480, batch {B}: {ms:7.1f} ms/image")
 
     for size in args.sizes:
         cfg = SIZES[size]
