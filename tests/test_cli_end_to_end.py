@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -109,3 +110,24 @@ def test_predict_cli_bad_input_is_one_line(args, message, tmp_path, trained):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_predict_training_free_with_a_box(trained, tmp_path):
+    """`--rough template --box`: no checkpoint at all (template match -> edge alignment)."""
+    data, _, _ = trained
+    from kspecpose.data.bop import BopDataset
+
+    scene = BopDataset(data, "test")[0]
+    g = int(scene.visib_fract.argmax())
+    box = ",".join(f"{v:.1f}" for v in scene.bbox_visib[g].tolist())
+    img = sorted((data / "test" / "000000" / "rgb").iterdir())[0]
+    cam = data / "test" / "000000" / "scene_camera.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "kspecpose.cli.main", "predict", str(img), "--K", f"{cam}:0", "--rough", "template",
+         "--box", box, "--obj-id", str(int(scene.obj_ids[g])), "--objects", "nut,shaft", "--checkpoint-dir", str(tmp_path / "none"),
+         "--out", str(tmp_path / "o.png")],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "KSPECPOSE_CACHE_DIR": str(tmp_path / "cache")},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    poses = json.loads(proc.stdout)["poses"]
+    assert len(poses) == 1 and poses[0]["obj_id"] == int(scene.obj_ids[g]) and poses[0]["cam_t_m2c"][2] > 0
