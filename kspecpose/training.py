@@ -104,7 +104,8 @@ def train(cfg: DictConfig) -> TrainResult:
 
     datamodule: pl.LightningDataModule = hydra.utils.instantiate(cfg.data)
     models = getattr(datamodule, "models", None)
-    module: pl.LightningModule = hydra.utils.instantiate(cfg.model, objects=models)
+    # Passed after instantiation: as an instantiate kwarg Hydra would turn each ObjectModel into a DictConfig.
+    module: pl.LightningModule = hydra.utils.instantiate(cfg.model, _partial_=True)(objects=models)
 
     fast = bool(cfg.trainer.get("fast_dev_run", False))
     callbacks = _instantiate_dict(cfg.get("callbacks"))
