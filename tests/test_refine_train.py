@@ -44,3 +44,26 @@ def test_fast_dev_run(overrides, tmp_path):
     phase2 = int(cfg.model.phase) == 2 or not use_mask
     assert float(m["train/phase"]) == (2.0 if phase2 else 1.0)
     assert ("train/loss_pose" in m) == phase2
+
+
+def test_last_checkpoint_follows_training_and_resume_keeps_the_phase(tmp_path):
+    """Two real epochs through train(): last.ckpt is the latest epoch, and ckpt_path=last resumes in its phase."""
+    import torch
+
+    base = [o for o in TINY if o != "debug=fast_dev_run"] + [
+        "stage=refine",
+        "trainer.accelerator=cpu",
+        "+trainer.limit_train_batches=1",
+        "+trainer.limit_val_batches=1",
+        "+trainer.num_sanity_val_steps=0",
+        "logger=csv",
+        f"paths.output_dir={tmp_path}",
+        "model.phase=2",
+        "data.num_workers=0",
+    ]
+    train(compose_config(base + ["trainer.max_epochs=2"]))
+    last = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False, map_location="cpu")
+    assert last["epoch"] == 1 and last["refine_phase"] == 2
+    result = train(compose_config(base + ["trainer.max_epochs=3", "ckpt_path=last"]))
+    assert float(result.metrics["train/phase"]) == 2.0
+    assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False, map_location="cpu")["epoch"] == 2
