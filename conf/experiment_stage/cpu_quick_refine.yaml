@@ -8,7 +8,9 @@ model:
   n_iter_train: 2
   n_iter_test: 4
   n_metric_points: 300
+  # The paper gates at 0.85; a few CPU epochs rarely reach it, so cpu_quick opens the pose phase earlier.
+  gate_threshold: 0.6
 loss:
   n_points: 500
 trainer:
-  max_epochs: 8
+  max_epochs: 5

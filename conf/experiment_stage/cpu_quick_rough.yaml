@@ -6,4 +6,4 @@ model:
   optimizer:
     lr: 2.0e-3
 trainer:
-  max_epochs: 8
+  max_epochs: 5
