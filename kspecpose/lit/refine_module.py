@@ -23,6 +23,7 @@ from kornia.core.check import KORNIA_CHECK
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
+from kspecpose.lit.batch_fields import batch_field
 from kspecpose.lit.rough_module import ObjectTensors, _as_models, symmetric_rotation_error_deg
 from kspecpose.losses import cosine_point_matching_loss, flow_epe_loss, mask_iou, mask_loss, point_matching_l1_loss
 from kspecpose.metrics import PoseAccuracy, add, add_s
@@ -101,11 +102,7 @@ class RefineLossOutput:
     mask: torch.Tensor | None = None
 
 
-def _field(batch: Any, name: str) -> torch.Tensor:
-    value = batch.get(name) if isinstance(batch, Mapping) else getattr(batch, name, None)
-    if value is None:
-        raise KeyError(f"RefinerModule: the batch has no field {name!r} (expected a kspecpose.data.RefineBatch)")
-    return value
+_field = functools.partial(batch_field, owner="RefinerModule", expected="a kspecpose.data.RefineBatch")
 
 
 class RefinerModule(pl.LightningModule):

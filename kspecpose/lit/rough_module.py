@@ -19,6 +19,7 @@ from omegaconf import OmegaConf
 from torch import nn
 
 from kspecpose.geometry import ViewpointBins, canonical_pose, symmetry_transforms
+from kspecpose.lit.batch_fields import batch_field
 from kspecpose.metrics import PoseAccuracy, rotation_error_deg
 from kspecpose.models.rough_decode import (
     DECODE_MODES,
@@ -49,11 +50,7 @@ def _as_models(objects: Mapping[int, Any] | None) -> dict[int, ObjectModel] | No
     return out
 
 
-def _field(batch: Any, name: str) -> torch.Tensor:
-    value = batch.get(name) if isinstance(batch, Mapping) else getattr(batch, name, None)
-    if value is None:
-        raise KeyError(f"RoughPoseModule: the batch has no field {name!r} (expected a RoughBatch with {_BATCH_FIELDS})")
-    return value
+_field = functools.partial(batch_field, owner="RoughPoseModule", expected=f"a RoughBatch with {_BATCH_FIELDS}")
 
 
 class ObjectTensors(nn.Module):
