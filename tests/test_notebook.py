@@ -40,4 +40,4 @@ def test_ablation_notebook_executes_on_tiny_csvs(tmp_path):
             else:
                 os.environ[k] = v
     figs = sorted(p.name for p in (tmp_path / "figs").glob("*.png"))
-    assert figs == ["ablation_heads.png", "ablation_loss.png", "accuracy_curves.png", "iterations.png"]
+    assert figs == ["ablation_heads.png", "ablation_loss.png", "accuracy_curves.png", "iterations.png", "table1.png"]
