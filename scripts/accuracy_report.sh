@@ -21,7 +21,7 @@ WORKERS=${WORKERS:-2}
 EXPERIMENT=${EXPERIMENT:-cpu_quick}
 # Wall-clock training budget per run, minutes (Lightning's max_time; the epoch counts only size the LR schedules).
 DET_MIN=${DET_MIN:-20}
-DET_EPOCHS=${DET_EPOCHS:-6}
+DET_EPOCHS=${DET_EPOCHS:-3}
 ROUGH_MIN=${ROUGH_MIN:-15}
 ROUGH_EPOCHS=${ROUGH_EPOCHS:-12}
 REFINE_MIN=${REFINE_MIN:-10}

@@ -13,7 +13,7 @@ Convention:
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import pytorch_lightning as pl
@@ -22,10 +22,9 @@ from kornia.core.check import KORNIA_CHECK
 from torch import nn
 from torchmetrics.detection import MeanAveragePrecision
 
+from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, build_optimizers
 from kspecpose.models.detector import Detections, boxes_from_torchvision, boxes_to_torchvision, build_detector
 
-OptimizerFactory = Callable[[Iterable[nn.Parameter]], torch.optim.Optimizer]
-SchedulerFactory = Callable[[torch.optim.Optimizer], Any]
 
 # The MeanAveragePrecision results logged as <split>/<key>.
 _MAP_KEYS = ("map", "map_50", "map_75", "map_small", "map_medium", "map_large", "mar_100")
@@ -291,14 +290,13 @@ class DetectorModule(pl.LightningModule):
         self._log_epoch_metrics("test")
 
     def configure_optimizers(self) -> Any:
-        factory = self.optimizer_factory or functools.partial(torch.optim.AdamW, lr=1e-3, weight_decay=1e-4)
-        opt = factory([p for p in self.net.parameters() if p.requires_grad])
-        if self.scheduler_factory is None:
-            return opt
-        sched: dict[str, Any] = {"scheduler": self.scheduler_factory(opt), "interval": self.hparams.scheduler_interval}
-        if self.hparams.scheduler_monitor:
-            sched["monitor"] = self.hparams.scheduler_monitor
-        return {"optimizer": opt, "lr_scheduler": sched}
+        return build_optimizers(
+            [p for p in self.net.parameters() if p.requires_grad],
+            self.optimizer_factory or functools.partial(torch.optim.AdamW, lr=1e-3, weight_decay=1e-4),
+            self.scheduler_factory,
+            self.hparams.scheduler_interval,
+            self.hparams.scheduler_monitor,
+        )
 
 
 __all__ = ["DetectorModule", "Detections", "check_images", "detector_num_classes"]

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import functools
 import logging
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,7 +24,8 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from kspecpose.lit.batch_fields import batch_field
-from kspecpose.lit.rough_module import ObjectTensors, _as_models, symmetric_rotation_error_deg
+from kspecpose.lit.object_tensors import ObjectTensors, as_object_models, symmetric_rotation_error_deg
+from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, build_optimizers
 from kspecpose.losses import cosine_point_matching_loss, flow_epe_loss, mask_iou, mask_loss, point_matching_l1_loss
 from kspecpose.metrics import PoseAccuracy, add, add_s
 from kspecpose.models.refine_net import RefineNet, RefineOutput
@@ -33,8 +34,6 @@ from kspecpose.refine.refiner import Refiner, RefinerResult
 
 log = logging.getLogger(__name__)
 
-OptimizerFactory = Callable[[Iterable[nn.Parameter]], torch.optim.Optimizer]
-SchedulerFactory = Callable[[torch.optim.Optimizer], Any]
 
 POSE_LOSSES = ("cosine", "l1")
 # Multi-scale flow weights, finest (1/4) first: FlowNetS's weights in reverse. FlowNetS scores each level at
@@ -202,11 +201,11 @@ class RefinerModule(pl.LightningModule):
             log.warning("RefinerModule: the net has no mask head, so the IoU gate cannot open; starting in phase 2")
             phase = 2
         self.register_buffer("phase_state", torch.tensor(int(phase), dtype=torch.long))
-        self.models: dict[int, ObjectModel] = _as_models(objects) or {}
+        self.models: dict[int, ObjectModel] = as_object_models(objects) or {}
         self._refiners: dict[int, Refiner] = {}
         if self.models:
-            self.metric_objects: ObjectTensors | None = ObjectTensors(self.models, sym_step_deg=sym_step_deg)
-            self.loss_objects: ObjectTensors | None = ObjectTensors(self.models, sym_step_deg=float(loss["sym_step_deg"]))
+            self.metric_objects: ObjectTensors | None = ObjectTensors(self.models, sym_step_deg=sym_step_deg, owner="RefinerModule")
+            self.loss_objects: ObjectTensors | None = ObjectTensors(self.models, sym_step_deg=float(loss["sym_step_deg"]), owner="RefinerModule")
             ids = self.metric_objects.obj_ids
             n = int(loss["n_points"])
             self.register_buffer("loss_points", torch.stack([self.models[i].sample_points(n, seed=1) for i in ids]), persistent=False)
@@ -530,14 +529,13 @@ class RefinerModule(pl.LightningModule):
         return self.refine_batch(batch)[0]
 
     def configure_optimizers(self) -> Any:
-        factory = self.optimizer_factory or functools.partial(torch.optim.Adam, lr=1e-4)
-        opt = factory(self.net.parameters())
-        if self.scheduler_factory is None:
-            return opt
-        sched: dict[str, Any] = {"scheduler": self.scheduler_factory(opt), "interval": self.hparams.scheduler_interval}
-        if self.hparams.scheduler_monitor:
-            sched["monitor"] = self.hparams.scheduler_monitor
-        return {"optimizer": opt, "lr_scheduler": sched}
+        return build_optimizers(
+            self.net.parameters(),
+            self.optimizer_factory or functools.partial(torch.optim.Adam, lr=1e-4),
+            self.scheduler_factory,
+            self.hparams.scheduler_interval,
+            self.hparams.scheduler_monitor,
+        )
 
 
 __all__: Sequence[str] = ["RefineLossOutput", "RefinerModule", "loss_settings"]
