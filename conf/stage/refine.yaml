@@ -13,13 +13,3 @@ callbacks:
     monitor: val/mask_iou
     switch: true
     stop_when_reached: false
-  # Lightning writes last.ckpt only when the monitored metric improves; val/add_0.1d is flat through phase 1,
-  # so without this ckpt_path=last (and model.init_checkpoint=.../last.ckpt) would get epoch 0.
-  latest_checkpoint:
-    _target_: pytorch_lightning.callbacks.ModelCheckpoint
-    dirpath: ${paths.output_dir}/checkpoints
-    filename: latest
-    monitor: null
-    save_top_k: 1
-    save_last: true
-    every_n_epochs: 1
