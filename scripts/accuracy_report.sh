@@ -59,7 +59,7 @@ train detect detect "$DET_MIN" trainer.max_epochs="$DET_EPOCHS"
 train rough rough "$ROUGH_MIN" trainer.max_epochs="$ROUGH_EPOCHS"
 # The refiner variants (paper Tables II and III) each get the same budget from scratch; the full model spends
 # part of it in phase 1 (flow + mask until the IoU gate), the ones without a mask head start in phase 2.
-refine_common=(trainer.max_epochs=1000 trainer.val_check_interval="$REFINE_VAL_EVERY")
+refine_common=(trainer.max_epochs=1000 +trainer.val_check_interval="$REFINE_VAL_EVERY")
 train refine_cosine refine "$REFINE_MIN" "${refine_common[@]}" loss=cosine
 train refine_l1 refine "$REFINE_MIN" "${refine_common[@]}" loss=l1
 train refine_no_flow refine "$REFINE_MIN" "${refine_common[@]}" loss=cosine model.net.use_flow=false
