@@ -27,6 +27,9 @@ ROUGH_EPOCHS=${ROUGH_EPOCHS:-12}
 REFINE_MIN=${REFINE_MIN:-10}
 # Validate (and let the IoU gate look at val/mask_iou) this often: a fraction of an epoch or a batch count.
 REFINE_VAL_EVERY=${REFINE_VAL_EVERY:-0.5}
+# Phase 1 (flow + mask) ends at the IoU gate or, failing that, at the first validation after this many steps, so
+# that the pose head trains within the budget (the paper's 85 % gate needs far more than a CPU budget).
+REFINE_PHASE1_STEPS=${REFINE_PHASE1_STEPS:-300}
 FIG_DIR=${FIG_DIR:-docs/images/accuracy}
 mkdir -p "$OUT"
 LOG=$OUT/steps.log
@@ -59,7 +62,7 @@ train detect detect "$DET_MIN" trainer.max_epochs="$DET_EPOCHS"
 train rough rough "$ROUGH_MIN" trainer.max_epochs="$ROUGH_EPOCHS"
 # The refiner variants (paper Tables II and III) each get the same budget from scratch; the full model spends
 # part of it in phase 1 (flow + mask until the IoU gate), the ones without a mask head start in phase 2.
-refine_common=(trainer.max_epochs=1000 +trainer.val_check_interval="$REFINE_VAL_EVERY")
+refine_common=(trainer.max_epochs=1000 +trainer.val_check_interval="$REFINE_VAL_EVERY" callbacks.iou_gate.max_phase1_steps="$REFINE_PHASE1_STEPS")
 train refine_cosine refine "$REFINE_MIN" "${refine_common[@]}" loss=cosine
 train refine_l1 refine "$REFINE_MIN" "${refine_common[@]}" loss=l1
 train refine_no_flow refine "$REFINE_MIN" "${refine_common[@]}" loss=cosine model.net.use_flow=false
@@ -98,6 +101,14 @@ for run in refine_cosine refine_l1 refine_no_flow refine_no_mask refine_no_both;
 done
 evaluate edge_align mode=edge_align
 evaluate refine_cosine+edge_align mode=refine+edge_align checkpoint_dir="$CKPT/refine_cosine"
+
+# Overlays of the cascade's poses on the first test images (detector boxes, as in Table I).
+mkdir -p "$FIG_DIR"
+for im in 0 1 2; do
+  out=$FIG_DIR/overlay_cascade_$im.png
+  [[ -f $out ]] || kspecpose predict "$DATA/test/000000/rgb/$(printf %06d "$im").jpg" --K "$DATA/test/000000/scene_camera.json:$im" \
+    --checkpoint-dir "$CKPT/cascade" --out "$out" | tail -n 8
+done
 
 step "figures: notebooks/ablation.ipynb -> $FIG_DIR"
 KSPECPOSE_EVAL_DIR=$(realpath "$EVAL") KSPECPOSE_FIG_DIR=$(realpath -m "$FIG_DIR") python - "$OUT/ablation.executed.ipynb" <<'PY'

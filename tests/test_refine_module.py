@@ -127,6 +127,19 @@ def test_pretrain_gate_stops_instead_of_switching(models):
         IoUGateCallback(threshold=0.0)
 
 
+def test_gate_opens_on_a_step_budget_when_the_threshold_is_not_reached(models):
+    module = _module(models)
+    gate = IoUGateCallback(threshold=0.85, max_phase1_steps=8)
+    gate.on_validation_end(_fake_trainer(0.3), module)  # step 7 < 8: still phase 1
+    assert module.phase == 1
+    trainer = _fake_trainer(0.3)
+    trainer.global_step = 8
+    gate.on_validation_end(trainer, module)
+    assert module.phase == 2 and gate.switched_at_step == 8
+    with pytest.raises(Exception, match="max_phase1_steps"):
+        IoUGateCallback(max_phase1_steps=0)
+
+
 class _PhaseProbe(pl.Callback):
     def __init__(self) -> None:
         self.phases: list[int] = []

@@ -13,3 +13,5 @@ callbacks:
     monitor: val/mask_iou
     switch: true
     stop_when_reached: false
+    # A step budget that also opens the gate (for fixed-budget runs); null waits for the threshold, as the paper.
+    max_phase1_steps: null

@@ -28,6 +28,10 @@ class IoUGateCallback(pl.Callback):
         switch: switch the module to phase 2 when the threshold is reached (``stage=refine``).
         stop_when_reached: stop training when the threshold is reached (``stage=refine_pretrain``:
             phase 1 only, the pre-trained flow and mask heads are the product).
+        max_phase1_steps: with ``switch``, also open the gate at the first validation after this many training
+            steps even if the threshold was not reached (a fixed training budget must leave the pose head
+            time to train); ``None`` waits for the threshold as in the paper. Which of the two opened the gate
+            is logged.
 
     The module must have ``phase`` (int) and ``set_phase(phase)``. The switch is logged (the Python
     logger and, when the trainer has loggers, a ``gate/phase`` metric); the module also logs
@@ -45,6 +49,7 @@ class IoUGateCallback(pl.Callback):
         monitor: str = "val/mask_iou",
         switch: bool = True,
         stop_when_reached: bool = False,
+        max_phase1_steps: int | None = None,
     ) -> None:
         super().__init__()
         KORNIA_CHECK(0.0 < float(threshold) <= 1.0, f"IoUGateCallback: threshold must be in (0, 1], got {threshold}")
@@ -52,6 +57,11 @@ class IoUGateCallback(pl.Callback):
         self.monitor = monitor
         self.switch = bool(switch)
         self.stop_when_reached = bool(stop_when_reached)
+        KORNIA_CHECK(
+            max_phase1_steps is None or int(max_phase1_steps) > 0,
+            f"IoUGateCallback: max_phase1_steps must be a positive step count or None, got {max_phase1_steps}",
+        )
+        self.max_phase1_steps = None if max_phase1_steps is None else int(max_phase1_steps)
         self.switched_at_step: int | None = None
 
     def reached(self, value: float) -> bool:
@@ -67,18 +77,22 @@ class IoUGateCallback(pl.Callback):
             log.warning("IoUGateCallback: %s was not logged; the gate stays closed", self.monitor)
             return
         value = float(value.item() if torch.is_tensor(value) else value)
-        if not self.reached(value):
+        out_of_steps = self.switch and self.max_phase1_steps is not None and int(trainer.global_step) >= self.max_phase1_steps
+        if not self.reached(value) and not out_of_steps:
             return
         if self.switch:
             pl_module.set_phase(2)
             self.switched_at_step = int(trainer.global_step)
+            why = f">= {self.threshold:.2f}" if self.reached(value) else f"< {self.threshold:.2f}, but max_phase1_steps={self.max_phase1_steps} is spent"
             log.info(
-                "IoUGateCallback: %s = %.4f >= %.2f at epoch %d, step %d: phase 1 -> phase 2 (pose + aux losses)",
-                self.monitor, value, self.threshold, trainer.current_epoch, trainer.global_step,
+                "IoUGateCallback: %s = %.4f %s at epoch %d, step %d: phase 1 -> phase 2 (pose + aux losses)",
+                self.monitor, value, why, trainer.current_epoch, trainer.global_step,
             )
             for logger in trainer.loggers:
-                logger.log_metrics({"gate/phase": 2.0, "gate/mask_iou": value}, step=trainer.global_step)
-        if self.stop_when_reached:
+                logger.log_metrics(
+                    {"gate/phase": 2.0, "gate/mask_iou": value, "gate/by_threshold": float(self.reached(value))}, step=trainer.global_step
+                )
+        if self.stop_when_reached and self.reached(value):
             log.info("IoUGateCallback: %s = %.4f >= %.2f: phase 1 done, stopping", self.monitor, value, self.threshold)
             trainer.should_stop = True
 
