@@ -6,11 +6,13 @@
 #   bash scripts/accuracy_report.sh                 # the CPU budget of docs/accuracy.md
 #   OUT=/data/acc DET_MIN=120 ROUGH_MIN=120 REFINE_MIN=90 TRAIN_SCENES=2000 EXPERIMENT=paper bash scripts/accuracy_report.sh
 #
-# Every step resumes: a finished checkpoint or evaluation folder is kept, so rerun to finish an interrupted run
-# (delete $OUT/checkpoints/<run>/ or $OUT/eval/<run>/ to redo one).
+# Every step resumes: a finished checkpoint or evaluation folder is kept, so rerun to finish an interrupted run.
+# To redo a training run delete both $OUT/checkpoints/<run>/ and $OUT/runs/<run>/ (the latter holds its resumable
+# state, spent time included); to redo an evaluation delete $OUT/eval/<run>/.
 set -euo pipefail
+cd "$(dirname "$0")/.."
 
-OUT=${OUT:-accuracy_run}
+OUT=$(realpath -m "${OUT:-accuracy_run}")
 DATA=$OUT/data
 CKPT=$OUT/checkpoints
 EVAL=$OUT/eval
@@ -75,7 +77,7 @@ for f in detect/detect rough/rough refine_cosine/refine; do
   ln -sf "$(realpath "$CKPT/$f.ckpt")" "$CKPT/cascade/$(basename "$f").ckpt"
 done
 
-# evaluate RUN [overrides...]: $EVAL/RUN/table.md once.
+# evaluate RUN [overrides...]: writes $EVAL/RUN/ (table.md, table.csv, ...) once.
 evaluate() {
   local run=$1
   shift
@@ -107,7 +109,7 @@ mkdir -p "$FIG_DIR"
 for im in 0 1 2; do
   out=$FIG_DIR/overlay_cascade_$im.png
   [[ -f $out ]] || kspecpose predict "$DATA/test/000000/rgb/$(printf %06d "$im").jpg" --K "$DATA/test/000000/scene_camera.json:$im" \
-    --checkpoint-dir "$CKPT/cascade" --out "$out" | tail -n 8
+    --checkpoint-dir "$CKPT/cascade" --out "$out" | tail -n 8 || step "overlay of test image $im failed"
 done
 
 step "figures: notebooks/ablation.ipynb -> $FIG_DIR"

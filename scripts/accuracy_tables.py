@@ -81,12 +81,24 @@ def ablation(ev: Path, runs: list[tuple[str, str]], paper: dict[str, dict[str, f
     header += [f"paper: {label}" for r, label, _ in have if r in paper]
     rows = []
     objects = [o for o in OBJECTS if any(o in t for _, _, t in have)]
-    for o in (*objects, "mean"):
+    for o in objects:
         row = [o] + [f1(t.get(o, {}).get("ADD@0.1d")) for _, _, t in have] + [f1(t.get(o, {}).get(extra)) for _, _, t in have]
+        row += [f1(paper[r].get(o)) for r, _, _ in have if r in paper]
+        rows.append(row)
+    # Means over the same parts on both sides: all of ours, and (when the paper's table lacks some) the paper's parts.
+    paper_parts = sorted(set().union(*[paper[r].keys() for r, _, _ in have if r in paper]), key=OBJECTS.index) if paper else []
+    groups = [("mean", objects)]
+    if paper_parts and set(paper_parts) != set(objects):
+        groups.append(("mean over " + ", ".join(paper_parts), [o for o in objects if o in paper_parts]))
+    for name, parts in groups:
+        def avg(t: dict, col: str) -> float | None:
+            vals = [float(t[o][col]) for o in parts if o in t]
+            return sum(vals) / len(vals) if vals else None
+        row = [name] + [f1(avg(t, "ADD@0.1d")) for _, _, t in have] + [f1(avg(t, extra)) for _, _, t in have]
         for r, _, _ in have:
             if r in paper:
-                vals = paper[r]
-                row.append(f1(vals.get(o) if o != "mean" else sum(vals.values()) / len(vals)))
+                vals = [paper[r][o] for o in parts if o in paper[r]]
+                row.append(f1(sum(vals) / len(vals)) if len(vals) == len(parts) else "-")
         rows.append(row)
     return md(header, rows)
 
@@ -126,6 +138,34 @@ def iterations(ev: Path, runs: list[str]) -> str:
     return md(header, rows)
 
 
+def iteration_errors(ev: Path, runs: list[str]) -> str:
+    """Median ADD-S (% of the diameter) / translation error (mm) after each step, from per_instance.csv (found instances).
+
+    ADD-S rather than the rotation error: per_instance.csv's ``re_deg`` is not symmetry-aware, and every part is symmetric.
+    """
+    import statistics
+
+    rows = []
+    width = 0
+    for r in runs:
+        p = ev / r / "per_instance.csv"
+        if not p.is_file():
+            continue
+        inst = [x for x in read(p) if x["found"] == "1"]
+        steps = sorted({int(x["step"]) for x in inst})
+        cells = []
+        for k in steps:
+            at = [x for x in inst if int(x["step"]) == k]
+            adds = statistics.median(100.0 * float(x["add_s"]) / float(x["diameter"]) for x in at)
+            cells.append(f"{adds:.1f} / {statistics.median(float(x['te']) for x in at):.1f}")
+        width = max(width, len(cells))
+        rows.append([r, *cells])
+    if not rows:
+        return ""
+    rows = [row + ["-"] * (width + 1 - len(row)) for row in rows]
+    return md(["run"] + [f"step {k}" for k in range(width)], rows)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("eval_dir", type=Path)
@@ -140,6 +180,8 @@ def main() -> int:
             ev, [("refine_cosine", "original"), ("refine_no_flow", "- optical flow"), ("refine_no_mask", "- segmentation"), ("refine_no_both", "- both")], PAPER_T2)),
         ("Table III: pose loss, noisy init", ablation(ev, [("refine_l1", "L1 point matching"), ("refine_cosine", "cosine point matching")], PAPER_T3)),
         ("Iteration curve: mean over objects of ADD@0.1d / ADD-S@0.01d (%) after each step (0 = start)", iterations(
+            ev, ["refine_cosine", "refine_l1", "refine_no_flow", "refine_no_mask", "refine_no_both", "edge_align", "refine_cosine+edge_align", "cascade_gt_boxes"])),
+        ("Iteration curve: median ADD-S (% of the diameter) / median translation error (mm) after each step", iteration_errors(
             ev, ["refine_cosine", "refine_l1", "refine_no_flow", "refine_no_mask", "refine_no_both", "edge_align", "refine_cosine+edge_align", "cascade_gt_boxes"])),
         ("EdgeAlignRefiner alone and as a post-step (per object)", ablation(
             ev, [("edge_align", "EdgeAlign alone"), ("refine_cosine", "refiner"), ("refine_cosine+edge_align", "refiner + EdgeAlign")], {})),

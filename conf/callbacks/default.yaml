@@ -17,6 +17,8 @@ latest_checkpoint:
   save_top_k: 1
   save_last: true
   every_n_epochs: 1
+  # Overwrite last.ckpt even when an older run left one there, instead of writing last-v1.ckpt beside it.
+  enable_version_counter: false
 lr_monitor:
   _target_: pytorch_lightning.callbacks.LearningRateMonitor
   logging_interval: epoch
