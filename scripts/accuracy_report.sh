@@ -71,9 +71,19 @@ train refine_no_flow refine "$REFINE_MIN" "${refine_common[@]}" loss=cosine mode
 train refine_no_mask refine "$REFINE_MIN" "${refine_common[@]}" loss=cosine model.net.use_mask=false
 train refine_no_both refine "$REFINE_MIN" "${refine_common[@]}" loss=cosine model.net.use_flow=false model.net.use_mask=false
 
+# The cascade's refiner trains longer: refine_cosine continued (from its last.ckpt, spent time included) to
+# REFINE_LONG_MIN minutes in all; 0 skips it and the cascade uses refine_cosine.
+REFINE_LONG_MIN=${REFINE_LONG_MIN:-30}
+cascade_refiner=refine_cosine
+if ((REFINE_LONG_MIN > REFINE_MIN)); then
+  [[ -d $OUT/runs/refine_cosine_long || -f $CKPT/refine_cosine_long/refine.ckpt ]] || cp -r "$OUT/runs/refine_cosine" "$OUT/runs/refine_cosine_long"
+  train refine_cosine_long refine "$REFINE_LONG_MIN" "${refine_common[@]}" loss=cosine
+  cascade_refiner=refine_cosine_long
+fi
+
 # The cascade's checkpoint folder: detector, rough stage and the cosine refiner (the paper's choice).
 mkdir -p "$CKPT/cascade"
-for f in detect/detect rough/rough refine_cosine/refine; do
+for f in detect/detect rough/rough $cascade_refiner/refine; do
   ln -sf "$(realpath "$CKPT/$f.ckpt")" "$CKPT/cascade/$(basename "$f").ckpt"
 done
 
@@ -101,8 +111,9 @@ evaluate rough mode=rough checkpoint_dir="$CKPT/cascade"
 for run in refine_cosine refine_l1 refine_no_flow refine_no_mask refine_no_both; do
   evaluate "$run" mode=refine checkpoint_dir="$CKPT/$run"
 done
+[[ $cascade_refiner == refine_cosine ]] || evaluate "$cascade_refiner" mode=refine checkpoint_dir="$CKPT/$cascade_refiner"
 evaluate edge_align mode=edge_align
-evaluate refine_cosine+edge_align mode=refine+edge_align checkpoint_dir="$CKPT/refine_cosine"
+evaluate "$cascade_refiner+edge_align" mode=refine+edge_align checkpoint_dir="$CKPT/$cascade_refiner"
 
 # Overlays of the cascade's poses on the first test images (detector boxes, as in Table I).
 mkdir -p "$FIG_DIR"

@@ -174,17 +174,18 @@ def main() -> int:
     if not ev.is_dir():
         print(f"accuracy_tables: {ev} is not a folder of kspecpose evaluate runs", file=sys.stderr)
         return 2
+    # The cascade's refiner: the longer-trained cosine run when there is one (scripts/accuracy_report.sh).
+    casc = "refine_cosine_long" if (ev / "refine_cosine_long" / "table.csv").is_file() else "refine_cosine"
+    runs_it = ["refine_cosine", "refine_l1", "refine_no_flow", "refine_no_mask", "refine_no_both", "refine_cosine_long", "edge_align", f"{casc}+edge_align", "cascade_gt_boxes"]
     sections = [
         ("Table I: full cascade (ADD@0.1d / ADD-S@0.01d, %)", table_one(ev)),
         ("Table II: auxiliary heads, noisy init (ADD@0.1d and AUC of ADD-S up to 0.1 d, %)", ablation(
             ev, [("refine_cosine", "original"), ("refine_no_flow", "- optical flow"), ("refine_no_mask", "- segmentation"), ("refine_no_both", "- both")], PAPER_T2)),
         ("Table III: pose loss, noisy init", ablation(ev, [("refine_l1", "L1 point matching"), ("refine_cosine", "cosine point matching")], PAPER_T3)),
-        ("Iteration curve: mean over objects of ADD@0.1d / ADD-S@0.01d (%) after each step (0 = start)", iterations(
-            ev, ["refine_cosine", "refine_l1", "refine_no_flow", "refine_no_mask", "refine_no_both", "edge_align", "refine_cosine+edge_align", "cascade_gt_boxes"])),
-        ("Iteration curve: median ADD-S (% of the diameter) / median translation error (mm) after each step", iteration_errors(
-            ev, ["refine_cosine", "refine_l1", "refine_no_flow", "refine_no_mask", "refine_no_both", "edge_align", "refine_cosine+edge_align", "cascade_gt_boxes"])),
+        ("Iteration curve: mean over objects of ADD@0.1d / ADD-S@0.01d (%) after each step (0 = start)", iterations(ev, runs_it)),
+        ("Iteration curve: median ADD-S (% of the diameter) / median translation error (mm) after each step", iteration_errors(ev, runs_it)),
         ("EdgeAlignRefiner alone and as a post-step (per object)", ablation(
-            ev, [("edge_align", "EdgeAlign alone"), ("refine_cosine", "refiner"), ("refine_cosine+edge_align", "refiner + EdgeAlign")], {})),
+            ev, [("edge_align", "EdgeAlign alone"), (casc, "refiner"), (f"{casc}+edge_align", "refiner + EdgeAlign")], {})),
         ("Every run: mean over objects", errors(ev, sorted(p.name for p in ev.iterdir() if (p / "table.csv").is_file()))),
     ]
     for title, body in sections:
