@@ -51,7 +51,7 @@ def md(header: list[str], rows: list[list[str]]) -> str:
 
 
 def table_one(ev: Path) -> str:
-    runs = [(r, table(ev, r)) for r in ("cascade", "cascade_gt_boxes", "cascade_gt_boxes_edge_align")]
+    runs = [(r, table(ev, r)) for r in ("cascade", "cascade_gt_boxes", "cascade_gt_boxes_edge_align", "rough")]
     runs = [(r, t) for r, t in runs if t]
     if not runs:
         return ""
