@@ -6,6 +6,7 @@ mesh >= 2x the baseline and >= 250 renders/s.
 
     python benchmarks/render.py            # full table (a few minutes on 2 cores)
     python benchmarks/render.py --quick    # shorter timing windows
+    python benchmarks/render.py --device cuda   # the torch backend and optical_flow on a GPU (default: a GPU when present)
 """
 
 from __future__ import annotations
@@ -117,16 +118,24 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="shorter timing windows")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--faces", type=int, nargs="*", default=[1000, 5000, 50000])
+    ap.add_argument("--device", default=None, help="device of the torch backend and optical_flow (default: cuda when present)")
     ap.add_argument(
         "--torch-threads", type=int, default=1,
         help="torch intra-op threads (1: on 2 shared cores, more threads mostly spin in OpenMP barriers)",
     )
     args = ap.parse_args()
     torch.set_num_threads(args.torch_threads)
+    dev = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+    def synced(fn):
+        # CUDA kernels run asynchronously: time them to completion.
+        if dev.type != "cuda":
+            return fn
+        return lambda: (fn(), torch.cuda.synchronize())
     budget = 1.0 if args.quick else 3.0
     B = args.batch
     K = torch.tensor([[FOCAL, 0.0, (SIZE - 1) / 2], [0.0, FOCAL, (SIZE - 1) / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    print("machine:", machine())
+    print("machine:", machine(), f"| torch backend on {dev}" + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else ""))
     print(f"load average at start: {load()}   image {SIZE}x{SIZE}, batch {B}")
     print("renders/s: wall clock, and in brackets per CPU-second of this process (less sensitive to other load)")
     print(f"{'faces':>7} {'backend':>8} {'output':>18} {'single/s':>18} {'batched/s':>18}")
@@ -142,10 +151,11 @@ def main() -> None:
         for backend in ("gl", "torch"):
             r = Renderer(SIZE, SIZE, backend=backend)
             # The CPU torch rasteriser is slow on big meshes: smaller batches keep the run short.
-            bb = B if backend == "gl" else min(B, 16 if faces < 20000 else 4)
+            bb = B if backend == "gl" or dev.type == "cuda" else min(B, 16 if faces < 20000 else 4)
+            Rb, tb, Kb = (R, t, K) if backend == "gl" else (R.to(dev), t.to(dev), K.to(dev))
             for out_name, edges in (("mask+depth", False), ("mask+depth+edges", True)):
-                single = rate(lambda: r.render([model], [1], R[:1], t[:1], K, edges=edges), 1, budget / 2)
-                batched = rate(lambda: r.render([model], [1] * bb, R[:bb], t[:bb], K, edges=edges), bb, budget, min_calls=1)
+                single = rate(synced(lambda: r.render([model], [1], Rb[:1], tb[:1], Kb, edges=edges)), 1, budget / 2)
+                batched = rate(synced(lambda: r.render([model], [1] * bb, Rb[:bb], tb[:bb], Kb, edges=edges)), bb, budget, min_calls=1)
                 results[(faces, backend, out_name)] = (single, batched)
                 print(f"{faces:>7} {backend:>8} {out_name:>18} {fmt(single)} {fmt(batched)}  (batch {bb})", flush=True)
         rgb = rate(lambda: render_rgb([model], [1], R[:1], t[:1], K, SIZE, SIZE, seed=0), 1, budget / 2)
@@ -156,9 +166,10 @@ def main() -> None:
         results[(faces, "raycast")] = max(rc_loc, rc_first)
         print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {fmt(rc_loc)} {fmt(None)}  (intersects_location)")
         print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {fmt(rc_first)} {fmt(None)}  (intersects_first + plane depth)")
-    depth = Renderer(SIZE, SIZE).render([model], [1] * B, R, t, K, edges=False).depth
+    depth = Renderer(SIZE, SIZE).render([model], [1] * B, R, t, K, edges=False).depth.to(dev)
     R2, t2 = random_poses(B, model.diameter, seed=1)
-    fl = rate(lambda: optical_flow(depth, R, t, R2, t2, K, depth_tgt=depth), B, budget)
+    Rd, td, Kd, R2d, t2d = (x.to(dev) for x in (R, t, K, R2, t2))
+    fl = rate(synced(lambda: optical_flow(depth, Rd, td, R2d, t2d, Kd, depth_tgt=depth)), B, budget)
     print(f"{'-':>7} {'torch':>8} {'optical_flow':>18} {fmt(None)} {fmt(fl)}")
     print(f"load average at end: {load()}")
     five = min((f for f in {k[0] for k in results if len(k) == 3}), key=lambda f: abs(f - 5000), default=None)
