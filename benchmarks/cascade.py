@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import default_device, machine_info  # noqa: E402
+from machine import default_device, machine_info, wall_times  # noqa: E402
 
 SIZES = {
     "paper": dict(crop=240, backbone="resnet34", width=1.0),
@@ -27,17 +26,7 @@ SIZES = {
 
 
 def timed(fn, reps: int, device: torch.device) -> float:
-    fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
-    times.sort()
+    times = wall_times(fn, device, 1, reps)
     return times[len(times) // 2]
 
 

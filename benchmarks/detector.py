@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import default_device, machine_info  # noqa: E402
+from machine import default_device, machine_info, sync  # noqa: E402
 
 from kspecpose.lit import DetectorModule  # noqa: E402
 from kspecpose.models import build_detector  # noqa: E402
@@ -43,21 +43,16 @@ CANDIDATES = [
 ]
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def timed(fn, device: torch.device, warmup: int, iters: int) -> tuple[float, float, float]:
     """(median wall, min wall, mean process CPU) seconds per call."""
     for _ in range(warmup):
         fn()
-    _sync(device)
+    sync(device)
     walls, cpu0 = [], time.process_time()
     for _ in range(iters):
         t0 = time.perf_counter()
         fn()
-        _sync(device)
+        sync(device)
         walls.append(time.perf_counter() - t0)
     cpu = (time.process_time() - cpu0) / iters
     walls.sort()

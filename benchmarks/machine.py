@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime
 import os
 import platform
+import time
 
 import torch
 
@@ -28,6 +29,26 @@ def machine_info(device: torch.device | str | None = None) -> str:
     if device.type == "cuda":
         info += f" | GPU {torch.cuda.get_device_name(device)}"
     return info
+
+
+def sync(device: torch.device) -> None:
+    """Wait for the device's queued work: CUDA kernels run asynchronously, so time them to completion."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def wall_times(fn, device: torch.device, warmup: int = 1, iters: int = 3) -> list[float]:
+    """Sorted wall-clock seconds of ``iters`` calls of ``fn()`` after ``warmup`` calls, synchronised on ``device``."""
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    return sorted(times)
 
 
 def default_device() -> torch.device:

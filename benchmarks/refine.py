@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import default_device, machine_info  # noqa: E402
+from machine import default_device, machine_info, wall_times  # noqa: E402
 
 from kspecpose.data.samples import RefineBatch  # noqa: E402
 from kspecpose.geometry import crop_and_resize, crop_box_from_pose, crop_intrinsics  # noqa: E402
@@ -34,22 +33,10 @@ from kspecpose.render import Renderer, optical_flow  # noqa: E402
 H, W = 480, 640
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def timed(fn, device: torch.device, repeats: int) -> float:
     """Median seconds of ``fn()`` over ``repeats`` runs after one warm-up."""
-    fn()
-    _sync(device)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return sorted(times)[len(times) // 2]
+    times = wall_times(fn, device, 1, repeats)
+    return times[len(times) // 2]
 
 
 def scene(B: int, device: torch.device, backend: str):

@@ -10,39 +10,19 @@ from __future__ import annotations
 
 import argparse
 import functools
-import os
-import platform
-import time
+import sys
+from pathlib import Path
 
 import torch
 import trimesh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_info, wall_times  # noqa: E402
 
 from kspecpose.geometry import ViewpointBins, square_box
 from kspecpose.lit import RoughPoseModule
 from kspecpose.models import RoughPoseNet
 from kspecpose.objects import ObjectModel
-
-
-def machine_info(device: torch.device) -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    info = (
-        f"python {platform.python_version()}, torch {torch.__version__}, {cpu}, "
-        f"{os.cpu_count()} logical CPUs, torch threads {torch.get_num_threads()}, "
-        f"load average {os.getloadavg()[0]:.1f} (other processes share the cores when it exceeds their count)"
-    )
-    if device.type == "cuda":
-        info += f", GPU {torch.cuda.get_device_name(device)}"
-    return info
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def fake_batch(B: int, S: int, device: torch.device, model: ObjectModel) -> dict[str, torch.Tensor]:
@@ -60,16 +40,7 @@ def fake_batch(B: int, S: int, device: torch.device, model: ObjectModel) -> dict
 
 def timed(fn, device: torch.device, warmup: int, iters: int) -> tuple[float, float]:
     """(median, min) seconds per call; on shared cores the min is the better estimate of the uncontended speed."""
-    for _ in range(warmup):
-        fn()
-    _sync(device)
-    times = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    times.sort()
+    times = wall_times(fn, device, warmup, iters)
     return times[len(times) // 2], times[0]
 
 

@@ -11,7 +11,7 @@ from omegaconf import OmegaConf
 from torch import nn
 
 from kspecpose.geometry import symmetry_transforms
-from kspecpose.metrics import rotation_error_deg
+from kspecpose.metrics import pad_symmetries, rotation_error_deg
 from kspecpose.models.rough_decode import stack_extent_points
 from kspecpose.objects import ObjectModel
 
@@ -56,13 +56,7 @@ class ObjectTensors(nn.Module):
         for oid, m in zip(self.obj_ids, models):
             KORNIA_CHECK(isinstance(m, ObjectModel), f"objects[{oid}]: expected an ObjectModel, got {type(m).__name__}")
         ext_t = stack_extent_points(models)
-        syms = [symmetry_transforms(m.symmetries, sym_step_deg) for m in models]
-        S = max(R.shape[0] for R, _ in syms)
-        sR = torch.eye(3).repeat(len(models), S, 1, 1)
-        st = torch.zeros(len(models), S, 3)
-        mask = torch.zeros(len(models), S, dtype=torch.bool)
-        for i, (R, t) in enumerate(syms):
-            sR[i, : R.shape[0]], st[i, : R.shape[0]], mask[i, : R.shape[0]] = R, t, True
+        sR, st, mask = pad_symmetries([symmetry_transforms(m.symmetries, sym_step_deg) for m in models])
         lut = torch.full((max(self.obj_ids) + 1,), -1, dtype=torch.long)
         lut[torch.tensor(self.obj_ids)] = torch.arange(len(models))
         for name, value in (
