@@ -16,7 +16,7 @@ from kspecpose.metrics import add
 from kspecpose.models import RefineNet
 from kspecpose.objects import ObjectModel, builtin
 from kspecpose.refine import EdgeAlignRefiner, Refiner, RefinerResult
-from kspecpose.refine.edge_align import orientation_bin, oriented_distance_maps, sample_binned, sample_map
+from kspecpose.edges import orientation_channel, oriented_distance_maps, sample_binned, sample_map
 from kspecpose.render import Renderer
 
 S = 64
@@ -57,11 +57,11 @@ def test_binned_lookup_matches_grid_sample_and_gradchecks():
 def test_oriented_distance_maps():
     edges = torch.zeros(1, 1, 32, 32)
     edges[0, 0, 16, 4:28] = 1.0  # a horizontal line: its normal is vertical (pi / 2)
-    dist = oriented_distance_maps(edges, 8, empty=99.0)
+    dist = oriented_distance_maps(edges, None, 8, empty_distance=99.0)
     assert dist.shape == (1, 8, 32, 32)
     assert dist[0, 4, 20, 16] == 4.0  # the pi / 2 bin sees the line 4 px away
     assert (dist[0, 0] == 99.0).all()  # the horizontal-normal bin has no edges
-    assert orientation_bin(torch.tensor([math.pi / 2, math.pi - 0.01, -0.01]), 8).tolist() == [4, 0, 0]
+    assert orientation_channel(torch.tensor([math.pi / 2, math.pi - 0.01, -0.01]), 8).tolist() == [4, 0, 0]
 
 
 def test_reduces_add_from_a_noisy_start(housing):

@@ -10,7 +10,7 @@ matches a crop with its box in one batched gather over all templates::
 """
 
 from kspecpose.coarse.bin_hits import symmetric_rotation_error_deg, within_one_bin
-from kspecpose.coarse.edge_maps import edge_orientation, image_edges, orientation_channel, oriented_distance_maps
+from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps
 from kspecpose.coarse.matcher import MatchSettings, TemplateMatch, TemplateMatcher, chamfer_scores, ray_rotation
 from kspecpose.coarse.template_cache import (
     TemplateCacheError,

@@ -20,7 +20,7 @@ import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from kspecpose.coarse.edge_maps import edge_orientation, image_edges, oriented_distance_maps
+from kspecpose.edges import edge_orientation, image_edges, oriented_distance_maps
 from kspecpose.coarse.template_cache import load_or_build_templates
 from kspecpose.coarse.templates import EdgeTemplates, TemplateSettings, settings_from_dict
 from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box, translation_from_box

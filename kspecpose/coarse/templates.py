@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from kornia.core.check import KORNIA_CHECK
 
-from kspecpose.coarse.edge_maps import edge_orientation, orientation_channel
+from kspecpose.edges import edge_orientation, orientation_channel
 from kspecpose.geometry import ViewpointBins, canonical_pose
 
 TEMPLATE_FORMAT_VERSION = 2

@@ -18,12 +18,11 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from kornia.color import rgb_to_grayscale
-from kornia.contrib import distance_transform
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
-from kornia.filters import canny, gaussian_blur2d, spatial_gradient
+from kornia.filters import spatial_gradient
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
+from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps, sample_binned
 from kspecpose.geometry import apply_pose_delta, crop_and_resize, crop_box_from_pose, crop_intrinsics
 from kspecpose.geometry.camera import check_intrinsics, project_points, transform_points
 from kspecpose.refine.refiner import (
@@ -36,20 +35,6 @@ from kspecpose.refine.refiner import (
 )
 
 
-def sample_map(dist: torch.Tensor, uv: torch.Tensor, outside: float) -> torch.Tensor:
-    """Bilinear lookup of a (B, 1, H, W) map at (B, P, 2) pixel coordinates; ``outside`` off the image.
-
-    Convention:
-        Pixel centres at integers (pixel ``(u, v)`` covers ``[u - .5, u + .5]``).
-
-    Example:
-        >>> d = torch.arange(4.).reshape(1, 1, 1, 4)
-        >>> sample_map(d, torch.tensor([[[1.5, 0.], [9., 0.]]]), outside=-1.)
-        tensor([[ 1.5000, -1.0000]])
-    """
-    return sample_binned(dist[:, :1], uv, torch.zeros(uv.shape[:2], dtype=torch.long, device=uv.device), outside)
-
-
 def _pixel_lookup(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     # Nearest-pixel read of a (B, 1, H, W) map at (B, P, 2); indices clamped (callers mask out-of-view points).
     H, W = img.shape[-2:]
@@ -57,84 +42,6 @@ def _pixel_lookup(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     v = uv[..., 1].round().long().clamp(0, H - 1)
     flat = img[:, 0].reshape(img.shape[0], -1)
     return torch.gather(flat, 1, v * W + u)
-
-
-def edge_orientation(edges: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
-    """(B, 1, H, W) direction of the edge normal in [0, pi), from the structure tensor of an edge map.
-
-    The structure tensor sees a step edge and a one-pixel line alike (the gradients on both
-    sides of a line differ only in sign), so Canny maps and rendered line maps both work.
-
-    Convention:
-        Angle of the normal from +u (x, right) towards +v (y, down); a horizontal edge has pi / 2.
-
-    Example:
-        >>> e = torch.zeros(1, 1, 16, 16); e[..., 8, :] = 1.0   # a horizontal line
-        >>> round(float(edge_orientation(e)[0, 0, 8, 8]), 3)
-        1.571
-    """
-    k = 2 * max(1, math.ceil(2.5 * sigma)) + 1
-    g = spatial_gradient(gaussian_blur2d(edges, (k, k), (sigma, sigma)), mode="sobel")
-    gx, gy = g[:, :, 0], g[:, :, 1]
-    J = gaussian_blur2d(torch.cat([gx * gx, gy * gy, gx * gy], dim=1), (k, k), (sigma, sigma))
-    theta = 0.5 * torch.atan2(2.0 * J[:, 2:3], J[:, 0:1] - J[:, 1:2])
-    return torch.remainder(theta, math.pi)
-
-
-def orientation_bin(theta: torch.Tensor, n_bins: int) -> torch.Tensor:
-    """Nearest of ``n_bins`` orientation centres ``k pi / n_bins`` for angles ``theta`` (any range, mod pi)."""
-    return torch.remainder(torch.round(theta / (math.pi / n_bins)), n_bins).long()
-
-
-def oriented_distance_maps(edges: torch.Tensor, n_bins: int, empty: float) -> torch.Tensor:
-    """Distance transforms of the edge pixels per orientation bin (directional chamfer matching).
-
-    Bin ``k`` holds the edge pixels whose normal lies within ``pi / n_bins`` of ``k pi / n_bins``
-    (neighbouring bins overlap, so an orientation error of up to 1.5 bin widths still matches).
-
-    Args:
-        edges: (B, 1, H, W) binary edge map.
-        n_bins: orientation bins (1: a plain distance transform).
-        empty: the value of a bin without edges (kornia returns zeros there, which would attract).
-
-    Returns:
-        (B, n_bins, H, W) distances in pixels.
-    """
-    on = edges > 0.5
-    if n_bins <= 1:
-        sources = on.to(edges.dtype)
-    else:
-        theta = edge_orientation(on.to(edges.dtype))
-        centres = torch.arange(n_bins, dtype=edges.dtype, device=edges.device).view(1, -1, 1, 1) * (math.pi / n_bins)
-        diff = torch.remainder(theta - centres + 0.5 * math.pi, math.pi) - 0.5 * math.pi
-        sources = (on & (diff.abs() < math.pi / n_bins)).to(edges.dtype)
-    dist = distance_transform(sources)
-    has = sources.flatten(2).amax(dim=2) > 0
-    return torch.where(has[..., None, None], dist, torch.full_like(dist, empty))
-
-
-def sample_binned(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor, outside: float) -> torch.Tensor:
-    """Bilinear lookup of (B, C, H, W) maps at (B, P, 2) pixels, each point in its own channel ``bins`` (B, P).
-
-    Four gathers per point instead of ``grid_sample`` over all channels: the cost is one channel's, whatever ``C``.
-    Differentiable in ``uv``; values past the border are the border's (``outside`` beyond half a pixel).
-    """
-    B, C, H, W = dist.shape
-    u = uv[..., 0].clamp(0, W - 1)
-    v = uv[..., 1].clamp(0, H - 1)
-    u0 = u.detach().floor().clamp(max=W - 2 if W > 1 else 0)
-    v0 = v.detach().floor().clamp(max=H - 2 if H > 1 else 0)
-    fu, fv = (u - u0).to(dist.dtype), (v - v0).to(dist.dtype)
-    base = bins * (H * W) + v0.long() * W + u0.long()
-    flat = dist.reshape(B, C * H * W)
-    du, dv = (1 if W > 1 else 0), (W if H > 1 else 0)
-
-    def at(off: int) -> torch.Tensor:
-        return torch.gather(flat, 1, base + off)
-
-    val = (1 - fv) * ((1 - fu) * at(0) + fu * at(du)) + fv * ((1 - fu) * at(dv) + fu * at(dv + du))
-    inside = (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
-    return torch.where(inside, val, torch.full_like(val, outside))
 
 
 def _pad_stack(sets: list[torch.Tensor], width: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -242,11 +149,7 @@ class EdgeAlignRefiner:
     def edge_map(self, crop: torch.Tensor) -> torch.Tensor:
         """(B, 1, S, S) binary Canny edges of an RGB (or grey) crop in [0, 1]."""
         KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
-        gray = rgb_to_grayscale(crop) if crop.shape[1] == 3 else crop[:, :1]
-        s = self.canny_sigma
-        k = 2 * max(1, math.ceil(2.5 * s)) + 1
-        _, edges = canny(gray, self.canny_low, self.canny_high, kernel_size=(k, k), sigma=(s, s))
-        return edges.to(crop.dtype)
+        return image_edges(crop if crop.shape[1] == 3 else crop[:, :1], self.canny_low, self.canny_high, self.canny_sigma)
 
     def model_edge_points(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Points along a model's sharp edges and the edges' unit directions, both (P, 3), mm, model frame.
@@ -312,7 +215,7 @@ class EdgeAlignRefiner:
             tau = (tip - uv[:, vis])[0]
             normal = torch.atan2(tau[:, 1], tau[:, 0]) + 0.5 * math.pi
             edge_sets.append(P[vis])
-            edge_bins.append(orientation_bin(normal, nb).to(t)[:, None])
+            edge_bins.append(orientation_channel(normal, nb).to(t)[:, None])
         # Silhouette: mask pixels with a background neighbour, moved half a pixel outwards onto the
         # contour (else the fit grows the object by that much) and back-projected with their depth.
         g = spatial_gradient(mask, mode="sobel")[:, 0]  # (B, 2, H, W), points into the object
@@ -329,7 +232,7 @@ class EdgeAlignRefiner:
             uv = torch.stack([vu[:, 1].to(t), vu[:, 0].to(t)], dim=-1) - 0.5 * n
             cam = (torch.cat([uv, torch.ones_like(z)[:, None]], dim=-1) @ K_inv[i].T) * z[:, None]
             sil_sets.append((cam - t[i]) @ R[i])  # R^T (x - t), row-vector form
-            sil_bins.append(orientation_bin(torch.atan2(n[:, 1], n[:, 0]), nb).to(t)[:, None])
+            sil_bins.append(orientation_channel(torch.atan2(n[:, 1], n[:, 0]), nb).to(t)[:, None])
         e_pts, e_ok = _pad_stack(edge_sets, 3, t)
         s_pts, s_ok = _pad_stack(sil_sets, 3, t)
         e_bin, _ = _pad_stack(edge_bins, 1, t)
@@ -390,7 +293,10 @@ class EdgeAlignRefiner:
         S = float(max(edge_map.shape[-2:]))
         R, t, K = R.detach().float(), t.detach().float(), K_crop.detach().float()
         with torch.no_grad():
-            dist = oriented_distance_maps(edge_map.float(), self.orientation_bins, empty=S)
+            on = (edge_map > 0.5).float()
+            # A tighter structure-tensor window than the templates' (rho 1.5): the fit needs orientations right
+            # next to corners, where a wide window mixes the two edges.
+            dist = oriented_distance_maps(on, edge_orientation(on, rho=1.0), self.orientation_bins, empty_distance=S)
         axes = self._symmetry_axes(ids, t)
         cap_end = self.truncate[1] * S
         Rs, ts, costs = [R], [t], []

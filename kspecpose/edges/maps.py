@@ -1,7 +1,8 @@
-"""Edge maps, edge orientations and orientation-split distance transforms, shared by templates and images.
+"""Image edges, edge orientations, orientation-split distance transforms and their lookups: the one home
+of edge maps, used by the template matcher, the edge-alignment refiner and the pose verifier.
 
-Templates (rendered edge lines) and images (Canny edges) get their orientations from the same
-function, :func:`edge_orientation`, so both sides of the chamfer score measure angles the same way.
+Templates (rendered edge lines), renders and images (Canny edges) get their orientations from the same
+function, :func:`edge_orientation`, so every side of a chamfer score measures angles the same way.
 Orientations are taken modulo pi: on specular metal the contrast of an edge flips with the
 reflected environment, so only the line's direction carries information, not its polarity.
 """
@@ -94,7 +95,7 @@ def orientation_channel(theta: torch.Tensor, n_orientations: int) -> torch.Tenso
 
 def oriented_distance_maps(
     edges: torch.Tensor,
-    theta: torch.Tensor,
+    theta: torch.Tensor | None = None,
     n_orientations: int = 8,
     empty_distance: float | None = None,
 ) -> torch.Tensor:
@@ -107,7 +108,7 @@ def oriented_distance_maps(
 
     Args:
         edges: (B, 1, H, W) binary edge map.
-        theta: (B, 1, H, W) edge normal angles in ``[0, pi)`` (:func:`edge_orientation`).
+        theta: (B, 1, H, W) edge normal angles in ``[0, pi)``; ``None``: :func:`edge_orientation` of ``edges``.
         n_orientations: number of orientation channels (>= 1; 1 = plain chamfer).
         empty_distance: distance written into channels with no edge pixel at all (kornia returns
             zeros there, which would read as a perfect match); default ``H + W``.
@@ -122,7 +123,8 @@ def oriented_distance_maps(
         (3.0, 18.0)
     """
     KORNIA_CHECK_SHAPE(edges, ["B", "1", "H", "W"])
-    KORNIA_CHECK_SHAPE(theta, ["B", "1", "H", "W"])
+    if theta is not None:
+        KORNIA_CHECK_SHAPE(theta, ["B", "1", "H", "W"])
     KORNIA_CHECK(int(n_orientations) >= 1, f"n_orientations must be >= 1, got {n_orientations}")
     n = int(n_orientations)
     H, W = edges.shape[-2:]
@@ -131,6 +133,8 @@ def oriented_distance_maps(
         channels = on.float()
     else:
         step = math.pi / n
+        if theta is None:
+            theta = edge_orientation(on.float())
         centres = torch.arange(n, device=edges.device, dtype=theta.dtype) * step
         diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
         channels = (on & (diff.abs() <= step * (1.0 + 1e-4))).float()
@@ -140,4 +144,48 @@ def oriented_distance_maps(
     return torch.where(empty[..., None, None], torch.full_like(dist, fill), dist)
 
 
-__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_maps"]
+def sample_binned(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor, outside: float) -> torch.Tensor:
+    """Bilinear lookup of (B, C, H, W) maps at (B, P, 2) pixels, each point in its own channel ``bins`` (B, P).
+
+    Four gathers per point instead of ``grid_sample`` over all channels: the cost is one channel's, whatever ``C``.
+    Differentiable in ``uv``; values past the border are the border's (``outside`` beyond half a pixel).
+
+    Convention:
+        Pixel centres at integers (pixel ``(u, v)`` covers ``[u - .5, u + .5]``).
+
+    Example:
+        >>> d = torch.arange(8.).reshape(1, 2, 1, 4)
+        >>> v = sample_binned(d, torch.tensor([[[1.5, 0.], [1.5, 0.], [9., 0.]]]), torch.tensor([[0, 1, 1]]), outside=-1.)
+        >>> [round(x, 4) for x in v[0].tolist()]
+        [1.5, 5.5, -1.0]
+    """
+    B, C, H, W = dist.shape
+    u = uv[..., 0].clamp(0, W - 1)
+    v = uv[..., 1].clamp(0, H - 1)
+    u0 = u.detach().floor().clamp(max=W - 2 if W > 1 else 0)
+    v0 = v.detach().floor().clamp(max=H - 2 if H > 1 else 0)
+    fu, fv = (u - u0).to(dist.dtype), (v - v0).to(dist.dtype)
+    base = bins * (H * W) + v0.long() * W + u0.long()
+    flat = dist.reshape(B, C * H * W)
+    du, dv = (1 if W > 1 else 0), (W if H > 1 else 0)
+
+    def at(off: int) -> torch.Tensor:
+        return torch.gather(flat, 1, base + off)
+
+    val = (1 - fv) * ((1 - fu) * at(0) + fu * at(du)) + fv * ((1 - fu) * at(dv) + fu * at(dv + du))
+    inside = (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
+    return torch.where(inside, val, torch.full_like(val, outside))
+
+
+def sample_map(dist: torch.Tensor, uv: torch.Tensor, outside: float) -> torch.Tensor:
+    """Bilinear lookup of a (B, 1, H, W) map at (B, P, 2) pixel coordinates; ``outside`` off the image.
+
+    Example:
+        >>> d = torch.arange(4.).reshape(1, 1, 1, 4)
+        >>> [round(x, 4) for x in sample_map(d, torch.tensor([[[1.5, 0.], [9., 0.]]]), outside=-1.)[0].tolist()]
+        [1.5, -1.0]
+    """
+    return sample_binned(dist[:, :1], uv, torch.zeros(uv.shape[:2], dtype=torch.long, device=uv.device), outside)
+
+
+__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_maps", "sample_binned", "sample_map"]

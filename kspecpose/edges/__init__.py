@@ -1,0 +1,18 @@
+"""Edge maps: image edges (kornia Canny), edge orientations, orientation-split distance transforms and their
+differentiable lookups. One home for what the template matcher, the edge-alignment refiner and the pose
+verifier all read images through.
+
+Convention:
+    Pixel centres at integer coordinates, ``u`` right, ``v`` down; orientations are line normals modulo pi.
+"""
+
+from kspecpose.edges.maps import (
+    edge_orientation,
+    image_edges,
+    orientation_channel,
+    oriented_distance_maps,
+    sample_binned,
+    sample_map,
+)
+
+__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_maps", "sample_binned", "sample_map"]
