@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from kornia.color import rgb_to_grayscale
 from kornia.contrib import distance_transform
@@ -104,7 +105,9 @@ def oriented_distance_maps(
     Channel ``c`` holds the distance to the nearest edge pixel whose orientation lies within one
     channel width (``pi / n_orientations``) of the channel centre ``c * pi / n_orientations``, so a
     template point read in its nearest channel accepts image edges up to 1.5 channel widths off
-    its own orientation. Distances come from kornia's exact Euclidean ``distance_transform``.
+    its own orientation. Distances are exact Euclidean: scipy's ``distance_transform_edt`` on the CPU
+    (measured 70x faster than kornia's iterative ``distance_transform`` for 8 x 160 x 160 maps on 2 cores,
+    where the kornia one took most of a match), kornia's on other devices.
 
     Args:
         edges: (B, 1, H, W) binary edge map.
@@ -138,10 +141,24 @@ def oriented_distance_maps(
         centres = torch.arange(n, device=edges.device, dtype=theta.dtype) * step
         diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
         channels = (on & (diff.abs() <= step * (1.0 + 1e-4))).float()
-    dist = distance_transform(channels)
+    dist = _distance_transform(channels)
     empty = channels.flatten(2).amax(dim=2) == 0  # (B, n)
     fill = float(H + W) if empty_distance is None else float(empty_distance)
     return torch.where(empty[..., None, None], torch.full_like(dist, fill), dist)
+
+
+def _distance_transform(channels: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) binary sources -> Euclidean distance of every pixel to the nearest source, px."""
+    if channels.device.type != "cpu":
+        return distance_transform(channels)
+    from scipy.ndimage import distance_transform_edt
+
+    src = (channels.detach() > 0.5).numpy()
+    out = np.empty(src.shape, dtype=np.float32)
+    for b in range(src.shape[0]):
+        for c in range(src.shape[1]):
+            out[b, c] = distance_transform_edt(~src[b, c]) if src[b, c].any() else 0.0
+    return torch.from_numpy(out).to(channels.dtype)
 
 
 def sample_binned(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor, outside: float) -> torch.Tensor:
