@@ -6,7 +6,7 @@ Also the paper's five built-in parts (:func:`builtin`) and automatic symmetry de
 
 from kspecpose.objects.builtin import BUILTIN_NAMES, builtin, builtin_models
 from kspecpose.objects.model import ObjectModel, ObjectModelError
-from kspecpose.objects.symmetry_detection import detect_symmetries, symmetry_error
+from kspecpose.objects.symmetry_detection import NearSymmetry, detect_symmetries, near_symmetries, symmetry_error
 
 __all__ = [
     "BUILTIN_NAMES",
@@ -14,6 +14,8 @@ __all__ = [
     "ObjectModelError",
     "builtin",
     "builtin_models",
+    "NearSymmetry",
     "detect_symmetries",
+    "near_symmetries",
     "symmetry_error",
 ]

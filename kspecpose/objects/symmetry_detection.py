@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -264,6 +265,73 @@ def symmetry_error(model: ObjectModel | trimesh.Trimesh, T: Any, n_points: int =
     M = np.asarray(T, dtype=np.float64)
     KORNIA_CHECK(M.size == 16, f"symmetry_error: T must be a 4x4 or 16 numbers, got shape {M.shape}")
     return _SurfaceMatcher(mesh, n_points, 10 * n_points, seed).error(M.reshape(4, 4))
+
+
+@dataclass(frozen=True)
+class NearSymmetry:
+    """A turning axis about which the part is symmetric except for a small feature.
+
+    Attributes:
+        axis: (3,) unit axis, model frame; offset: (3,) a point on it (the centre of mass), mm.
+        deviation_mm: the largest symmetric surface distance over the tested turns: how far the deciding
+            feature (a set-screw hole, a flat) sits from the turned surface.
+        exact: True when the axis is an exact continuous symmetry (deviation within ``tol``).
+    """
+
+    axis: tuple[float, float, float]
+    offset: tuple[float, float, float]
+    deviation_mm: float
+    exact: bool
+
+
+def near_symmetries(
+    model: ObjectModel | trimesh.Trimesh,
+    max_deviation: float = 0.15,
+    tol: float | None = None,
+    *,
+    n_points: int = 1500,
+    n_reference: int = 20000,
+    seed: int = 0,
+) -> list[NearSymmetry]:
+    """Axes of near-continuous symmetry: turning the part about them moves only a small feature.
+
+    Each eigenvector of the surface's second-moment tensor (through the centre of mass, as in
+    :func:`detect_symmetries`) is turned by a few unrelated angles; the largest symmetric surface
+    distance is its deviation. An axis is reported when the deviation is at most ``max_deviation``
+    times the diameter. Such parts (a pulley with a set-screw hole, a shaft with a flat) look alike at
+    every spin about the axis except for the feature, so a pose search must try spins about it.
+
+    Args:
+        model: an :class:`ObjectModel` (or a ``trimesh.Trimesh`` in mm).
+        max_deviation: largest deviation reported, as a fraction of the diameter.
+        tol: deviation up to which the axis is an exact continuous symmetry (default 0.5 % of the diameter).
+
+    Returns:
+        :class:`NearSymmetry` entries, smallest deviation first (empty for a part with no such axis).
+
+    Example:
+        >>> import trimesh
+        >>> cyl = trimesh.creation.cylinder(radius=10, height=40, sections=64)
+        >>> flat = trimesh.creation.box((4, 30, 50), transform=trimesh.transformations.translation_matrix([10, 0, 0]))
+        >>> shaft = ObjectModel.from_trimesh(cyl.difference(flat))
+        >>> ns = near_symmetries(shaft)
+        >>> len(ns) >= 1, abs(ns[0].axis[2]) > 0.99, ns[0].exact, 0.2 < ns[0].deviation_mm < 6
+        (True, True, False, True)
+    """
+    mesh = _mesh_of(model)
+    diameter = model.diameter if isinstance(model, ObjectModel) else bop_diameter(mesh.vertices)
+    tol = 0.005 * diameter if tol is None else float(tol)
+    matcher = _SurfaceMatcher(mesh, n_points, n_reference, seed)
+    surf_center, second = _surface_moments(mesh)
+    center = np.asarray(mesh.center_mass, dtype=np.float64) if mesh.is_volume else surf_center
+    _, V = np.linalg.eigh(second)
+    out: list[NearSymmetry] = []
+    for a in _dedup_axes(list(V.T)):
+        dev = max(matcher.error(_about(_rotation(a, math.radians(d)), center)) for d in _CONTINUOUS_TEST_DEG)
+        if dev <= max_deviation * diameter:
+            ax = _canonical_sign(a)
+            out.append(NearSymmetry(tuple(_clean(ax)), tuple(_clean(center)), float(dev), bool(dev <= tol)))
+    return sorted(out, key=lambda n: n.deviation_mm)
 
 
 def _mesh_of(model: ObjectModel | trimesh.Trimesh) -> trimesh.Trimesh:

@@ -1,0 +1,113 @@
+"""Pose hypotheses: non-maximum suppression up to an object's symmetries, and spins about a near-symmetry axis."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+from kspecpose.geometry import symmetry_transforms
+from kspecpose.metrics import rotation_error_deg
+
+
+def pose_nms(
+    R: torch.Tensor,
+    scores: torch.Tensor,
+    symmetries: Mapping[str, Any] | None,
+    min_angle_deg: float,
+    k: int,
+) -> torch.Tensor:
+    """Greedy non-maximum suppression of rotations in pose space, up to the object's symmetries.
+
+    In score order, a rotation is kept unless it lies within ``min_angle_deg`` of a kept one or of any
+    symmetric equivalent ``R_kept @ S`` of it (those look the same, so they are one hypothesis).
+
+    Args:
+        R: (N, 3, 3) rotations; scores: (N,) higher is better.
+        symmetries: the object's BOP ``models_info`` entry, or None.
+        min_angle_deg: suppression radius.
+        k: at most this many are kept.
+
+    Returns:
+        (M,) long indices into ``R``, M <= k, best first.
+
+    Example:
+        >>> Rz = lambda d: axis_angle_to_rotation_matrix(torch.tensor([[0., 0., math.radians(d)]]))[0]
+        >>> R = torch.stack([Rz(0), Rz(5), Rz(180), Rz(90)])
+        >>> pose_nms(R, torch.tensor([4., 3., 2., 1.]), None, 10.0, 5).tolist()
+        [0, 2, 3]
+        >>> flip = {"symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}
+        >>> pose_nms(R, torch.tensor([4., 3., 2., 1.]), flip, 10.0, 5).tolist()  # 180 deg about z is a twin
+        [0, 3]
+    """
+    KORNIA_CHECK_SHAPE(R, ["N", "3", "3"])
+    KORNIA_CHECK(scores.shape == R.shape[:1], f"pose_nms: {scores.shape} scores for {R.shape[0]} rotations")
+    S_R, _ = symmetry_transforms(symmetries, 5.0, dtype=R.dtype, device=R.device)
+    order = scores.argsort(descending=True)
+    kept: list[int] = []
+    kept_eq: list[torch.Tensor] = []
+    for i in order.tolist():
+        if len(kept) >= int(k):
+            break
+        if kept_eq:
+            eq = torch.cat(kept_eq)  # (M * S, 3, 3)
+            if bool((rotation_error_deg(R[i].expand_as(eq), eq) < min_angle_deg).any()):
+                continue
+        kept.append(i)
+        kept_eq.append(R[i] @ S_R)
+    return torch.tensor(kept, dtype=torch.long, device=R.device)
+
+
+def spin_poses(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    axis: torch.Tensor,
+    offset: torch.Tensor,
+    angles: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every pose turned about a model-frame axis through ``offset`` by every angle.
+
+    The model is turned first, ``x -> Rot (x - c) + c``, then posed: ``R' = R Rot``,
+    ``t' = t + R (c - Rot c)``, so the turning axis stays where it was in the camera.
+
+    Args:
+        R: (N, 3, 3), t: (N, 3) poses, mm; axis: (3,) unit model-frame axis; offset: (3,) a point on it, mm;
+        angles: (A,) radians.
+
+    Returns:
+        R: (N, A, 3, 3), t: (N, A, 3).
+
+    Example:
+        >>> R, t = torch.eye(3)[None], torch.tensor([[0., 0., 100.]])
+        >>> Rs, ts = spin_poses(R, t, torch.tensor([0., 0., 1.]), torch.tensor([5., 0., 0.]), torch.tensor([0., math.pi]))
+        >>> [round(x, 4) for x in ts[0, 1].tolist()]  # turned by pi about the line x = 5: the origin moves to x = 10
+        [10.0, 0.0, 100.0]
+    """
+    KORNIA_CHECK_SHAPE(R, ["N", "3", "3"])
+    KORNIA_CHECK_SHAPE(t, ["N", "3"])
+    a = axis.to(R).reshape(1, 3) / axis.to(R).norm().clamp_min(1e-12)
+    c = offset.to(R).reshape(3)
+    rot = axis_angle_to_rotation_matrix(a * angles.to(R).reshape(-1, 1))  # (A, 3, 3)
+    R2 = torch.einsum("nij,ajk->naik", R, rot)
+    shift = c[None] - torch.einsum("aij,j->ai", rot, c)  # (A, 3)
+    t2 = t[:, None] + torch.einsum("nij,aj->nai", R, shift)
+    return R2, t2
+
+
+def spin_angles(step_deg: float, period_deg: float = 360.0) -> torch.Tensor:
+    """Angles ``0, step, 2 step, ...`` below ``period_deg``, radians.
+
+    Example:
+        >>> [round(math.degrees(a)) for a in spin_angles(90.0).tolist()]
+        [0, 90, 180, 270]
+    """
+    KORNIA_CHECK(step_deg > 0, f"spin_angles: step must be > 0 deg, got {step_deg}")
+    n = max(1, int(math.floor(period_deg / step_deg + 1e-9)))
+    return torch.arange(n, dtype=torch.float64) * math.radians(step_deg)
+
+
+__all__ = ["pose_nms", "spin_angles", "spin_poses"]

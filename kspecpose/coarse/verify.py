@@ -1,0 +1,307 @@
+"""``PoseVerifier``: how well a pose hypothesis explains an image crop, as one score in [0, 1].
+
+Every hypothesis is scored the same way at its own pose, so scores of different templates, spins and
+refinement stages compare directly:
+
+- **forward** (model -> image): the rendered visible sharp edges and contours, each pixel read in the
+  image's oriented distance maps (Canny edges split by orientation); a model edge counts when an image
+  edge of the same orientation lies within the tolerance;
+- **backward** (image -> model): the image edge pixels inside the rendered silhouette (slightly grown)
+  that a model edge of the same orientation explains. This is the term that tells near-symmetric twins
+  apart: a set-screw hole or a flat shows as image edges that only the right spin explains;
+- **silhouette**: the rendered contour alone, read like the forward term (a pose can explain interior
+  edges yet have the wrong outline).
+
+``raw = forward^wf * backward^wb * silhouette^ws / (wf + wb + ws)``-th root (a weighted geometric mean,
+in [0, 1]); ``score = sigmoid(a * (raw - b))``, a logistic map whose two numbers are fitted on
+generated data with known poses (``scripts/calibrate_verifier.py``) so that ``score`` estimates the
+probability that the pose is within 10 % of the diameter (MSSD, symmetry-aware).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+
+from kspecpose.coarse.templates import settings_from_dict
+from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps
+from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box
+from kspecpose.geometry.camera import check_intrinsics
+from kspecpose.geometry.crops import check_boxes
+
+
+@dataclass(frozen=True)
+class VerifySettings:
+    """How hypotheses are verified.
+
+    Args:
+        crop_size: side in px of the verification crop; the crop is ``square_box(box, pad)``, so a
+            60-px part spans about ``crop_size / pad`` px: small features become several px wide.
+        pad: crop side as a multiple of the box's longer side.
+        n_orientations: orientation channels of the edge maps.
+        tolerance: edge distance scale in px of the crop: an edge counts fully within half of it, then
+            linearly less, down to 0 at twice it (:func:`edge_weight`).
+        grow: px by which the rendered silhouette is grown before collecting image edges for the
+            backward term (edges on the true contour fall just outside a slightly small render).
+        weight_forward, weight_backward, weight_silhouette: exponents of the weighted geometric mean.
+        canny_low, canny_high, canny_sigma: kornia Canny settings of the image edges.
+        calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``.
+    """
+
+    crop_size: int = 160
+    pad: float = 1.3
+    n_orientations: int = 8
+    tolerance: float = 1.5
+    grow: int = 2
+    weight_forward: float = 1.0
+    weight_backward: float = 1.0
+    weight_silhouette: float = 1.0
+    canny_low: float = 0.1
+    canny_high: float = 0.2
+    canny_sigma: float = 1.0
+    calibration: tuple[float, float] = (12.0, 0.45)
+
+    def __post_init__(self) -> None:
+        KORNIA_CHECK(int(self.crop_size) >= 16, f"VerifySettings.crop_size must be >= 16 px, got {self.crop_size}")
+        KORNIA_CHECK(float(self.pad) >= 1.0, f"VerifySettings.pad must be >= 1, got {self.pad}")
+        KORNIA_CHECK(float(self.tolerance) > 0, f"VerifySettings.tolerance must be > 0, got {self.tolerance}")
+        w = (self.weight_forward, self.weight_backward, self.weight_silhouette)
+        KORNIA_CHECK(min(w) >= 0 and sum(w) > 0, f"VerifySettings: weights must be >= 0 and not all 0, got {w}")
+        KORNIA_CHECK(len(self.calibration) == 2, f"VerifySettings.calibration must be (a, b), got {self.calibration}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "VerifySettings":
+        d = dict(d)
+        if "calibration" in d:
+            d["calibration"] = tuple(float(x) for x in d["calibration"])
+        return settings_from_dict(cls, d)
+
+
+@dataclass
+class VerifyView:
+    """The image side of verification for B boxes, computed once and shared by all their hypotheses.
+
+    Attributes:
+        K_crop: (B, 3, 3) intrinsics of the verification crops.
+        edges: (B, 1, S, S) binary image edges; theta: (B, 1, S, S) their normal angles.
+        dist: (B, O, S, S) oriented distance maps of the image edges, px.
+        valid: (B, 1, S, S) bool, where the crop lies inside its source image.
+        crop_box: (B, 4) the crops in the image.
+    """
+
+    K_crop: torch.Tensor
+    edges: torch.Tensor
+    theta: torch.Tensor
+    dist: torch.Tensor
+    valid: torch.Tensor
+    crop_box: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.K_crop.shape[0])
+
+
+@dataclass
+class Verification:
+    """Scores of N hypotheses, all (N,) in [0, 1], higher is better.
+
+    Attributes:
+        score: the calibrated score (an estimate of the probability that the pose is right).
+        raw: the weighted geometric mean of the three terms.
+        forward, backward, silhouette: the terms (see the module docstring).
+    """
+
+    score: torch.Tensor
+    raw: torch.Tensor
+    forward: torch.Tensor
+    backward: torch.Tensor
+    silhouette: torch.Tensor
+
+
+def edge_weight(d: torch.Tensor, tolerance: float) -> torch.Tensor:
+    """Soft count of an edge ``d`` px away: 1 within ``tolerance / 2``, 0 beyond ``2 * tolerance``.
+
+    Example:
+        >>> [round(x, 3) for x in edge_weight(torch.tensor([0.0, 1.5, 3.0, 9.0]), 1.5).tolist()]
+        [1.0, 0.667, 0.0, 0.0]
+    """
+    lo, hi = 0.5 * tolerance, 2.0 * tolerance
+    return ((hi - d) / (hi - lo)).clamp(0.0, 1.0)
+
+
+def _read_oriented(dist: torch.Tensor, theta: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
+    # (N, O, S, S) distance maps read at each pixel in the channel of that pixel's own orientation: (N, S, S).
+    ch = orientation_channel(theta[:, 0], dist.shape[1])  # (N, S, S)
+    d = torch.gather(dist, 1, ch[:, None]).squeeze(1)
+    return torch.where(where, d, torch.zeros_like(d))
+
+
+def _masked_mean(w: torch.Tensor, where: torch.Tensor, min_count: int) -> torch.Tensor:
+    n = where.flatten(1).sum(1)
+    s = (w * where).flatten(1).sum(1)
+    # No pixels to count (an empty render, a crop of zeros): nothing is explained, the term is 0.
+    return torch.where(n >= min_count, s / n.clamp(min=1), torch.zeros_like(s))
+
+
+class PoseVerifier:
+    """Score pose hypotheses against image edges, batched over boxes and hypotheses.
+
+    Args:
+        models: ``obj_id -> ObjectModel``.
+        settings: :class:`VerifySettings` or a dict of its fields.
+        render_backend: ``'torch'`` or ``'gl'`` for the renders of the hypotheses.
+        renderer: an existing renderer of ``crop_size`` (default: one made on first use).
+
+    Convention:
+        Poses object-to-camera in the camera of the image ``K`` (BOP), mm; boxes ``(x1, y1, x2, y2)``.
+
+    Example:
+        >>> import trimesh
+        >>> from kspecpose.objects import ObjectModel
+        >>> from kspecpose.render import Renderer
+        >>> cube = ObjectModel.from_trimesh(trimesh.creation.box((20., 20., 30.)), obj_id=1)
+        >>> K = torch.tensor([[500., 0., 63.5], [0., 500., 63.5], [0., 0., 1.]])
+        >>> R = torch.tensor([[[0.8, 0., 0.6], [0., 1., 0.], [-0.6, 0., 0.8]]]); t = torch.tensor([[0., 0., 300.]])
+        >>> img = Renderer(128, 128, backend="torch").render([cube], [1], R, t, K).mask.float().expand(1, 3, -1, -1)
+        >>> v = PoseVerifier({1: cube}, VerifySettings(crop_size=64))
+        >>> view = v.view(img, K[None], torch.tensor([[30., 30., 98., 98.]]))
+        >>> good = v(view, torch.tensor([0]), torch.tensor([1]), R, t).raw
+        >>> bad = v(view, torch.tensor([0]), torch.tensor([1]), torch.eye(3)[None], t + 8.0).raw
+        >>> bool(good > 0.8), bool(bad < good)
+        (True, True)
+    """
+
+    def __init__(
+        self,
+        models: Mapping[int, Any],
+        settings: VerifySettings | Mapping[str, Any] | None = None,
+        render_backend: str = "torch",
+        renderer: Any | None = None,
+    ) -> None:
+        from kspecpose.refine.refiner import LazyRenderer, model_lookup
+
+        self.models = model_lookup(models)
+        if isinstance(settings, Mapping):
+            settings = VerifySettings.from_dict(settings)
+        self.settings = settings or VerifySettings()
+        S = int(self.settings.crop_size)
+        self.renderer = LazyRenderer(S, S, render_backend, 1.0, 40.0, renderer)
+
+    def view(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor) -> VerifyView:
+        """Image edges and their distance maps in the verification crop of each box.
+
+        Args:
+            image: (B, 3, H, W) RGB (or (B, 1, H, W) grey) in [0, 1], one per box.
+            K: (B, 3, 3) intrinsics of the images.
+            box: (B, 4) object boxes in image pixels.
+        """
+        KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
+        check_boxes(box)
+        B = box.shape[0]
+        KORNIA_CHECK(image.shape[0] == B, f"PoseVerifier.view: {image.shape[0]} images for {B} boxes")
+        check_intrinsics(K, B)
+        st = self.settings
+        S = int(st.crop_size)
+        box = box.to(image.dtype)
+        crop_box = square_box(box, st.pad)
+        crop = crop_and_resize(image, crop_box, S)
+        valid = crop_and_resize(torch.ones_like(image[:, :1]), crop_box, S) > 0.5
+        edges = image_edges(crop, st.canny_low, st.canny_high, st.canny_sigma)
+        # Canny fires on the step into the zero padding of a crop that leaves the image: drop those edges.
+        inside = -F.max_pool2d(-valid.to(edges.dtype), 5, 1, 2) > 0.5
+        edges = edges * inside
+        theta = edge_orientation(edges)
+        dist = oriented_distance_maps(edges, theta, st.n_orientations)
+        return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box)
+
+    @torch.no_grad()
+    def __call__(self, view: VerifyView, index: torch.Tensor, obj_ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> Verification:
+        """Scores of N hypotheses.
+
+        Args:
+            view: the :meth:`view` of B boxes.
+            index: (N,) long, the box of each hypothesis.
+            obj_ids: (N,) long.
+            R: (N, 3, 3), t: (N, 3) hypotheses, object-to-camera in the image's camera, mm.
+        """
+        KORNIA_CHECK_SHAPE(R, ["N", "3", "3"])
+        KORNIA_CHECK_SHAPE(t, ["N", "3"])
+        N = R.shape[0]
+        index = torch.as_tensor(index, dtype=torch.long, device=R.device).reshape(-1)
+        obj_ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1)
+        KORNIA_CHECK(index.numel() == N and obj_ids.numel() == N, f"PoseVerifier: {N} poses need {N} box indices and ids")
+        KORNIA_CHECK(bool(((index >= 0) & (index < len(view))).all()), f"PoseVerifier: box index out of range 0..{len(view) - 1}")
+        st = self.settings
+        empty = torch.zeros(N, device=R.device)
+        finite = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1) & (t[:, 2] > 1e-3)
+        if not bool(finite.any()):
+            return Verification(empty, empty, empty, empty, empty)
+        R_ok = torch.where(finite[:, None, None], R, torch.eye(3, device=R.device, dtype=R.dtype).expand(N, 3, 3))
+        t_ok = torch.where(finite[:, None], t, torch.tensor([0.0, 0.0, 1e6], device=t.device, dtype=t.dtype))
+        r = self.renderer.render(self.models, obj_ids, R_ok.float(), t_ok.float(), view.K_crop[index].float(), edges=True)
+        mask = r.mask.float()
+        m_edges = r.edges > 0.5
+        contour = (mask > 0.5) & (F.max_pool2d(1.0 - mask, 3, 1, 1) > 0)
+        m_theta = edge_orientation(m_edges.float())
+        img_dist = view.dist[index]
+        valid = view.valid[index, 0]
+        tol = float(st.tolerance)
+        min_count = 4
+        # Forward: model edge pixels explained by image edges of their orientation (inside the image only).
+        fwd_where = m_edges[:, 0] & valid
+        w = edge_weight(_read_oriented(img_dist, m_theta, fwd_where), tol)
+        forward = _masked_mean(w, fwd_where, min_count)
+        sil_where = contour[:, 0] & valid
+        c_theta = edge_orientation(contour.float())
+        silhouette = _masked_mean(edge_weight(_read_oriented(img_dist, c_theta, sil_where), tol), sil_where, min_count)
+        # Backward: image edge pixels inside the grown silhouette explained by model edges of their orientation.
+        g = int(st.grow)
+        grown = F.max_pool2d(mask, 2 * g + 1, 1, g) > 0.5 if g > 0 else mask > 0.5
+        img_edges = view.edges[index, 0] > 0.5
+        bwd_where = img_edges & grown[:, 0]
+        m_dist = oriented_distance_maps(m_edges.float(), m_theta, st.n_orientations)
+        backward = _masked_mean(edge_weight(_read_oriented(m_dist, view.theta[index], bwd_where), tol), bwd_where, min_count)
+        wf, wb, ws = float(st.weight_forward), float(st.weight_backward), float(st.weight_silhouette)
+        eps = 1e-6
+        log_raw = (wf * forward.clamp_min(eps).log() + wb * backward.clamp_min(eps).log() + ws * silhouette.clamp_min(eps).log()) / (wf + wb + ws)
+        raw = torch.where(finite, log_raw.exp(), empty)
+        a, b = st.calibration
+        score = torch.where(finite, torch.sigmoid(float(a) * (raw - float(b))), empty)
+        return Verification(score, raw, forward * finite, backward * finite, silhouette * finite)
+
+
+def calibrate(raw: torch.Tensor, correct: torch.Tensor, steps: int = 500) -> tuple[float, float]:
+    """Fit ``(a, b)`` of ``sigmoid(a * (raw - b))`` to binary outcomes by logistic regression (Newton-free, Adam).
+
+    Args:
+        raw: (N,) raw verification scores; correct: (N,) bool, whether each pose was right.
+
+    Returns:
+        ``(a, b)``.
+
+    Example:
+        >>> raw = torch.linspace(0, 1, 200); ok = raw > 0.5
+        >>> a, b = calibrate(raw, ok)
+        >>> a > 5, abs(b - 0.5) < 0.05
+        (True, True)
+    """
+    KORNIA_CHECK(raw.numel() == correct.numel() and raw.numel() >= 2, "calibrate: raw and correct need the same N >= 2")
+    x = raw.detach().double().reshape(-1)
+    y = correct.detach().double().reshape(-1)
+    a = torch.tensor(5.0, dtype=torch.float64, requires_grad=True)
+    b = torch.tensor(float(x.mean()), dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([a, b], lr=0.05)
+    for _ in range(int(steps)):
+        opt.zero_grad()
+        # A weak prior on a keeps a separable set from driving the slope to infinity.
+        loss = F.binary_cross_entropy_with_logits(a * (x - b), y) + 1e-4 * a.square()
+        loss.backward()
+        opt.step()
+    return float(a.detach()), float(b.detach())
+
+
+__all__ = ["PoseVerifier", "Verification", "VerifySettings", "VerifyView", "calibrate", "edge_weight"]
