@@ -1,4 +1,4 @@
-"""The ``kspecpose`` command: ``kspecpose <generate|evaluate|predict|demo> [args or Hydra overrides]``."""
+"""The ``kspecpose`` command: ``kspecpose <generate|evaluate|predict|board|label|demo> [args or Hydra overrides]``."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ COMMANDS = {
     "generate": ("kspecpose.cli.generate", "write a synthetic specular dataset in BOP format"),
     "evaluate": ("kspecpose.cli.evaluate", "evaluate the cascade or one stage on a BOP split"),
     "predict": ("kspecpose.cli.predict", "estimate poses in one image and draw an overlay"),
+    "board": ("kspecpose.cli.board", "write a printable ChArUco board and its board.yaml"),
+    "label": ("kspecpose.cli.label", "label photos of parts on a ChArUco board as a BOP dataset"),
     "demo": ("kspecpose.cli.demo", "the main job: generate built-in data, train cpu_quick, evaluate, draw"),
 }
 
