@@ -27,4 +27,7 @@ align:
   image: null            # file name or index in sorted order; null: the first photo with the board found
   boxes: null            # [[x1, y1, x2, y2], ...] px, one tight box per entry of parts, in that order
   confirm: false
-  templates: {}          # TemplateSettings fields, e.g. {n_viewpoints: 64, n_inplane: 60}
+  templates:             # TemplateSettings fields (kspecpose/coarse/templates.py); coarser grids build faster
+    n_viewpoints: 64
+    n_inplane: 60
+    template_size: 128

@@ -226,3 +226,29 @@ def test_board_spec_errors(tmp_path):
     (tmp_path / "board.yaml").write_text("squares_x: 7\nsquares: 5\n")
     with pytest.raises(BoardError, match=r"board.yaml: unknown keys \['squares'\]"):
         load_board(tmp_path)
+
+
+def test_label_without_part_poses_aligns_in_one_photo_then_confirms(scene, labelled, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path / "cache"))
+    box = BopDataset(labelled, "test")[1].bbox_obj[0].tolist()  # the housing in photo 1
+    out = tmp_path / "aligned"
+    args = [a for a in scene["args"] if not a.startswith("part_poses=")] + [
+        "parts=[housing]",
+        f"align.boxes=[[{','.join(f'{b:.1f}' for b in box)}]]",
+        "align.image=view_01.png",
+        "align.templates.n_viewpoints=8",
+        "align.templates.n_inplane=6",
+        "align.templates.template_size=64",
+        f"output_dir={out}",
+    ]
+    assert main(["label", *args]) == 0
+    assert "align.confirm=true" in capsys.readouterr().out
+    assert (out / "align" / "overlay.png").is_file() and not (out / "test").exists()
+    aligned = load_part_poses(out / "align" / "part_poses.json", {"housing": 2})
+    assert main(["label", *args, "align.confirm=true"]) == 0
+    item = BopDataset(out, "test")[1]
+    bp = estimate_board_pose(scene["photos"].images[1], SPEC, K)
+    R, t = parts_in_camera(bp.R, bp.t, aligned)
+    # Whatever the template match found is what every photo gets, through the board poses.
+    assert np.allclose(item.R[0].numpy(), R[0], atol=1e-5) and np.allclose(item.t[0].numpy(), t[0], atol=1e-3)
+    assert float(item.t[0, 2]) > 0

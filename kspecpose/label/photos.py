@@ -57,7 +57,7 @@ def load_photos(images_dir: str | Path, K: np.ndarray, dist: Sequence[float] | N
     for p in list_images(images_dir):
         try:
             with Image.open(p) as im:
-                img = np.asarray(im.convert("RGB"))
+                img = np.array(im.convert("RGB"))
         except (OSError, ValueError) as exc:
             raise LabelError(f"{p}: could not read the image ({exc})") from None
         if out and img.shape != out[0].image.shape:
