@@ -168,11 +168,23 @@ def test_label_rerun_is_a_no_op_and_resumes(scene, labelled, tmp_path, capsys):
         assert json.loads((out / "test" / "000001" / f"{k}.json").read_text()) == json.loads((scene_dir / f"{k}.json").read_text())
 
 
+def test_label_refuses_to_overwrite_another_labelling(scene, labelled, tmp_path, capsys):
+    moved = json.loads((scene["root"] / "parts.json").read_text())
+    moved[0]["t"][0] += 5.0
+    (tmp_path / "moved.json").write_text(json.dumps(moved))
+    before = (labelled / "test" / "000001" / "scene_gt.json").read_text()
+    args = [a for a in scene["args"] if not a.startswith("part_poses=")]
+    assert main(["label", *args, f"part_poses={tmp_path / 'moved.json'}", f"output_dir={labelled}"]) == 2
+    assert "already holds a labelling" in capsys.readouterr().err
+    assert (labelled / "test" / "000001" / "scene_gt.json").read_text() == before
+
+
 @pytest.mark.parametrize(
     "override, match",
     [
         ("K=[600,600,639.5,479.5]", "K: principal point"),
         ("board=BOARD4", "no ChArUco board"),
+        ("board=BOARD86", "no ChArUco board"),
         ("parts=[housing,/nonexistent/part.ply]", "part.ply: mesh file not found"),
         ("part_poses=BADJSON", "invalid JSON"),
         ("images=EMPTY", "no images"),
@@ -180,7 +192,7 @@ def test_label_rerun_is_a_no_op_and_resumes(scene, labelled, tmp_path, capsys):
 )
 def test_bad_input_is_one_line_and_writes_nothing(scene, tmp_path, capsys, override, match):
     other = BoardSpec(7, 5, 30.0, 22.0, "DICT_4X4_50")
-    subs = {"BOARD4": str(write_board(other, tmp_path / "b4")), "BADJSON": str(tmp_path / "bad.json"), "EMPTY": str(tmp_path / "empty")}
+    subs = {"BOARD4": str(write_board(other, tmp_path / "b4")), "BOARD86": str(write_board(BoardSpec(8, 6, 30.0, 22.0), tmp_path / "b86")), "BADJSON": str(tmp_path / "bad.json"), "EMPTY": str(tmp_path / "empty")}
     (tmp_path / "bad.json").write_text('[{"obj": "housing", "R": [1,0,0,0,1,0,0,0,1], "t": [0, 0, 0]},')
     (tmp_path / "empty").mkdir()
     for k, v in subs.items():
