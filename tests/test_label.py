@@ -264,3 +264,13 @@ def test_label_without_part_poses_aligns_in_one_photo_then_confirms(scene, label
     # Whatever the template match found is what every photo gets, through the board poses.
     assert np.allclose(item.R[0].numpy(), R[0], atol=1e-5) and np.allclose(item.t[0].numpy(), t[0], atol=1e-3)
     assert float(item.t[0, 2]) > 0
+
+
+def test_load_photos_undistorts_with_dist(scene):
+    from kspecpose.label import load_photos
+
+    plain = load_photos(scene["root"] / "photos", K)
+    warped = load_photos(scene["root"] / "photos", K, dist=[0.1, 0.0, 0.0, 0.0, 0.0])
+    assert not plain[0].undistorted and warped[0].undistorted
+    assert np.array_equal(plain[0].image, np.asarray(Image.open(plain[0].path)))
+    assert np.abs(warped[0].image.astype(int) - plain[0].image.astype(int)).mean() > 1.0

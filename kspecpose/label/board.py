@@ -24,7 +24,7 @@ class BoardError(ValueError):
     """A board setting or ``board.yaml`` that cannot describe a ChArUco board; the message names it."""
 
 
-def _cv2() -> Any:
+def import_cv2() -> Any:
     try:
         import cv2
     except ImportError as exc:  # pragma: no cover - a declared dependency
@@ -67,7 +67,7 @@ class BoardSpec:
                 raise BoardError(f"{name}: expected a length > 0 in mm, got {v!r}")
         if not self.marker_mm < self.square_mm:
             raise BoardError(f"marker_mm: must be smaller than square_mm ({self.square_mm}), got {self.marker_mm}")
-        cv2 = _cv2()
+        cv2 = import_cv2()
         code = getattr(cv2.aruco, str(self.dictionary), None)
         if not str(self.dictionary).startswith("DICT_") or not isinstance(code, int):
             known = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and n.upper() == n)
@@ -89,7 +89,7 @@ class BoardSpec:
 
     def cv_board(self) -> Any:
         """The ``cv2.aruco.CharucoBoard`` (OpenCV >= 4.7 API), lengths in mm."""
-        cv2 = _cv2()
+        cv2 = import_cv2()
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
         board = cv2.aruco.CharucoBoard((int(self.squares_x), int(self.squares_y)), float(self.square_mm), float(self.marker_mm), d)
         board.setLegacyPattern(bool(self.legacy_pattern))
@@ -143,7 +143,7 @@ def write_board(spec: BoardSpec, output_dir: str | Path, dpi: float = 300.0, mar
     img = Image.fromarray(board_image(spec, px_per_mm=dpi / MM_PER_INCH, margin_mm=margin_mm))
     _atomic_write(out / "board.png", lambda p: img.save(p, format="PNG", dpi=(dpi, dpi)))
     # PIL sizes the PDF page from the resolution: pixels / dpi inches = the board's true size.
-    _atomic_write(out / "board.pdf", lambda p: img.convert("RGB").save(p, format="PDF", resolution=float(dpi)))
+    _atomic_write(out / "board.pdf", lambda p: img.save(p, format="PDF", resolution=float(dpi)))
     content = {**spec.to_dict(), "print": {"dpi": float(dpi), "margin_mm": float(margin_mm)}}
     header = f"# ChArUco board for `kspecpose label board=...`: {spec.describe()}.\n# Print board.pdf at 100 % (no fit-to-page) and measure a square: it must be {spec.square_mm:g} mm.\n"
     _atomic_write(out / BOARD_FILE, lambda p: p.write_text(header + yaml.safe_dump(content, sort_keys=False), encoding="utf-8"))

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from kspecpose.label.board import BoardSpec, _cv2
+from kspecpose.label.board import BoardSpec, import_cv2
 
 
 @dataclass
@@ -86,13 +86,13 @@ def _gray(image: np.ndarray) -> np.ndarray:
     if img.dtype != np.uint8:
         img = np.clip(np.round(img.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
     if img.ndim == 3:
-        img = _cv2().cvtColor(np.ascontiguousarray(img[..., :3]), _cv2().COLOR_RGB2GRAY)
+        img = import_cv2().cvtColor(np.ascontiguousarray(img[..., :3]), import_cv2().COLOR_RGB2GRAY)
     return img
 
 
 def board_detector(spec: BoardSpec, K: np.ndarray | None = None, dist: np.ndarray | None = None) -> Any:
     """A ``cv2.aruco.CharucoDetector`` for ``spec`` (marker refinement on; K/dist help corner interpolation)."""
-    cv2 = _cv2()
+    cv2 = import_cv2()
     cp = cv2.aruco.CharucoParameters()
     cp.tryRefineMarkers = True
     if K is not None:
@@ -135,7 +135,7 @@ def estimate_board_pose(
         >>> estimate_board_pose(np.full((480, 640), 255, np.uint8), spec, K).reason
         'no markers of the board found'
     """
-    cv2 = _cv2()
+    cv2 = import_cv2()
     K = np.asarray(K, dtype=np.float64)
     dist_v = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).reshape(-1)
     det = detector if detector is not None else board_detector(spec, K, dist)

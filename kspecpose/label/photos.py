@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from kspecpose.data.bop import IMAGE_EXTS
-from kspecpose.label.board import BoardSpec, _cv2
+from kspecpose.label.board import BoardSpec, import_cv2
 from kspecpose.label.board_pose import BoardPose, board_detector, check_intrinsics_for_image, estimate_board_pose
 
 
@@ -66,7 +66,7 @@ def load_photos(images_dir: str | Path, K: np.ndarray, dist: Sequence[float] | N
             check_intrinsics_for_image(K, img.shape[1], img.shape[0], str(p))
         undistorted = False
         if dist is not None and np.any(np.asarray(dist, np.float64) != 0):
-            img = _cv2().undistort(img, K, np.asarray(dist, np.float64).reshape(-1))
+            img = import_cv2().undistort(img, K, np.asarray(dist, np.float64).reshape(-1))
             undistorted = True
         out.append(Photo(name=p.name, path=p, image=img, undistorted=undistorted))
     return out

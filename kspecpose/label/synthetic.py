@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from kspecpose.label.board import BoardSpec, _cv2, board_image
+from kspecpose.label.board import BoardSpec, import_cv2, board_image
 from kspecpose.label.part_poses import PartOnBoard, parts_in_camera
 
 # The z-up frame look_at expects, from the board frame (z into the board): a half turn about x.
@@ -76,7 +76,7 @@ def board_view(spec: BoardSpec, distance_mm: float, elevation_deg: float, azimut
 
 def warp_board(spec: BoardSpec, R_b2c: np.ndarray, t_b2c: np.ndarray, K: np.ndarray, background: np.ndarray, margin_mm: float = 8.0, px_per_mm: float = 6.0) -> np.ndarray:
     """The printed board (white margin ``margin_mm``) seen by camera K at the pose, over ``background`` (H, W, 3) uint8."""
-    cv2 = _cv2()
+    cv2 = import_cv2()
     h, w = background.shape[:2]
     tex = cv2.cvtColor(board_image(spec, px_per_mm, margin_mm), cv2.COLOR_GRAY2RGB)
     m = round(margin_mm * px_per_mm)
@@ -112,7 +112,7 @@ def render_board_photos(
 
     from kspecpose.render import render_rgb
 
-    cv2 = _cv2()
+    cv2 = import_cv2()
     rng = np.random.default_rng(seed)
     ids = [p.obj_id for p in parts]
     images, Rs, ts = [], [], []
