@@ -29,7 +29,11 @@ class PoseEstimate:
     Attributes:
         obj_id: BOP object id.
         R: (3, 3) object-to-camera rotation; t: (3,) translation in mm (BOP ``cam_R_m2c`` / ``cam_t_m2c``).
-        score: detection score in [0, 1] (1.0 for given boxes).
+        score: verification score in [0, 1] of the final pose (:class:`~kspecpose.coarse.PoseVerifier`: image
+            edges explained by the model and the model by the image, calibrated as an estimate of the
+            probability that the pose is within 10 % of the diameter); reject poses below a threshold
+            (e.g. 0.5) before grasping.
+        detection_score: the detector's score (1.0 for given boxes, unless scores were given).
         box: (4,) the detection box ``(x1, y1, x2, y2)`` in image pixels (pixel centres at integers).
         R_iters: (N + 1, 3, 3) rotation after each stage step: index 0 the rough pose, then one per
             refiner iteration (and the edge-alignment post-step, if any); t_iters: (N + 1, 3) likewise.
@@ -44,12 +48,14 @@ class PoseEstimate:
     R_iters: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3, 3))
     t_iters: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3))
     time_s: float = 0.0
+    detection_score: float = 1.0
 
     def to_json(self) -> dict[str, Any]:
         """Plain values for JSON output (BOP-style keys, mm)."""
         return {
             "obj_id": int(self.obj_id),
             "score": float(self.score),
+            "detection_score": float(self.detection_score),
             "cam_R_m2c": [float(v) for v in self.R.reshape(-1).tolist()],
             "cam_t_m2c": [float(v) for v in self.t.reshape(-1).tolist()],
             "box_xyxy": [float(v) for v in self.box.reshape(-1).tolist()],
@@ -135,9 +141,13 @@ class PoseEstimator:
         objects: ``obj_id -> ObjectModel``.
         detector: a ``DetectorModule`` (or any object with ``detect(images) -> list[Detections]``); ``None``
             means boxes must be given to :meth:`estimate`.
-        rough: a ``RoughPoseModule``, or ``'template'`` / a ``TemplateMatcher`` for the training-free
-            coarse pose (``'template'`` without a refiner adds an ``EdgeAlignRefiner``: detect -> template
-            match -> edge alignment, no trained pose network).
+        rough: a ``RoughPoseModule``; ``'template'`` or a :class:`~kspecpose.coarse.TemplateCascade` for the
+            training-free pose (template hypotheses -> batched edge alignment at rising crop sizes -> spins
+            about a near-symmetry axis -> verification; no trained network); or a ``TemplateMatcher``
+            (its top template only).
+        template: settings of the ``'template'`` cascade: ``{"cascade": CascadeSettings fields,
+            "verify": VerifySettings fields, "match": MatchSettings fields, "templates": TemplateSettings
+            fields}`` (any subset; the defaults are the measured-best ones, ``conf/template/default.yaml``).
         refiner: a :class:`~kspecpose.refine.Refiner` (its net already loaded), or ``None`` to stop at the rough pose.
         edge_refiner: an :class:`~kspecpose.refine.EdgeAlignRefiner` run after the refiner (or alone).
         score_threshold: detections below it are dropped.
@@ -156,22 +166,28 @@ class PoseEstimator:
         edge_refiner: Any | None = None,
         score_threshold: float = 0.5,
         device: str | torch.device | None = None,
+        template: Mapping[str, Any] | None = None,
     ) -> None:
         KORNIA_CHECK(len(objects) > 0, "PoseEstimator: no objects given")
         KORNIA_CHECK(rough is not None, "PoseEstimator: a rough stage (RoughPoseModule or 'template') is required")
         self.device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
         self.objects = dict(objects)
         self.detector = detector.to(self.device).eval() if isinstance(detector, torch.nn.Module) else detector
+        from kspecpose.coarse import PoseVerifier, TemplateCascade, TemplateMatcher
+
         if isinstance(rough, str):
             KORNIA_CHECK(rough == "template", f"rough: expected a RoughPoseModule, a TemplateMatcher or 'template', got {rough!r}")
-            from kspecpose.coarse import TemplateMatcher
+            tc = dict(template or {})
+            unknown = sorted(set(tc) - {"cascade", "verify", "match", "templates"})
+            KORNIA_CHECK(not unknown, f"template: unknown group(s) {unknown}; expected cascade, verify, match, templates")
+            matcher = TemplateMatcher(self.objects, settings=tc.get("templates"), match_settings=tc.get("match"))
+            rough = TemplateCascade(self.objects, matcher, settings=tc.get("cascade"), verify=tc.get("verify"))
+        elif isinstance(rough, TemplateMatcher) and refiner is None and edge_refiner is None:
+            # A template alone is only bin-accurate: the bare matcher path ends with edge alignment.
+            from kspecpose.refine import EdgeAlignRefiner
 
-            rough = TemplateMatcher(self.objects)
-            if refiner is None and edge_refiner is None:
-                # Templates alone are only bin-accurate: the training-free path always ends with edge alignment.
-                from kspecpose.refine import EdgeAlignRefiner
-
-                edge_refiner = EdgeAlignRefiner(self.objects)
+            edge_refiner = EdgeAlignRefiner(self.objects)
+        self.verifier = rough.verifier if isinstance(rough, TemplateCascade) else PoseVerifier(self.objects)
         self.rough = rough.to(self.device).eval() if isinstance(rough, torch.nn.Module) else rough
         self.refiner = refiner
         if refiner is not None and isinstance(getattr(refiner, "net", None), torch.nn.Module):
@@ -265,6 +281,11 @@ class PoseEstimator:
         """Rough poses (N, 3, 3), (N, 3) for N boxes in one image."""
         N = boxes.shape[0]
         Kb = K[None].expand(N, 3, 3).to(self.device)
+        from kspecpose.coarse import TemplateCascade
+
+        if isinstance(self.rough, TemplateCascade):
+            res = self.rough(image[None].expand(N, -1, -1, -1).to(self.device), Kb, boxes.to(self.device), obj_ids.to(self.device))
+            return res.R, res.t
         if not isinstance(self.rough, torch.nn.Module):
             # A TemplateMatcher: the best template per box.
             imgs = image[None].expand(N, -1, -1, -1).to(self.device)
@@ -322,11 +343,19 @@ class PoseEstimator:
             b, s, ids = self.detect(x)
         if b.shape[0] == 0:
             return []
-        R, t = self.rough_poses(x, Km, b, ids)
-        R_iters, t_iters = R[None], t[None]
+        from kspecpose.coarse import TemplateCascade
+
         N = b.shape[0]
-        Kb = Km[None].expand(N, 3, 3).to(R.device)
-        imgs = x[None].expand(N, -1, -1, -1).to(R.device)
+        Kb = Km[None].expand(N, 3, 3).to(self.device)
+        imgs = x[None].expand(N, -1, -1, -1).to(self.device)
+        verified = None
+        if isinstance(self.rough, TemplateCascade):
+            res = self.rough(imgs, Kb, b.to(self.device), ids.to(self.device))
+            R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
+            verified = res.verification.score
+        else:
+            R, t = self.rough_poses(x, Km, b, ids)
+            R_iters, t_iters = R[None], t[None]
         if self.refiner is not None:
             res = self.refiner(imgs, Kb, ids.to(R.device), R, t)
             R, t = res.R, res.t
@@ -336,6 +365,9 @@ class PoseEstimator:
             R, t = res.R, res.t
             R_iters = torch.cat([R_iters, R[None]])
             t_iters = torch.cat([t_iters, t[None]])
+        if verified is None or self.refiner is not None or self.edge_refiner is not None:
+            view = self.verifier.view(imgs, Kb, b.to(self.device))
+            verified = self.verifier(view, torch.arange(N), ids, R, t).score
         elapsed = (time.perf_counter() - start) / N
         bad = ~(torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1))
         if bool(bad.any()):
@@ -345,7 +377,8 @@ class PoseEstimator:
                 obj_id=int(ids[i]),
                 R=R[i].cpu(),
                 t=t[i].cpu(),
-                score=float(s[i]),
+                score=float(verified[i]),
+                detection_score=float(s[i]),
                 box=b[i].cpu(),
                 R_iters=R_iters[:, i].cpu(),
                 t_iters=t_iters[:, i].cpu(),

@@ -9,6 +9,9 @@ matches a crop with its box in one batched gather over all templates::
     res = matcher.match(image, box, K, obj_id=1, k=5)   # TemplateMatch: R (k,3,3), t (k,3), scores (k,)
 """
 
+from kspecpose.coarse.cascade import CascadeResult, CascadeSettings, TemplateCascade
+from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
+from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, calibrate, edge_weight
 from kspecpose.coarse.bin_hits import symmetric_rotation_error_deg, within_one_bin
 from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps
 from kspecpose.coarse.matcher import MatchSettings, TemplateMatch, TemplateMatcher, chamfer_scores, ray_rotation
@@ -32,6 +35,18 @@ from kspecpose.coarse.templates import (
 )
 
 __all__ = [
+    "CascadeResult",
+    "CascadeSettings",
+    "PoseVerifier",
+    "TemplateCascade",
+    "Verification",
+    "VerifySettings",
+    "VerifyView",
+    "calibrate",
+    "edge_weight",
+    "pose_nms",
+    "spin_angles",
+    "spin_poses",
     "EdgeTemplates",
     "MatchSettings",
     "TemplateCacheError",

@@ -256,8 +256,8 @@ class PoseVerifier:
         w = edge_weight(_read_oriented(img_dist, m_theta, fwd_where), tol)
         forward = _masked_mean(w, fwd_where, min_count)
         sil_where = contour[:, 0] & valid
-        c_theta = edge_orientation(contour.float())
-        silhouette = _masked_mean(edge_weight(_read_oriented(img_dist, c_theta, sil_where), tol), sil_where, min_count)
+        # The renderer's edge map holds the contour too, so its orientations serve both terms.
+        silhouette = _masked_mean(edge_weight(_read_oriented(img_dist, m_theta, sil_where), tol), sil_where, min_count)
         # Backward: image edge pixels inside the grown silhouette explained by model edges of their orientation.
         g = int(st.grow)
         grown = F.max_pool2d(mask, 2 * g + 1, 1, g) > 0.5 if g > 0 else mask > 0.5

@@ -7,6 +7,7 @@ the poses' device. Nothing is created at import time.
 """
 
 from kspecpose.render.flow import optical_flow
+from kspecpose.render.gl_context import gl_available
 from kspecpose.render.mesh_data import RenderInputError
 from kspecpose.render.output import FlowOutput, RenderOutput, RGBRender
 from kspecpose.render.renderer import Renderer
@@ -15,6 +16,7 @@ from kspecpose.render.shading import Light, Material
 
 __all__ = [
     "FlowOutput",
+    "gl_available",
     "Light",
     "Material",
     "RGBRender",

@@ -159,6 +159,15 @@ def get_gl_state() -> GLState:
         return _state
 
 
+def gl_available() -> bool:
+    """Whether a headless OpenGL 3.3 context can be made in this process (creates it on first call)."""
+    try:
+        get_gl_state()
+    except GLUnavailableError:
+        return False
+    return True
+
+
 @contextmanager
 def gl_session() -> Iterator[GLState]:
     """Hold the process's GL lock with the context current on this thread (re-entrant)."""

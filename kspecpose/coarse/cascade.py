@@ -1,0 +1,259 @@
+"""``TemplateCascade``: the training-free pose, as several hypotheses refined in one batch and one verified answer.
+
+For each box::
+
+    top templates ──► pose NMS up to symmetry ──► EdgeAlign (coarse crop) ──► verify, keep the best few
+        ──► spins about the near-symmetry axis ──► verify, keep the best few
+        ──► EdgeAlign at rising crop sizes ──► verify ──► the best pose and its calibrated score
+
+Every hypothesis is scored by the same :class:`~kspecpose.coarse.verify.PoseVerifier` at its own pose, so
+templates, spins and stages compare directly. The near-symmetry axis of each part comes from
+:func:`~kspecpose.objects.near_symmetries` (computed once per part): a pulley whose only asymmetry is a
+set-screw hole has similar template scores at every spin about its axis, and only the verification at
+a resolution where the hole is several pixels wide tells them apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from kornia.core.check import KORNIA_CHECK
+
+from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
+from kspecpose.coarse.templates import settings_from_dict
+from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings
+
+
+@dataclass(frozen=True)
+class CascadeSettings:
+    """How the training-free cascade searches (the template grid and the matching are the matcher's).
+
+    Args:
+        n_templates: template matches read per box before suppression.
+        n_hypotheses: distinct hypotheses (pose NMS up to symmetry) refined per box.
+        nms_deg: suppression radius of the pose NMS, degrees.
+        n_keep: hypotheses kept after each verification.
+        spin_step_deg: step of the spins about a near-symmetry axis (0 = no spins).
+        max_spin_deviation: a part's axis counts as near-symmetric below this deviation (fraction of the
+            diameter, :func:`~kspecpose.objects.near_symmetries`).
+        coarse_crop: crop side of the first EdgeAlign; coarse_outer, coarse_steps: its schedule.
+        crop_sizes: crop sides of the fine EdgeAlign stages, rising; fine_outer, fine_steps: their schedule.
+    """
+
+    n_templates: int = 40
+    n_hypotheses: int = 6
+    nms_deg: float = 25.0
+    n_keep: int = 2
+    spin_step_deg: float = 20.0
+    max_spin_deviation: float = 0.15
+    coarse_crop: int = 96
+    coarse_outer: int = 2
+    coarse_steps: int = 20
+    crop_sizes: tuple[int, ...] = (160, 256)
+    fine_outer: int = 2
+    fine_steps: int = 15
+
+    def __post_init__(self) -> None:
+        KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
+                     "CascadeSettings: n_templates, n_hypotheses and n_keep must be >= 1")
+        KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
+        KORNIA_CHECK(all(int(s) >= 16 for s in self.crop_sizes) and int(self.coarse_crop) >= 16,
+                     f"CascadeSettings: crop sizes must be >= 16 px, got {self.coarse_crop}, {self.crop_sizes}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "CascadeSettings":
+        d = dict(d)
+        if "crop_sizes" in d:
+            d["crop_sizes"] = tuple(int(x) for x in d["crop_sizes"])
+        return settings_from_dict(cls, d)
+
+
+@dataclass
+class CascadeResult:
+    """The verified pose of each of B boxes.
+
+    Attributes:
+        R: (B, 3, 3), t: (B, 3) object-to-camera, mm.
+        score: (B,) calibrated verification score in [0, 1]; verification: all its terms.
+        R_iters: (T, B, 3, 3), t_iters: (T, B, 3): the best hypothesis after each stage (0: the top
+            template, then the coarse alignment, the spins, and each fine crop size).
+        stages: the T stage names.
+        n_hypotheses: (B,) long, hypotheses verified per box in all.
+    """
+
+    R: torch.Tensor
+    t: torch.Tensor
+    score: torch.Tensor
+    verification: Verification
+    R_iters: torch.Tensor
+    t_iters: torch.Tensor
+    stages: list[str] = field(default_factory=list)
+    n_hypotheses: torch.Tensor | None = None
+
+
+class TemplateCascade:
+    """Training-free pose from a box: template hypotheses, batched edge alignment, verification.
+
+    Args:
+        models: ``obj_id -> ObjectModel``.
+        matcher: a :class:`~kspecpose.coarse.TemplateMatcher` (default: one over ``models``).
+        settings: :class:`CascadeSettings` or a dict of its fields.
+        verify: :class:`~kspecpose.coarse.verify.VerifySettings` or a dict of its fields.
+        render_backend: renderer of the alignment and the verification (default ``'gl'`` where headless
+            OpenGL works, else ``'torch'``; GL renders the batches of hypotheses about 7x faster on a CPU).
+        edge_align: extra keyword arguments of every :class:`~kspecpose.refine.EdgeAlignRefiner`.
+
+    Convention:
+        Poses object-to-camera in the image's camera, mm (BOP); boxes ``(x1, y1, x2, y2)`` in image pixels.
+    """
+
+    def __init__(
+        self,
+        models: Mapping[int, Any],
+        matcher: Any | None = None,
+        settings: CascadeSettings | Mapping[str, Any] | None = None,
+        verify: VerifySettings | Mapping[str, Any] | None = None,
+        render_backend: str | None = None,
+        edge_align: Mapping[str, Any] | None = None,
+    ) -> None:
+        from kspecpose.coarse.matcher import TemplateMatcher
+        from kspecpose.refine import EdgeAlignRefiner
+
+        self.models = dict(models)
+        if render_backend is None:
+            from kspecpose.render import gl_available
+
+            render_backend = "gl" if gl_available() else "torch"
+        self.matcher = matcher if matcher is not None else TemplateMatcher(self.models)
+        if isinstance(settings, Mapping):
+            settings = CascadeSettings.from_dict(settings)
+        self.settings = settings or CascadeSettings()
+        self.verifier = PoseVerifier(self.models, verify, render_backend=render_backend)
+        st, kw = self.settings, dict(edge_align or {})
+        self.coarse = EdgeAlignRefiner(self.models, render_backend=render_backend, crop_size=int(st.coarse_crop),
+                                       n_outer=int(st.coarse_outer), n_steps=int(st.coarse_steps), **kw)
+        self.fine = [
+            EdgeAlignRefiner(self.models, render_backend=render_backend, crop_size=int(s), n_outer=int(st.fine_outer),
+                             n_steps=int(st.fine_steps), **kw)
+            for s in st.crop_sizes
+        ]
+        self._axes: dict[int, tuple[torch.Tensor, torch.Tensor] | None] = {}
+
+    def near_axis(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The model-frame near-symmetry axis and a point on it of ``obj_id`` (None if it has none)."""
+        obj_id = int(obj_id)
+        if obj_id not in self._axes:
+            from kspecpose.objects import near_symmetries
+
+            ns = near_symmetries(self.models[obj_id], self.settings.max_spin_deviation, n_points=600, n_reference=6000)
+            # An exact continuous axis needs no spins: every spin is the same pose up to symmetry.
+            ns = [n for n in ns if not n.exact]
+            self._axes[obj_id] = (torch.tensor(ns[0].axis), torch.tensor(ns[0].offset)) if ns else None
+        return self._axes[obj_id]
+
+    def _select(self, ver: Verification, owner: torch.Tensor, B: int, n: int, R: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+        # Per box, the best n hypotheses by verification that are distinct up to symmetry.
+        keep = []
+        for b in range(B):
+            rows = (owner == b).nonzero().flatten()
+            if rows.numel() == 0:
+                continue
+            sym = getattr(self.models[int(ids[rows[0]])], "symmetries", None)
+            sel = pose_nms(R[rows], ver.raw[rows], sym, 0.5 * float(self.settings.nms_deg), n)
+            keep.append(rows[sel])
+        return torch.cat(keep)
+
+    @staticmethod
+    def _best(ver: Verification, owner: torch.Tensor, B: int) -> torch.Tensor:
+        # (B,) row of the best-verified hypothesis of each box.
+        s = ver.raw.double() + 1e-9 * torch.arange(len(owner), 0, -1, dtype=torch.float64)  # ties: the earlier
+        best = torch.full((B,), -1, dtype=torch.long)
+        top = torch.full((B,), -1.0, dtype=torch.float64)
+        for i, b in enumerate(owner.tolist()):
+            if s[i] > top[b]:
+                top[b], best[b] = s[i], i
+        return best
+
+    @torch.no_grad()
+    def __call__(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> CascadeResult:
+        """Poses of B objects given their boxes.
+
+        Args:
+            image: (B, 3, H, W) float RGB in [0, 1] (the same image repeated for several boxes is fine).
+            K: (B, 3, 3) intrinsics; box: (B, 4) tight boxes; obj_ids: (B,) long.
+        """
+        st = self.settings
+        B = box.shape[0]
+        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
+        KORNIA_CHECK(ids.numel() == B, f"TemplateCascade: {ids.numel()} ids for {B} boxes")
+        m = self.matcher.match(image, box, K, ids, k=int(st.n_templates))
+        view = self.verifier.view(image, K, box)
+        # Distinct hypotheses per box, best template first.
+        owner_l, R_l, t_l = [], [], []
+        for b in range(B):
+            sym = getattr(self.models[int(ids[b])], "symmetries", None)
+            sel = pose_nms(m.R[b], m.scores[b], sym, float(st.nms_deg), int(st.n_hypotheses))
+            owner_l.append(torch.full((len(sel),), b, dtype=torch.long))
+            R_l.append(m.R[b, sel])
+            t_l.append(m.t[b, sel])
+        owner, R, t = torch.cat(owner_l), torch.cat(R_l), torch.cat(t_l)
+        n_verified = torch.zeros(B, dtype=torch.long)
+        stages = ["template"]
+        first = torch.tensor([int((owner == b).nonzero()[0]) for b in range(B)])
+        R_iters, t_iters = [R[first]], [t[first]]
+
+        def verify(R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> Verification:
+            n_verified.index_add_(0, owner, torch.ones_like(owner))
+            return self.verifier(view, owner, ids[owner], R, t)
+
+        def align(refiner: Any, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            res = refiner(image[owner], K[owner], ids[owner], R, t)
+            return res.R, res.t
+
+        def record(name: str, ver: Verification, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> None:
+            best = self._best(ver, owner, B)
+            stages.append(name)
+            R_iters.append(R[best])
+            t_iters.append(t[best])
+
+        # Coarse alignment of every hypothesis, then keep the best few.
+        R, t = align(self.coarse, R, t, owner)
+        ver = verify(R, t, owner)
+        record(f"edge_align@{st.coarse_crop}", ver, R, t, owner)
+        keep = self._select(ver, owner, B, int(st.n_keep), R, ids[owner])
+        owner, R, t = owner[keep], R[keep], t[keep]
+        # Spins about the near-symmetry axis of each kept hypothesis.
+        if float(st.spin_step_deg) > 0:
+            sp_owner, sp_R, sp_t = [owner], [R], [t]
+            for i in range(len(owner)):
+                ax = self.near_axis(int(ids[owner[i]]))
+                if ax is None:
+                    continue
+                angles = spin_angles(float(st.spin_step_deg))[1:]
+                Rs, ts = spin_poses(R[i : i + 1], t[i : i + 1], ax[0], ax[1], angles)
+                sp_owner.append(owner[i].expand(len(angles)))
+                sp_R.append(Rs[0])
+                sp_t.append(ts[0])
+            if len(sp_owner) > 1:
+                owner, R, t = torch.cat(sp_owner), torch.cat(sp_R), torch.cat(sp_t)
+                ver = verify(R, t, owner)
+                record("spins", ver, R, t, owner)
+                keep = self._select(ver, owner, B, int(st.n_keep), R, ids[owner])
+                owner, R, t = owner[keep], R[keep], t[keep]
+        # Fine alignment at rising crop sizes; the last verification picks the answer.
+        for size, refiner in zip(st.crop_sizes, self.fine):
+            R, t = align(refiner, R, t, owner)
+            ver = verify(R, t, owner)
+            record(f"edge_align@{size}", ver, R, t, owner)
+        best = self._best(ver, owner, B)
+        final = Verification(*(getattr(ver, f)[best] for f in ("score", "raw", "forward", "backward", "silhouette")))
+        return CascadeResult(
+            R=R[best], t=t[best], score=final.score, verification=final,
+            R_iters=torch.stack(R_iters), t_iters=torch.stack(t_iters), stages=stages, n_hypotheses=n_verified,
+        )
+
+
+__all__ = ["CascadeResult", "CascadeSettings", "TemplateCascade"]
