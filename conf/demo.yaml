@@ -14,5 +14,6 @@ train_overrides:
   rough: []
   refine: []
 evaluate_images: 16
+template_table: true      # also print `evaluate mode=template boxes=gt` (the training-free cascade) beside the cascade
 output_dir: outputs/demo
 seed: 0

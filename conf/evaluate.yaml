@@ -1,12 +1,17 @@
 # `kspecpose evaluate [overrides]`: score the cascade (or one stage) on a BOP split.
 # mode: cascade (detect -> rough -> refine [-> edge_align]), rough (GT boxes, no refiner),
+#       template (the training-free cascade, conf/template/; boxes=gt or boxes=detector, no pose training),
 #       refine / edge_align / refine+edge_align (the paper's noisy-init protocol, §V-C).
+defaults:
+  - template: default
+  - _self_
+
 mode: cascade
 data_root: data/builtin
 split: test
 objects: null            # null: every object of the dataset's models folder
 checkpoint_dir: checkpoints
-boxes: detector          # cascade only: detector | gt
+boxes: detector          # cascade and template: detector | gt
 n_iter: null             # refiner iterations (null: the checkpoint's setting)
 edge_align: false        # cascade only: run EdgeAlignRefiner after the refiner
 render_backend: torch

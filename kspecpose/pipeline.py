@@ -208,6 +208,7 @@ class PoseEstimator:
         render_backend: str = "torch",
         device: str | torch.device | None = None,
         score_threshold: float = 0.5,
+        template: Mapping[str, Any] | None = None,
     ) -> "PoseEstimator":
         """Build the cascade from stage checkpoints written by ``python train.py stage=S checkpoint_dir=DIR``.
 
@@ -218,6 +219,7 @@ class PoseEstimator:
                 models folder.
             n_iter: refiner iterations (default: the checkpoint's test setting).
             edge_align: run :class:`~kspecpose.refine.EdgeAlignRefiner` after the refiner.
+            template: settings of the training-free cascade when ``rough='template'`` (see :class:`PoseEstimator`).
         """
         models = _resolve_objects(objects)
         map_location = torch.device("cpu")
@@ -245,7 +247,10 @@ class PoseEstimator:
             from kspecpose.refine import EdgeAlignRefiner
 
             edge = EdgeAlignRefiner(models)
-        return cls(models, detector=det, rough=rough_stage, refiner=ref, edge_refiner=edge, device=device, score_threshold=score_threshold)
+        return cls(
+            models, detector=det, rough=rough_stage, refiner=ref, edge_refiner=edge, device=device,
+            score_threshold=score_threshold, template=template,
+        )
 
     @classmethod
     def from_checkpoint_dir(cls, checkpoint_dir: str | Path, objects: Any = None, **kwargs: Any) -> "PoseEstimator":

@@ -62,23 +62,27 @@ def _train(cfg: DictConfig, stage: str) -> Path:
     return ckpt
 
 
-def _evaluate(cfg: DictConfig) -> Path:
+def _evaluate(cfg: DictConfig, mode: str = "cascade", boxes: str = "detector") -> Path:
     from kspecpose.cli.evaluate import run as run_evaluate
     from kspecpose.training import compose_config
 
-    out = Path(cfg.output_dir) / "eval" / "cascade"
+    name = mode if boxes == "detector" else f"{mode}_gt_boxes"
+    out = Path(cfg.output_dir) / "eval" / name
     ecfg = compose_config(
         [
-            "mode=cascade",
+            f"mode={mode}",
+            f"boxes={boxes}",
             f"data_root={cfg.data_root}",
             "split=test",
             f"checkpoint_dir={cfg.checkpoint_dir}",
             f"max_images={cfg.evaluate_images}",
             f"output_dir={out}",
+            f"title=kspecpose demo: mode={mode} boxes={boxes}",
         ],
         config_name="evaluate",
     )
     rep = run_evaluate(ecfg)
+    print(f"[demo] mode={mode} boxes={boxes} ({out / 'table.md'})")
     print(rep.markdown())
     return out
 
@@ -112,8 +116,12 @@ def run(cfg: DictConfig) -> None:
     for stage in cfg.stages:
         _train(cfg, str(stage))
     table = _evaluate(cfg)
+    # Beside the learned cascade (far from trained on a CPU budget), the training-free cascade on the same images:
+    # what a CPU user can rely on today.
+    template = _evaluate(cfg, "template", "gt") if cfg.template_table else None
     overlay = _overlay(cfg)
-    print(f"[demo] done in {(time.perf_counter() - start) / 60:.1f} min: table {table / 'table.md'}, overlay {overlay}")
+    print(f"[demo] done in {(time.perf_counter() - start) / 60:.1f} min: table {table / 'table.md'}"
+          + (f", training-free {template / 'table.md'}" if template else "") + f", overlay {overlay}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,7 @@ from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger(__name__)
 
-MODES = ("cascade", "rough", "refine", "edge_align", "refine+edge_align")
+MODES = ("cascade", "rough", "template", "refine", "edge_align", "refine+edge_align")
 
 
 def run(cfg: DictConfig):
@@ -34,7 +34,20 @@ def run(cfg: DictConfig):
     ckpt = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
     names = {k: getattr(m, "name", f"obj_{k:06d}") for k, m in models.items()}
     kw = dict(max_images=cfg.max_images, min_visib_fract=float(cfg.min_visib_fract), num_points=int(cfg.num_points))
-    if cfg.mode in ("cascade", "rough"):
+    if cfg.mode == "template":
+        if cfg.boxes not in ("gt", "detector"):
+            raise ValueError(f"boxes: expected gt or detector, got {cfg.boxes!r}")
+        est = PoseEstimator.from_checkpoints(
+            detector=(ckpt / "detect.ckpt") if cfg.boxes == "detector" and ckpt is not None else None,
+            rough="template",
+            objects=models,
+            device=cfg.device,
+            template=OmegaConf.to_container(cfg.template, resolve=True),
+        )
+        if cfg.boxes == "detector" and est.detector is None:
+            raise ValueError("mode=template boxes=detector needs checkpoint_dir with detect.ckpt (or boxes=gt)")
+        tables = evaluate_cascade(est, dataset, models, boxes=cfg.boxes, **kw)
+    elif cfg.mode in ("cascade", "rough"):
         est = PoseEstimator.from_checkpoints(
             detector=(ckpt / "detect.ckpt") if cfg.mode == "cascade" and cfg.boxes == "detector" else None,
             rough=ckpt / "rough.ckpt",

@@ -25,6 +25,8 @@ class InstanceErrors:
         found: (I,) bool, False where there was no estimate (all errors are +inf there).
         scene_id, im_id: (I,) BOP ids; score: (I,); time_s: (I,).
         R: (I, 3, 3), t: (I, 3): the final estimates (for the BOP19 file).
+        box_side: (I,) longer side of the GT visible box in px (NaN where unknown): accuracy by apparent size.
+        symmetries: the object's BOP symmetry entry.
     """
 
     obj_id: int
@@ -43,6 +45,8 @@ class InstanceErrors:
     image_width: torch.Tensor
     R: torch.Tensor
     t: torch.Tensor
+    box_side: torch.Tensor | None = None
+    symmetries: dict | None = None
 
     @property
     def num_steps(self) -> int:
@@ -66,7 +70,13 @@ class InstanceErrors:
             diameter=parts[0].diameter,
             **{k: cat(k, True) for k in ("add", "add_s", "mssd", "mspd", "re_deg", "te")},
             **{k: cat(k, False) for k in ("found", "scene_id", "im_id", "score", "time_s", "image_width", "R", "t")},
+            box_side=torch.cat([p.sides() for p in parts]),
+            symmetries=parts[0].symmetries,
         )
+
+    def sides(self) -> torch.Tensor:
+        """(I,) :attr:`box_side`, NaN where it was not recorded."""
+        return self.box_side if self.box_side is not None else torch.full((self.num_instances,), float("nan"))
 
 
 ObjectErrorTables = dict[int, InstanceErrors]
@@ -89,6 +99,7 @@ def instance_errors(
     points: torch.Tensor | None = None,
     num_points: int = 1000,
     sym_step_deg: float = 5.0,
+    box_side: torch.Tensor | None = None,
 ) -> InstanceErrors:
     """All errors of I instances of one object, for each of T pose steps.
 
@@ -98,6 +109,7 @@ def instance_errors(
         R_gt: (I, 3, 3), t_gt: (I, 3) ground truth; K: (I, 3, 3) or (3, 3).
         found: (I,) bool; instances without an estimate get infinite errors.
         points: (N, 3) model points (default: ``num_points`` seeded surface samples).
+        box_side: (I,) longer side of each GT visible box, px.
 
     Returns:
         :class:`InstanceErrors`.
@@ -137,6 +149,8 @@ def instance_errors(
         image_width=width.clone(),
         R=R_iters[-1].float(),
         t=t_iters[-1].float(),
+        box_side=None if box_side is None else torch.as_tensor(box_side, dtype=torch.float32).reshape(I),
+        symmetries=getattr(model, "symmetries", None),
     )
 
 

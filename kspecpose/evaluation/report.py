@@ -18,7 +18,13 @@ from kspecpose.metrics import auc_curve, success_rate
 MSSD_FRACS = tuple(round(0.05 * i, 2) for i in range(1, 11))
 MSPD_PIXELS = tuple(5.0 * i for i in range(1, 11))
 
-TABLE_COLUMNS = ("object", "obj_id", "instances", "ADD@0.1d", "ADD-S@0.01d", "AUC_ADD", "AUC_ADD-S", "MSSD_recall", "MSPD_recall", "mean_re_deg", "mean_te_mm")
+TABLE_COLUMNS = (
+    "object", "obj_id", "instances", "ADD@0.1d", "ADD-S@0.01d", "AUC_ADD", "AUC_ADD-S", "MSSD_recall", "MSPD_recall",
+    "mean_re_deg", "mean_te_mm", "ADD-S@0.1d", "MSSD@0.1d", "ADD_ceiling",
+)
+# Apparent-size buckets (longer side of the GT visible box, px) of table_by_size; the last row is the issue's >= 60 px.
+SIZE_BUCKETS = ((0.0, 40.0, "<40"), (40.0, 80.0, "40-80"), (80.0, 160.0, "80-160"), (160.0, float("inf"), ">160"), (60.0, float("inf"), ">=60"))
+SIZE_COLUMNS = ("object", "size_px", "instances", "ADD@0.1d", "ADD-S@0.1d", "MSSD@0.1d", "ADD-S@0.01d", "median_re_deg", "median_te_mm")
 
 
 @dataclass
@@ -26,13 +32,18 @@ class EvaluationReport:
     """What ``kspecpose evaluate`` measured. Percentages are 0..100.
 
     Attributes:
-        rows: one dict per object (and a final ``mean`` row) with :data:`TABLE_COLUMNS`.
+        rows: one dict per object (and a final ``mean`` row) with :data:`TABLE_COLUMNS`. ``ADD_ceiling`` is
+            100 / (number of discrete symmetries + 1): the best plain ADD a method can reach when the GT
+            rotation is any of the look-alike equivalents (plain ADD is not symmetry-aware; continuous
+            symmetries give 0).
+        size_rows: :data:`SIZE_COLUMNS` per object and apparent-size bucket (:data:`SIZE_BUCKETS`).
         iteration_rows: ``{"step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d"}`` per step and object
             (step 0 is the initial pose; the last is the final one).
         add_threshold, add_s_threshold: fractions of the diameter used.
     """
 
     rows: list[dict[str, object]] = field(default_factory=list)
+    size_rows: list[dict[str, object]] = field(default_factory=list)
     iteration_rows: list[dict[str, object]] = field(default_factory=list)
     add_threshold: float = 0.1
     add_s_threshold: float = 0.01
@@ -44,6 +55,13 @@ class EvaluationReport:
         lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         for r in self.rows:
             lines.append("| " + " | ".join(_fmt(r[c]) for c in TABLE_COLUMNS) + " |")
+        return "\n".join(lines) + "\n"
+
+    def size_markdown(self) -> str:
+        """Success rates by apparent size (longer side of the GT visible box)."""
+        lines = ["| " + " | ".join(SIZE_COLUMNS) + " |", "|" + "---|" * len(SIZE_COLUMNS)]
+        for r in self.size_rows:
+            lines.append("| " + " | ".join(_fmt(r[c]) for c in SIZE_COLUMNS) + " |")
         return "\n".join(lines) + "\n"
 
 
@@ -75,6 +93,9 @@ def build_report(tables: ObjectErrorTables, names: dict[int, str], add_threshold
             "MSPD_recall": _mspd_recall(e),
             "mean_re_deg": float(e.re_deg[-1][e.found].mean()) if bool(e.found.any()) else float("nan"),
             "mean_te_mm": float(e.te[-1][e.found].mean()) if bool(e.found.any()) else float("nan"),
+            "ADD-S@0.1d": float(success_rate(adds_f, d, 0.1)) * 100.0,
+            "MSSD@0.1d": float(success_rate(e.mssd[-1].double(), d, 0.1)) * 100.0,
+            "ADD_ceiling": add_ceiling(e.symmetries),
         }
         rep.rows.append(row)
         for c in acc:
@@ -89,11 +110,46 @@ def build_report(tables: ObjectErrorTables, names: dict[int, str], add_threshold
                     "ADD-S@0.01d": float(success_rate(e.add_s[k].double(), d, add_s_threshold)) * 100.0,
                 }
             )
+    rep.size_rows = _size_rows(tables, names, add_threshold, add_s_threshold)
     if rep.rows:
         mean: dict[str, object] = {"object": "mean", "obj_id": "-", "instances": sum(int(r["instances"]) for r in rep.rows)}  # type: ignore[arg-type]
         mean.update({c: sum(v) / len(v) for c, v in acc.items()})
         rep.rows.append(mean)
     return rep
+
+
+def add_ceiling(symmetries: dict | None) -> float:
+    """The highest plain ADD success rate (%) possible when the GT is any of the look-alike rotations.
+
+    Example:
+        >>> add_ceiling({"symmetries_discrete": [[1.0] * 16] * 3}), add_ceiling(None)
+        (25.0, 100.0)
+    """
+    sym = symmetries or {}
+    if sym.get("symmetries_continuous"):
+        return 0.0
+    return 100.0 / (1 + len(sym.get("symmetries_discrete") or []))
+
+
+def _size_rows(tables: ObjectErrorTables, names: dict[int, str], add_threshold: float, add_s_threshold: float) -> list[dict[str, object]]:
+    rows: list[dict[str, object]] = []
+    for obj_id, e in tables.items():
+        side, d = e.sides(), e.diameter
+        for lo, hi, label in SIZE_BUCKETS:
+            sel = (side >= lo) & (side < hi)
+            n = int(sel.sum())
+            if n == 0:
+                continue
+            pct = lambda err, frac: float(success_rate(err[-1][sel].double(), d, frac)) * 100.0  # noqa: E731
+            found = sel & e.found
+            rows.append({
+                "object": names.get(obj_id, f"obj_{obj_id:06d}"), "size_px": label, "instances": n,
+                "ADD@0.1d": pct(e.add, add_threshold), "ADD-S@0.1d": pct(e.add_s, 0.1), "MSSD@0.1d": pct(e.mssd, 0.1),
+                "ADD-S@0.01d": pct(e.add_s, add_s_threshold),
+                "median_re_deg": float(e.re_deg[-1][found].median()) if bool(found.any()) else float("nan"),
+                "median_te_mm": float(e.te[-1][found].median()) if bool(found.any()) else float("nan"),
+            })
+    return rows
 
 
 def _mspd_recall(e) -> float:
@@ -164,6 +220,8 @@ def write_report(output_dir: str | Path, tables: ObjectErrorTables, names: dict[
     header = f"# {title}\n\n" if title else ""
     _atomic_write_text(out / "table.md", header + rep.markdown())
     _atomic_write_text(out / "table.csv", _csv_text(rep.rows, list(TABLE_COLUMNS)))
+    _atomic_write_text(out / "table_by_size.md", header + rep.size_markdown())
+    _atomic_write_text(out / "table_by_size.csv", _csv_text(rep.size_rows, list(SIZE_COLUMNS)))
     _atomic_write_text(out / "iterations.csv", _csv_text(rep.iteration_rows, ["step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d"]))
     write_per_instance_csv(out / "per_instance.csv", tables)
     write_bop19_csv(out / "results_bop19.csv", tables)

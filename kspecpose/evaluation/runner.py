@@ -99,10 +99,17 @@ def evaluate_cascade(
                     models[obj_id], Ri[:, None], ti[:, None], scene.R[g : g + 1], scene.t[g : g + 1], scene.K,
                     found=torch.tensor([e is not None]), scene_id=torch.tensor([scene.scene_id]), im_id=torch.tensor([scene.im_id]),
                     score=torch.tensor([e.score if e is not None else 0.0]), time_s=torch.tensor([e.time_s if e is not None else 0.0]),
-                    image_width=scene.width, points=points[obj_id],
+                    image_width=scene.width, points=points[obj_id], box_side=_box_side(scene, g),
                 )
             )
     return group_by_object(parts)
+
+
+def _box_side(scene: Any, g: int) -> torch.Tensor:
+    if scene.bbox_visib is None:
+        return torch.tensor([float("nan")])
+    b = scene.bbox_visib[g].float()
+    return (b[2:] - b[:2]).amax().reshape(1)
 
 
 def evaluate_noisy_init(
@@ -155,7 +162,7 @@ def evaluate_noisy_init(
                 instance_errors(
                     models[obj_id], res.R_iters[:, j : j + 1], res.t_iters[:, j : j + 1], R_gt[j : j + 1], t_gt[j : j + 1], scene.K,
                     scene_id=torch.tensor([scene.scene_id]), im_id=torch.tensor([scene.im_id]), time_s=torch.tensor([per]),
-                    image_width=scene.width, points=points[obj_id],
+                    image_width=scene.width, points=points[obj_id], box_side=_box_side(scene, g),
                 )
             )
     return group_by_object(parts)

@@ -1,0 +1,19 @@
+# The training-free cascade (`PoseEstimator(objects, rough="template", template=...)`, `kspecpose evaluate mode=template`):
+# template hypotheses -> pose NMS -> EdgeAlign at rising crop sizes -> spins about a near-symmetry axis -> verification.
+# Fields of kspecpose.coarse.CascadeSettings / VerifySettings / MatchSettings; omitted ones keep the code's defaults.
+cascade:
+  n_templates: 40        # template matches read per box
+  n_hypotheses: 6        # distinct (pose NMS up to symmetry) hypotheses refined per box
+  nms_deg: 25.0
+  n_keep: 2              # hypotheses kept after each verification
+  spin_step_deg: 20.0    # spins about the near-symmetry axis (0: none)
+  coarse_crop: 96        # first EdgeAlign crop, px
+  crop_sizes: [160, 256] # fine EdgeAlign crops, rising
+verify:
+  crop_size: 160         # verification crop, px: small features are several px wide
+  tolerance: 1.5         # px of the crop
+  weight_forward: 1.0    # model edges explained by image edges
+  weight_backward: 1.0   # image edges inside the silhouette explained by the model
+  weight_silhouette: 1.0
+match: {}
+templates: {}
