@@ -117,9 +117,12 @@ def intrinsics_to_tensor(K: Any, height: int | None = None, width: int | None = 
     return k
 
 
-def _resolve_objects(objects: Any) -> dict[int, Any]:
+def _resolve_objects(objects: Any) -> dict[int, Any] | None:
+    """``None`` stays ``None`` (the checkpoints then say which objects they were trained on)."""
     from kspecpose.data.scenes import resolve_models
 
+    if objects is None:
+        return None
     if isinstance(objects, (str, Path)) and Path(objects).is_dir():
         from kspecpose.data.bop import find_models_dir, load_bop_models
 
@@ -198,12 +201,20 @@ class PoseEstimator:
         Args:
             detector, rough, refiner: ``.ckpt`` paths (``rough='template'`` for the training-free coarse stage;
                 ``refiner=None`` stops at the rough pose).
-            objects: ``obj_id -> ObjectModel``, built-in names (default: all five built-in parts), or a BOP
-                models folder.
+            objects: ``obj_id -> ObjectModel``, built-in names, mesh files or a BOP models folder; default: the
+                objects the checkpoints were trained on (built-in parts; others must be given), or all five
+                built-in parts for checkpoints that do not record them.
             n_iter: refiner iterations (default: the checkpoint's test setting).
             edge_align: run :class:`~kspecpose.refine.EdgeAlignRefiner` after the refiner.
+
+        Raises:
+            ObjectSetMismatchError: ``objects`` holds an object a checkpoint was not trained on, or one with a
+                different mesh or symmetries (the message names the checkpoint and the objects).
         """
-        models = _resolve_objects(objects)
+        from kspecpose.lit.checkpoint_objects import checkpoint_models
+
+        ckpts = [p for p in (detector, None if str(rough) == "template" else rough, refiner) if p is not None]
+        models = checkpoint_models(ckpts, _resolve_objects(objects))
         map_location = torch.device("cpu")
         det = None
         if detector is not None:
@@ -240,6 +251,8 @@ class PoseEstimator:
         det = d / "detect.ckpt"
         rough = kwargs.pop("rough", None) or d / "rough.ckpt"
         ref = d / "refine.ckpt"
+        if not ref.is_file():
+            log.warning("%s not found: the cascade stops at the rough pose (no refiner)", ref)
         return cls.from_checkpoints(
             detector=det if det.is_file() else None,
             rough=rough,

@@ -225,8 +225,10 @@ def test_datamodule_from_bop_folder(tmp_path):
     dm = PoseDataModule("refine", source="bop", root=str(tmp_path), objects=[3], crop_size=32, num_val=1, batch_size=2)
     b = next(iter(dm.train_dataloader()))
     assert isinstance(b, RefineBatch) and (b.obj_id == 3).all() and b.mask_visib.sum() > 0
-    with pytest.raises(ValueError, match="obj_id 2"):
+    with pytest.raises(ValueError, match="'housing' is not a model"):
         PoseDataModule("rough", source="bop", root=str(tmp_path), objects=["housing"])
+    with pytest.raises(ValueError, match="obj_id 2"):
+        PoseDataModule("rough", source="bop", root=str(tmp_path), objects=[2])
 
 
 def test_hydra_data_configs(tmp_path):

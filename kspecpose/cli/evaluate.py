@@ -11,57 +11,98 @@ from omegaconf import DictConfig, OmegaConf
 log = logging.getLogger(__name__)
 
 MODES = ("cascade", "rough", "refine", "edge_align", "refine+edge_align")
+# Modes that run the estimator on whole images, so they can write results without ground truth.
+PREDICT_MODES = ("cascade",)
+
+
+def _refine_note(path: Path) -> str:
+    """``''``, or a warning for a refiner saved in phase 1 (its pose head untrained: it returns its input pose)."""
+    from kspecpose.lit.checkpoint_objects import read_checkpoint_info
+
+    return " (phase-1 checkpoint: pose head untrained)" if read_checkpoint_info(path).refine_phase == 1 else ""
+
+
+def _cascade_stages(cfg: DictConfig, est, refine_ckpt: Path) -> str:
+    """What the cascade runs, for the log and the table title (a missing refine.ckpt must not pass as a cascade)."""
+    parts = ["GT boxes" if cfg.mode == "rough" or cfg.boxes == "gt" else "detector", "rough net"]
+    if est.refiner is not None:
+        parts.append(f"refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)}")
+    elif cfg.mode == "cascade":
+        log.warning("%s not found: mode=cascade runs without a refiner (poses are the rough stage's)", refine_ckpt)
+        parts.append("no refiner: refine.ckpt not found")
+    if est.edge_refiner is not None:
+        parts.append("edge alignment")
+    return " -> ".join(parts)
 
 
 def run(cfg: DictConfig):
     """Run one evaluation as configured (``conf/evaluate.yaml``); returns the :class:`EvaluationReport`."""
     import torch
 
-    from kspecpose.data.bop import BopDataset
-    from kspecpose.evaluation.report import write_report
-    from kspecpose.evaluation.runner import NoiseProtocol, evaluate_cascade, evaluate_noisy_init
+    from kspecpose.data.bop import BopDataset, resolve_obj_ids
+    from kspecpose.evaluation.report import EvaluationReport, write_bop19_csv, write_report
+    from kspecpose.evaluation.runner import NoiseProtocol, evaluate_cascade, evaluate_noisy_init, predict_split
     from kspecpose.pipeline import PoseEstimator
 
     if cfg.mode not in MODES:
         raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {cfg.mode!r}")
+    predict_only = bool(cfg.get("predict_only", False))
+    if predict_only and (cfg.mode not in PREDICT_MODES or cfg.boxes != "detector"):
+        raise ValueError(f"predict_only=true: needs mode={' or '.join(PREDICT_MODES)} with boxes=detector (the other modes start from ground truth)")
     dataset = BopDataset(cfg.data_root, cfg.split)
     models = dataset.models
     if cfg.objects is not None:
-        from kspecpose.data.scenes import resolve_models
-
-        wanted = set(resolve_models(list(cfg.objects)))
+        # Names are the dataset's own: built-in names mean nothing on T-LESS.
+        wanted = set(resolve_obj_ids(list(cfg.objects), dataset.models_dir))
         models = {k: v for k, v in models.items() if k in wanted}
     ckpt = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
     names = {k: getattr(m, "name", f"obj_{k:06d}") for k, m in models.items()}
     kw = dict(max_images=cfg.max_images, min_visib_fract=float(cfg.min_visib_fract), num_points=int(cfg.num_points))
+    stages = ""
     if cfg.mode in ("cascade", "rough"):
+        refine_ckpt = ckpt / "refine.ckpt"
         est = PoseEstimator.from_checkpoints(
             detector=(ckpt / "detect.ckpt") if cfg.mode == "cascade" and cfg.boxes == "detector" else None,
             rough=ckpt / "rough.ckpt",
-            refiner=(ckpt / "refine.ckpt") if cfg.mode == "cascade" and (ckpt / "refine.ckpt").is_file() else None,
+            refiner=refine_ckpt if cfg.mode == "cascade" and refine_ckpt.is_file() else None,
             objects=models,
             n_iter=cfg.n_iter,
             edge_align=bool(cfg.edge_align) and cfg.mode == "cascade",
             render_backend=cfg.render_backend,
             device=cfg.device,
         )
+        stages = _cascade_stages(cfg, est, refine_ckpt)
+        log.info("kspecpose evaluate: %s", stages)
+        if predict_only:
+            images = predict_split(est, dataset, max_images=cfg.max_images)
+            write_bop19_csv(Path(cfg.output_dir) / "results_bop19.csv", images)
+            log.info("predict_only: %d estimates in %d images, not scored", sum(len(i.estimates) for i in images), len(images))
+            return EvaluationReport()
         boxes = "gt" if cfg.mode == "rough" else cfg.boxes
         tables = evaluate_cascade(est, dataset, models, boxes=boxes, **kw)
     else:
         from kspecpose.refine import EdgeAlignRefiner
 
         refine = None
+        stages = "edge alignment" if cfg.mode == "edge_align" else ""
         if cfg.mode in ("refine", "refine+edge_align"):
             from kspecpose.lit import RefinerModule
+            from kspecpose.lit.checkpoint_objects import checkpoint_models
 
-            module = RefinerModule.load_from_checkpoint(str(ckpt / "refine.ckpt"), map_location=torch.device("cpu"), objects=models)
+            path = ckpt / "refine.ckpt"
+            if not path.is_file():
+                raise FileNotFoundError(f"{path} not found: mode={cfg.mode} needs a trained refiner")
+            checkpoint_models([path], models)  # names the checkpoint on a mismatch
+            module = RefinerModule.load_from_checkpoint(str(path), map_location=torch.device("cpu"), objects=models)
             post = EdgeAlignRefiner(models) if cfg.mode == "refine+edge_align" else None
             refine = module.make_refiner(n_iter=cfg.n_iter, render_backend=cfg.render_backend, post=post)
+            stages = f"refiner x{refine.n_iter}{_refine_note(path)}" + (" -> edge alignment" if post is not None else "")
         else:
             refine = EdgeAlignRefiner(models)
         n = NoiseProtocol(**OmegaConf.to_container(cfg.noise))  # type: ignore[arg-type]
         tables = evaluate_noisy_init(refine, dataset, models, noise=n, seed=int(cfg.seed), **kw)
-    title = cfg.title or f"kspecpose evaluate: mode={cfg.mode}, {cfg.data_root}/{cfg.split}"
+    ran = f" [{stages}]" if stages else ""
+    title = f"{cfg.title}{ran}" if cfg.title else f"kspecpose evaluate: mode={cfg.mode}{ran}, {cfg.data_root}/{cfg.split}"
     rep = write_report(cfg.output_dir, tables, names, float(cfg.add_threshold), float(cfg.add_s_threshold), title=title)
     return rep
 
@@ -80,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"kspecpose evaluate: {exc}", file=sys.stderr)
         return 2
+    if cfg.get("predict_only", False):
+        print(f"wrote {cfg.output_dir}/results_bop19.csv (poses only: predict_only=true, nothing scored)")
+        return 0
     print(rep.markdown())
     print(f"wrote {cfg.output_dir}/table.md, table.csv, iterations.csv, per_instance.csv, results_bop19.csv")
     return 0

@@ -77,6 +77,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{result.output_dir / result.split}: {result.num_scenes} scenes ({result.generated} generated, {result.skipped} already complete), "
         f"{result.images} images in {result.seconds:.1f} s = {result.images_per_second:.2f} images/s"
     )
+    if result.invisible:
+        print(
+            f"kspecpose generate: warning: {result.invisible} of {result.instances} generated instances have no visible pixel "
+            "(px_count_visib 0); if that is most of them, check the parts' units and scene.distance_range",
+            file=sys.stderr,
+        )
     return 0
 
 

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 
 import numpy as np
 
+log = logging.getLogger(__name__)
 
 class PredictError(Exception):
     """A user error: printed as one line, exit code 2."""
@@ -60,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--K", required=True, help="fx,fy,cx,cy | 9 numbers | a BOP scene_camera.json[:im_id]")
     ap.add_argument("--checkpoint-dir", default="checkpoints", help="folder with detect.ckpt, rough.ckpt, refine.ckpt")
     ap.add_argument("--out", default=None, help="overlay PNG to write")
-    ap.add_argument("--objects", default=None, help="comma-separated built-in names/ids, or a BOP models folder (default: all built-ins)")
+    ap.add_argument("--objects", default=None, help="comma-separated built-in names/ids, or a BOP models folder (default: the objects the checkpoints were trained on)")
     ap.add_argument("--rough", default=None, choices=["net", "template"], help="rough stage: the trained net (default) or edge templates")
     ap.add_argument("--box", default=None, help="x1,y1,x2,y2 of one object (skips the detector); needs --obj-id")
     ap.add_argument("--obj-id", type=int, default=None, help="object id of --box")
@@ -111,6 +113,8 @@ def _run(args: argparse.Namespace) -> int:
         raise PredictError(f"{det} not found: train the detector (python train.py stage=detect checkpoint_dir={ckpt}) or pass --box/--obj-id")
     rough = "template" if args.rough == "template" else ckpt / "rough.ckpt"
     refine = ckpt / "refine.ckpt"
+    if args.rough != "template" and not refine.is_file():
+        log.warning("%s not found: poses are the rough stage's, unrefined", refine)
     est = PoseEstimator.from_checkpoints(
         detector=det if boxes is None else None,
         rough=rough,

@@ -407,21 +407,69 @@ def find_models_dir(root: str | Path) -> Path:
     raise BopFormatError(f"{r}: no models folder with models_info.json (looked for {', '.join(MODEL_DIRS)})")
 
 
+def model_names(models_dir: str | Path) -> dict[int, str]:
+    """``{obj_id: name}`` of a models folder: kspecpose's names file if present, else ``obj_{id:06d}``."""
+    d = Path(models_dir)
+    ids = sorted(load_models_info(d / "models_info.json"))
+    names = {int(k): str(v) for k, v in load_json(d / MODEL_NAMES).items()} if (d / MODEL_NAMES).is_file() else {}
+    return {i: names.get(i, f"obj_{i:06d}") for i in ids}
+
+
+def resolve_obj_ids(objects: Iterable[str | int], models_dir: str | Path) -> list[int]:
+    """obj_ids of a BOP dataset from ids or the names of its own models.
+
+    Names are the dataset's (:func:`model_names`: what ``kspecpose generate`` wrote, or ``obj_000003``),
+    never the built-in parts' ids: on T-LESS ``nut`` is no object, not object 3.
+
+    Raises:
+        ValueError: a name the dataset does not have, or an id missing from its ``models_info.json``.
+    """
+    d = Path(models_dir)
+    names = model_names(d)
+    by_name = {v: k for k, v in names.items()} | {f"obj_{k:06d}": k for k in names}
+    out = []
+    for o in objects:
+        if isinstance(o, (int, np.integer)) or (isinstance(o, str) and o.isdigit()):
+            i = int(o)
+        elif isinstance(o, str) and o in by_name:
+            i = by_name[o]
+        else:
+            listed = ", ".join(f"{k}: {v}" for k, v in names.items())
+            note = "" if (d / MODEL_NAMES).is_file() else f" (it has no {MODEL_NAMES}, so its models are named obj_XXXXXX)"
+            raise ValueError(f"objects: {o!r} is not a model of {d}{note}; its models are {{{listed}}}: give their names or obj_ids")
+        if i not in names:
+            raise ValueError(f"objects: obj_id {i} is not in {d / 'models_info.json'} (has {sorted(names)})")
+        out.append(i)
+    return out
+
+
 def load_bop_models(models_dir: str | Path, obj_ids: Iterable[int] | None = None) -> dict[int, Any]:
-    """Load ``obj_{id:06d}.ply`` meshes with their ``models_info`` symmetries as ObjectModels (mm)."""
-    from kspecpose.objects import ObjectModel
+    """Load ``obj_{id:06d}.ply`` meshes with their ``models_info`` symmetries as ObjectModels (mm).
+
+    Raises:
+        ObjectModelError: a mesh whose size is implausible in mm (e.g. a file in metres), or whose
+            diameter disagrees with ``models_info.json`` (wrong units or the wrong file), naming the file.
+    """
+    from kspecpose.objects import ObjectModel, ObjectModelError, check_mm_size
 
     d = Path(models_dir)
     info = load_models_info(d / "models_info.json")
-    names = {int(k): str(v) for k, v in load_json(d / MODEL_NAMES).items()} if (d / MODEL_NAMES).is_file() else {}
+    names = model_names(d)
     wanted = sorted(info) if obj_ids is None else [int(i) for i in obj_ids]
     out = {}
     for obj_id in wanted:
         if obj_id not in info:
             raise BopFormatError(f"{d / 'models_info.json'}: key ['{obj_id}']: missing (object {obj_id} was requested)")
-        out[obj_id] = ObjectModel.from_file(
-            d / f"obj_{obj_id:06d}.ply", units="mm", obj_id=obj_id, name=names.get(obj_id, f"obj_{obj_id:06d}"), symmetries=models_info_symmetries(info[obj_id])
-        )
+        path = d / f"obj_{obj_id:06d}.ply"
+        m = ObjectModel.from_file(path, units="mm", obj_id=obj_id, name=names[obj_id], symmetries=models_info_symmetries(info[obj_id]))
+        check_mm_size(m, str(path))
+        ratio = m.diameter / info[obj_id]["diameter"] if info[obj_id]["diameter"] > 0 else float("inf")
+        if not 1 / 1.5 <= ratio <= 1.5:
+            raise ObjectModelError(
+                f"{path}: diameter {m.diameter:g} mm, but {d / 'models_info.json'} says {info[obj_id]['diameter']:g} mm "
+                f"(extent {' x '.join(f'{x:g}' for x in m.mesh.extents)}): the mesh is in other units or is the wrong file"
+            )
+        out[obj_id] = m
     return out
 
 
@@ -516,6 +564,30 @@ class BopDataset(torch.utils.data.Dataset):
 
     def scene_dir(self, scene_id: int) -> Path:
         return self.split_dir / f"{scene_id:06d}"
+
+    def check_ground_truth(self, need_gt_info: bool = False) -> None:
+        """Refuse a split that cannot be scored: every scene needs ``scene_gt.json`` (and ``scene_gt_info.json``).
+
+        BOP challenge test splits ship without them; reading such a split gives images with no instances,
+        so scoring it would report an empty table rather than fail.
+
+        Args:
+            need_gt_info: also require ``scene_gt_info.json`` (visible fractions and boxes).
+
+        Raises:
+            BopFormatError: naming the missing files.
+        """
+        names = ["scene_gt.json"] + (["scene_gt_info.json"] if need_gt_info else [])
+        missing = [self.scene_dir(s) / n for s in self.scene_ids for n in names if not (self.scene_dir(s) / n).is_file()]
+        if not missing:
+            return
+        shown = ", ".join(str(p) for p in missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+        why = "ground truth" if any(p.name == "scene_gt.json" for p in missing) else "visible fractions (needed for min_visib_fract > 0)"
+        raise BopFormatError(
+            f"{self.split_dir}: no {why} to score against: {shown} not found "
+            "(BOP challenge test splits ship without ground truth; `kspecpose evaluate predict_only=true` writes "
+            "results_bop19.csv without scoring)"
+        )
 
     def _load_scene_annotations(self, scene_id: int) -> tuple[dict, dict | None]:
         d = self.scene_dir(scene_id)

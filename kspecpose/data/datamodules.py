@@ -11,34 +11,13 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from kspecpose.data.augment import PhotometricAugment
-from kspecpose.data.bop import BopDataset, find_models_dir, load_bop_models, load_models_info
+from kspecpose.data.bop import BopDataset, find_models_dir, load_bop_models, resolve_obj_ids
 from kspecpose.data.samples import DetectionBatch, DetectionDataset, RefineBatch, RefinePoseDataset, RoughBatch, RoughPoseDataset
 from kspecpose.data.scenes import SceneParams, SyntheticScenes, resolve_models
 
 STAGES = {"detect": "detect", "detection": "detect", "rough": "rough", "refine": "refine", "refine_pretrain": "refine"}
 _VAL_SEED_OFFSET = 1_000_003
 _TEST_SEED_OFFSET = 2_000_003
-
-
-def _bop_obj_ids(objects: Sequence[str | int] | None, models_dir: Path) -> list[int] | None:
-    """Object ids of a BOP dataset from ids or built-in names (our generator keeps the built-in ids)."""
-    if objects is None:
-        return None
-    from kspecpose.objects import BUILTIN_NAMES
-
-    have = sorted(load_models_info(models_dir / "models_info.json"))
-    out = []
-    for o in objects:
-        if isinstance(o, int) or (isinstance(o, str) and o.isdigit()):
-            i = int(o)
-        elif o in BUILTIN_NAMES:
-            i = BUILTIN_NAMES.index(o) + 1
-        else:
-            raise ValueError(f"objects: {o!r} is neither an obj_id nor a built-in part name ({', '.join(BUILTIN_NAMES)})")
-        if i not in have:
-            raise ValueError(f"objects: obj_id {i} ({o!r}) is not in {models_dir / 'models_info.json'} (has {have})")
-        out.append(i)
-    return out
 
 
 def _holdout(ds: Dataset, n_val: int) -> tuple[list[int], list[int]]:
@@ -68,7 +47,8 @@ class PoseDataModule(pl.LightningDataModule):
         stage: ``'detect'``, ``'rough'``, ``'refine'`` (``'refine_pretrain'`` = refine).
         source: ``'synthetic'`` or ``'bop'``.
         root: BOP dataset folder (``source='bop'``).
-        objects: part names or obj_ids (``None`` = all built-in parts / all models of the BOP set).
+        objects: part names or obj_ids (``None`` = all built-in parts / all models of the BOP set); with
+            ``source='bop'`` names are the dataset's own (:func:`~kspecpose.data.bop.resolve_obj_ids`).
         train_split, val_split, test_split: BOP split folders; with ``val_split=None``,
             ``num_val`` items are held out of the training split.
         crop_size: crop side ``S`` (rough and refine).
@@ -167,7 +147,8 @@ class PoseDataModule(pl.LightningDataModule):
         else:
             assert self.root is not None
             mdir = find_models_dir(self.root)
-            self.models = load_bop_models(mdir, _bop_obj_ids(None if isinstance(objects, Mapping) else objects, mdir))
+            names = None if objects is None or isinstance(objects, Mapping) else [objects] if isinstance(objects, (str, int)) else objects
+            self.models = load_bop_models(mdir, None if names is None else resolve_obj_ids(names, mdir))
         self.datasets: dict[str, Dataset] = {}
 
     # ------------------------------------------------------------------ datasets
@@ -179,7 +160,9 @@ class PoseDataModule(pl.LightningDataModule):
                 raise ValueError(f"PoseDataModule: num_{split} must be >= 1 for the synthetic source")
             return SyntheticScenes(self.models, int(n), seed=self.seed + offset, params=self.scene_params, backend=self.render_backend)
         name = self.splits[split] or self.splits["train"]
-        return BopDataset(self.root, name, obj_ids=sorted(self.models), load_masks=self.stage == "refine")  # type: ignore[arg-type]
+        ds = BopDataset(self.root, name, obj_ids=sorted(self.models), load_masks=self.stage == "refine")  # type: ignore[arg-type]
+        ds.check_ground_truth()
+        return ds
 
     def _stage_dataset(self, source: Dataset, split: str) -> Dataset:
         train = split == "train"

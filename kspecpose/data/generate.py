@@ -10,6 +10,7 @@ and a rerun only renders the missing ones.
 from __future__ import annotations
 
 import json
+import logging
 import multiprocessing as mp
 import os
 import shutil
@@ -30,9 +31,20 @@ from kspecpose.data.bop import (
 )
 from kspecpose.data.scenes import SceneParams, SceneRenderer, resolve_models, scene_rng
 
+log = logging.getLogger(__name__)
+
 MANIFEST = "kspecpose_generate.json"
 # Settings that must match for a rerun to resume an existing dataset (num_scenes may grow).
 _RESUME_KEYS = ("seed", "split", "images_per_scene", "image_format", "obj_ids", "scene_params")
+
+
+@dataclass
+class SceneWriteResult:
+    """What :func:`write_scene` wrote: images, annotated instances, and those of them with no visible pixel."""
+
+    images: int
+    instances: int
+    invisible: int
 
 
 @dataclass
@@ -44,6 +56,8 @@ class GenerateResult:
         num_scenes: scenes in the split after the run; generated: scenes rendered by this run;
         skipped: complete scenes found and kept.
         images: images rendered by this run; seconds: wall time of the rendering.
+        instances: annotated instances rendered by this run; invisible: those with no visible pixel
+            (``px_count_visib`` 0: occluded, outside the image, or too small to cover a pixel).
     """
 
     output_dir: Path
@@ -53,6 +67,8 @@ class GenerateResult:
     skipped: int
     images: int
     seconds: float
+    instances: int = 0
+    invisible: int = 0
 
     @property
     def images_per_second(self) -> float:
@@ -60,13 +76,32 @@ class GenerateResult:
 
 
 def write_models(models_dir: Path, models: Mapping[int, Any]) -> None:
-    """Write ``obj_{id:06d}.ply`` and ``models_info.json`` atomically (temp folder, then rename)."""
+    """Write ``obj_{id:06d}.ply`` and ``models_info.json`` atomically (temp folder, then rename).
+
+    An existing models folder (a resumed run) must hold the same objects with the same meshes.
+
+    Raises:
+        ValueError: other object ids, or a different mesh under an id (named, with both mesh hashes).
+    """
     if (models_dir / "models_info.json").is_file():
-        from kspecpose.data.bop import load_models_info
+        from kspecpose.data.bop import load_bop_models, load_models_info
+        from kspecpose.objects import mesh_hash
 
         have = set(load_models_info(models_dir / "models_info.json"))
         if have != set(models):
             raise ValueError(f"{models_dir}: holds objects {sorted(have)} but this run uses {sorted(models)}; use another output_dir")
+        old = load_bop_models(models_dir)
+        diff = [
+            f"{k} ({models[k].name!r}{' from ' + models[k].source if models[k].source else ''}: mesh {mesh_hash(models[k])[:12]}, "
+            f"the dataset's {mesh_hash(old[k])[:12]})"
+            for k in sorted(models)
+            if mesh_hash(models[k]) != mesh_hash(old[k])
+        ]
+        if diff:
+            raise ValueError(
+                f"{models_dir}: this run's meshes differ from the dataset's for objects {', '.join(diff)}; "
+                "resuming would mix scenes of other parts. Use another output_dir"
+            )
         return
     tmp = models_dir.with_name(f".{models_dir.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -134,11 +169,11 @@ def _remove_stale_temp(split_dir: Path) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
-def write_scene(sr: SceneRenderer, split_dir: Path, scene_id: int, seed: int, images_per_scene: int, image_format: str = "jpg") -> int:
+def write_scene(sr: SceneRenderer, split_dir: Path, scene_id: int, seed: int, images_per_scene: int, image_format: str = "jpg") -> SceneWriteResult:
     """Render scene ``scene_id`` and move it into ``split_dir/{scene_id:06d}`` when complete.
 
     Returns:
-        number of images written.
+        :class:`SceneWriteResult` (images, instances, instances with no visible pixel).
     """
     final = split_dir / f"{scene_id:06d}"
     tmp = split_dir / f".{scene_id:06d}.tmp-{os.getpid()}"
@@ -148,6 +183,7 @@ def write_scene(sr: SceneRenderer, split_dir: Path, scene_id: int, seed: int, im
     layout = sr.sample_layout(scene_rng(seed, scene_id))
     scene_gt, scene_camera, scene_gt_info = {}, {}, {}
     ext = "jpg" if image_format in ("jpg", "jpeg") else "png"
+    instances = invisible = 0
     for im_id in range(images_per_scene):
         cam = sr.sample_camera(layout, scene_rng(seed, scene_id, im_id))
         render_seed = int(scene_rng(seed, scene_id, im_id, 1).integers(2**31))
@@ -161,6 +197,8 @@ def write_scene(sr: SceneRenderer, split_dir: Path, scene_id: int, seed: int, im
         scene_gt[im_id] = [scene_gt_entry(int(o), R, t) for o, R, t in zip(s.obj_ids.tolist(), s.R.double().numpy(), s.t.double().numpy())]
         scene_camera[im_id] = scene_camera_entry(cam.K, sr.params.depth_scale, cam.R_w2c, cam.t_w2c)
         scene_gt_info[im_id] = out.gt_info
+        instances += len(out.gt_info)
+        invisible += sum(1 for g in out.gt_info if int(g["px_count_visib"]) == 0)
     save_json(tmp / "scene_gt.json", scene_gt)
     save_json(tmp / "scene_camera.json", scene_camera)
     save_json(tmp / "scene_gt_info.json", scene_gt_info)
@@ -171,7 +209,7 @@ def write_scene(sr: SceneRenderer, split_dir: Path, scene_id: int, seed: int, im
             raise
         # Another run finished this scene first; its copy is identical (same seed), keep it.
         shutil.rmtree(tmp, ignore_errors=True)
-    return images_per_scene
+    return SceneWriteResult(images_per_scene, instances, invisible)
 
 
 # ------------------------------------------------------------------------------ worker processes
@@ -192,7 +230,7 @@ def _init_worker(models: Mapping[int, Any], params: SceneParams, backend: str, s
     )
 
 
-def _worker_scene(scene_id: int) -> int:
+def _worker_scene(scene_id: int) -> SceneWriteResult:
     w = _WORKER
     return write_scene(w["sr"], w["split_dir"], scene_id, w["seed"], w["images_per_scene"], w["image_format"])
 
@@ -245,32 +283,40 @@ def generate_dataset(
     root = Path(output_dir)
     split_dir = root / split
     split_dir.mkdir(parents=True, exist_ok=True)
-    _check_manifest(root, _manifest(seed, split, images_per_scene, image_format, models, params))
+    # Meshes first: a refused resume must not record the split in the manifest.
     write_models(root / "models", models)
+    _check_manifest(root, _manifest(seed, split, images_per_scene, image_format, models, params))
     _remove_stale_temp(split_dir)
     todo = [s for s in range(num_scenes) if not (split_dir / f"{s:06d}").is_dir()]
     skipped = num_scenes - len(todo)
     bar = tqdm(total=len(todo) * images_per_scene, unit="img", desc=f"generate {split}", disable=not progress, initial=0)
     t0 = time.perf_counter()
-    images = 0
+    done: list[SceneWriteResult] = []
     try:
         if num_workers <= 1 or len(todo) <= 1:
             sr = SceneRenderer(models, params, backend=backend)
             for s in todo:
-                images += write_scene(sr, split_dir, s, seed, images_per_scene, image_format)
+                done.append(write_scene(sr, split_dir, s, seed, images_per_scene, image_format))
                 bar.update(images_per_scene)
         else:
             method = start_method or ("fork" if "fork" in mp.get_all_start_methods() else "spawn")
             ctx = mp.get_context(method)
             init = (models, params, backend, str(split_dir), seed, images_per_scene, image_format)
             with ctx.Pool(min(num_workers, len(todo)), initializer=_init_worker, initargs=init) as pool:
-                for n in pool.imap_unordered(_worker_scene, todo):
-                    images += n
-                    bar.update(n)
+                for r in pool.imap_unordered(_worker_scene, todo):
+                    done.append(r)
+                    bar.update(r.images)
     finally:
         bar.close()
     seconds = time.perf_counter() - t0
-    return GenerateResult(root, split, num_scenes, len(todo), skipped, images, seconds)
+    images, instances, invisible = (sum(getattr(r, k) for r in done) for k in ("images", "instances", "invisible"))
+    if invisible:
+        log.warning(
+            "%s: %d of %d generated instances have no visible pixel (px_count_visib 0); training skips them, "
+            "but if most are invisible check the parts' size (units) and scene.distance_range",
+            split_dir, invisible, instances,
+        )
+    return GenerateResult(root, split, num_scenes, len(todo), skipped, images, seconds, instances, invisible)
 
 
 def scene_is_complete(split_dir: str | Path, scene_id: int) -> bool:

@@ -233,14 +233,15 @@ def _index_instances(source: Dataset, min_visib_fract: float, obj_ids: set[int])
 
 
 def _pick_instance(scene: SceneImage, rng: np.random.Generator, min_visib_fract: float, obj_ids: set[int] | None) -> int | None:
+    """A random instance of the kept objects at least ``min_visib_fract`` visible (and not invisible), or ``None``.
+
+    ``None`` (no such instance) makes the caller move on to the next image: the threshold is never lowered.
+    """
     ok = torch.ones(scene.num_instances, dtype=torch.bool)
     if obj_ids is not None:
         ok &= torch.tensor([int(o) in obj_ids for o in scene.obj_ids], dtype=torch.bool)
     if scene.visib_fract is not None:
-        good = ok & (scene.visib_fract >= max(min_visib_fract, 1e-6))
-        if not bool(good.any()):
-            good = ok & (scene.visib_fract > 0)
-        ok = good
+        ok &= scene.visib_fract >= max(min_visib_fract, 1e-6)
     cand = torch.nonzero(ok).flatten().tolist()
     return int(rng.choice(cand)) if cand else None
 
@@ -273,7 +274,10 @@ class _StageDataset(Dataset):
             g = _pick_instance(scene, rng, self.min_visib_fract, self.obj_ids)
             if g is not None:
                 return scene, g
-        raise RuntimeError(f"{type(self).__name__}: no image of the source has a visible instance of objects {sorted(self.obj_ids)}")
+        raise RuntimeError(
+            f"{type(self).__name__}: no image of the source has an instance of objects {sorted(self.obj_ids)} "
+            f"with visib_fract >= {self.min_visib_fract} (min_visib_fract)"
+        )
 
     def _augment(self, image: torch.Tensor, index: int) -> torch.Tensor:
         if self.augment is None:

@@ -12,6 +12,7 @@ Convention:
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -24,6 +25,8 @@ from torch.utils.data import Dataset
 
 from kspecpose.data.bop import SceneImage, mask_bbox_xywh
 from kspecpose.geometry import bop_bbox_to_box
+
+log = logging.getLogger(__name__)
 
 # Render-only meshes (never annotated) get ids far above any dataset's objects.
 DISTRACTOR_ID0 = 900_001
@@ -186,18 +189,20 @@ def stable_poses(model: Any) -> tuple[np.ndarray, np.ndarray]:
     """Stable resting rotations of a model on a plane and their probabilities (cached per process).
 
     Returns:
-        R: (P, 3, 3) rotations (z up), p: (P,) probabilities summing to 1.
+        R: (P, 3, 3) rotations (z up), p: (P,) probabilities summing to 1; ``P = 0`` when trimesh finds
+        none (e.g. a mesh it cannot analyse): callers then draw any rotation.
     """
     key = (int(model.obj_id), len(model.vertices), len(model.faces))
     if key not in _STABLE_POSES:
         try:
             T, p = trimesh.poses.compute_stable_poses(model.mesh, n_samples=1, threshold=0.02)
-        except Exception:  # non-watertight meshes: fall back to any rotation
-            T, p = np.eye(4)[None], np.ones(1)
-        if len(T) == 0:
-            T, p = np.eye(4)[None], np.ones(1)
+        except Exception as exc:  # trimesh raises many types on meshes it cannot analyse
+            log.warning("%s: no stable poses (%s: %s); its 'stable' placements use random rotations", model.name, type(exc).__name__, exc)
+            T, p = np.zeros((0, 4, 4)), np.zeros(0)
         p = np.asarray(p, dtype=np.float64)
-        _STABLE_POSES[key] = (np.asarray(T)[:, :3, :3], p / p.sum())
+        if len(T) == 0 or not p.sum() > 0:
+            T, p = np.zeros((0, 4, 4)), np.zeros(0)
+        _STABLE_POSES[key] = (np.asarray(T).reshape(-1, 4, 4)[:, :3, :3], p / p.sum() if len(p) else p)
     return _STABLE_POSES[key]
 
 
@@ -273,8 +278,8 @@ def sample_layout(models: Mapping[int, Any], distractors: Mapping[int, Any], rng
     things = [(models[i], False) for i in obj_ids] + [(distractors[i], f) for i, f in zip(extra, floating)]
     rots, feet = [], []
     for k, (model, _) in enumerate(things):
-        if k < n and rng.random() < params.stable_pose_prob:
-            Rs, p = stable_poses(model)
+        Rs, p = stable_poses(model) if k < n and rng.random() < params.stable_pose_prob else (None, None)
+        if Rs is not None and len(Rs):
             R = rotation_z(rng.uniform(0, 2 * math.pi)) @ Rs[rng.choice(len(p), p=p)]
         else:
             R = random_rotation(rng)
@@ -613,9 +618,10 @@ MESH_SUFFIXES = (".ply", ".obj", ".stl")
 def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None) -> dict[int, Any]:
     """``{obj_id: ObjectModel}`` from built-in part names or ids, mesh files, or a ready mapping.
 
-    ``None`` means all built-in parts. Mesh files (mm) get the ids after the built-in
-    ones, in the order given, and their symmetries from
-    :func:`kspecpose.objects.detect_symmetries`, so a user's part works like a built-in.
+    ``None`` means all built-in parts. Mesh files get the ids after the built-in ones, in the
+    order given, and their symmetries from :func:`kspecpose.objects.detect_symmetries`, so a
+    user's part works like a built-in. Their units are detected (``units='auto'``: a part in
+    metres is scaled to mm, with a warning; an implausible size raises, naming the file).
 
     Example:
         >>> sorted(resolve_models(["nut", 1]))
@@ -645,7 +651,7 @@ def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None) -> d
         out[int(m.obj_id)] = m
     next_id = len(BUILTIN_NAMES) + 1
     for f in files:
-        m = ObjectModel.from_file(f, units="mm", obj_id=next_id)
+        m = ObjectModel.from_file(f, units="auto", obj_id=next_id)
         m.symmetries = detect_symmetries(m)
         out[next_id] = m
         next_id += 1

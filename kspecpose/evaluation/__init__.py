@@ -2,5 +2,18 @@
 
 from kspecpose.evaluation.errors import InstanceErrors, ObjectErrorTables, instance_errors
 from kspecpose.evaluation.report import EvaluationReport, write_bop19_csv, write_report
+from kspecpose.evaluation.runner import CascadeEvaluation, ImageEstimates, evaluate_cascade, evaluate_noisy_init, predict_split
 
-__all__ = ["EvaluationReport", "InstanceErrors", "ObjectErrorTables", "instance_errors", "write_bop19_csv", "write_report"]
+__all__ = [
+    "CascadeEvaluation",
+    "EvaluationReport",
+    "ImageEstimates",
+    "InstanceErrors",
+    "ObjectErrorTables",
+    "evaluate_cascade",
+    "evaluate_noisy_init",
+    "instance_errors",
+    "predict_split",
+    "write_bop19_csv",
+    "write_report",
+]

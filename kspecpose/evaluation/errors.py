@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from kspecpose.geometry import symmetry_transforms
+from kspecpose.geometry import bop_symmetry_step_deg, symmetry_transforms
 from kspecpose.metrics import add, add_s, mspd, mssd, rotation_error_deg, translation_error
 
 
@@ -88,7 +88,7 @@ def instance_errors(
     image_width: int | torch.Tensor = 640,
     points: torch.Tensor | None = None,
     num_points: int = 1000,
-    sym_step_deg: float = 5.0,
+    sym_step_deg: float | None = None,
 ) -> InstanceErrors:
     """All errors of I instances of one object, for each of T pose steps.
 
@@ -98,13 +98,15 @@ def instance_errors(
         R_gt: (I, 3, 3), t_gt: (I, 3) ground truth; K: (I, 3, 3) or (3, 3).
         found: (I,) bool; instances without an estimate get infinite errors.
         points: (N, 3) model points (default: ``num_points`` seeded surface samples).
+        sym_step_deg: discretisation of continuous symmetries for MSSD / MSPD; default bop_toolkit's
+            (:func:`~kspecpose.geometry.bop_symmetry_step_deg`: no point moves more than 1 % of the diameter per step).
 
     Returns:
         :class:`InstanceErrors`.
     """
     T, I = R_iters.shape[:2]
     pts = points if points is not None else model.sample_points(num_points, seed=0)
-    sR, st = symmetry_transforms(model.symmetries, sym_step_deg)
+    sR, st = symmetry_transforms(model.symmetries, bop_symmetry_step_deg(0.01) if sym_step_deg is None else sym_step_deg)
     K = K.expand(I, 3, 3) if K.dim() == 3 and K.shape[0] == 1 else (K[None].expand(I, 3, 3) if K.dim() == 2 else K)
     found = torch.ones(I, dtype=torch.bool) if found is None else found.bool()
     out: dict[str, list[torch.Tensor]] = {k: [] for k in ("add", "add_s", "mssd", "mspd", "re_deg", "te")}

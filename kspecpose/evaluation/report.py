@@ -6,12 +6,14 @@ import csv
 import io
 import os
 import tempfile
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
 from kspecpose.evaluation.errors import ObjectErrorTables
+from kspecpose.evaluation.runner import CascadeEvaluation, ImageEstimates
 from kspecpose.metrics import auc_curve, success_rate
 
 # BOP19 thresholds: MSSD as fractions of the diameter, MSPD in pixels for a 640-px-wide image.
@@ -123,16 +125,33 @@ def _csv_text(rows: list[dict[str, object]], columns: list[str]) -> str:
     return buf.getvalue()
 
 
-def write_bop19_csv(path: str | Path, tables: ObjectErrorTables) -> Path:
-    """BOP19 results file ``scene_id,im_id,obj_id,score,R,t,time`` (R row-major, t mm, space-separated)."""
+def _bop19_line(scene_id: int, im_id: int, obj_id: int, score: float, R: torch.Tensor, t: torch.Tensor, time_s: float) -> str:
+    Rs = " ".join(f"{v:.6f}" for v in R.reshape(-1).tolist())
+    ts = " ".join(f"{v:.4f}" for v in t.reshape(-1).tolist())
+    return f"{int(scene_id)},{int(im_id)},{int(obj_id)},{float(score):.4f},{Rs},{ts},{float(time_s):.4f}"
+
+
+def write_bop19_csv(path: str | Path, results: ObjectErrorTables | CascadeEvaluation | Sequence[ImageEstimates]) -> Path:
+    """BOP19 results file ``scene_id,im_id,obj_id,score,R,t,time`` (R row-major, t mm, space-separated).
+
+    Args:
+        results: every estimate of a method, per image (:class:`~kspecpose.evaluation.runner.ImageEstimates`,
+            or a :class:`~kspecpose.evaluation.runner.CascadeEvaluation`): written unfiltered, false positives
+            included, with the image's wall time as ``time``, as the BOP format asks (bop_toolkit does the
+            matching). Error tables (the noisy-init protocol, one estimate per GT instance) write their estimates.
+    """
+    if isinstance(results, CascadeEvaluation):
+        results = results.images
     lines = ["scene_id,im_id,obj_id,score,R,t,time"]
-    for obj_id, e in tables.items():
-        for i in range(e.num_instances):
-            if not bool(e.found[i]):
-                continue
-            R = " ".join(f"{v:.6f}" for v in e.R[i].reshape(-1).tolist())
-            t = " ".join(f"{v:.4f}" for v in e.t[i].reshape(-1).tolist())
-            lines.append(f"{int(e.scene_id[i])},{int(e.im_id[i])},{obj_id},{float(e.score[i]):.4f},{R},{t},{float(e.time_s[i]):.4f}")
+    if isinstance(results, Mapping):
+        for obj_id, e in results.items():
+            for i in range(e.num_instances):
+                if bool(e.found[i]):
+                    lines.append(_bop19_line(int(e.scene_id[i]), int(e.im_id[i]), obj_id, float(e.score[i]), e.R[i], e.t[i], float(e.time_s[i])))
+    else:
+        for img in sorted(results, key=lambda r: (r.scene_id, r.im_id)):
+            for est in sorted(img.estimates, key=lambda e: (e.obj_id, -e.score)):
+                lines.append(_bop19_line(img.scene_id, img.im_id, est.obj_id, est.score, est.R, est.t, img.time_s))
     p = Path(path)
     _atomic_write_text(p, "\n".join(lines) + "\n")
     return p
@@ -157,8 +176,21 @@ def write_per_instance_csv(path: str | Path, tables: ObjectErrorTables) -> Path:
     return p
 
 
-def write_report(output_dir: str | Path, tables: ObjectErrorTables, names: dict[int, str], add_threshold: float = 0.1, add_s_threshold: float = 0.01, title: str = "") -> EvaluationReport:
-    """Write ``table.md``, ``table.csv``, ``iterations.csv``, ``per_instance.csv`` and ``results_bop19.csv``."""
+def write_report(
+    output_dir: str | Path,
+    results: ObjectErrorTables | CascadeEvaluation,
+    names: dict[int, str],
+    add_threshold: float = 0.1,
+    add_s_threshold: float = 0.01,
+    title: str = "",
+) -> EvaluationReport:
+    """Write ``table.md``, ``table.csv``, ``iterations.csv``, ``per_instance.csv`` and ``results_bop19.csv``.
+
+    Args:
+        results: a :class:`~kspecpose.evaluation.runner.CascadeEvaluation` (its every estimate goes to
+            ``results_bop19.csv``) or error tables alone (their estimates go there).
+    """
+    tables = results.tables if isinstance(results, CascadeEvaluation) else results
     out = Path(output_dir)
     rep = build_report(tables, names, add_threshold, add_s_threshold)
     header = f"# {title}\n\n" if title else ""
@@ -166,5 +198,5 @@ def write_report(output_dir: str | Path, tables: ObjectErrorTables, names: dict[
     _atomic_write_text(out / "table.csv", _csv_text(rep.rows, list(TABLE_COLUMNS)))
     _atomic_write_text(out / "iterations.csv", _csv_text(rep.iteration_rows, ["step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d"]))
     write_per_instance_csv(out / "per_instance.csv", tables)
-    write_bop19_csv(out / "results_bop19.csv", tables)
+    write_bop19_csv(out / "results_bop19.csv", results)
     return rep

@@ -24,10 +24,81 @@ class NoiseProtocol:
     min_depth_ratio: float = 0.5
 
 
+@dataclass
+class ImageEstimates:
+    """Every estimate the estimator returned for one image, unfiltered (false positives and duplicates too).
+
+    Attributes:
+        scene_id, im_id: BOP ids of the image.
+        estimates: the :class:`~kspecpose.pipeline.PoseEstimate` list, as returned.
+        time_s: wall time of the estimator on the whole image (BOP19's ``time``).
+    """
+
+    scene_id: int
+    im_id: int
+    estimates: list[Any]
+    time_s: float
+
+
+@dataclass
+class CascadeEvaluation:
+    """What :func:`evaluate_cascade` measured.
+
+    Attributes:
+        tables: per-object errors of the GT instances (each matched to at most one estimate).
+        images: every image's estimates as the estimator returned them (what ``results_bop19.csv`` holds).
+    """
+
+    tables: ObjectErrorTables
+    images: list[ImageEstimates]
+
+    @property
+    def num_estimates(self) -> int:
+        return sum(len(i.estimates) for i in self.images)
+
+
+def _check_annotations(dataset: Any, min_visib_fract: float) -> None:
+    """Scoring needs ``scene_gt.json`` (and ``scene_gt_info.json`` to filter by visibility): refuse a split without."""
+    check = getattr(dataset, "check_ground_truth", None)
+    if callable(check):
+        check(need_gt_info=min_visib_fract > 0)
+
+
 def _usable(scene: Any, g: int, min_visib_fract: float) -> bool:
     if scene.visib_fract is None:
+        if min_visib_fract > 0:
+            raise ValueError(
+                f"scene {scene.scene_id} image {scene.im_id}: no visible fractions (scene_gt_info.json) to apply "
+                f"min_visib_fract={min_visib_fract}; set min_visib_fract=0 to score every instance"
+            )
         return True
     return float(scene.visib_fract[g]) >= min_visib_fract
+
+
+def _check_scored(parts: Mapping[int, list[InstanceErrors]], models: Mapping[int, Any], min_visib_fract: float, n: int) -> None:
+    if not any(parts.values()):
+        raise ValueError(
+            f"no GT instance of objects {sorted(models)} with visib_fract >= {min_visib_fract} in the {n} images evaluated: "
+            "nothing to score (check objects= and min_visib_fract=)"
+        )
+
+
+def predict_split(estimator: Any, dataset: Any, *, max_images: int | None = None, progress: bool = True) -> list[ImageEstimates]:
+    """Run ``estimator.estimate`` on every image of a split (no ground truth needed: a BOP test split will do).
+
+    Returns:
+        one :class:`ImageEstimates` per image, for :func:`~kspecpose.evaluation.report.write_bop19_csv`.
+    """
+    import time
+
+    n = len(dataset) if max_images is None else min(len(dataset), int(max_images))
+    out = []
+    for idx in tqdm(range(n), desc="predict", disable=not progress):
+        scene = dataset[idx]
+        start = time.perf_counter()
+        ests = estimator.estimate(scene.image, scene.K)
+        out.append(ImageEstimates(scene.scene_id, scene.im_id, ests, time.perf_counter() - start))
+    return out
 
 
 def match_estimates(estimates: list[Any], obj_ids: torch.Tensor, t_gt: torch.Tensor) -> dict[int, Any]:
@@ -56,26 +127,39 @@ def evaluate_cascade(
     min_visib_fract: float = 0.1,
     num_points: int = 1000,
     progress: bool = True,
-) -> ObjectErrorTables:
+) -> CascadeEvaluation:
     """Run ``estimator.estimate`` on every image and score each GT instance.
 
     Args:
         estimator: a :class:`~kspecpose.pipeline.PoseEstimator`.
         dataset: a :class:`~kspecpose.data.bop.BopDataset` (items are ``SceneImage``).
-        boxes: ``'detector'`` (the cascade's own) or ``'gt'`` (GT visible boxes, to isolate the pose stages).
-        min_visib_fract: GT instances less visible than this are not scored.
+        boxes: ``'detector'`` (the cascade's own) or ``'gt'`` (GT visible boxes, to isolate the pose stages;
+            then only images with a GT instance to score are run).
+        min_visib_fract: GT instances less visible than this are not scored (their estimates are still kept
+            in :attr:`CascadeEvaluation.images`).
 
     Returns:
-        per-object :class:`InstanceErrors`; steps are the rough pose, then each refiner iteration.
+        :class:`CascadeEvaluation`: per-object :class:`InstanceErrors` (steps are the rough pose, then each
+        refiner iteration) and every estimate, unfiltered.
+
+    Raises:
+        BopFormatError: the split has no ``scene_gt.json`` (or no ``scene_gt_info.json`` while
+            ``min_visib_fract > 0``); :func:`predict_split` runs without them.
+        ValueError: no GT instance to score.
     """
+    import time
+
+    _check_annotations(dataset, min_visib_fract)
     parts: dict[int, list[InstanceErrors]] = defaultdict(list)
+    images: list[ImageEstimates] = []
     n = len(dataset) if max_images is None else min(len(dataset), int(max_images))
     points = {i: m.sample_points(num_points, seed=0) for i, m in models.items()}
     for idx in tqdm(range(n), desc="evaluate", disable=not progress):
         scene = dataset[idx]
         keep = [g for g in range(scene.num_instances) if int(scene.obj_ids[g]) in models and _usable(scene, g, min_visib_fract)]
-        if not keep:
+        if boxes == "gt" and not keep:
             continue
+        start = time.perf_counter()
         if boxes == "gt":
             if scene.bbox_visib is None:
                 raise ValueError(f"scene {scene.scene_id} image {scene.im_id}: boxes='gt' needs scene_gt_info.json")
@@ -84,6 +168,7 @@ def evaluate_cascade(
         else:
             ests = estimator.estimate(scene.image, scene.K)
             matched = match_estimates(ests, scene.obj_ids, scene.t)
+        images.append(ImageEstimates(scene.scene_id, scene.im_id, ests, time.perf_counter() - start))
         steps = max((e.R_iters.shape[0] for e in ests), default=1)
         for g in keep:
             obj_id = int(scene.obj_ids[g])
@@ -102,7 +187,8 @@ def evaluate_cascade(
                     image_width=scene.width, points=points[obj_id],
                 )
             )
-    return group_by_object(parts)
+    _check_scored(parts, models, min_visib_fract, n)
+    return CascadeEvaluation(group_by_object(parts), images)
 
 
 def evaluate_noisy_init(
@@ -128,12 +214,17 @@ def evaluate_noisy_init(
 
     Returns:
         per-object :class:`InstanceErrors`; step 0 is the noisy start.
+
+    Raises:
+        BopFormatError: the split has no ``scene_gt.json`` (or ``scene_gt_info.json`` with ``min_visib_fract > 0``).
+        ValueError: no GT instance to score.
     """
     import time
 
     from kspecpose.data.samples import perturb_pose
 
     noise = noise or NoiseProtocol()
+    _check_annotations(dataset, min_visib_fract)
     parts: dict[int, list[InstanceErrors]] = defaultdict(list)
     n = len(dataset) if max_images is None else min(len(dataset), int(max_images))
     points = {i: m.sample_points(num_points, seed=0) for i, m in models.items()}
@@ -158,4 +249,5 @@ def evaluate_noisy_init(
                     image_width=scene.width, points=points[obj_id],
                 )
             )
+    _check_scored(parts, models, min_visib_fract, n)
     return group_by_object(parts)

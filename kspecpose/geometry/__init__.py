@@ -28,6 +28,7 @@ from kspecpose.geometry.crops import (
 )
 from kspecpose.geometry.pose_update import apply_pose_delta, pose_delta
 from kspecpose.geometry.symmetry import (
+    bop_symmetry_step_deg,
     canonical_pose,
     symmetry_transforms,
 )
@@ -37,6 +38,7 @@ __all__ = [
     "ViewpointBins",
     "apply_pose_delta",
     "bop_bbox_to_box",
+    "bop_symmetry_step_deg",
     "box_to_bop_bbox",
     "canonical_pose",
     "crop_and_resize",

@@ -35,6 +35,22 @@ def _continuous(sym: Mapping[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def bop_symmetry_step_deg(max_sym_disc_step: float = 0.01) -> float:
+    """The angular step bop_toolkit discretises continuous symmetries with, in degrees.
+
+    ``bop_toolkit_lib.misc.get_symmetry_transformations(info, max_sym_disc_step)`` takes
+    ``ceil(pi / max_sym_disc_step)`` steps per turn. No surface point is farther than half the diameter
+    from a symmetry axis (its half-turn image is on the object too), so one step moves every point by
+    at most ``max_sym_disc_step`` diameters: 1 % for BOP's MSSD and MSPD (315 steps, 1.14 degrees).
+
+    Example:
+        >>> round(bop_symmetry_step_deg(0.01), 4)
+        1.1429
+    """
+    KORNIA_CHECK(max_sym_disc_step > 0, f"max_sym_disc_step must be > 0, got {max_sym_disc_step}")
+    return 360.0 / math.ceil(math.pi / max_sym_disc_step)
+
+
 def symmetry_transforms(
     sym: Mapping[str, Any] | None,
     max_step_deg: float = 5.0,
@@ -46,9 +62,10 @@ def symmetry_transforms(
     Mirrors ``bop_toolkit_lib.misc.get_symmetry_transformations``: the identity
     plus each discrete symmetry, each composed with every step of every
     continuous symmetry (``R = R_cont @ R_disc``, ``t = R_cont @ t_disc + t_cont``
-    with ``t_cont = offset - R_cont @ offset``). Unlike bop_toolkit (whose step
-    is a fraction of the diameter) the step here is an angle, and the continuous
-    identity step is kept so that the identity is always the first transform.
+    with ``t_cont = offset - R_cont @ offset``). The step here is an angle
+    (:func:`bop_symmetry_step_deg` converts bop_toolkit's fraction of the diameter),
+    and the continuous identity step is kept so that the identity is always the
+    first transform.
 
     Args:
         sym: a ``models_info.json`` entry (keys ``symmetries_discrete``: list of

@@ -22,6 +22,8 @@ from kornia.core.check import KORNIA_CHECK
 from torch import nn
 from torchmetrics.detection import MeanAveragePrecision
 
+from kspecpose.lit.checkpoint_objects import object_set_or_none, save_object_set, verify_object_set
+from kspecpose.lit.object_tensors import as_object_models
 from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, build_optimizers
 from kspecpose.models.detector import Detections, boxes_from_torchvision, boxes_to_torchvision, build_detector
 
@@ -155,6 +157,7 @@ class DetectorModule(pl.LightningModule):
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.obj_ids = sorted(int(k) for k in objects) if objects else None
+        self.object_set = object_set_or_none(as_object_models(objects))
         if self.obj_ids:
             KORNIA_CHECK(
                 self.obj_ids[0] >= 1 and self.obj_ids[-1] < self.num_classes,
@@ -166,6 +169,12 @@ class DetectorModule(pl.LightningModule):
             return MeanAveragePrecision(box_format="xyxy", iou_type="bbox", class_metrics=class_metrics, backend=map_backend)
 
         self.split_metrics = nn.ModuleDict({"val": metric(), "test": metric()})
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        save_object_set(checkpoint, self.object_set)
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        verify_object_set(checkpoint, self.object_set, "DetectorModule")
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

@@ -24,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from kspecpose.lit.batch_fields import batch_field
+from kspecpose.lit.checkpoint_objects import object_set_or_none, save_object_set, verify_object_set
 from kspecpose.lit.object_tensors import ObjectTensors, as_object_models, symmetric_rotation_error_deg
 from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, build_optimizers
 from kspecpose.losses import cosine_point_matching_loss, flow_epe_loss, mask_iou, mask_loss, point_matching_l1_loss
@@ -202,6 +203,7 @@ class RefinerModule(pl.LightningModule):
             phase = 2
         self.register_buffer("phase_state", torch.tensor(int(phase), dtype=torch.long))
         self.models: dict[int, ObjectModel] = as_object_models(objects) or {}
+        self.object_set = object_set_or_none(self.models)
         self._refiners: dict[int, Refiner] = {}
         if self.models:
             self.metric_objects: ObjectTensors | None = ObjectTensors(self.models, sym_step_deg=sym_step_deg, owner="RefinerModule")
@@ -250,8 +252,10 @@ class RefinerModule(pl.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # Also outside the state dict, so tools can read the phase without building the module.
         checkpoint["refine_phase"] = self.phase
+        save_object_set(checkpoint, self.object_set)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        verify_object_set(checkpoint, self.object_set, "RefinerModule")
         if "refine_phase" in checkpoint:
             state = checkpoint.get("state_dict", {})
             state.setdefault("phase_state", torch.tensor(int(checkpoint["refine_phase"])))
@@ -306,6 +310,11 @@ class RefinerModule(pl.LightningModule):
         """
         self._need_objects()
         hp = self.hparams
+        if self.phase == 1:
+            log.warning(
+                "RefinerModule: this refiner was saved in training phase 1 (flow and mask only): its pose head is "
+                "untrained and returns the pose it was given; train on (stage=refine) until the IoU gate opens phase 2"
+            )
         self.net.eval()
         return Refiner(
             self.net,

@@ -19,6 +19,7 @@ from torch import nn
 
 from kspecpose.geometry import ViewpointBins, canonical_pose
 from kspecpose.lit.batch_fields import batch_field
+from kspecpose.lit.checkpoint_objects import object_set_or_none, save_object_set, verify_object_set
 from kspecpose.lit.object_tensors import ObjectTensors, as_object_models, symmetric_rotation_error_deg
 from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, build_optimizers
 from kspecpose.metrics import PoseAccuracy, rotation_error_deg
@@ -188,6 +189,7 @@ class RoughPoseModule(pl.LightningModule):
             weights=tuple(loss_weights),
         )
         objects = as_object_models(objects)
+        self.object_set = object_set_or_none(objects)
         self.objects: ObjectTensors | None = ObjectTensors(objects, sym_step_deg=sym_step_deg, owner="RoughPoseModule") if objects else None
 
         def pose_metric() -> PoseAccuracy | None:
@@ -200,6 +202,12 @@ class RoughPoseModule(pl.LightningModule):
         self.split_metrics = nn.ModuleDict({"val": _SplitMetrics(pose_metric()), "test": _SplitMetrics(pose_metric())})
 
     # ------------------------------------------------------------------ inference
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        save_object_set(checkpoint, self.object_set)
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        verify_object_set(checkpoint, self.object_set, "RoughPoseModule")
+
     def forward(self, image: torch.Tensor) -> RoughPoseOutput:
         """(B, 3, S, S) crops in ``[0, 1]`` -> :class:`RoughPoseOutput`."""
         return self.net(image)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -10,7 +11,9 @@ from typing import Any
 import numpy as np
 import torch
 import trimesh
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, QhullError
+
+log = logging.getLogger(__name__)
 
 # Plausible part sizes (diameter, mm) when guessing units: from a 1 mm screw to a 3 m fixture.
 _MM_RANGE = (1.0, 3000.0)
@@ -21,21 +24,82 @@ class ObjectModelError(ValueError):
 
 
 def bop_diameter(vertices: np.ndarray) -> float:
-    """Maximum distance between any two vertices (BOP's ``diameter``), exact via the convex hull."""
+    """Maximum distance between any two vertices (BOP's ``diameter``), exact.
+
+    The farthest pair of a point set lies on its convex hull; among the hull vertices the pair is found
+    by :func:`max_pairwise_distance` (every candidate pair checked, none sampled).
+
+    Example:
+        >>> round(bop_diameter(trimesh.creation.box((30., 20., 10.)).vertices), 6) == round(float(np.sqrt(1400.)), 6)
+        True
+    """
     v = np.asarray(vertices, dtype=np.float64)
     if len(v) < 2:
         return 0.0
     try:
         pts = v[ConvexHull(v).vertices]
-    except Exception:  # degenerate (flat) point sets: fall back to all points
-        pts = v
-    if len(pts) > 4000:
-        pts = pts[np.random.default_rng(0).choice(len(pts), 4000, replace=False)]
-    best = 0.0
-    for i in range(0, len(pts), 512):
-        d = np.linalg.norm(pts[i : i + 512, None, :] - pts[None, :, :], axis=-1)
-        best = max(best, float(d.max()))
-    return best
+    except (QhullError, ValueError):  # flat or degenerate point sets have no 3D hull: use all points
+        pts = np.unique(v, axis=0)
+    return max_pairwise_distance(pts)
+
+
+def max_pairwise_distance(points: np.ndarray, block: int = 1 << 21) -> float:
+    """Largest distance between two of ``points`` (N, 3), exact, without forming the N x N matrix.
+
+    Points are visited by decreasing distance ``r`` from the box centre; a pair is at most
+    ``r_i + r_j`` apart, so once ``r_i + r_max`` cannot beat the best pair found the search stops, and
+    point ``i`` is only paired with points with ``r_j > best - r_i``. Distances of a block come from
+    the Gram matrix; the few pairs within rounding of the block's maximum are recomputed directly.
+
+    Example:
+        >>> round(max_pairwise_distance(np.array([[0., 0., 0.], [3., 4., 0.], [1., 1., 1.]])), 6)
+        5.0
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) < 2:
+        return 0.0
+    p = p - 0.5 * (p.min(axis=0) + p.max(axis=0))
+    r = np.linalg.norm(p, axis=1)
+    order = np.argsort(-r, kind="stable")
+    p, r = p[order], r[order]
+    sq = r * r
+    # A lower bound to start from: the farthest point from the farthest point from p[0].
+    j = int(np.argmax(np.sum((p - p[0]) ** 2, axis=1)))
+    k = int(np.argmax(np.sum((p - p[j]) ** 2, axis=1)))
+    best2 = float(np.sum((p[j] - p[k]) ** 2))
+    tol = 64.0 * np.finfo(np.float64).eps * float(sq[0])
+    i, n = 0, len(p)
+    while i < n:
+        best = best2**0.5
+        if r[i] + r[0] <= best:
+            break
+        m = max(1, int(np.searchsorted(-r, -(best - r[i]), side="right")))
+        rows = max(1, block // m)
+        a = p[i : i + rows]
+        d2 = sq[i : i + rows, None] + sq[None, :m] - 2.0 * (a @ p[:m].T)
+        mx = float(d2.max())
+        if mx >= best2 - tol:
+            ii, jj = np.nonzero(d2 >= max(mx, best2) - tol)
+            best2 = max(best2, float(np.sum((a[ii] - p[jj]) ** 2, axis=1).max()))
+        i += rows
+    return best2**0.5
+
+
+def check_mm_size(model: "ObjectModel", where: str | None = None) -> None:
+    """Refuse a mesh whose size is implausible in millimetres (a file in metres or microns read as mm).
+
+    Raises:
+        ObjectModelError: naming the file and its extent, when the diameter is outside 1..3000 mm.
+    """
+    d = float(model.diameter)
+    if _MM_RANGE[0] <= d <= _MM_RANGE[1]:
+        return
+    ext = " x ".join(f"{x:g}" for x in model.mesh.extents)
+    hint = "it looks like metres" if _MM_RANGE[0] / 1000.0 <= d < _MM_RANGE[0] else "no part is that size"
+    raise ObjectModelError(
+        f"{where or model.source or model.name}: extent {ext} (diameter {d:g}) read as millimetres, {hint}; "
+        f"expected a diameter of {_MM_RANGE[0]:g}..{_MM_RANGE[1]:g} mm: convert the mesh to mm"
+    )
 
 
 def sample_surface(triangles: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -152,6 +216,8 @@ class ObjectModel:
         if units == "auto":
             if _MM_RANGE[0] / 1000.0 <= d < _MM_RANGE[0]:
                 units = "m"
+                ext = " x ".join(f"{x:g}" for x in m.extents)
+                log.warning("%s: extent %s (diameter %g) in file units: read as metres and scaled to mm", where, ext, d)
             elif _MM_RANGE[0] <= d <= _MM_RANGE[1]:
                 units = "mm"
             else:
