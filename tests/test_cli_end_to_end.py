@@ -131,3 +131,60 @@ def test_predict_training_free_with_a_box(trained, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     poses = json.loads(proc.stdout)["poses"]
     assert len(poses) == 1 and poses[0]["obj_id"] == int(scene.obj_ids[g]) and poses[0]["cam_t_m2c"][2] > 0
+
+
+def test_checkpoints_record_their_objects(trained):
+    """Issue 17 item 3: trained on [nut, shaft], the checkpoints say so and the estimator rebuilds exactly those."""
+    import torch
+
+    from kspecpose.objects.object_set import OBJECT_SET_KEY
+    from kspecpose.pipeline import PoseEstimator
+
+    _, ckpt, _ = trained
+    for stage in STAGE_TINY:
+        entry = torch.load(ckpt / f"{stage}.ckpt", map_location="cpu", weights_only=True)[OBJECT_SET_KEY]
+        assert [(r["obj_id"], r["name"]) for r in entry["objects"]] == [(3, "nut"), (4, "shaft")]
+    assert sorted(PoseEstimator.from_checkpoint_dir(ckpt, device="cpu").objects) == [3, 4]
+
+
+def test_evaluate_title_says_what_ran(trained, tmp_path, caplog):
+    """Issue 17 item 4: a missing refine.ckpt and a phase-1 refiner show in the log and the table title."""
+    import torch
+
+    data, ckpt, _ = trained
+    common = ["evaluate", "mode=cascade", f"data_root={data}", "split=test", "boxes=gt", "num_points=50"]
+    phase1 = tmp_path / "phase1"
+    phase1.mkdir()
+    for stage in ("detect", "rough"):
+        (phase1 / f"{stage}.ckpt").symlink_to(ckpt / f"{stage}.ckpt")
+    ref = torch.load(ckpt / "refine.ckpt", map_location="cpu", weights_only=True)
+    ref["refine_phase"] = 1
+    ref["state_dict"]["phase_state"] = torch.tensor(1)
+    torch.save(ref, phase1 / "refine.ckpt")
+    assert kspecpose_main([*common, f"checkpoint_dir={phase1}", f"output_dir={tmp_path / 'a'}"]) == 0
+    assert "refiner x2 (phase-1 checkpoint: pose head untrained)" in (tmp_path / "a" / "table.md").read_text().splitlines()[0]
+    assert "saved in training phase 1" in caplog.text
+    (phase1 / "refine.ckpt").unlink()
+    assert kspecpose_main([*common, f"checkpoint_dir={phase1}", f"output_dir={tmp_path / 'b'}"]) == 0
+    assert "[GT boxes -> rough net -> no refiner: refine.ckpt not found]" in (tmp_path / "b" / "table.md").read_text().splitlines()[0]
+    assert "refine.ckpt not found: mode=cascade runs without a refiner" in caplog.text
+    assert {int(r["step"]) for r in _rows(tmp_path / "b" / "iterations.csv")} == {0}
+
+
+def test_evaluate_split_without_gt_fails_or_predicts_only(trained, tmp_path, capsys):
+    """Issue 17 item 2: a split without scene_gt.json is an error (exit 2), or predict_only=true writes poses only."""
+    import shutil
+
+    data, ckpt, _ = trained
+    root = tmp_path / "ds"
+    shutil.copytree(data / "models", root / "models")
+    shutil.copytree(data / "test", root / "test")
+    for p in (root / "test").glob("*/scene_gt*.json"):
+        p.unlink()
+    common = ["evaluate", "mode=cascade", f"data_root={root}", "split=test", f"checkpoint_dir={ckpt}"]
+    assert kspecpose_main([*common, f"output_dir={tmp_path / 'a'}"]) == 2
+    assert "not found: no ground truth" in capsys.readouterr().err
+    out = tmp_path / "b"
+    assert kspecpose_main([*common, "predict_only=true", f"output_dir={out}"]) == 0
+    assert (out / "results_bop19.csv").read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
+    assert not (out / "table.md").exists()

@@ -582,12 +582,14 @@ class BopDataset(torch.utils.data.Dataset):
         if not missing:
             return
         shown = ", ".join(str(p) for p in missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
-        why = "ground truth" if any(p.name == "scene_gt.json" for p in missing) else "visible fractions (needed for min_visib_fract > 0)"
-        raise BopFormatError(
-            f"{self.split_dir}: no {why} to score against: {shown} not found "
-            "(BOP challenge test splits ship without ground truth; `kspecpose evaluate predict_only=true` writes "
-            "results_bop19.csv without scoring)"
-        )
+        if any(p.name == "scene_gt.json" for p in missing):
+            hint = (
+                "no ground truth to score against (BOP challenge test splits ship without it; "
+                "`kspecpose evaluate predict_only=true` writes results_bop19.csv without scoring)"
+            )
+        else:
+            hint = "no visible fractions for min_visib_fract > 0 (set min_visib_fract=0 to use every instance)"
+        raise BopFormatError(f"{self.split_dir}: {shown} not found: {hint}")
 
     def _load_scene_annotations(self, scene_id: int) -> tuple[dict, dict | None]:
         d = self.scene_dir(scene_id)
