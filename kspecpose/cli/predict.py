@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--K", required=True, help="fx,fy,cx,cy | 9 numbers | a BOP scene_camera.json[:im_id]")
     ap.add_argument("--checkpoint-dir", default="checkpoints", help="folder with detect.ckpt, rough.ckpt, refine.ckpt")
     ap.add_argument("--out", default=None, help="overlay PNG to write")
-    ap.add_argument("--objects", default=None, help="comma-separated built-in names/ids, or a BOP models folder (default: the objects the checkpoints were trained on)")
+    ap.add_argument("--objects", default=None, help="comma-separated built-in names/ids or mesh files, or a BOP models folder (default: the objects the checkpoints were trained on)")
     ap.add_argument("--rough", default=None, choices=["net", "template"], help="rough stage: the trained net (default) or edge templates")
     ap.add_argument("--box", default=None, help="x1,y1,x2,y2 of one object (skips the detector); needs --obj-id")
     ap.add_argument("--obj-id", type=int, default=None, help="object id of --box")
