@@ -1,0 +1,123 @@
+"""The training-free cascade recovers known poses, verifies them, and fails loudly or scores low on bad input."""
+
+import math
+
+import pytest
+import torch
+import trimesh
+from conftest import random_rotations
+
+from kspecpose.coarse import CascadeSettings, PoseVerifier, TemplateCascade, TemplateMatcher, TemplateSettings, VerifySettings, pose_nms
+from kspecpose.coarse.clean_renders import shade_depth
+from kspecpose.metrics import mssd, rotation_error_deg
+from kspecpose.geometry import symmetry_transforms
+from kspecpose.objects import ObjectModel, builtin, near_symmetries
+from kspecpose.pipeline import PoseEstimator, PoseEstimatorInputError
+from kspecpose.render import Renderer
+
+H = W = 256
+F = 600.0
+K = torch.tensor([[F, 0.0, 127.5], [0.0, F, 127.5], [0.0, 0.0, 1.0]])
+# A coarse grid keeps the test fast; the cascade's alignment and spins make up for it.
+TEMPLATES = TemplateSettings(32, 24, template_size=96, n_points=64)
+CASCADE = CascadeSettings(n_templates=20, n_hypotheses=4, n_keep=2, spin_step_deg=30.0, coarse_crop=96, crop_sizes=(160,))
+
+
+def scene(model, R: torch.Tensor, side_px: float = 100.0):
+    """One grey Lambertian render of ``model`` about ``side_px`` large, and its tight box."""
+    z = F * model.diameter / side_px
+    t = torch.tensor([[6.0, -4.0, z]]) - R @ torch.as_tensor(model.center).float()
+    out = Renderer(H, W).render([model], [model.obj_id], R, t, K[None])
+    vv, uu = torch.nonzero(out.mask[0, 0], as_tuple=True)
+    box = torch.tensor([[uu.min() - 0.5, vv.min() - 0.5, uu.max() + 0.5, vv.max() + 0.5]])
+    return shade_depth(out.depth, K[None]).expand(1, 3, H, W).clone(), box, t
+
+
+@pytest.fixture(scope="module")
+def parts(tmp_path_factory):
+    models = {m.obj_id: m for m in (builtin("housing"), builtin("pulley_with_screw"))}
+    matcher = TemplateMatcher(models, TEMPLATES, cache_dir=tmp_path_factory.mktemp("templates"))
+    return models, TemplateCascade(models, matcher, CASCADE)
+
+
+def _mssd_frac(model, R, t, R_gt, t_gt):
+    sR, st = symmetry_transforms(model.symmetries, 5.0)
+    return float(mssd(R, t, R_gt, t_gt, model.sample_points(400), sR, st)) / model.diameter
+
+
+@pytest.mark.parametrize("name", ["housing", "pulley_with_screw"])
+def test_recovers_known_poses(parts, name):
+    """Rendered at known poses, the template path must return them within 10 % of the diameter (MSSD)."""
+    models, cascade = parts
+    model = next(m for m in models.values() if m.name == name)
+    R_gt = random_rotations(3, torch.Generator().manual_seed(7)).float()
+    ok = 0
+    for i in range(3):
+        img, box, t_gt = scene(model, R_gt[i : i + 1])
+        res = cascade(img, K[None], box, torch.tensor([model.obj_id]))
+        err = _mssd_frac(model, res.R, res.t, R_gt[i : i + 1], t_gt)
+        depth_err = abs(float(res.t[0, 2] - t_gt[0, 2])) / float(t_gt[0, 2])
+        ok += int(err < 0.1 and depth_err < 0.02)
+        assert 0.0 <= float(res.score[0]) <= 1.0 and math.isfinite(float(res.score[0]))
+        assert res.R_iters.shape[0] == len(res.stages) and res.stages[0] == "template"
+    assert ok == 3, f"{name}: only {ok} of 3 poses within MSSD 0.1 d and 2 % depth"
+
+
+def test_verification_prefers_the_true_pose_to_its_near_symmetric_twin(parts):
+    """The screw head decides: the pose spun 90 deg about the pulley's axis must score below the true one."""
+    models, cascade = parts
+    model = next(m for m in models.values() if m.name == "pulley_with_screw")
+    R_gt = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]])  # axis across the view
+    img, box, t_gt = scene(model, R_gt, 140.0)
+    ver = cascade.verifier
+    view = ver.view(img, K[None], box)
+    axis, offset = cascade.near_axis(model.obj_id)
+    from kspecpose.coarse import spin_poses
+
+    Rs, ts = spin_poses(R_gt, t_gt, axis, offset, torch.tensor([0.0, math.pi / 2, math.pi, 3 * math.pi / 2]))
+    v = ver(view, torch.zeros(4, dtype=torch.long), torch.full((4,), model.obj_id), Rs[0], ts[0])
+    assert int(v.raw.argmax()) == 0
+    assert float(v.score[0]) > 0.5
+
+
+def test_near_symmetries_of_builtins():
+    ns = near_symmetries(builtin("shaft"))
+    assert ns and abs(ns[0].axis[2]) > 0.99 and not ns[0].exact
+    assert 0.0 < ns[0].deviation_mm < 0.15 * builtin("shaft").diameter
+
+
+def test_pose_nms_keeps_one_of_each_symmetric_pair():
+    R = random_rotations(30, torch.Generator().manual_seed(1)).float()
+    sym = builtin("housing").symmetries
+    keep = pose_nms(R, torch.linspace(1, 0, 30), sym, 20.0, 30)
+    sR, _ = symmetry_transforms(sym, 5.0)
+    for a in keep.tolist():
+        for b in keep.tolist():
+            if a < b:
+                eq = R[b] @ sR
+                assert float(rotation_error_deg(R[a].expand_as(eq), eq).min()) >= 20.0
+
+
+def test_estimator_scores_every_pose_and_rejects_bad_boxes(parts):
+    models, cascade = parts
+    est = PoseEstimator(models, rough=cascade)
+    model = next(m for m in models.values() if m.name == "housing")
+    img, box, t_gt = scene(model, torch.eye(3)[None])
+    image = (img[0].permute(1, 2, 0) * 255).round().to(torch.uint8).numpy()
+    good = est.estimate(image, K, boxes=box, obj_ids=[model.obj_id])[0]
+    assert good.score > 0.5 and good.detection_score == 1.0
+    # A box far from the part: whatever pose comes out, the verification must not call it confident.
+    off = est.estimate(image, K, boxes=[[2.0, 2.0, 40.0, 40.0]], obj_ids=[model.obj_id])[0]
+    assert off.score < good.score and off.score < 0.5
+    with pytest.raises(PoseEstimatorInputError, match="all black"):
+        est.estimate(image * 0, K, boxes=box, obj_ids=[model.obj_id])
+
+
+def test_verifier_scores_zero_without_edges_and_for_non_finite_poses():
+    sphere = ObjectModel.from_trimesh(trimesh.creation.icosphere(subdivisions=3, radius=10.0), obj_id=3)
+    v = PoseVerifier({3: sphere}, VerifySettings(crop_size=64))
+    view = v.view(torch.zeros(2, 3, 64, 64), K[None].expand(2, 3, 3), torch.tensor([[10.0, 10.0, 50.0, 50.0]] * 2))
+    R = torch.eye(3).expand(2, 3, 3).clone()
+    t = torch.tensor([[0.0, 0.0, 300.0], [float("nan"), 0.0, 300.0]])
+    out = v(view, torch.tensor([0, 1]), torch.tensor([3, 3]), R, t)
+    assert torch.isfinite(out.score).all() and (out.raw == 0).all() and (out.score < 0.1).all()
