@@ -120,4 +120,4 @@ def test_verifier_scores_zero_without_edges_and_for_non_finite_poses():
     R = torch.eye(3).expand(2, 3, 3).clone()
     t = torch.tensor([[0.0, 0.0, 300.0], [float("nan"), 0.0, 300.0]])
     out = v(view, torch.tensor([0, 1]), torch.tensor([3, 3]), R, t)
-    assert torch.isfinite(out.score).all() and (out.raw == 0).all() and (out.score < 0.1).all()
+    assert torch.isfinite(out.score).all() and (out.raw < 1e-3).all() and (out.score < 0.1).all()

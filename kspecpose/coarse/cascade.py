@@ -25,6 +25,7 @@ from kornia.core.check import KORNIA_CHECK
 from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
 from kspecpose.coarse.templates import settings_from_dict
 from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings
+from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,8 @@ class CascadeSettings:
             diameter, :func:`~kspecpose.objects.near_symmetries`).
         coarse_crop: crop side of the first EdgeAlign; coarse_outer, coarse_steps: its schedule.
         crop_sizes: crop sides of the fine EdgeAlign stages, rising; fine_outer, fine_steps: their schedule.
+        align_pad: the alignment crops are ``square_box(box, align_pad)``: one crop per box and stage, so the
+            edge maps are computed once and shared by all the box's hypotheses.
     """
 
     n_templates: int = 40
@@ -55,6 +58,7 @@ class CascadeSettings:
     crop_sizes: tuple[int, ...] = (160, 256)
     fine_outer: int = 2
     fine_steps: int = 15
+    align_pad: float = 1.5
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
@@ -210,7 +214,14 @@ class TemplateCascade:
             return self.verifier(view, owner, ids[owner], R, t)
 
         def align(refiner: Any, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            res = refiner(image[owner], K[owner], ids[owner], R, t)
+            # One crop around each box, its edge distance maps shared by all the box's hypotheses.
+            S = int(refiner.crop_size)
+            cb = square_box(box.to(image.dtype), float(st.align_pad))
+            crop = crop_and_resize(image, cb, S)
+            valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
+            dist = refiner.distance_maps(crop, valid=valid)
+            K_crop = crop_intrinsics(K.to(cb), cb, S)
+            res = refiner.refine_crop(None, K_crop[owner], ids[owner], R, t, dist=dist[owner])
             return res.R, res.t
 
         def record(name: str, ver: Verification, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> None:

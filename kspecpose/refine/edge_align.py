@@ -151,6 +151,27 @@ class EdgeAlignRefiner:
         KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
         return image_edges(crop if crop.shape[1] == 3 else crop[:, :1], self.canny_low, self.canny_high, self.canny_sigma)
 
+    def distance_maps(
+        self, crop: torch.Tensor | None, edge_map: torch.Tensor | None = None, valid: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, O, S, S) oriented distance maps of a crop's edges (Canny of ``crop`` unless ``edge_map`` is given), px."""
+        if edge_map is None:
+            KORNIA_CHECK(crop is not None, "EdgeAlignRefiner: give a crop, an edge map or distance maps")
+            KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
+            edge_map = self.edge_map(crop.float())
+        KORNIA_CHECK_SHAPE(edge_map, ["B", "1", "H", "W"])
+        if valid is not None:
+            KORNIA_CHECK(valid.shape == edge_map.shape, f"valid: expected shape {tuple(edge_map.shape)}, got {tuple(valid.shape)}")
+            # Canny fires on the step into the zero padding: keep only edges well inside the image.
+            inside = -F.max_pool2d(-(valid > 0.5).to(edge_map.dtype), 5, 1, 2)
+            edge_map = edge_map * inside
+        S = float(max(edge_map.shape[-2:]))
+        with torch.no_grad():
+            on = (edge_map > 0.5).float()
+            # A tighter structure-tensor window than the templates' (rho 1.5): the fit needs orientations right
+            # next to corners, where a wide window mixes the two edges.
+            return oriented_distance_maps(on, edge_orientation(on, rho=1.0), self.orientation_bins, empty_distance=S)
+
     def model_edge_points(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Points along a model's sharp edges and the edges' unit directions, both (P, 3), mm, model frame.
 
@@ -261,6 +282,7 @@ class EdgeAlignRefiner:
         t: torch.Tensor,
         edge_map: torch.Tensor | None = None,
         valid: torch.Tensor | None = None,
+        dist: torch.Tensor | None = None,
     ) -> RefinerResult:
         """Refine poses on crops (e.g. the refine data's crops, or the learned refiner's last crop).
 
@@ -272,6 +294,8 @@ class EdgeAlignRefiner:
             edge_map: (B, 1, S, S) image edges in [0, 1] to align to, instead of Canny on ``crop``.
             valid: (B, 1, S, S) where the crop lies inside its source image (> 0.5); edges near the
                 rest (the border of zero padding) are dropped. ``None``: all of the crop.
+            dist: (B, O, S, S) :meth:`distance_maps` computed already (e.g. one per box, shared by several
+                hypotheses through ``expand``); then ``crop``, ``edge_map`` and ``valid`` are not read.
 
         Returns:
             :class:`RefinerResult` with one entry per outer iteration and ``cost`` (N + 1, B),
@@ -280,23 +304,12 @@ class EdgeAlignRefiner:
         ids = check_initial_pose(R, t, obj_ids, self.models)
         B = R.shape[0]
         check_intrinsics(K_crop, B)
-        if edge_map is None:
-            KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
-            edge_map = self.edge_map(crop.float())
-        KORNIA_CHECK_SHAPE(edge_map, ["B", "1", "H", "W"])
-        KORNIA_CHECK(edge_map.shape[0] == B, f"EdgeAlignRefiner: {edge_map.shape[0]} edge maps for {B} poses")
-        if valid is not None:
-            KORNIA_CHECK(valid.shape == edge_map.shape, f"valid: expected shape {tuple(edge_map.shape)}, got {tuple(valid.shape)}")
-            # Canny fires on the step into the zero padding: keep only edges well inside the image.
-            inside = -F.max_pool2d(-(valid > 0.5).to(edge_map.dtype), 5, 1, 2)
-            edge_map = edge_map * inside
-        S = float(max(edge_map.shape[-2:]))
+        if dist is None:
+            dist = self.distance_maps(crop, edge_map, valid)
+        KORNIA_CHECK_SHAPE(dist, ["B", "C", "H", "W"])
+        KORNIA_CHECK(dist.shape[0] == B, f"EdgeAlignRefiner: {dist.shape[0]} distance maps for {B} poses")
+        S = float(max(dist.shape[-2:]))
         R, t, K = R.detach().float(), t.detach().float(), K_crop.detach().float()
-        with torch.no_grad():
-            on = (edge_map > 0.5).float()
-            # A tighter structure-tensor window than the templates' (rho 1.5): the fit needs orientations right
-            # next to corners, where a wide window mixes the two edges.
-            dist = oriented_distance_maps(on, edge_orientation(on, rho=1.0), self.orientation_bins, empty_distance=S)
         axes = self._symmetry_axes(ids, t)
         cap_end = self.truncate[1] * S
         Rs, ts, costs = [R], [t], []

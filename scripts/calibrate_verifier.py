@@ -1,0 +1,64 @@
+"""Fit the verification score's calibration on generated data with known poses, and print its reliability.
+
+    python scripts/calibrate_verifier.py DATA_ROOT [--split calib] [--max-images 40]
+
+Runs the training-free cascade (``PoseEstimator(models, rough="template")``) from GT visible boxes on a BOP split,
+records each final pose's raw verification score and whether it is right (MSSD < 0.1 d, symmetry-aware), fits
+``score = sigmoid(a * (raw - b))`` by logistic regression, and prints ``(a, b)`` (for ``VerifySettings.calibration``
+/ ``conf/template/default.yaml``) with a reliability table: per score bin, how many poses and how many were right.
+Use a split that is not the test split (e.g. ``kspecpose generate split=calib seed=2000``).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+from tqdm.auto import tqdm
+
+from kspecpose.coarse import calibrate
+from kspecpose.data.bop import BopDataset
+from kspecpose.geometry import bop_symmetry_step_deg, symmetry_transforms
+from kspecpose.metrics import mssd
+from kspecpose.pipeline import PoseEstimator
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("data_root")
+    ap.add_argument("--split", default="calib")
+    ap.add_argument("--max-images", type=int, default=40)
+    ap.add_argument("--min-visib-fract", type=float, default=0.3)
+    args = ap.parse_args()
+    ds = BopDataset(args.data_root, args.split)
+    models = ds.models
+    est = PoseEstimator(models, rough="template")
+    raw, ok = [], []
+    for idx in tqdm(range(min(len(ds), args.max_images)), desc="calibrate"):
+        sc = ds[idx]
+        keep = [g for g in range(sc.num_instances) if int(sc.obj_ids[g]) in models and float(sc.visib_fract[g]) >= args.min_visib_fract]
+        if not keep:
+            continue
+        b, ids = sc.bbox_visib[keep], sc.obj_ids[keep]
+        x = sc.image[None].expand(len(keep), -1, -1, -1)
+        res = est.rough(x, sc.K[None].expand(len(keep), 3, 3), b, ids)
+        for j, g in enumerate(keep):
+            m = models[int(ids[j])]
+            sR, st = symmetry_transforms(m.symmetries, bop_symmetry_step_deg(0.01))
+            e = mssd(res.R[j : j + 1], res.t[j : j + 1], sc.R[g : g + 1].float(), sc.t[g : g + 1].float(), m.sample_points(500), sR, st)
+            raw.append(float(res.verification.raw[j]))
+            ok.append(bool(float(e) < 0.1 * m.diameter))
+    r, y = torch.tensor(raw), torch.tensor(ok)
+    a, b = calibrate(r, y)
+    print(f"{len(r)} poses, {int(y.sum())} right (MSSD < 0.1 d)")
+    print(f"calibration: [{a:.3f}, {b:.4f}]   # VerifySettings.calibration / conf/template/default.yaml verify.calibration")
+    s = torch.sigmoid(a * (r - b))
+    print("| score | poses | right | right % |\n|---|---|---|---|")
+    for lo in (0.0, 0.2, 0.4, 0.6, 0.8):
+        sel = (s >= lo) & (s < lo + 0.2 + (1e-6 if lo == 0.8 else 0))
+        n = int(sel.sum())
+        print(f"| {lo:.1f}-{lo + 0.2:.1f} | {n} | {int(y[sel].sum())} | {100.0 * float(y[sel].float().mean()) if n else float('nan'):.0f} |")
+
+
+if __name__ == "__main__":
+    main()
