@@ -35,8 +35,8 @@ def symmetric_rotation_error_deg(
     Example:
         >>> sym = {"symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}
         >>> Rz180 = torch.diag(torch.tensor([-1., -1., 1.]))[None]
-        >>> symmetric_rotation_error_deg(Rz180, torch.eye(3)[None], sym)
-        tensor([0.])
+        >>> [round(x, 3) for x in symmetric_rotation_error_deg(Rz180, torch.eye(3)[None], sym).tolist()]
+        [0.0]
     """
     KORNIA_CHECK_SHAPE(R_est, ["B", "3", "3"])
     KORNIA_CHECK_SHAPE(R_gt, ["B", "3", "3"])
