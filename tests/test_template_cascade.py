@@ -9,7 +9,7 @@ from conftest import random_rotations
 
 from kspecpose.coarse import CascadeSettings, PoseVerifier, TemplateCascade, TemplateMatcher, TemplateSettings, VerifySettings, pose_nms
 from kspecpose.coarse.clean_renders import shade_depth
-from kspecpose.metrics import mssd, rotation_error_deg
+from kspecpose.metrics import add_s, rotation_error_deg
 from kspecpose.geometry import symmetry_transforms
 from kspecpose.objects import ObjectModel, builtin, near_symmetries
 from kspecpose.pipeline import PoseEstimator, PoseEstimatorInputError
@@ -20,7 +20,7 @@ F = 600.0
 K = torch.tensor([[F, 0.0, 127.5], [0.0, F, 127.5], [0.0, 0.0, 1.0]])
 # A coarse grid keeps the test fast; the cascade's alignment and spins make up for it.
 TEMPLATES = TemplateSettings(32, 24, template_size=96, n_points=64)
-CASCADE = CascadeSettings(n_templates=20, n_hypotheses=4, n_keep=2, spin_step_deg=30.0, coarse_crop=96, crop_sizes=(160,))
+CASCADE = CascadeSettings(n_templates=20, n_hypotheses=4, n_keep=2, spin_step_deg=30.0, coarse_crop=96, crop_sizes=(160, 256))
 
 
 def scene(model, R: torch.Tensor, side_px: float = 100.0):
@@ -40,27 +40,23 @@ def parts(tmp_path_factory):
     return models, TemplateCascade(models, matcher, CASCADE)
 
 
-def _mssd_frac(model, R, t, R_gt, t_gt):
-    sR, st = symmetry_transforms(model.symmetries, 5.0)
-    return float(mssd(R, t, R_gt, t_gt, model.sample_points(400), sR, st)) / model.diameter
-
-
 @pytest.mark.parametrize("name", ["housing", "pulley_with_screw"])
 def test_recovers_known_poses(parts, name):
-    """Rendered at known poses, the template path must return them within 10 % of the diameter (MSSD)."""
+    """Rendered at known poses, the template path must find them: ADD-S < 0.1 d, depth within 2 % and the turning
+    axis within 15 deg (the spin about it is what a hidden set screw cannot decide; see the twin test below)."""
     models, cascade = parts
     model = next(m for m in models.values() if m.name == name)
     R_gt = random_rotations(3, torch.Generator().manual_seed(7)).float()
-    ok = 0
+    pts = model.sample_points(400)
     for i in range(3):
         img, box, t_gt = scene(model, R_gt[i : i + 1])
         res = cascade(img, K[None], box, torch.tensor([model.obj_id]))
-        err = _mssd_frac(model, res.R, res.t, R_gt[i : i + 1], t_gt)
+        adds = float(add_s(res.R, res.t, R_gt[i : i + 1], t_gt, pts)) / model.diameter
         depth_err = abs(float(res.t[0, 2] - t_gt[0, 2])) / float(t_gt[0, 2])
-        ok += int(err < 0.1 and depth_err < 0.02)
+        axis_err = math.degrees(math.acos(min(1.0, abs(float(res.R[0, :, 2] @ R_gt[i, :, 2])))))
+        assert adds < 0.1 and depth_err < 0.02 and axis_err < 15.0, f"{name} pose {i}: ADD-S {adds:.3f} d, depth {depth_err:.3%}, axis {axis_err:.1f} deg"
         assert 0.0 <= float(res.score[0]) <= 1.0 and math.isfinite(float(res.score[0]))
         assert res.R_iters.shape[0] == len(res.stages) and res.stages[0] == "template"
-    assert ok == 3, f"{name}: only {ok} of 3 poses within MSSD 0.1 d and 2 % depth"
 
 
 def test_verification_prefers_the_true_pose_to_its_near_symmetric_twin(parts):

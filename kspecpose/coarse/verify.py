@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
 from kspecpose.coarse.templates import settings_from_dict
-from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps
+from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps, subpixel_edge_offsets
 from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box
 from kspecpose.geometry.camera import check_intrinsics
 from kspecpose.geometry.crops import check_boxes
@@ -215,7 +215,7 @@ class PoseVerifier:
         inside = -F.max_pool2d(-valid.to(edges.dtype), 5, 1, 2) > 0.5
         edges = edges * inside
         theta = edge_orientation(edges)
-        dist = oriented_distance_maps(edges, theta, st.n_orientations)
+        dist = oriented_distance_maps(edges, theta, st.n_orientations, offsets=subpixel_edge_offsets(crop, edges, st.canny_sigma))
         return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box)
 
     @torch.no_grad()

@@ -13,6 +13,7 @@ from kspecpose.edges.maps import (
     oriented_distance_maps,
     sample_binned,
     sample_map,
+    subpixel_edge_offsets,
 )
 
-__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_maps", "sample_binned", "sample_map"]
+__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_maps", "sample_binned", "sample_map", "subpixel_edge_offsets"]

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from kornia.color import rgb_to_grayscale
 from kornia.contrib import distance_transform
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
@@ -88,6 +89,52 @@ def image_edges(
     return (edges > 0).to(image.dtype)
 
 
+def subpixel_edge_offsets(image: torch.Tensor, edges: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
+    """Sub-pixel position of each edge pixel's edge, as an offset from the pixel centre along the gradient.
+
+    The gradient magnitude of the blurred grey image (Canny's own) is read at the pixel and one pixel either
+    side along the gradient; the vertex of the parabola through the three gives the edge's position, within
+    half a pixel. Without it a step edge lands on whichever of its two pixels Canny keeps, so the edge
+    moves by half a pixel with the contrast's polarity, which a depth fit reads as a 1 % scale error at 100 px.
+
+    Args:
+        image: (B, 3, H, W) RGB or (B, 1, H, W) grey in [0, 1]; edges: (B, 1, H, W) its edge map.
+        sigma: the Canny pre-blur, px.
+
+    Returns:
+        (B, 2, H, W) offsets ``(du, dv)`` in px, zero off the edges.
+
+    Example:
+        >>> img = torch.zeros(1, 1, 16, 16); img[..., 8:] = 1.0   # the step lies at u = 7.5
+        >>> e = image_edges(img)
+        >>> off = subpixel_edge_offsets(img, e)
+        >>> u = torch.arange(16.)[None, None, None].expand(1, 1, 16, 16) + off[:, :1]
+        >>> round(float(u[e > 0.5].mean()), 2)
+        7.5
+    """
+    KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
+    KORNIA_CHECK_SHAPE(edges, ["B", "1", "H", "W"])
+    gray = rgb_to_grayscale(image) if image.shape[1] == 3 else image[:, :1]
+    k = _kernel(sigma)
+    g = spatial_gradient(gaussian_blur2d(gray.float(), (k, k), (sigma, sigma)), mode="sobel", order=1)[:, 0]  # (B, 2, H, W)
+    mag = g.norm(dim=1, keepdim=True)
+    n = g / mag.clamp_min(1e-12)
+    B, _, H, W = mag.shape
+    vv, uu = torch.meshgrid(torch.arange(H, dtype=mag.dtype), torch.arange(W, dtype=mag.dtype), indexing="ij")
+
+    def at(sign: float) -> torch.Tensor:
+        u = uu[None] + sign * n[:, 0]
+        v = vv[None] + sign * n[:, 1]
+        grid = torch.stack([2 * u / max(W - 1, 1) - 1, 2 * v / max(H - 1, 1) - 1], dim=-1)
+        return F.grid_sample(mag, grid, mode="bilinear", padding_mode="border", align_corners=True)
+
+    m0, mm, mp = mag, at(-1.0), at(1.0)
+    curv = mm - 2 * m0 + mp
+    # Vertex of the parabola through (-1, mm), (0, m0), (1, mp); only at a peak (negative curvature).
+    delta = torch.where(curv < -1e-9, 0.5 * (mm - mp) / curv.clamp(max=-1e-9), torch.zeros_like(m0)).clamp(-0.5, 0.5)
+    return torch.where(edges > 0.5, delta, torch.zeros_like(delta)) * n
+
+
 def orientation_channel(theta: torch.Tensor, n_orientations: int) -> torch.Tensor:
     """Index of the orientation channel whose centre ``c * pi / n`` is nearest to ``theta`` (mod pi)."""
     step = math.pi / n_orientations
@@ -99,6 +146,7 @@ def oriented_distance_maps(
     theta: torch.Tensor | None = None,
     n_orientations: int = 8,
     empty_distance: float | None = None,
+    offsets: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Distance transforms of the edge pixels split by orientation (directional chamfer maps).
 
@@ -115,6 +163,9 @@ def oriented_distance_maps(
         n_orientations: number of orientation channels (>= 1; 1 = plain chamfer).
         empty_distance: distance written into channels with no edge pixel at all (kornia returns
             zeros there, which would read as a perfect match); default ``H + W``.
+        offsets: (B, 2, H, W) sub-pixel edge positions (:func:`subpixel_edge_offsets`): then each pixel
+            holds its distance to the nearest edge's sub-pixel line element (the tangent line, within half
+            a pixel along it) instead of to the edge pixel's centre (CPU only; ignored elsewhere).
 
     Returns:
         (B, n_orientations, H, W) distances in px.
@@ -141,7 +192,13 @@ def oriented_distance_maps(
         centres = torch.arange(n, device=edges.device, dtype=theta.dtype) * step
         diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
         channels = (on & (diff.abs() <= step * (1.0 + 1e-4))).float()
-    dist = _distance_transform(channels)
+    if offsets is not None and channels.device.type == "cpu":
+        KORNIA_CHECK_SHAPE(offsets, ["B", "2", "H", "W"])
+        if theta is None:
+            theta = edge_orientation(on.float())
+        dist = _subpixel_distance_transform(channels, offsets, theta)
+    else:
+        dist = _distance_transform(channels)
     empty = channels.flatten(2).amax(dim=2) == 0  # (B, n)
     fill = float(H + W) if empty_distance is None else float(empty_distance)
     return torch.where(empty[..., None, None], torch.full_like(dist, fill), dist)
@@ -158,6 +215,33 @@ def _distance_transform(channels: torch.Tensor) -> torch.Tensor:
     for b in range(src.shape[0]):
         for c in range(src.shape[1]):
             out[b, c] = distance_transform_edt(~src[b, c]) if src[b, c].any() else 0.0
+    return torch.from_numpy(out).to(channels.dtype)
+
+
+def _subpixel_distance_transform(channels: torch.Tensor, offsets: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """Distance of every pixel to its nearest source's sub-pixel line element: the edge point moved by its offset,
+    extended half a pixel either way along the edge's tangent (so that a chain of edge pixels reads as a line)."""
+    from scipy.ndimage import distance_transform_edt
+
+    src = (channels.detach() > 0.5).numpy()
+    off = offsets.detach().float().numpy()
+    th = theta.detach().float().numpy()[:, 0]
+    B, C, H, W = src.shape
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float32)
+    out = np.empty(src.shape, dtype=np.float32)
+    for b in range(B):
+        for c in range(C):
+            if not src[b, c].any():
+                out[b, c] = 0.0
+                continue
+            _, (iy, ix) = distance_transform_edt(~src[b, c], return_indices=True)
+            ex = ix + off[b, 0, iy, ix]
+            ey = iy + off[b, 1, iy, ix]
+            nx, ny = np.cos(th[b, iy, ix]), np.sin(th[b, iy, ix])
+            dx, dy = uu - ex, vv - ey
+            dn = dx * nx + dy * ny
+            dt = np.maximum(np.abs(dy * nx - dx * ny) - 0.5, 0.0)
+            out[b, c] = np.sqrt(dn * dn + dt * dt)
     return torch.from_numpy(out).to(channels.dtype)
 
 
@@ -205,4 +289,12 @@ def sample_map(dist: torch.Tensor, uv: torch.Tensor, outside: float) -> torch.Te
     return sample_binned(dist[:, :1], uv, torch.zeros(uv.shape[:2], dtype=torch.long, device=uv.device), outside)
 
 
-__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_maps", "sample_binned", "sample_map"]
+__all__ = [
+    "edge_orientation",
+    "image_edges",
+    "orientation_channel",
+    "oriented_distance_maps",
+    "sample_binned",
+    "sample_map",
+    "subpixel_edge_offsets",
+]

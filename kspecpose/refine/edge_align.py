@@ -22,7 +22,14 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.filters import spatial_gradient
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps, sample_binned
+from kspecpose.edges import (
+    edge_orientation,
+    image_edges,
+    orientation_channel,
+    oriented_distance_maps,
+    sample_binned,
+    subpixel_edge_offsets,
+)
 from kspecpose.geometry import apply_pose_delta, crop_and_resize, crop_box_from_pose, crop_intrinsics
 from kspecpose.geometry.camera import check_intrinsics, project_points, transform_points
 from kspecpose.refine.refiner import (
@@ -83,6 +90,8 @@ class EdgeAlignRefiner:
         orientation_bins: directional chamfer matching: a model point is matched only to image
             edges of similar orientation (within about 1.5 bins of ``180 / orientation_bins`` degrees);
             1 turns it off. Dense edge maps (bolt holes, reflections) have far fewer false matches.
+        subpixel: distances to the image edges' sub-pixel positions (:func:`~kspecpose.edges.subpixel_edge_offsets`)
+            rather than to their pixel centres, so the depth is set by the edges to a fraction of a pixel.
 
     Convention:
         Poses are object-to-camera, mm; ``K_crop`` is the crop's intrinsics (pixel centres at
@@ -124,6 +133,7 @@ class EdgeAlignRefiner:
         symmetric: bool | None = None,
         visibility_tol: float = 0.02,
         orientation_bins: int = 8,
+        subpixel: bool = True,
     ) -> None:
         KORNIA_CHECK(int(n_outer) >= 1 and int(n_steps) >= 0, "EdgeAlignRefiner: n_outer must be >= 1 and n_steps >= 0")
         KORNIA_CHECK(len(truncate) == 2 and min(truncate) > 0, f"EdgeAlignRefiner: truncate must be two fractions > 0, got {truncate}")
@@ -142,6 +152,7 @@ class EdgeAlignRefiner:
         self.visibility_tol = float(visibility_tol)
         KORNIA_CHECK(int(orientation_bins) >= 1, f"EdgeAlignRefiner: orientation_bins must be >= 1, got {orientation_bins}")
         self.orientation_bins = int(orientation_bins)
+        self.subpixel = bool(subpixel)
         self.renderer = LazyRenderer(self.crop_size, self.crop_size, render_backend, 1.0, self.sharp_angle_deg, renderer)
         self._edge_points: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -155,10 +166,13 @@ class EdgeAlignRefiner:
         self, crop: torch.Tensor | None, edge_map: torch.Tensor | None = None, valid: torch.Tensor | None = None
     ) -> torch.Tensor:
         """(B, O, S, S) oriented distance maps of a crop's edges (Canny of ``crop`` unless ``edge_map`` is given), px."""
+        offsets = None
         if edge_map is None:
             KORNIA_CHECK(crop is not None, "EdgeAlignRefiner: give a crop, an edge map or distance maps")
             KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
             edge_map = self.edge_map(crop.float())
+            if self.subpixel:
+                offsets = subpixel_edge_offsets(crop.float(), edge_map, self.canny_sigma)
         KORNIA_CHECK_SHAPE(edge_map, ["B", "1", "H", "W"])
         if valid is not None:
             KORNIA_CHECK(valid.shape == edge_map.shape, f"valid: expected shape {tuple(edge_map.shape)}, got {tuple(valid.shape)}")
@@ -170,7 +184,7 @@ class EdgeAlignRefiner:
             on = (edge_map > 0.5).float()
             # A tighter structure-tensor window than the templates' (rho 1.5): the fit needs orientations right
             # next to corners, where a wide window mixes the two edges.
-            return oriented_distance_maps(on, edge_orientation(on, rho=1.0), self.orientation_bins, empty_distance=S)
+            return oriented_distance_maps(on, edge_orientation(on, rho=1.0), self.orientation_bins, empty_distance=S, offsets=offsets)
 
     def model_edge_points(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Points along a model's sharp edges and the edges' unit directions, both (P, 3), mm, model frame.
