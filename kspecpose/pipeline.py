@@ -151,6 +151,8 @@ class PoseEstimator:
         template: settings of the ``'template'`` cascade: ``{"cascade": CascadeSettings fields,
             "verify": VerifySettings fields, "match": MatchSettings fields, "templates": TemplateSettings
             fields}`` (any subset; the defaults are the measured-best ones, ``conf/template/default.yaml``).
+        guard: keep the pose before the refiner(s) where the verification scores the refined one lower (a refiner
+            then never returns a pose that explains the image worse than its start); False returns the refined pose.
         refiner: a :class:`~kspecpose.refine.Refiner` (its net already loaded), or ``None`` to stop at the rough pose.
         edge_refiner: an :class:`~kspecpose.refine.EdgeAlignRefiner` run after the refiner (or alone).
         score_threshold: detections below it are dropped.
@@ -170,6 +172,7 @@ class PoseEstimator:
         score_threshold: float = 0.5,
         device: str | torch.device | None = None,
         template: Mapping[str, Any] | None = None,
+        guard: bool = True,
     ) -> None:
         KORNIA_CHECK(len(objects) > 0, "PoseEstimator: no objects given")
         KORNIA_CHECK(rough is not None, "PoseEstimator: a rough stage (RoughPoseModule or 'template') is required")
@@ -197,6 +200,7 @@ class PoseEstimator:
             refiner.net.to(self.device).eval()
         self.edge_refiner = edge_refiner
         self.score_threshold = float(score_threshold)
+        self.guard = bool(guard)
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -374,6 +378,11 @@ class PoseEstimator:
         else:
             R, t = self.rough_poses(x, Km, b, ids)
             R_iters, t_iters = R[None], t[None]
+        view = None
+        if self.refiner is not None or self.edge_refiner is not None:
+            view = self.verifier.view(imgs, Kb, b.to(self.device))
+            before = self.verifier(view, torch.arange(N), ids, R, t) if self.guard else None
+            R_in, t_in = R, t
         if self.refiner is not None:
             res = self.refiner(imgs, Kb, ids.to(R.device), R, t)
             R, t = res.R, res.t
@@ -383,7 +392,17 @@ class PoseEstimator:
             R, t = res.R, res.t
             R_iters = torch.cat([R_iters, R[None]])
             t_iters = torch.cat([t_iters, t[None]])
-        if verified is None or self.refiner is not None or self.edge_refiner is not None:
+        if view is not None:
+            after = self.verifier(view, torch.arange(N), ids, R, t)
+            verified = after.score
+            if before is not None:
+                # The refiners' own verification guards them: a refined pose that explains the image worse than
+                # its start is dropped for the start (the step is still in R_iters / t_iters).
+                worse = (after.raw < before.raw).to(R.device)
+                R = torch.where(worse[:, None, None], R_in, R)
+                t = torch.where(worse[:, None], t_in, t)
+                verified = torch.where(worse, before.score, after.score)
+        elif verified is None:
             view = self.verifier.view(imgs, Kb, b.to(self.device))
             verified = self.verifier(view, torch.arange(N), ids, R, t).score
         elapsed = (time.perf_counter() - start) / N

@@ -70,7 +70,8 @@ def test_estimate_returns_well_formed_poses(estimator):
 def test_external_boxes_replace_the_detector(estimator):
     boxes = torch.tensor([[30.0, 20.0, 90.0, 80.0], [10.0, 10.0, 50.0, 40.0]])
     out = estimator.estimate(torch.from_numpy(_image()).permute(2, 0, 1), K, boxes=boxes, obj_ids=[2, 2])
-    assert [e.score for e in out] == [1.0, 1.0]
+    assert [e.detection_score for e in out] == [1.0, 1.0]
+    assert all(0.0 <= e.score <= 1.0 for e in out)  # the verification score of the pose
     with pytest.raises(PoseEstimatorInputError, match="obj_ids"):
         estimator.estimate(_image(), K, boxes=boxes)
     with pytest.raises(PoseEstimatorInputError, match="unknown object ids"):

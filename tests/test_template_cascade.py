@@ -117,3 +117,25 @@ def test_verifier_scores_zero_without_edges_and_for_non_finite_poses():
     t = torch.tensor([[0.0, 0.0, 300.0], [float("nan"), 0.0, 300.0]])
     out = v(view, torch.tensor([0, 1]), torch.tensor([3, 3]), R, t)
     assert torch.isfinite(out.score).all() and (out.raw < 1e-3).all() and (out.score < 0.1).all()
+
+
+class _Worsen:
+    """A refiner that moves every pose 15 mm sideways: the guard must hand back the pose it was given."""
+
+    def __call__(self, image, K, obj_ids, R, t):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(R=R, t=t + torch.tensor([15.0, 0.0, 0.0]))
+
+
+def test_guard_drops_a_refinement_that_verifies_worse(parts):
+    models, cascade = parts
+    model = next(m for m in models.values() if m.name == "housing")
+    img, box, t_gt = scene(model, torch.eye(3)[None])
+    image = (img[0].permute(1, 2, 0) * 255).round().to(torch.uint8).numpy()
+    plain = PoseEstimator(models, rough=cascade).estimate(image, K, boxes=box, obj_ids=[model.obj_id])[0]
+    guarded = PoseEstimator(models, rough=cascade, edge_refiner=_Worsen()).estimate(image, K, boxes=box, obj_ids=[model.obj_id])[0]
+    unguarded = PoseEstimator(models, rough=cascade, edge_refiner=_Worsen(), guard=False).estimate(image, K, boxes=box, obj_ids=[model.obj_id])[0]
+    torch.testing.assert_close(guarded.t, plain.t)
+    assert float((unguarded.t - plain.t).norm()) > 14.0 and unguarded.score < guarded.score
+    assert guarded.t_iters.shape[0] == plain.t_iters.shape[0] + 1  # the rejected step is still reported
