@@ -36,8 +36,8 @@ def transform_points(R: torch.Tensor, t: torch.Tensor, points: torch.Tensor) -> 
 
     Example:
         >>> R = torch.eye(3)[None]; t = torch.tensor([[0., 0., 100.]])
-        >>> transform_points(R, t, torch.zeros(1, 3))
-        tensor([[[  0.,   0., 100.]]])
+        >>> torch.allclose(transform_points(R, t, torch.zeros(1, 3)), torch.tensor([[[0., 0., 100.]]]), atol=1e-4)
+        True
     """
     if points.dim() == 2:
         return points @ R.transpose(-1, -2) + t[:, None, :]
@@ -56,8 +56,9 @@ def project_points(points_cam: torch.Tensor, K: torch.Tensor, eps: float = 1e-6)
 
     Example:
         >>> K = torch.tensor([[[100., 0., 32.], [0., 100., 24.], [0., 0., 1.]]])
-        >>> project_points(torch.tensor([[[10., 0., 100.]]]), K)
-        tensor([[[42., 24.]]])
+        >>> uv = project_points(torch.tensor([[[10., 0., 100.]]]), K)
+        >>> torch.allclose(uv, torch.tensor([[[42., 24.]]]), atol=1e-4)
+        True
     """
     z = points_cam[..., 2:3].clamp(min=eps)
     xy = points_cam[..., :2] / z

@@ -31,8 +31,9 @@ def bop_bbox_to_box(bbox: torch.Tensor) -> torch.Tensor:
         pixels ``x .. x + w`` inclusive, i.e. ``[x - 0.5, x + w + 0.5]`` with pixel centres at integers.
 
     Example:
-        >>> bop_bbox_to_box(torch.tensor([[0., 0., 63., 47.]]))
-        tensor([[-0.5000, -0.5000, 63.5000, 47.5000]])
+        >>> box = bop_bbox_to_box(torch.tensor([[0., 0., 63., 47.]]))
+        >>> torch.allclose(box, torch.tensor([[-0.5, -0.5, 63.5, 47.5]]))
+        True
     """
     x, y, w, h = bbox.unbind(-1)
     return torch.stack([x - 0.5, y - 0.5, x + w + 0.5, y + h + 0.5], dim=-1)
@@ -54,8 +55,9 @@ def square_box(box: torch.Tensor, pad: float = 1.0) -> torch.Tensor:
         (B, 4) square boxes.
 
     Example:
-        >>> square_box(torch.tensor([[0., 0., 10., 20.]]), pad=1.5)
-        tensor([[-10.,  -5.,  20.,  25.]])
+        >>> box = square_box(torch.tensor([[0., 0., 10., 20.]]), pad=1.5)
+        >>> torch.allclose(box, torch.tensor([[-10., -5., 20., 25.]]))
+        True
     """
     KORNIA_CHECK_SHAPE(box, ["B", "4"])
     c = 0.5 * (box[:, :2] + box[:, 2:])
@@ -80,8 +82,9 @@ def crop_box_from_pose(t: torch.Tensor, K: torch.Tensor, diameter: torch.Tensor 
 
     Example:
         >>> K = torch.tensor([[[500., 0., 320.], [0., 500., 240.], [0., 0., 1.]]])
-        >>> crop_box_from_pose(torch.tensor([[0., 0., 500.]]), K, 100.0, pad=1.0)
-        tensor([[270., 190., 370., 290.]])
+        >>> box = crop_box_from_pose(torch.tensor([[0., 0., 500.]]), K, 100.0, pad=1.0)
+        >>> torch.allclose(box, torch.tensor([[270., 190., 370., 290.]]), atol=1e-4)
+        True
     """
     KORNIA_CHECK_SHAPE(t, ["B", "3"])
     KORNIA_CHECK_SHAPE(K, ["B", "3", "3"])
@@ -111,10 +114,9 @@ def crop_intrinsics(K: torch.Tensor, box: torch.Tensor, size: int | tuple[int, i
 
     Example:
         >>> K = torch.tensor([[[500., 0., 320.], [0., 500., 240.], [0., 0., 1.]]])
-        >>> crop_intrinsics(K, torch.tensor([[270., 190., 370., 290.]]), 200)
-        tensor([[[1000.0000,    0.0000,   99.5000],
-                 [   0.0000, 1000.0000,   99.5000],
-                 [   0.0000,    0.0000,    1.0000]]])
+        >>> K_crop = crop_intrinsics(K, torch.tensor([[270., 190., 370., 290.]]), 200)
+        >>> torch.allclose(K_crop, torch.tensor([[[1000., 0., 99.5], [0., 1000., 99.5], [0., 0., 1.]]]), atol=1e-4)
+        True
     """
     KORNIA_CHECK_SHAPE(K, ["B", "3", "3"])
     check_boxes(box)
@@ -200,8 +202,9 @@ def translation_from_box(
 
     Example:
         >>> K = torch.tensor([[[500., 0., 320.], [0., 500., 240.], [0., 0., 1.]]])
-        >>> translation_from_box(torch.tensor([[270., 190., 370., 290.]]), torch.zeros(1, 2), K, 100.0)
-        tensor([[  0.,   0., 500.]])
+        >>> t = translation_from_box(torch.tensor([[270., 190., 370., 290.]]), torch.zeros(1, 2), K, 100.0)
+        >>> torch.allclose(t, torch.tensor([[0., 0., 500.]]), atol=1e-4)
+        True
     """
     check_boxes(box)
     KORNIA_CHECK_SHAPE(offset, ["B", "2"])

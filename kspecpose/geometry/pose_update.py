@@ -56,8 +56,8 @@ def apply_pose_delta(
         >>> R = torch.eye(3)[None]; t = torch.tensor([[0., 0., 500.]])
         >>> K = torch.tensor([[[500., 0., 120.], [0., 500., 120.], [0., 0., 1.]]])
         >>> R2, t2 = apply_pose_delta(R, t, torch.zeros(1, 3), torch.tensor([[10., 0.]]), torch.tensor([2.]), K)
-        >>> t2
-        tensor([[  20.,    0., 1000.]])
+        >>> torch.allclose(t2, torch.tensor([[20., 0., 1000.]]), atol=1e-4)
+        True
     """
     check_pose(R, t)
     check_intrinsics(K, R.shape[0])
@@ -93,8 +93,8 @@ def pose_delta(
         >>> K = torch.tensor([[[500., 0., 120.], [0., 500., 120.], [0., 0., 1.]]])
         >>> R = torch.eye(3)[None]
         >>> d_rot, d_xy, d_z = pose_delta(R, torch.tensor([[0., 0., 500.]]), R, torch.tensor([[20., 0., 1000.]]), K)
-        >>> d_xy, d_z
-        (tensor([[10.,  0.]]), tensor([2.]))
+        >>> torch.allclose(d_xy, torch.tensor([[10., 0.]]), atol=1e-4), round(float(d_z), 4)
+        (True, 2.0)
     """
     check_pose(R_src, t_src, "src pose")
     check_pose(R_tgt, t_tgt, "target pose")

@@ -18,8 +18,8 @@ def upsample_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         (B, 2, H, W) displacements in pixels of the ``H x W`` grid (``du * W / w``, ``dv * H / h``).
 
     Example:
-        >>> upsample_flow(torch.ones(1, 2, 4, 4), (8, 16))[0, :, 0, 0]
-        tensor([4., 2.])
+        >>> torch.allclose(upsample_flow(torch.ones(1, 2, 4, 4), (8, 16))[0, :, 0, 0], torch.tensor([4., 2.]))
+        True
     """
     KORNIA_CHECK_SHAPE(flow, ["B", "2", "H", "W"])
     H, W = int(size[0]), int(size[1])
@@ -48,8 +48,8 @@ def flow_epe_loss(flow_pred: torch.Tensor, flow_gt: torch.Tensor, valid: torch.T
 
     Example:
         >>> gt = torch.zeros(1, 2, 4, 4); pred = gt.clone(); pred[:, 0] = 3.0; pred[:, 1] = 4.0
-        >>> flow_epe_loss(pred, gt, torch.ones(1, 1, 4, 4, dtype=torch.bool))
-        tensor(5.)
+        >>> round(float(flow_epe_loss(pred, gt, torch.ones(1, 1, 4, 4, dtype=torch.bool))), 4)
+        5.0
     """
     KORNIA_CHECK_SHAPE(flow_pred, ["B", "2", "h", "w"])
     KORNIA_CHECK_SHAPE(flow_gt, ["B", "2", "H", "W"])

@@ -70,8 +70,8 @@ def mask_iou(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     Example:
         >>> a = torch.zeros(1, 1, 4, 4, dtype=torch.bool); a[..., :2, :] = True
         >>> b = torch.zeros(1, 1, 4, 4, dtype=torch.bool); b[..., :, :2] = True
-        >>> mask_iou(a, b)
-        tensor([0.3333])
+        >>> round(float(mask_iou(a, b)), 4)
+        0.3333
     """
     if pred.dtype == torch.bool:
         KORNIA_CHECK(

@@ -114,8 +114,8 @@ def point_matching_l1_loss(
 
     Example:
         >>> R = torch.eye(3)[None]; pts = torch.randn(10, 3)
-        >>> point_matching_l1_loss(R, torch.tensor([[1., -2., 0.]]), R, torch.zeros(1, 3), pts)
-        tensor(3.)
+        >>> round(float(point_matching_l1_loss(R, torch.tensor([[1., -2., 0.]]), R, torch.zeros(1, 3), pts)), 4)
+        3.0
     """
     return _point_matching(
         _l1_per_sample, R_pred, t_pred, R_gt, t_gt, points, None, sym_R, sym_t, sym_mask, chunk_elements
@@ -156,8 +156,8 @@ def cosine_point_matching_loss(
     Example:
         >>> R = torch.eye(3)[None]; t = torch.tensor([[0., 0., 500.]])
         >>> pts = torch.tensor([[10., 0., 0.], [0., 10., 0.]])
-        >>> cosine_point_matching_loss(R, t, R, t, pts)
-        tensor(-1.)
+        >>> round(float(cosine_point_matching_loss(R, t, R, t, pts)), 4)
+        -1.0
     """
     def per_sample(R_p, t_p, R_g, t_g, pts, c):  # noqa: ANN001, ANN202
         return _cosine_per_sample(R_p, t_p, R_g, t_g, pts, c, eps)
@@ -191,8 +191,8 @@ class PointMatchingL1Loss(_PointMatchingLoss):
     Example:
         >>> loss = PointMatchingL1Loss()
         >>> R = torch.eye(3)[None]
-        >>> loss(R, torch.tensor([[1., 0., 0.]]), R, torch.zeros(1, 3), torch.randn(5, 3))
-        tensor(1.)
+        >>> round(float(loss(R, torch.tensor([[1., 0., 0.]]), R, torch.zeros(1, 3), torch.randn(5, 3))), 4)
+        1.0
     """
 
     def forward(
@@ -222,8 +222,9 @@ class CosinePointMatchingLoss(_PointMatchingLoss):
         >>> R = torch.eye(3)[None]; pts = torch.tensor([[1., 0., 0.], [-1., 0., 0.]])
         >>> flip = torch.diag(torch.tensor([-1., -1., 1.]))
         >>> syms = torch.stack([torch.eye(3), flip])
-        >>> loss(flip[None], torch.zeros(1, 3), R, torch.zeros(1, 3), pts, sym_R=syms, sym_t=torch.zeros(2, 3))
-        tensor(-1.)
+        >>> out = loss(flip[None], torch.zeros(1, 3), R, torch.zeros(1, 3), pts, sym_R=syms, sym_t=torch.zeros(2, 3))
+        >>> round(float(out), 4)
+        -1.0
     """
 
     def __init__(self, symmetric: bool = False, eps: float = 1e-6) -> None:

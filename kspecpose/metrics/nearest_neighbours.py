@@ -79,8 +79,9 @@ def nearest_distances(
 
     Example:
         >>> q = torch.tensor([[[0., 0., 1.], [3., 0., 0.]]])
-        >>> nearest_distances(q, torch.zeros(1, 3), backend="torch")
-        tensor([[1., 3.]])
+        >>> d = nearest_distances(q, torch.zeros(1, 3), backend="torch")
+        >>> torch.allclose(d, torch.tensor([[1., 3.]]), atol=1e-4)
+        True
     """
     KORNIA_CHECK(backend in BACKENDS, f"backend: expected one of {BACKENDS}, got {backend!r}")
     KORNIA_CHECK(

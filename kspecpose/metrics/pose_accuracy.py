@@ -91,7 +91,7 @@ class PoseAccuracy(Metric):
         >>> R = torch.eye(3).repeat(2, 1, 1); t = torch.zeros(2, 3)
         >>> acc.update(R, t + torch.tensor([[0.5, 0., 0.], [2., 0., 0.]]), R, t, obj_id=torch.tensor([1, 2]))
         >>> res = acc.compute()
-        >>> res.add.tolist(), res.add_all.item()
+        >>> [round(float(a), 4) for a in res.add], round(float(res.add_all), 4)
         ([1.0, 0.0], 0.5)
         >>> sorted(res.as_dict("val/"))[:3]
         ['val/add', 'val/add/obj_01', 'val/add/obj_02']

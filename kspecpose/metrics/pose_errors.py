@@ -35,8 +35,8 @@ def add(
 
     Example:
         >>> R = torch.eye(3)[None]; pts = torch.randn(100, 3)
-        >>> add(R, torch.tensor([[3., 4., 0.]]), R, torch.zeros(1, 3), pts)
-        tensor([5.])
+        >>> round(float(add(R, torch.tensor([[3., 4., 0.]]), R, torch.zeros(1, 3), pts)), 4)
+        5.0
     """
     B = check_pose_pair(R_est, t_est, R_gt, t_gt)
     points = check_points(points, B, R_est)
@@ -82,8 +82,8 @@ def add_s(
     Example:
         >>> pts = torch.tensor([[1., 0., 0.], [-1., 0., 0.]])
         >>> flip = torch.diag(torch.tensor([-1., -1., 1.]))[None]   # 180 deg about z maps the set onto itself
-        >>> add_s(flip, torch.zeros(1, 3), torch.eye(3)[None], torch.zeros(1, 3), pts)
-        tensor([0.])
+        >>> float(add_s(flip, torch.zeros(1, 3), torch.eye(3)[None], torch.zeros(1, 3), pts)) < 1e-4
+        True
     """
     B = check_pose_pair(R_est, t_est, R_gt, t_gt)
     points = check_points(points, B, R_est)
@@ -199,8 +199,8 @@ def mspd(
     Example:
         >>> K = torch.tensor([[100., 0., 32.], [0., 100., 32.], [0., 0., 1.]])
         >>> R = torch.eye(3)[None]; pts = torch.zeros(1, 3)
-        >>> mspd(R, torch.tensor([[10., 0., 1000.]]), R, torch.tensor([[0., 0., 1000.]]), K, pts)
-        tensor([1.])
+        >>> round(float(mspd(R, torch.tensor([[10., 0., 1000.]]), R, torch.tensor([[0., 0., 1000.]]), K, pts)), 4)
+        1.0
     """
     B = check_pose_pair(R_est, t_est, R_gt, t_gt)
     KORNIA_CHECK(isinstance(K, torch.Tensor), f"K: expected a torch.Tensor, got {type(K).__name__}")
@@ -226,8 +226,8 @@ def rotation_error_deg(R_est: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
 
     Example:
         >>> Rz90 = torch.tensor([[[0., -1., 0.], [1., 0., 0.], [0., 0., 1.]]])
-        >>> rotation_error_deg(Rz90, torch.eye(3)[None])
-        tensor([90.])
+        >>> round(float(rotation_error_deg(Rz90, torch.eye(3)[None])), 4)
+        90.0
     """
     check_pose_pair(R_est, torch.zeros_like(R_est[:, 0]), R_gt, torch.zeros_like(R_gt[:, 0]))
     M = R_est @ R_gt.transpose(-1, -2)
@@ -247,8 +247,8 @@ def translation_error(t_est: torch.Tensor, t_gt: torch.Tensor) -> torch.Tensor:
         (B,) errors in mm.
 
     Example:
-        >>> translation_error(torch.tensor([[3., 4., 0.]]), torch.zeros(1, 3))
-        tensor([5.])
+        >>> round(float(translation_error(torch.tensor([[3., 4., 0.]]), torch.zeros(1, 3))), 4)
+        5.0
     """
     for name, t in (("t_est", t_est), ("t_gt", t_gt)):
         KORNIA_CHECK(

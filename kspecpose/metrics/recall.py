@@ -37,8 +37,8 @@ def success_rate(errors: torch.Tensor, diameters: torch.Tensor | float, threshol
         () fraction in [0, 1].
 
     Example:
-        >>> success_rate(torch.tensor([1., 5., 20.]), 100.0, 0.1)
-        tensor(0.6667)
+        >>> round(float(success_rate(torch.tensor([1., 5., 20.]), 100.0, 0.1)), 4)
+        0.6667
     """
     KORNIA_CHECK(threshold_frac > 0, f"threshold_frac must be > 0, got {threshold_frac}")
     errors, d = _check_errors(errors, diameters)
@@ -79,8 +79,8 @@ def auc_curve(
         :class:`AUCCurve`.
 
     Example:
-        >>> auc_curve(torch.tensor([0., 5., 20.]), 100.0, max_frac=0.1).auc
-        tensor(0.5000)
+        >>> round(float(auc_curve(torch.tensor([0., 5., 20.]), 100.0, max_frac=0.1).auc), 4)
+        0.5
     """
     KORNIA_CHECK(max_frac > 0, f"max_frac must be > 0, got {max_frac}")
     KORNIA_CHECK(int(steps) >= 2, f"steps must be >= 2, got {steps}")

@@ -116,8 +116,9 @@ def boxes_to_torchvision(boxes: torch.Tensor) -> torch.Tensor:
         boxes: (..., 4) ``(x1, y1, x2, y2)``.
 
     Example:
-        >>> boxes_to_torchvision(torch.tensor([[-0.5, -0.5, 63.5, 47.5]]))   # the whole 64x48 image
-        tensor([[ 0.,  0., 64., 48.]])
+        >>> box = boxes_to_torchvision(torch.tensor([[-0.5, -0.5, 63.5, 47.5]]))   # the whole 64x48 image
+        >>> torch.allclose(box, torch.tensor([[0., 0., 64., 48.]]))
+        True
     """
     KORNIA_CHECK(boxes.shape[-1] == 4, f"boxes: expected (..., 4), got {tuple(boxes.shape)}")
     return boxes + 0.5
@@ -127,8 +128,9 @@ def boxes_from_torchvision(boxes: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`boxes_to_torchvision` (``-0.5``).
 
     Example:
-        >>> boxes_from_torchvision(torch.tensor([[0., 0., 64., 48.]]))
-        tensor([[-0.5000, -0.5000, 63.5000, 47.5000]])
+        >>> box = boxes_from_torchvision(torch.tensor([[0., 0., 64., 48.]]))
+        >>> torch.allclose(box, torch.tensor([[-0.5, -0.5, 63.5, 47.5]]))
+        True
     """
     KORNIA_CHECK(boxes.shape[-1] == 4, f"boxes: expected (..., 4), got {tuple(boxes.shape)}")
     return boxes - 0.5

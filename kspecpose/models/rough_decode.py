@@ -72,8 +72,8 @@ def ray_rotation(ray: torch.Tensor) -> torch.Tensor:
 
     Example:
         >>> R = ray_rotation(torch.tensor([[3., 0., 4.]]))
-        >>> (R @ torch.tensor([0., 0., 1.]))
-        tensor([[0.6000, 0.0000, 0.8000]])
+        >>> torch.allclose(R @ torch.tensor([0., 0., 1.]), torch.tensor([[0.6, 0., 0.8]]), atol=1e-4)
+        True
     """
     KORNIA_CHECK_SHAPE(ray, ["B", "3"])
     r = torch.nn.functional.normalize(ray, dim=-1)
@@ -186,8 +186,9 @@ def translation_from_rough(
     Example:
         >>> K = torch.tensor([[[500., 0., 320.], [0., 500., 240.], [0., 0., 1.]]])
         >>> box = torch.tensor([[270., 190., 370., 290.]])  # a 100 px crop box made with pad 1
-        >>> translation_from_rough(torch.eye(3)[None], torch.zeros(1, 2), box, K, 100.0)
-        tensor([[  0.,   0., 500.]])
+        >>> t = translation_from_rough(torch.eye(3)[None], torch.zeros(1, 2), box, K, 100.0)
+        >>> torch.allclose(t, torch.tensor([[0., 0., 500.]]), atol=1e-4)
+        True
     """
     check_boxes(box)
     KORNIA_CHECK_SHAPE(R, ["B", "3", "3"])

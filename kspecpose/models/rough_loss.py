@@ -45,8 +45,9 @@ def neighbour_soft_targets(
 
     Example:
         >>> ring = torch.tensor([[1, 3], [2, 0], [3, 1], [0, 2]])
-        >>> neighbour_soft_targets(torch.tensor([0]), 4, ring, 0.2)
-        tensor([[0.8000, 0.1000, 0.0000, 0.1000]])
+        >>> soft = neighbour_soft_targets(torch.tensor([0]), 4, ring, 0.2)
+        >>> torch.allclose(soft, torch.tensor([[0.8, 0.1, 0., 0.1]]), atol=1e-4)
+        True
     """
     KORNIA_CHECK_SHAPE(target, ["B"])
     KORNIA_CHECK(0.0 <= smoothing < 1.0, f"smoothing must be in [0, 1), got {smoothing}")

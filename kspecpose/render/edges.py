@@ -33,8 +33,8 @@ def edge_depth_tolerance(diameter: torch.Tensor, z_center: torch.Tensor, focal: 
         (B,) tolerance in mm.
 
     Example:
-        >>> edge_depth_tolerance(torch.tensor([100.]), torch.tensor([500.]), torch.tensor([500.]))
-        tensor([3.])
+        >>> round(float(edge_depth_tolerance(torch.tensor([100.]), torch.tensor([500.]), torch.tensor([500.]))), 4)
+        3.0
     """
     return _TOL_DIAMETER * diameter + _TOL_PIXELS * z_center.abs().clamp(min=1e-3) / focal
 

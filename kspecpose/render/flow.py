@@ -49,8 +49,8 @@ def optical_flow(
         >>> K = torch.tensor([[100., 0., 1.5], [0., 100., 1.5], [0., 0., 1.]])
         >>> R = torch.eye(3)[None]; t0 = torch.tensor([[0., 0., 100.]]); t1 = torch.tensor([[1., 0., 100.]])
         >>> out = optical_flow(d, R, t0, R, t1, K)
-        >>> out.flow[0, :, 1, 1].tolist(), int(out.valid.sum())
-        ([1.0, 0.0], 4)
+        >>> torch.allclose(out.flow[0, :, 1, 1], torch.tensor([1., 0.]), atol=1e-4), int(out.valid.sum())
+        (True, 4)
     """
     KORNIA_CHECK_SHAPE(depth_src, ["B", "1", "H", "W"])
     B, _, H, W = depth_src.shape

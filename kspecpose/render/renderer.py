@@ -87,7 +87,7 @@ class Renderer:
         >>> r = Renderer(32, 32, backend="torch")
         >>> K = torch.tensor([[40., 0., 15.5], [0., 40., 15.5], [0., 0., 1.]])
         >>> out = r.render([model], [1], torch.eye(3)[None], torch.tensor([[0., 0., 100.]]), K)
-        >>> out.mask.shape, float(out.depth[0, 0, 16, 16])
+        >>> out.mask.shape, round(float(out.depth[0, 0, 16, 16]), 3)
         (torch.Size([1, 1, 32, 32]), 90.0)
     """
 

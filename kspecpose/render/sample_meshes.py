@@ -57,8 +57,8 @@ def look_at_rotation(direction: np.ndarray, up: np.ndarray | None = None) -> np.
 
     Example:
         >>> R = look_at_rotation(np.array([0., 0., 1.]))
-        >>> (R @ np.array([0., 0., 1.])).round(6).tolist()
-        [0.0, 0.0, -1.0]
+        >>> bool(np.allclose(R @ np.array([0., 0., 1.]), [0., 0., -1.], atol=1e-6))
+        True
     """
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
