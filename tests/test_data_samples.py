@@ -151,8 +151,7 @@ def test_refine_samples(source, models):
     for i in range(2):
         v = b.flow_valid[i, 0]
         assert bool((v <= b.mask_init[i, 0].bool()).all())
-        if v.sum() < 5:
-            continue
+        assert int(v.sum()) >= 100, i  # both seeded samples keep 500+ valid pixels, so the check below has data
         u2 = (xs + b.flow[i, 0]).round().long()[v].clamp(0, S - 1)
         v2 = (ys + b.flow[i, 1]).round().long()[v].clamp(0, S - 1)
         assert gt.mask[i, 0][v2, u2].float().mean() > 0.9

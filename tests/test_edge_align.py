@@ -100,8 +100,13 @@ def test_as_a_post_step_of_the_learned_refiner(housing):
     refiner = Refiner(net, housing, n_iter=1, crop_size=S, post=EdgeAlignRefiner(housing, crop_size=S, n_outer=2))
     res = refiner(image, K_FULL, ids, R0, t0)
     assert res.R_iters.shape[0] == 3
+    # The untrained net leaves the pose where it was, so what improves it is the edge-alignment post step.
+    torch.testing.assert_close(res.t_iters[1], t0, atol=1e-3, rtol=0)
     pts = housing[2].sample_points(400)
-    assert (add(R0, t0, R, t, pts) - add(res.R, res.t, R, t, pts)).median() > 0
+    before, after = add(R0, t0, R, t, pts), add(res.R, res.t, R, t, pts)
+    # ~8 mm -> ~1 mm median on these 6 trials (after / before 0.06 .. 0.56 each).
+    assert after.median() < 0.4 * before.median()
+    assert int((after < 0.7 * before).sum()) >= 5
 
 
 def test_symmetric_flag_freezes_the_rotation_about_a_continuous_axis():

@@ -1,24 +1,7 @@
 """``stage=rough`` through the real entry point: Hydra config -> PoseDataModule -> RoughPoseModule -> Trainer."""
 
-import importlib
-
-import pytest
-
-from kspecpose.training import CONFIG_DIR, compose_config, train
-
-
-def _missing_pieces() -> list[str]:
-    """What of the data pipeline this end-to-end test needs has not landed (it is written by other helpers)."""
-    missing = [] if (CONFIG_DIR / "data" / "builtin.yaml").is_file() else ["conf/data/builtin.yaml"]
-    for module, name in (("kspecpose.data", "PoseDataModule"), ("kspecpose.render", "render_rgb")):
-        try:
-            getattr(importlib.import_module(module), name)
-        except (ImportError, AttributeError):
-            missing.append(f"{module}.{name}")
-    return missing
-
-
-needs_data = pytest.mark.skipif(bool(_missing_pieces()), reason=f"needs {', '.join(_missing_pieces())}")
+from kspecpose.lit import RoughPoseModule
+from kspecpose.training import compose_config, train
 
 TINY = [
     "stage=rough",
@@ -35,11 +18,8 @@ TINY = [
 ]
 
 
-@needs_data
 def test_fast_dev_run_stage_rough_and_reload_for_the_pipeline(tmp_path):
     """One train + val batch through train(cfg); `checkpoint_dir` gets rough.ckpt, which reloads without a net."""
-    from kspecpose.lit import RoughPoseModule
-
     cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
     assert cfg.model.crop_size == 64 and cfg.model.net.crop_size == 64 and cfg.model.crop_pad == cfg.data.rough_crop_pad
     result = train(cfg)
