@@ -1,8 +1,11 @@
 """Data throughput: synthetic images generated per second (1 vs 2 worker processes), optical-flow ground truth
-pairs per second, and DataLoader samples/s against training steps/s (is the loader the bottleneck?).
+pairs per second, and DataLoader samples/s against the real training step's samples/s (is the loader the
+bottleneck?). Loader and step are the shipped ones: built from the Hydra configs of ``experiment=paper`` (full)
+or ``experiment=cpu_quick`` (``--quick``), the step is the LightningModule's ``compute_loss`` + backward +
+optimizer step on a loader batch (the refiner's phase 2 unrolls ``n_iter_train`` iterations with in-loop rendering).
 
-    python benchmarks/data.py            # full: 640x480 images, 240 crops
-    python benchmarks/data.py --quick    # fewer images, smaller crops
+    python benchmarks/data.py            # full: 640x480 images, experiment=paper (240 crops)
+    python benchmarks/data.py --quick    # fewer images, experiment=cpu_quick (96 crops)
 
 Prints its figures and the machine they were measured on.
 """
@@ -19,7 +22,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import default_device, machine_info  # noqa: E402
+from configs import optimizer_of, stage_config, stage_module  # noqa: E402
+from machine import default_device, machine_info, wall_times  # noqa: E402
 
 
 def bench_generate(root: Path, scenes: int, images: int, workers: int, width: int, height: int) -> float:
@@ -55,61 +59,57 @@ def bench_flow(pairs: int, size: int, device: torch.device) -> float:
     return n / (time.perf_counter() - start)
 
 
-def bench_loader(root: Path, stage: str, crop: int, workers: int, batches: int) -> float:
-    from kspecpose.data import PoseDataModule
+def loader(root: Path, stage: str, experiment: str, workers: int):
+    """(training DataLoader, its PoseDataModule) as the experiment's config builds them, on the BOP data under ``root``."""
+    import hydra
 
-    dm = PoseDataModule(stage=stage, source="bop", root=str(root), crop_size=crop, batch_size=8, num_workers=workers,
-                        num_train=None, num_val=2, augment=True)
+    cfg = stage_config(stage, experiment)
+    dm = hydra.utils.instantiate(cfg.data, source="bop", root=str(root), num_workers=workers, num_train=None, num_val=2)
     dm.setup("fit")
-    loader = dm.train_dataloader()
-    it = iter(loader)
+    return dm.train_dataloader(), dm
+
+
+def bench_loader(root: Path, stage: str, experiment: str, workers: int, batches: int) -> float:
+    """Samples/s the training loader delivers (its first batch, which starts the workers, not counted)."""
+    dl, _ = loader(root, stage, experiment, workers)
+    it = iter(dl)
     next(it)
     start, n = time.perf_counter(), 0
     for _ in range(batches):
         try:
             b = next(it)
         except StopIteration:
-            it = iter(loader)
+            it = iter(dl)
             b = next(it)
         n += b.image.shape[0]
     return n / (time.perf_counter() - start)
 
 
-def bench_train_step(stage: str, crop: int, device: torch.device, steps: int, size: str) -> float:
-    """Samples/s of the forward + backward + step of the stage's net on random tensors of a batch of 8."""
-    B = 8
-    if stage == "rough":
-        from kspecpose.models import RoughPoseNet
+def bench_train_step(root: Path, stage: str, experiment: str, device: torch.device, steps: int, phase: int = 2) -> tuple[float, int]:
+    """(samples/s, batch size) of the real training step: the stage's LightningModule built from the experiment's
+    config, ``compute_loss`` + backward + its optimizer's step, on a batch from the training loader. The refiner
+    runs in ``phase`` (1: flow + mask, one iteration; 2: pose + aux over ``n_iter_train`` unrolled iterations with
+    in-loop re-rendering), as ``training_step`` does."""
+    dl, dm = loader(root, stage, experiment, 0)
+    batch = next(iter(dl)).to(device)
+    module, _ = stage_module(stage, experiment, dm.models)
+    module = module.to(device).train()
+    if stage == "refine":
+        module.set_phase(phase)
+    opt = optimizer_of(module)
 
-        net = RoughPoseNet("resnet18" if size == "quick" else "resnet34", crop_size=crop).to(device)
-        x = torch.rand(B, 3, crop, crop, device=device)
-
-        def loss_fn():
-            o = net(x)
-            return o.vp_logits.logsumexp(1).mean() + o.ipr_logits.logsumexp(1).mean() + o.offset.square().mean()
-    else:
-        from kspecpose.models import RefineNet
-
-        net = RefineNet(width=0.25 if size == "quick" else 1.0).to(device)
-        x = torch.rand(B, 5, crop, crop, device=device)
-
-        def loss_fn():
-            o = net(x)
-            return o.d_rot.square().mean() + sum(f.square().mean() for f in o.flow) + o.mask_logits.mean()
-
-    opt = torch.optim.Adam(net.parameters(), 1e-4)
-    for _ in range(2):
-        opt.zero_grad()
-        loss_fn().backward()
+    def step() -> None:
+        opt.zero_grad(set_to_none=True)
+        if stage == "rough":
+            loss = module.compute_loss(batch)[1].loss
+        else:
+            loss = module.compute_loss(batch)[0].total
+        loss.backward()
         opt.step()
-    start = time.perf_counter()
-    for _ in range(steps):
-        opt.zero_grad()
-        loss_fn().backward()
-        opt.step()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return B * steps / (time.perf_counter() - start)
+
+    times = wall_times(step, device, 1, steps)
+    B = int(batch.image.shape[0])
+    return B / times[len(times) // 2], B
 
 
 def main() -> None:
@@ -133,13 +133,17 @@ def main() -> None:
         print(f"generate scaling 2 workers / 1 process: {rates[2] / rates[0]:.2f}x")
         print(f"flow ground truth {crop}x{crop}, batch 32 (torch): {bench_flow(32, crop, device):.0f} pairs/s")
         root = tmp / "gen_w0"
-        for stage in ("rough", "refine"):
-            size = "quick" if quick else "paper"
-            train = bench_train_step(stage, crop, device, 3 if quick else 5, size)
-            for w in (0, 2):
-                load = bench_loader(root, stage, crop, w, 4 if quick else 10)
-                verdict = "loader-bound" if load < train else "compute-bound"
-                print(f"{stage:6s} crops {crop}: loader ({w} workers) {load:7.1f} samples/s vs training step ({size} net) {train:7.1f} samples/s -> {verdict}")
+        experiment = "cpu_quick" if quick else "paper"
+        steps = 2 if quick else 3
+        for stage, phases in (("rough", (None,)), ("refine", (1, 2))):
+            loads = {w: bench_loader(root, stage, experiment, w, 4 if quick else 6) for w in (0, 2)}
+            for phase in phases:
+                train, B = bench_train_step(root, stage, experiment, device, steps, phase or 2)
+                what = f"{stage} step" + (f" phase {phase}" if phase else "")
+                for w, load in loads.items():
+                    verdict = "loader-bound" if load < train else "compute-bound"
+                    print(f"{stage:6s} crops {crop} ({experiment}, batch {B}): loader ({w} workers) {load:7.1f} samples/s vs "
+                          f"training {what} {train:7.1f} samples/s -> {verdict}", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

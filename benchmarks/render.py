@@ -1,8 +1,9 @@
 """Renderer throughput at 240x240: renders/s per mesh size, output, backend, single vs batched.
 
-Also times a trimesh ray-casting baseline (mask + depth) in the same run and
-prints the ratio against the target: GL mask+depth+edges batched on the ~5k-face
-mesh >= 2x the baseline and >= 250 renders/s.
+Also times a trimesh ray-casting baseline (mask + depth; with Embree, ``pip install embreex``) in the same
+run, one pose per call and all poses of a batch in one call, and prints the ratio against the target for
+both, single against single and batched against batched: GL mask+depth+edges on the ~5k-face mesh >= 2x the
+baseline and >= 250 renders/s.
 
     python benchmarks/render.py            # full table (a few minutes on 2 cores)
     python benchmarks/render.py --quick    # shorter timing windows
@@ -81,35 +82,47 @@ def rate(fn, per_call: int, budget_s: float, min_calls: int = 2) -> tuple[float,
     return calls * per_call / (time.perf_counter() - t0), calls * per_call / (time.process_time() - c0)
 
 
+def ray_engine() -> str:
+    """Which trimesh ray intersector the baseline uses: Embree (``pip install embreex``) or the pure rtree one."""
+    import trimesh.ray
+
+    if trimesh.ray.has_embree:
+        return "trimesh with Embree (embreex), the fastest ray cast trimesh offers"
+    return ("trimesh's rtree intersector: Embree is missing (pip install embreex), and this one is ~400x slower, "
+            "so the baseline is not the fastest ray cast")
+
+
 def raycast_fns(mesh, R, t, K):
-    """Two trimesh baselines for mask + depth of one pose: intersects_location, and intersects_first + plane depth."""
+    """Two trimesh baselines for mask + depth of the B poses ``R`` (B, 3, 3), ``t`` (B, 3) in one call each:
+    ``intersects_location``, and ``intersects_first`` + plane depth.
+
+    The mesh stays in its own frame, so its BVH is built once (outside the timing) and reused for every pose, as
+    a data pipeline would; each pose's camera rays ``s * d_cam`` (``d_cam`` with z = 1, so ``s`` is the depth) are
+    moved into the object frame, ``o + s * d`` with ``o = -R^T t`` and ``d = R^T d_cam``.
+    """
+    B, P = len(R), SIZE * SIZE
     v, u = np.mgrid[0:SIZE, 0:SIZE]
-    d = (np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(SIZE * SIZE)])).T
-    o = np.zeros_like(d)
-    m = mesh.copy()
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    m.apply_transform(T)
-    m.ray.intersects_first(o[:1], d[:1])  # build the BVH outside the timing
-    normals, origins = m.face_normals, m.triangles[:, 0]
+    d_cam = (np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(P)])).T
+    o = np.repeat(-np.einsum("bji,bj->bi", R, t), P, axis=0)
+    d = np.einsum("bji,pj->bpi", R, d_cam).reshape(B * P, 3)
+    mesh.ray.intersects_first(o[:1], d[:1])  # build the BVH outside the timing
+    normals, corners = mesh.face_normals, mesh.triangles[:, 0]
 
     def location():
-        loc, ray, _ = m.ray.intersects_location(o, d, multiple_hits=False)
-        depth = np.zeros(SIZE * SIZE)
-        depth[ray] = loc[:, 2]
-        return depth
+        loc, ray, _ = mesh.ray.intersects_location(o, d, multiple_hits=False)
+        depth = np.zeros(B * P)
+        depth[ray] = ((loc - o[ray]) * d[ray]).sum(1) / (d[ray] * d[ray]).sum(1)
+        return depth.reshape(B, SIZE, SIZE)
 
     def first():
-        tri = m.ray.intersects_first(o, d)
+        tri = mesh.ray.intersects_first(o, d)
         hit = tri >= 0
-        n, p = normals[tri[hit]], origins[tri[hit]]
-        depth = np.zeros(SIZE * SIZE)
-        # Ray o + s d with o = 0 meets the plane n.(x - p) = 0 at s = n.p / n.d; z = s * d_z = s.
-        depth[hit] = (n * p).sum(1) / (n * d[hit]).sum(1)
-        return depth
+        n, p = normals[tri[hit]], corners[tri[hit]]
+        depth = np.zeros(B * P)
+        # The ray o + s d meets the face's plane n.(x - p) = 0 at s = n.(p - o) / n.d.
+        depth[hit] = (n * (p - o[hit])).sum(1) / (n * d[hit]).sum(1)
+        return depth.reshape(B, SIZE, SIZE)
 
-    # The BVH is reused across calls, as a data pipeline would do for one pose set.
-    location()
     return location, first
 
 
@@ -136,6 +149,7 @@ def main() -> None:
     B = args.batch
     K = torch.tensor([[FOCAL, 0.0, (SIZE - 1) / 2], [0.0, FOCAL, (SIZE - 1) / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
     print("machine:", machine(), f"| torch backend on {dev}" + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else ""))
+    print(f"ray-cast baseline: {ray_engine()}")
     print(f"load average at start: {load()}   image {SIZE}x{SIZE}, batch {B}")
     print("renders/s: wall clock, and in brackets per CPU-second of this process (less sensitive to other load)")
     print(f"{'faces':>7} {'backend':>8} {'output':>18} {'single/s':>18} {'batched/s':>18}")
@@ -160,12 +174,15 @@ def main() -> None:
                 print(f"{faces:>7} {backend:>8} {out_name:>18} {fmt(single)} {fmt(batched)}  (batch {bb})", flush=True)
         rgb = rate(lambda: render_rgb([model], [1], R[:1], t[:1], K, SIZE, SIZE, seed=0), 1, budget / 2)
         print(f"{faces:>7} {'gl':>8} {'rgb (3x SSAA)':>18} {fmt(rgb)} {fmt(None)}", flush=True)
-        loc, first = raycast_fns(model.mesh, R[0].numpy(), t[0].numpy(), K.numpy())
-        rc_loc = rate(loc, 1, budget / 2)
-        rc_first = rate(first, 1, budget / 2)
-        results[(faces, "raycast")] = max(rc_loc, rc_first)
-        print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {fmt(rc_loc)} {fmt(None)}  (intersects_location)")
-        print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {fmt(rc_first)} {fmt(None)}  (intersects_first + plane depth)")
+        # Ray casting batches by putting every pose's rays in one call: time it one pose and B poses per call.
+        single_fns = raycast_fns(model.mesh, R[:1].numpy(), t[:1].numpy(), K.numpy())
+        batch_fns = raycast_fns(model.mesh, R.numpy(), t.numpy(), K.numpy())
+        rc = {}
+        for i, how in enumerate(("intersects_location", "intersects_first + plane depth")):
+            rc[how] = (rate(single_fns[i], 1, budget / 2), rate(batch_fns[i], B, budget, min_calls=1))
+            print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {fmt(rc[how][0])} {fmt(rc[how][1])}  ({how}, batch {B})")
+        # The faster of the two ray casts, single and batched, by each measure (wall clock, per CPU-second).
+        results[(faces, "raycast")] = tuple(tuple(max(r[k][i] for r in rc.values()) for i in (0, 1)) for k in (0, 1))
     depth = Renderer(SIZE, SIZE).render([model], [1] * B, R, t, K, edges=False).depth.to(dev)
     R2, t2 = random_poses(B, model.diameter, seed=1)
     Rd, td, Kd, R2d, t2d = (x.to(dev) for x in (R, t, K, R2, t2))
@@ -174,14 +191,16 @@ def main() -> None:
     print(f"load average at end: {load()}")
     five = min((f for f in {k[0] for k in results if len(k) == 3}), key=lambda f: abs(f - 5000), default=None)
     if five is not None:
-        gl_b = results[(five, "gl", "mask+depth+edges")][1]
+        gl = results[(five, "gl", "mask+depth+edges")]
         base = results[(five, "raycast")]
-        for i, what in enumerate(("wall clock", "per CPU-second")):
-            ok = gl_b[i] >= 2 * base[i] and gl_b[i] >= 250
-            print(
-                f"target ({five} faces, {what}): GL mask+depth+edges batched {gl_b[i]:.1f}/s = {gl_b[i] / base[i]:.2f}x "
-                f"the faster ray-cast mask+depth ({base[i]:.1f}/s); >= 2x and >= 250/s: {'met' if ok else 'NOT met'}"
-            )
+        for j, mode in enumerate(("single (1 pose per call)", f"batched ({B} poses per call)")):
+            for i, what in enumerate(("wall clock", "per CPU-second")):
+                ours, theirs = gl[j][i], base[j][i]
+                ok = ours >= 2 * theirs and ours >= 250
+                print(
+                    f"target ({five} faces, {mode}, {what}): GL mask+depth+edges {ours:.1f}/s = {ours / theirs:.2f}x "
+                    f"the faster ray-cast mask+depth ({theirs:.1f}/s); >= 2x and >= 250/s: {'met' if ok else 'NOT met'}"
+                )
 
 
 if __name__ == "__main__":
