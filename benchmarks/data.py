@@ -59,19 +59,26 @@ def bench_flow(pairs: int, size: int, device: torch.device) -> float:
     return n / (time.perf_counter() - start)
 
 
-def loader(root: Path, stage: str, experiment: str, workers: int):
-    """(training DataLoader, its PoseDataModule) as the experiment's config builds them, on the BOP data under ``root``."""
+def loader(root: Path, stage: str, experiment: str, workers: int, batch_size: int | None = None):
+    """(training DataLoader, its PoseDataModule) as the experiment's config builds them, on the BOP data under
+    ``root`` (``batch_size``: instead of the config's)."""
     import hydra
 
     cfg = stage_config(stage, experiment)
-    dm = hydra.utils.instantiate(cfg.data, source="bop", root=str(root), num_workers=workers, num_train=None, num_val=2)
+    extra = {} if batch_size is None else {"batch_size": batch_size}
+    dm = hydra.utils.instantiate(cfg.data, source="bop", root=str(root), num_workers=workers, num_train=None, num_val=2, **extra)
     dm.setup("fit")
     return dm.train_dataloader(), dm
 
 
+LOADER_BATCH = 4
+
+
 def bench_loader(root: Path, stage: str, experiment: str, workers: int, batches: int) -> float:
-    """Samples/s the training loader delivers (its first batch, which starts the workers, not counted)."""
-    dl, _ = loader(root, stage, experiment, workers)
+    """Samples/s the training loader delivers (its first batch, which starts the workers, not counted). Batches
+    of LOADER_BATCH: the few benchmark images give several batches per epoch, so that both workers stay busy
+    (a loader's samples/s hardly depends on its batch size; the step's does, so it keeps the config's)."""
+    dl, _ = loader(root, stage, experiment, workers, LOADER_BATCH)
     it = iter(dl)
     next(it)
     start, n = time.perf_counter(), 0
@@ -116,7 +123,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--device", default=None)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads of the training step (0: torch's default); 1 "
+                    "keeps the figures steady on cores shared with other jobs")
     args = ap.parse_args()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device) if args.device else default_device()
     quick = args.quick
     scenes, images = (2, 2) if quick else (4, 4)
@@ -142,8 +153,8 @@ def main() -> None:
                 what = f"{stage} step" + (f" phase {phase}" if phase else "")
                 for w, load in loads.items():
                     verdict = "loader-bound" if load < train else "compute-bound"
-                    print(f"{stage:6s} crops {crop} ({experiment}, batch {B}): loader ({w} workers) {load:7.1f} samples/s vs "
-                          f"training {what} {train:7.1f} samples/s -> {verdict}", flush=True)
+                    print(f"{stage:6s} crops {crop} ({experiment}): loader ({w} workers) {load:7.1f} samples/s vs "
+                          f"training {what} (batch {B}) {train:7.1f} samples/s -> {verdict}", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

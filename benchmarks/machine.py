@@ -37,18 +37,26 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def wall_times(fn, device: torch.device, warmup: int = 1, iters: int = 3) -> list[float]:
-    """Sorted wall-clock seconds of ``iters`` calls of ``fn()`` after ``warmup`` calls, synchronised on ``device``."""
+def wall_and_cpu_times(fn, device: torch.device, warmup: int = 1, iters: int = 3) -> tuple[list[float], list[float]]:
+    """Sorted wall-clock seconds and sorted CPU seconds of this process (all its threads) of ``iters`` calls of
+    ``fn()`` after ``warmup`` calls, synchronised on ``device``. On cores shared with other jobs the CPU time
+    moves much less than the wall clock, and with one torch thread it bounds the uncontended wall time."""
     for _ in range(warmup):
         fn()
     sync(device)
-    times = []
+    wall, cpu = [], []
     for _ in range(iters):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         sync(device)
-        times.append(time.perf_counter() - t0)
-    return sorted(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return sorted(wall), sorted(cpu)
+
+
+def wall_times(fn, device: torch.device, warmup: int = 1, iters: int = 3) -> list[float]:
+    """Sorted wall-clock seconds of ``iters`` calls of ``fn()`` after ``warmup`` calls, synchronised on ``device``."""
+    return wall_and_cpu_times(fn, device, warmup, iters)[0]
 
 
 def default_device() -> torch.device:
