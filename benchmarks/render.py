@@ -82,11 +82,15 @@ def rate(fn, per_call: int, budget_s: float, min_calls: int = 2) -> tuple[float,
     return calls * per_call / (time.perf_counter() - t0), calls * per_call / (time.process_time() - c0)
 
 
-def ray_engine() -> str:
-    """Which trimesh ray intersector the baseline uses: Embree (``pip install embreex``) or the pure rtree one."""
+def has_embree() -> bool:
     import trimesh.ray
 
-    if trimesh.ray.has_embree:
+    return bool(trimesh.ray.has_embree)
+
+
+def ray_engine() -> str:
+    """Which trimesh ray intersector the baseline uses: Embree (``pip install embreex``) or the pure rtree one."""
+    if has_embree():
         return "trimesh with Embree (embreex), the fastest ray cast trimesh offers"
     return ("trimesh's rtree intersector: Embree is missing (pip install embreex), and this one is ~400x slower, "
             "so the baseline is not the fastest ray cast")
@@ -174,13 +178,15 @@ def main() -> None:
                 print(f"{faces:>7} {backend:>8} {out_name:>18} {fmt(single)} {fmt(batched)}  (batch {bb})", flush=True)
         rgb = rate(lambda: render_rgb([model], [1], R[:1], t[:1], K, SIZE, SIZE, seed=0), 1, budget / 2)
         print(f"{faces:>7} {'gl':>8} {'rgb (3x SSAA)':>18} {fmt(rgb)} {fmt(None)}", flush=True)
-        # Ray casting batches by putting every pose's rays in one call: time it one pose and B poses per call.
+        # Ray casting batches by putting every pose's rays in one call: time it one pose and B poses per call
+        # (a few poses without Embree, whose absence makes each pose take seconds).
+        rb = B if has_embree() else min(B, 4)
         single_fns = raycast_fns(model.mesh, R[:1].numpy(), t[:1].numpy(), K.numpy())
-        batch_fns = raycast_fns(model.mesh, R.numpy(), t.numpy(), K.numpy())
+        batch_fns = raycast_fns(model.mesh, R[:rb].numpy(), t[:rb].numpy(), K.numpy())
         rc = {}
         for i, how in enumerate(("intersects_location", "intersects_first + plane depth")):
-            rc[how] = (rate(single_fns[i], 1, budget / 2), rate(batch_fns[i], B, budget, min_calls=1))
-            print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {fmt(rc[how][0])} {fmt(rc[how][1])}  ({how}, batch {B})")
+            rc[how] = (rate(single_fns[i], 1, budget / 2), rate(batch_fns[i], rb, budget, min_calls=1))
+            print(f"{faces:>7} {'trimesh':>8} {'ray mask+depth':>18} {fmt(rc[how][0])} {fmt(rc[how][1])}  ({how}, batch {rb})")
         # The faster of the two ray casts, single and batched, by each measure (wall clock, per CPU-second).
         results[(faces, "raycast")] = tuple(tuple(max(r[k][i] for r in rc.values()) for i in (0, 1)) for k in (0, 1))
     depth = Renderer(SIZE, SIZE).render([model], [1] * B, R, t, K, edges=False).depth.to(dev)
@@ -191,15 +197,17 @@ def main() -> None:
     print(f"load average at end: {load()}")
     five = min((f for f in {k[0] for k in results if len(k) == 3}), key=lambda f: abs(f - 5000), default=None)
     if five is not None:
+        embree = has_embree()
         gl = results[(five, "gl", "mask+depth+edges")]
         base = results[(five, "raycast")]
-        for j, mode in enumerate(("single (1 pose per call)", f"batched ({B} poses per call)")):
+        for j, mode in enumerate(("single (1 pose per call)", f"batched ({B} GL / {rb} ray-cast poses per call)")):
             for i, what in enumerate(("wall clock", "per CPU-second")):
                 ours, theirs = gl[j][i], base[j][i]
                 ok = ours >= 2 * theirs and ours >= 250
                 print(
                     f"target ({five} faces, {mode}, {what}): GL mask+depth+edges {ours:.1f}/s = {ours / theirs:.2f}x "
                     f"the faster ray-cast mask+depth ({theirs:.1f}/s); >= 2x and >= 250/s: {'met' if ok else 'NOT met'}"
+                    + ("" if embree else " (no verdict: the baseline ran without Embree)")
                 )
 
 
