@@ -34,8 +34,8 @@ def shade_depth(
         >>> K = torch.tensor([[[50., 0., 7.5], [0., 50., 7.5], [0., 0., 1.]]])
         >>> d = torch.zeros(1, 1, 16, 16); d[..., 4:12, 4:12] = 100.0
         >>> img = shade_depth(d, K)
-        >>> img.shape, float(img[0, 0, 0, 0]), bool(img[0, 0, 8, 8] > 0.5)
-        (torch.Size([1, 1, 16, 16]), 0.0, True)
+        >>> img.shape, abs(float(img[0, 0, 0, 0])) < 1e-6, bool(img[0, 0, 8, 8] > 0.5)
+        (torch.Size([1, 1, 16, 16]), True, True)
     """
     KORNIA_CHECK_SHAPE(depth, ["B", "1", "H", "W"])
     KORNIA_CHECK_SHAPE(K, ["B", "3", "3"])

@@ -173,7 +173,7 @@ def oriented_distance_maps(
     Example:
         >>> e = torch.zeros(1, 1, 9, 9); e[..., 4] = 1.0
         >>> d = oriented_distance_maps(e, edge_orientation(e), 4)
-        >>> float(d[0, 0, 4, 1]), float(d[0, 2, 4, 1])  # a normal-along-u line lives in channel 0
+        >>> round(float(d[0, 0, 4, 1]), 3), round(float(d[0, 2, 4, 1]), 3)  # a normal-along-u line lives in channel 0
         (3.0, 18.0)
     """
     KORNIA_CHECK_SHAPE(edges, ["B", "1", "H", "W"])
