@@ -15,6 +15,7 @@ a resolution where the hole is several pixels wide tells them apart.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -69,9 +70,6 @@ class CascadeSettings:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "CascadeSettings":
-        d = dict(d)
-        if "crop_sizes" in d:
-            d["crop_sizes"] = tuple(int(x) for x in d["crop_sizes"])
         return settings_from_dict(cls, d)
 
 
@@ -85,6 +83,8 @@ class CascadeResult:
         R_iters: (T, B, 3, 3), t_iters: (T, B, 3): the best hypothesis after each stage (0: the top
             template, then the coarse alignment, the spins, and each fine crop size).
         stages: the T stage names.
+        stage_s: (T,) wall seconds each stage took for the whole batch (the template match, each alignment with
+            its verification, the spins' verification).
         n_hypotheses: (B,) long, hypotheses verified per box in all.
     """
 
@@ -95,6 +95,7 @@ class CascadeResult:
     R_iters: torch.Tensor
     t_iters: torch.Tensor
     stages: list[str] = field(default_factory=list)
+    stage_s: list[float] = field(default_factory=list)
     n_hypotheses: torch.Tensor | None = None
 
 
@@ -190,6 +191,7 @@ class TemplateCascade:
             K: (B, 3, 3) intrinsics; box: (B, 4) tight boxes; obj_ids: (B,) long.
         """
         st = self.settings
+        clock = time.perf_counter()
         B = box.shape[0]
         ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         KORNIA_CHECK(ids.numel() == B, f"TemplateCascade: {ids.numel()} ids for {B} boxes")
@@ -206,6 +208,8 @@ class TemplateCascade:
         owner, R, t = torch.cat(owner_l), torch.cat(R_l), torch.cat(t_l)
         n_verified = torch.zeros(B, dtype=torch.long)
         stages = ["template"]
+        stage_s = [time.perf_counter() - clock]
+        clock = time.perf_counter()
         first = torch.tensor([int((owner == b).nonzero()[0]) for b in range(B)])
         R_iters, t_iters = [R[first]], [t[first]]
 
@@ -225,8 +229,11 @@ class TemplateCascade:
             return res.R, res.t
 
         def record(name: str, ver: Verification, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> None:
+            nonlocal clock
             best = self._best(ver, owner, B)
             stages.append(name)
+            stage_s.append(time.perf_counter() - clock)
+            clock = time.perf_counter()
             R_iters.append(R[best])
             t_iters.append(t[best])
 
@@ -263,7 +270,8 @@ class TemplateCascade:
         final = Verification(*(getattr(ver, f)[best] for f in ("score", "raw", "forward", "backward", "silhouette")))
         return CascadeResult(
             R=R[best], t=t[best], score=final.score, verification=final,
-            R_iters=torch.stack(R_iters), t_iters=torch.stack(t_iters), stages=stages, n_hypotheses=n_verified,
+            R_iters=torch.stack(R_iters), t_iters=torch.stack(t_iters), stages=stages, stage_s=stage_s,
+            n_hypotheses=n_verified,
         )
 
 

@@ -31,7 +31,8 @@ def settings_from_dict(cls: type, d: Mapping[str, Any]) -> Any:
     """A settings dataclass from a mapping (e.g. a Hydra config node); unknown keys are an error."""
     unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
     KORNIA_CHECK(not unknown, f"{cls.__name__}: unknown field(s) {unknown}")
-    return cls(**dict(d))
+    # Config lists (crop sizes, a calibration pair) become the tuples that frozen settings hold.
+    return cls(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in dict(d).items()})
 
 
 @dataclass(frozen=True)

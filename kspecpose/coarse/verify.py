@@ -76,9 +76,6 @@ class VerifySettings:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "VerifySettings":
-        d = dict(d)
-        if "calibration" in d:
-            d["calibration"] = tuple(float(x) for x in d["calibration"])
         return settings_from_dict(cls, d)
 
 

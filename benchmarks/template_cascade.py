@@ -1,0 +1,82 @@
+"""Speed of the training-free cascade (``PoseEstimator(objects, rough="template")``): seconds per object with a warm
+template cache, the cold template build per part, and where the time goes per stage.
+
+    python benchmarks/template_cascade.py --data-root data/builtin            # the demo's test split
+    python benchmarks/template_cascade.py --data-root DIR --images 20 --threads 2
+
+The input is a BOP split's images with their GT visible boxes (instances at least 30 % visible), so the figure is
+the pose work alone; the detector is timed in ``benchmarks/cascade.py``. Make a split with
+``kspecpose generate output_dir=DIR split=test num_scenes=5``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_info  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data-root", default="data/builtin")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--images", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument("--quick", action="store_true", help="3 images")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from kspecpose.coarse import TemplateCascade, TemplateMatcher
+    from kspecpose.data.bop import BopDataset
+
+    root = Path(args.data_root)
+    if not (root / args.split).is_dir():
+        sys.exit(f"template_cascade.py: no split {root / args.split}; make one with "
+                 f"`kspecpose generate output_dir={root} split={args.split} num_scenes=5`")
+    ds = BopDataset(root, args.split)
+    models = ds.models
+    print(machine_info("cpu"), f"threads {torch.get_num_threads()}")
+    with tempfile.TemporaryDirectory() as cache:
+        matcher = TemplateMatcher(models, cache_dir=cache)
+        print("| part | cold template build, s |\n|---|---|")
+        for oid in sorted(models):
+            t0 = time.perf_counter()
+            matcher.prepare([oid])
+            print(f"| {models[oid].name} | {time.perf_counter() - t0:.2f} |")
+        cascade = TemplateCascade(models, matcher)
+        n_img = 3 if args.quick else args.images
+        per_object, stage_sum, n_obj = [], defaultdict(float), 0
+        for idx in range(min(n_img, len(ds))):
+            sc = ds[idx]
+            keep = [g for g in range(sc.num_instances) if int(sc.obj_ids[g]) in models and float(sc.visib_fract[g]) >= 0.3]
+            if not keep:
+                continue
+            for g in keep:  # one object per call: the figure a robot sees per part
+                x = sc.image[None]
+                t0 = time.perf_counter()
+                res = cascade(x, sc.K[None], sc.bbox_visib[g : g + 1], sc.obj_ids[g : g + 1])
+                per_object.append(time.perf_counter() - t0)
+                for name, s in zip(res.stages, res.stage_s):
+                    stage_sum[name] += s
+                n_obj += 1
+    if not per_object:
+        sys.exit("template_cascade.py: no instance at least 30 % visible in the images read")
+    t = torch.tensor(per_object)
+    print(f"\n{n_obj} objects in {min(n_img, len(ds))} images, warm cache: mean {t.mean():.3f} s, median {t.median():.3f} s, "
+          f"max {t.max():.3f} s per object (target <= 1.0 s on the 2-core CPU)")
+    print("\n| stage | s per object | share |\n|---|---|---|")
+    total = sum(stage_sum.values())
+    for name, s in stage_sum.items():
+        print(f"| {name} | {s / n_obj:.3f} | {100 * s / total:.0f} % |")
+
+
+if __name__ == "__main__":
+    main()
