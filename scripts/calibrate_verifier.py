@@ -3,9 +3,11 @@
     python scripts/calibrate_verifier.py DATA_ROOT [--split calib] [--max-images 40]
 
 Runs the training-free cascade (``PoseEstimator(models, rough="template")``) from GT visible boxes on a BOP split,
-records each final pose's raw verification score and whether it is right (MSSD < 0.1 d, symmetry-aware), fits
-``score = sigmoid(a * (raw - b))`` by logistic regression, and prints ``(a, b)`` (for ``VerifySettings.calibration``
-/ ``conf/template/default.yaml``) with a reliability table: per score bin, how many poses and how many were right.
+records each final pose's raw verification score and whether it is right (``--target adds``: ADD-S < 0.1 d, the
+pose right up to the part's look-alike rotations, what the image can show; ``--target mssd``: MSSD < 0.1 d, which
+also needs the spin that only a visible set screw or flat decides), fits ``score = sigmoid(a * (raw - b))`` by
+logistic regression, and prints ``(a, b)`` (for ``VerifySettings.calibration`` / ``conf/template/default.yaml``) with
+a reliability table for both targets: per score bin, how many poses and how many were right.
 Use a split that is not the test split (e.g. ``kspecpose generate split=calib seed=2000``).
 """
 
@@ -19,7 +21,7 @@ from tqdm.auto import tqdm
 from kspecpose.coarse import calibrate
 from kspecpose.data.bop import BopDataset
 from kspecpose.geometry import bop_symmetry_step_deg, symmetry_transforms
-from kspecpose.metrics import mssd
+from kspecpose.metrics import add_s, mssd
 from kspecpose.pipeline import PoseEstimator
 
 
@@ -29,11 +31,12 @@ def main() -> None:
     ap.add_argument("--split", default="calib")
     ap.add_argument("--max-images", type=int, default=40)
     ap.add_argument("--min-visib-fract", type=float, default=0.3)
+    ap.add_argument("--target", choices=("adds", "mssd"), default="adds")
     args = ap.parse_args()
     ds = BopDataset(args.data_root, args.split)
     models = ds.models
     est = PoseEstimator(models, rough="template")
-    raw, ok = [], []
+    raw, ok, ok_adds = [], [], []
     for idx in tqdm(range(min(len(ds), args.max_images)), desc="calibrate"):
         sc = ds[idx]
         keep = [g for g in range(sc.num_instances) if int(sc.obj_ids[g]) in models and float(sc.visib_fract[g]) >= args.min_visib_fract]
@@ -46,18 +49,22 @@ def main() -> None:
             m = models[int(ids[j])]
             sR, st = symmetry_transforms(m.symmetries, bop_symmetry_step_deg(0.01))
             e = mssd(res.R[j : j + 1], res.t[j : j + 1], sc.R[g : g + 1].float(), sc.t[g : g + 1].float(), m.sample_points(500), sR, st)
+            ea = add_s(res.R[j : j + 1], res.t[j : j + 1], sc.R[g : g + 1].float(), sc.t[g : g + 1].float(), m.sample_points(500))
             raw.append(float(res.verification.raw[j]))
             ok.append(bool(float(e) < 0.1 * m.diameter))
-    r, y = torch.tensor(raw), torch.tensor(ok)
-    a, b = calibrate(r, y)
-    print(f"{len(r)} poses, {int(y.sum())} right (MSSD < 0.1 d)")
-    print(f"calibration: [{a:.3f}, {b:.4f}]   # VerifySettings.calibration / conf/template/default.yaml verify.calibration")
+            ok_adds.append(bool(float(ea) < 0.1 * m.diameter))
+    r = torch.tensor(raw)
+    targets = {"adds": torch.tensor(ok_adds), "mssd": torch.tensor(ok)}
+    a, b = calibrate(r, targets[args.target])
+    print(f"{len(r)} poses; right: {int(targets['adds'].sum())} by ADD-S < 0.1 d, {int(targets['mssd'].sum())} by MSSD < 0.1 d")
+    print(f"calibration on {args.target}: [{a:.3f}, {b:.4f}]   # VerifySettings.calibration (conf/template/default.yaml verify.calibration)")
     s = torch.sigmoid(a * (r - b))
-    print("| score | poses | right | right % |\n|---|---|---|---|")
+    print("| score | poses | right by ADD-S | right by MSSD |\n|---|---|---|---|")
     for lo in (0.0, 0.2, 0.4, 0.6, 0.8):
         sel = (s >= lo) & (s < lo + 0.2 + (1e-6 if lo == 0.8 else 0))
         n = int(sel.sum())
-        print(f"| {lo:.1f}-{lo + 0.2:.1f} | {n} | {int(y[sel].sum())} | {100.0 * float(y[sel].float().mean()) if n else float('nan'):.0f} |")
+        pct = lambda y: f"{int(y[sel].sum())} ({100.0 * float(y[sel].float().mean()):.0f} %)" if n else "-"  # noqa: E731
+        print(f"| {lo:.1f}-{lo + 0.2:.1f} | {n} | {pct(targets['adds'])} | {pct(targets['mssd'])} |")
 
 
 if __name__ == "__main__":

@@ -43,6 +43,8 @@ class CascadeSettings:
             diameter, :func:`~kspecpose.objects.near_symmetries`).
         coarse_crop: crop side of the first EdgeAlign; coarse_outer, coarse_steps: its schedule.
         crop_sizes: crop sides of the fine EdgeAlign stages, rising; fine_outer, fine_steps: their schedule.
+        max_upsample: a box is aligned only in the crops at most this many times finer than its pixels in the
+            image (the coarse crop always): the rising sizes stop at the image's own resolution.
         align_pad: the alignment crops are ``square_box(box, align_pad)``: one crop per box and stage, so the
             edge maps are computed once and shared by all the box's hypotheses.
     """
@@ -60,6 +62,7 @@ class CascadeSettings:
     fine_outer: int = 2
     fine_steps: int = 15
     align_pad: float = 1.5
+    max_upsample: float = 2.5
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
@@ -217,16 +220,24 @@ class TemplateCascade:
             n_verified.index_add_(0, owner, torch.ones_like(owner))
             return self.verifier(view, owner, ids[owner], R, t)
 
-        def align(refiner: Any, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        def align(refiner: Any, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, limit: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
             # One crop around each box, its edge distance maps shared by all the box's hypotheses.
             S = int(refiner.crop_size)
             cb = square_box(box.to(image.dtype), float(st.align_pad))
             crop = crop_and_resize(image, cb, S)
             valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
+            # A crop far finer than the image only magnifies blur: a box gets the stages up to max_upsample x its pixels.
+            fine_enough = (S <= float(st.max_upsample) * (cb[:, 2] - cb[:, 0]).clamp_min(1.0)) | (not limit)
+            rows = fine_enough[owner].nonzero().flatten()
+            if rows.numel() == 0:
+                return R, t
             dist = refiner.distance_maps(crop, valid=valid)
             K_crop = crop_intrinsics(K.to(cb), cb, S)
-            res = refiner.refine_crop(None, K_crop[owner], ids[owner], R, t, dist=dist[owner])
-            return res.R, res.t
+            o = owner[rows]
+            res = refiner.refine_crop(None, K_crop[o], ids[o], R[rows], t[rows], dist=dist[o])
+            R, t = R.clone(), t.clone()
+            R[rows], t[rows] = res.R, res.t
+            return R, t
 
         def record(name: str, ver: Verification, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> None:
             nonlocal clock
@@ -238,7 +249,7 @@ class TemplateCascade:
             t_iters.append(t[best])
 
         # Coarse alignment of every hypothesis, then keep the best few.
-        R, t = align(self.coarse, R, t, owner)
+        R, t = align(self.coarse, R, t, owner, limit=False)
         ver = verify(R, t, owner)
         record(f"edge_align@{st.coarse_crop}", ver, R, t, owner)
         keep = self._select(ver, owner, B, int(st.n_keep), R, ids[owner])
