@@ -31,8 +31,8 @@ class PoseEstimate:
         R: (3, 3) object-to-camera rotation; t: (3,) translation in mm (BOP ``cam_R_m2c`` / ``cam_t_m2c``).
         score: verification score in [0, 1] of the final pose (:class:`~kspecpose.coarse.PoseVerifier`: image
             edges explained by the model and the model by the image, calibrated as an estimate of the
-            probability that the pose is within 10 % of the diameter); reject poses below a threshold
-            (e.g. 0.5) before grasping.
+            probability that the pose is right up to the part's look-alike rotations, ADD-S < 10 % of the
+            diameter); reject poses below a threshold before grasping (docs/accuracy.md: its reliability).
         detection_score: the detector's score (1.0 for given boxes, unless scores were given).
         box: (4,) the detection box ``(x1, y1, x2, y2)`` in image pixels (pixel centres at integers).
         R_iters: (N + 1, 3, 3) rotation after each stage step: index 0 the rough pose, then one per

@@ -18,7 +18,7 @@ import argparse
 import torch
 from tqdm.auto import tqdm
 
-from kspecpose.coarse import calibrate
+from kspecpose.coarse import calibrate, calibrated
 from kspecpose.data.bop import BopDataset
 from kspecpose.geometry import bop_symmetry_step_deg, symmetry_transforms
 from kspecpose.metrics import add_s, mssd
@@ -58,7 +58,7 @@ def main() -> None:
     a, b = calibrate(r, targets[args.target])
     print(f"{len(r)} poses; right: {int(targets['adds'].sum())} by ADD-S < 0.1 d, {int(targets['mssd'].sum())} by MSSD < 0.1 d")
     print(f"calibration on {args.target}: [{a:.3f}, {b:.4f}]   # VerifySettings.calibration (conf/template/default.yaml verify.calibration)")
-    s = torch.sigmoid(a * (r - b))
+    s = calibrated(r, (a, b))
     print("| score | poses | right by ADD-S | right by MSSD |\n|---|---|---|---|")
     for lo in (0.0, 0.2, 0.4, 0.6, 0.8):
         sel = (s >= lo) & (s < lo + 0.2 + (1e-6 if lo == 0.8 else 0))

@@ -15,5 +15,6 @@ verify:
   weight_forward: 1.0    # model edges explained by image edges
   weight_backward: 1.0   # image edges inside the silhouette explained by the model
   weight_silhouette: 1.0
+  calibration: [4.34, 0.456]  # score = sigmoid(a (raw - b)): scripts/calibrate_verifier.py on a generated calib split
 match: {}
 templates: {}

@@ -11,7 +11,7 @@ matches a crop with its box in one batched gather over all templates::
 
 from kspecpose.coarse.cascade import CascadeResult, CascadeSettings, TemplateCascade
 from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
-from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, calibrate, edge_weight
+from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, calibrate, calibrated, edge_weight
 from kspecpose.coarse.bin_hits import symmetric_rotation_error_deg, within_one_bin
 from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps
 from kspecpose.coarse.matcher import MatchSettings, TemplateMatch, TemplateMatcher, chamfer_scores, ray_rotation
@@ -43,6 +43,7 @@ __all__ = [
     "VerifySettings",
     "VerifyView",
     "calibrate",
+    "calibrated",
     "edge_weight",
     "pose_nms",
     "spin_angles",

@@ -13,9 +13,11 @@ refinement stages compare directly:
   edges yet have the wrong outline).
 
 ``raw = forward^wf * backward^wb * silhouette^ws / (wf + wb + ws)``-th root (a weighted geometric mean,
-in [0, 1]); ``score = sigmoid(a * (raw - b))``, a logistic map whose two numbers are fitted on
-generated data with known poses (``scripts/calibrate_verifier.py``) so that ``score`` estimates the
-probability that the pose is within 10 % of the diameter (MSSD, symmetry-aware).
+in [0, 1]); ``score = sigmoid(a * (raw - b))`` (shifted and scaled to span [0, 1], :func:`calibrated`), a logistic map whose two numbers are fitted on
+generated data with known poses (``scripts/calibrate_verifier.py``, a split apart from the test split) so that
+``score`` estimates the probability that the pose is right up to the part's look-alike rotations (ADD-S within
+10 % of the diameter). It does not know the spin that a hidden set screw leaves open: docs/accuracy.md gives its
+reliability for both ADD-S and MSSD.
 """
 
 from __future__ import annotations
@@ -50,7 +52,8 @@ class VerifySettings:
             backward term (edges on the true contour fall just outside a slightly small render).
         weight_forward, weight_backward, weight_silhouette: exponents of the weighted geometric mean.
         canny_low, canny_high, canny_sigma: kornia Canny settings of the image edges.
-        calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``.
+        calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``; the default was fitted by
+            ``python scripts/calibrate_verifier.py DATA --split calib`` on 106 poses of a generated split (seed 2000).
     """
 
     crop_size: int = 160
@@ -64,7 +67,7 @@ class VerifySettings:
     canny_low: float = 0.1
     canny_high: float = 0.2
     canny_sigma: float = 1.0
-    calibration: tuple[float, float] = (12.0, 0.45)
+    calibration: tuple[float, float] = (4.34, 0.456)
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.crop_size) >= 16, f"VerifySettings.crop_size must be >= 16 px, got {self.crop_size}")
@@ -266,9 +269,21 @@ class PoseVerifier:
         eps = 1e-6
         log_raw = (wf * forward.clamp_min(eps).log() + wb * backward.clamp_min(eps).log() + ws * silhouette.clamp_min(eps).log()) / (wf + wb + ws)
         raw = torch.where(finite, log_raw.exp(), empty)
-        a, b = st.calibration
-        score = torch.where(finite, torch.sigmoid(float(a) * (raw - float(b))), empty)
+        score = torch.where(finite, calibrated(raw, st.calibration), empty)
         return Verification(score, raw, forward * finite, backward * finite, silhouette * finite)
+
+
+def calibrated(raw: torch.Tensor, calibration: tuple[float, float]) -> torch.Tensor:
+    """The score of raw verifications: ``sigmoid(a * (raw - b))``, shifted and scaled so that a pose that explains
+    nothing (``raw = 0``) scores 0 and ``raw = 1`` scores 1.
+
+    Example:
+        >>> [round(x, 3) for x in calibrated(torch.tensor([0.0, 0.456, 1.0]), (4.34, 0.456)).tolist()]
+        [0.0, 0.478, 1.0]
+    """
+    a, b = float(calibration[0]), float(calibration[1])
+    lo, hi = torch.sigmoid(torch.tensor(-a * b)), torch.sigmoid(torch.tensor(a * (1.0 - b)))
+    return ((torch.sigmoid(a * (raw - b)) - lo) / (hi - lo)).clamp(0.0, 1.0)
 
 
 def calibrate(raw: torch.Tensor, correct: torch.Tensor, steps: int = 500) -> tuple[float, float]:
@@ -301,4 +316,4 @@ def calibrate(raw: torch.Tensor, correct: torch.Tensor, steps: int = 500) -> tup
     return float(a.detach()), float(b.detach())
 
 
-__all__ = ["PoseVerifier", "Verification", "VerifySettings", "VerifyView", "calibrate", "edge_weight"]
+__all__ = ["PoseVerifier", "Verification", "VerifySettings", "VerifyView", "calibrate", "calibrated", "edge_weight"]
