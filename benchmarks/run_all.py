@@ -23,6 +23,7 @@ SCRIPTS = [
     ("rough.py", ["--iters", "3", "--warmup", "1"], []),
     ("refine.py", ["--quick"], []),
     ("cascade.py", ["--quick"], []),
+    ("template_cascade.py", ["--quick"], []),
     ("template_matching.py", ["--quick"], []),
 ]
 

@@ -5,8 +5,8 @@ template cache, the cold template build per part, and where the time goes per st
     python benchmarks/template_cascade.py --data-root DIR --images 20 --threads 2
 
 The input is a BOP split's images with their GT visible boxes (instances at least 30 % visible), so the figure is
-the pose work alone; the detector is timed in ``benchmarks/cascade.py``. Make a split with
-``kspecpose generate output_dir=DIR split=test num_scenes=5``.
+the pose work alone; the detector is timed in ``benchmarks/cascade.py``. Without the split, 3 scenes of the built-in
+parts are generated into a temporary folder first (seed 1000, as the test split of ``kspecpose demo``).
 """
 
 from __future__ import annotations
@@ -38,9 +38,14 @@ def main() -> None:
     from kspecpose.data.bop import BopDataset
 
     root = Path(args.data_root)
+    tmp = None
     if not (root / args.split).is_dir():
-        sys.exit(f"template_cascade.py: no split {root / args.split}; make one with "
-                 f"`kspecpose generate output_dir={root} split={args.split} num_scenes=5`")
+        from kspecpose.data.generate import generate_dataset
+
+        tmp = tempfile.TemporaryDirectory()
+        root = Path(tmp.name)
+        print(f"no split {Path(args.data_root) / args.split}: generating 3 scenes x 4 images into {root}")
+        generate_dataset(root, num_scenes=3, images_per_scene=4, split=args.split, seed=1000, progress=False)
     ds = BopDataset(root, args.split)
     models = ds.models
     print(machine_info("cpu"), f"threads {torch.get_num_threads()}")
@@ -69,6 +74,8 @@ def main() -> None:
                 n_obj += 1
     if not per_object:
         sys.exit("template_cascade.py: no instance at least 30 % visible in the images read")
+    if tmp is not None:
+        tmp.cleanup()
     t = torch.tensor(per_object)
     print(f"\n{n_obj} objects in {min(n_img, len(ds))} images, warm cache: mean {t.mean():.3f} s, median {t.median():.3f} s, "
           f"max {t.max():.3f} s per object (target <= 1.0 s on the 2-core CPU)")
