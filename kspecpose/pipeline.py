@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,7 +13,6 @@ import torch
 from kornia.core.check import KORNIA_CHECK
 
 from kspecpose.geometry import crop_and_resize, square_box
-from kspecpose.geometry.camera import check_intrinsics
 
 log = logging.getLogger(__name__)
 
