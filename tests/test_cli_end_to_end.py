@@ -188,3 +188,26 @@ def test_evaluate_split_without_gt_fails_or_predicts_only(trained, tmp_path, cap
     assert kspecpose_main([*common, "predict_only=true", f"output_dir={out}"]) == 0
     assert (out / "results_bop19.csv").read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
     assert not (out / "table.md").exists()
+
+
+def test_evaluate_template_mode_needs_no_checkpoint(trained, tmp_path, monkeypatch):
+    """`mode=template boxes=gt`: the training-free cascade scored like the other modes, steps = its stages."""
+    data, _, _ = trained
+    monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "eval_template"
+    small = ["+template.templates.n_viewpoints=16", "+template.templates.n_inplane=12", "+template.templates.template_size=64",
+             "template.cascade.crop_sizes=[96]", "template.cascade.spin_step_deg=90", "template.verify.crop_size=64"]
+    rc = kspecpose_main(["evaluate", "mode=template", "boxes=gt", f"data_root={data}", "split=test", "checkpoint_dir=null",
+                         "num_points=50", f"output_dir={out}", *small])
+    assert rc == 0
+    table = _rows(out / "table.csv")
+    assert table[-1]["object"] == "mean" and {r["object"] for r in table[:-1]} <= {"nut", "shaft"}
+    for r in table:
+        assert 0.0 <= float(r["ADD-S@0.1d"]) <= 100.0 and 0.0 <= float(r["MSSD@0.1d"]) <= 100.0
+    # template, coarse alignment, spins, one fine size
+    assert {int(r["step"]) for r in _rows(out / "iterations.csv")} == {0, 1, 2, 3}
+    assert "training-free" in (out / "table.md").read_text().splitlines()[0]
+    assert _rows(out / "table_by_size.csv")
+    rc = kspecpose_main(["evaluate", "mode=template", "boxes=detector", f"data_root={data}", "split=test",
+                         f"checkpoint_dir={tmp_path / 'none'}", f"output_dir={tmp_path / 'x'}"])
+    assert rc == 2
