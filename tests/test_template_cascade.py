@@ -139,3 +139,15 @@ def test_guard_drops_a_refinement_that_verifies_worse(parts):
     torch.testing.assert_close(guarded.t, plain.t)
     assert float((unguarded.t - plain.t).norm()) > 14.0 and unguarded.score < guarded.score
     assert guarded.t_iters.shape[0] == plain.t_iters.shape[0] + 1  # the rejected step is still reported
+
+
+@pytest.mark.parametrize("box", [[100.0, 100.0, 105.0, 105.0], [-300.0, -300.0, 20.0, 20.0], [240.0, 240.0, 500.0, 500.0]])
+def test_tiny_or_outside_boxes_give_a_finite_pose_with_a_low_score(parts, box):
+    """A 5-px box, a box mostly off the image, a box on an empty corner: never NaN, never confident."""
+    models, cascade = parts
+    model = next(m for m in models.values() if m.name == "housing")
+    img, _, _ = scene(model, torch.eye(3)[None])
+    image = (img[0].permute(1, 2, 0) * 255).round().to(torch.uint8).numpy()
+    p = PoseEstimator(models, rough=cascade).estimate(image, K, boxes=[box], obj_ids=[model.obj_id])[0]
+    assert torch.isfinite(p.R).all() and torch.isfinite(p.t).all() and float(p.t[2]) > 0
+    assert p.score < 0.3
