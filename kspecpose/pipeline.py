@@ -369,19 +369,20 @@ class PoseEstimator:
         N = b.shape[0]
         Kb = Km[None].expand(N, 3, 3).to(self.device)
         imgs = x[None].expand(N, -1, -1, -1).to(self.device)
-        verified = None
+        start_ver = None
         if isinstance(self.rough, TemplateCascade):
             res = self.rough(imgs, Kb, b.to(self.device), ids.to(self.device))
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
-            verified = res.verification.score
+            start_ver = res.verification
         else:
             R, t = self.rough_poses(x, Km, b, ids)
             R_iters, t_iters = R[None], t[None]
-        view = None
-        if self.refiner is not None or self.edge_refiner is not None:
-            view = self.verifier.view(imgs, Kb, b.to(self.device))
-            before = self.verifier(view, torch.arange(N), ids, R, t) if self.guard else None
-            R_in, t_in = R, t
+        refining = self.refiner is not None or self.edge_refiner is not None
+        view = self.verifier.view(imgs, Kb, b.to(self.device)) if refining or start_ver is None else None
+        if start_ver is None and (self.guard or not refining):
+            # The cascade has verified its own poses; other starts are verified here (score, and the guard's base).
+            start_ver = self.verifier(view, torch.arange(N), ids, R, t)
+        R_in, t_in = R, t
         if self.refiner is not None:
             res = self.refiner(imgs, Kb, ids.to(R.device), R, t)
             R, t = res.R, res.t
@@ -391,19 +392,18 @@ class PoseEstimator:
             R, t = res.R, res.t
             R_iters = torch.cat([R_iters, R[None]])
             t_iters = torch.cat([t_iters, t[None]])
-        if view is not None:
+        if not refining:
+            verified = start_ver.score
+        else:
             after = self.verifier(view, torch.arange(N), ids, R, t)
             verified = after.score
-            if before is not None:
+            if self.guard:
                 # The refiners' own verification guards them: a refined pose that explains the image worse than
                 # its start is dropped for the start (the step is still in R_iters / t_iters).
-                worse = (after.raw < before.raw).to(R.device)
+                worse = (after.raw < start_ver.raw).to(R.device)
                 R = torch.where(worse[:, None, None], R_in, R)
                 t = torch.where(worse[:, None], t_in, t)
-                verified = torch.where(worse, before.score, after.score)
-        elif verified is None:
-            view = self.verifier.view(imgs, Kb, b.to(self.device))
-            verified = self.verifier(view, torch.arange(N), ids, R, t).score
+                verified = torch.where(worse, start_ver.score, after.score)
         elapsed = (time.perf_counter() - start) / N
         bad = ~(torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1))
         if bool(bad.any()):

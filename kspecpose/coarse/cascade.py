@@ -224,13 +224,13 @@ class TemplateCascade:
             # One crop around each box, its edge distance maps shared by all the box's hypotheses.
             S = int(refiner.crop_size)
             cb = square_box(box.to(image.dtype), float(st.align_pad))
-            crop = crop_and_resize(image, cb, S)
-            valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
             # A crop far finer than the image only magnifies blur: a box gets the stages up to max_upsample x its pixels.
             fine_enough = (S <= float(st.max_upsample) * (cb[:, 2] - cb[:, 0]).clamp_min(1.0)) | (not limit)
             rows = fine_enough[owner].nonzero().flatten()
             if rows.numel() == 0:
                 return R, t
+            crop = crop_and_resize(image, cb, S)
+            valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
             dist = refiner.distance_maps(crop, valid=valid)
             K_crop = crop_intrinsics(K.to(cb), cb, S)
             o = owner[rows]
@@ -253,22 +253,23 @@ class TemplateCascade:
         ver = verify(R, t, owner)
         record(f"edge_align@{st.coarse_crop}", ver, R, t, owner)
         keep = self._select(ver, owner, B, int(st.n_keep), R, ids[owner])
-        owner, R, t = owner[keep], R[keep], t[keep]
-        # Spins about the near-symmetry axis of each kept hypothesis.
+        owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
+        # Spins about the near-symmetry axis of each kept hypothesis (the unspun ones keep their verification).
         if float(st.spin_step_deg) > 0:
-            sp_owner, sp_R, sp_t = [owner], [R], [t]
+            angles = spin_angles(float(st.spin_step_deg))[1:]
+            sp_owner, sp_R, sp_t = [], [], []
             for i in range(len(owner)):
                 ax = self.near_axis(int(ids[owner[i]]))
                 if ax is None:
                     continue
-                angles = spin_angles(float(st.spin_step_deg))[1:]
                 Rs, ts = spin_poses(R[i : i + 1], t[i : i + 1], ax[0], ax[1], angles)
                 sp_owner.append(owner[i].expand(len(angles)))
                 sp_R.append(Rs[0])
                 sp_t.append(ts[0])
-            if len(sp_owner) > 1:
-                owner, R, t = torch.cat(sp_owner), torch.cat(sp_R), torch.cat(sp_t)
-                ver = verify(R, t, owner)
+            if sp_owner:
+                spun = torch.cat(sp_owner), torch.cat(sp_R), torch.cat(sp_t)
+                ver = Verification.cat([ver, verify(spun[1], spun[2], spun[0])])
+                owner, R, t = torch.cat([owner, spun[0]]), torch.cat([R, spun[1]]), torch.cat([t, spun[2]])
                 record("spins", ver, R, t, owner)
                 keep = self._select(ver, owner, B, int(st.n_keep), R, ids[owner])
                 owner, R, t = owner[keep], R[keep], t[keep]
@@ -278,7 +279,7 @@ class TemplateCascade:
             ver = verify(R, t, owner)
             record(f"edge_align@{size}", ver, R, t, owner)
         best = self._best(ver, owner, B)
-        final = Verification(*(getattr(ver, f)[best] for f in ("score", "raw", "forward", "backward", "silhouette")))
+        final = ver.select(best)
         return CascadeResult(
             R=R[best], t=t[best], score=final.score, verification=final,
             R_iters=torch.stack(R_iters), t_iters=torch.stack(t_iters), stages=stages, stage_s=stage_s,

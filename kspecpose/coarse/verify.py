@@ -22,6 +22,7 @@ reliability for both ADD-S and MSSD.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -120,6 +121,15 @@ class Verification:
     forward: torch.Tensor
     backward: torch.Tensor
     silhouette: torch.Tensor
+
+    def select(self, rows: torch.Tensor) -> "Verification":
+        """The entries of some hypotheses."""
+        return Verification(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
+
+    @staticmethod
+    def cat(parts: list["Verification"]) -> "Verification":
+        """Several verifications' hypotheses in one, in order."""
+        return Verification(*(torch.cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Verification)))
 
 
 def edge_weight(d: torch.Tensor, tolerance: float) -> torch.Tensor:

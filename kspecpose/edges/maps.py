@@ -192,53 +192,45 @@ def oriented_distance_maps(
         centres = torch.arange(n, device=edges.device, dtype=theta.dtype) * step
         diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
         channels = (on & (diff.abs() <= step * (1.0 + 1e-4))).float()
-    if offsets is not None and channels.device.type == "cpu":
+    if offsets is not None:
         KORNIA_CHECK_SHAPE(offsets, ["B", "2", "H", "W"])
         if theta is None:
             theta = edge_orientation(on.float())
-        dist = _subpixel_distance_transform(channels, offsets, theta)
-    else:
-        dist = _distance_transform(channels)
+    dist = _distance_transform(channels, offsets, theta if offsets is not None else None)
     empty = channels.flatten(2).amax(dim=2) == 0  # (B, n)
     fill = float(H + W) if empty_distance is None else float(empty_distance)
     return torch.where(empty[..., None, None], torch.full_like(dist, fill), dist)
 
 
-def _distance_transform(channels: torch.Tensor) -> torch.Tensor:
-    """(B, C, H, W) binary sources -> Euclidean distance of every pixel to the nearest source, px."""
+def _distance_transform(channels: torch.Tensor, offsets: torch.Tensor | None = None, theta: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, C, H, W) binary sources -> Euclidean distance of every pixel to the nearest source, px.
+
+    With ``offsets`` (B, 2, H, W) and ``theta`` (B, 1, H, W) (CPU only): the distance to the nearest source's
+    sub-pixel line element, the edge point moved by its offset and extended half a pixel either way along the
+    edge's tangent (so that a chain of edge pixels reads as a line).
+    """
     if channels.device.type != "cpu":
         return distance_transform(channels)
     from scipy.ndimage import distance_transform_edt
 
     src = (channels.detach() > 0.5).numpy()
-    out = np.empty(src.shape, dtype=np.float32)
-    for b in range(src.shape[0]):
-        for c in range(src.shape[1]):
-            out[b, c] = distance_transform_edt(~src[b, c]) if src[b, c].any() else 0.0
-    return torch.from_numpy(out).to(channels.dtype)
-
-
-def _subpixel_distance_transform(channels: torch.Tensor, offsets: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-    """Distance of every pixel to its nearest source's sub-pixel line element: the edge point moved by its offset,
-    extended half a pixel either way along the edge's tangent (so that a chain of edge pixels reads as a line)."""
-    from scipy.ndimage import distance_transform_edt
-
-    src = (channels.detach() > 0.5).numpy()
-    off = offsets.detach().float().numpy()
-    th = theta.detach().float().numpy()[:, 0]
     B, C, H, W = src.shape
-    vv, uu = np.mgrid[0:H, 0:W].astype(np.float32)
-    out = np.empty(src.shape, dtype=np.float32)
+    out = np.zeros(src.shape, dtype=np.float32)
+    if offsets is not None:
+        off = offsets.detach().float().numpy()
+        th = theta.detach().float().numpy()[:, 0]
+        vv, uu = np.mgrid[0:H, 0:W].astype(np.float32)
     for b in range(B):
         for c in range(C):
             if not src[b, c].any():
-                out[b, c] = 0.0
+                continue
+            if offsets is None:
+                out[b, c] = distance_transform_edt(~src[b, c])
                 continue
             _, (iy, ix) = distance_transform_edt(~src[b, c], return_indices=True)
-            ex = ix + off[b, 0, iy, ix]
-            ey = iy + off[b, 1, iy, ix]
+            dx = uu - (ix + off[b, 0, iy, ix])
+            dy = vv - (iy + off[b, 1, iy, ix])
             nx, ny = np.cos(th[b, iy, ix]), np.sin(th[b, iy, ix])
-            dx, dy = uu - ex, vv - ey
             dn = dx * nx + dy * ny
             dt = np.maximum(np.abs(dy * nx - dx * ny) - 0.5, 0.0)
             out[b, c] = np.sqrt(dn * dn + dt * dt)
