@@ -15,6 +15,8 @@ boxes: detector          # cascade and template: detector | gt
 predict_only: false      # cascade only: write results_bop19.csv without scoring (splits without scene_gt.json)
 n_iter: null             # refiner iterations (null: the checkpoint's setting)
 edge_align: false        # cascade only: run EdgeAlignRefiner after the refiner
+template_refiner: false  # template only: then run checkpoint_dir/refine.ckpt (iterations.csv: template step 0, then each
+                         # refiner iteration; table.md: the final pose, the refiner's kept only where it verifies better)
 render_backend: torch
 noise:
   rot_sigma: 0.3         # rad

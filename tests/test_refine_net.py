@@ -99,3 +99,20 @@ def test_errors():
         RefineNet.make_input(torch.rand(1, 3, 64, 64), torch.rand(1, 1, 32, 32), torch.rand(1, 1, 64, 64))
     x = RefineNet.make_input(torch.rand(1, 3, 8, 8), torch.rand(1, 1, 8, 8), torch.ones(1, 1, 8, 8, dtype=torch.bool))
     assert x.shape == (1, 5, 8, 8) and x.dtype == torch.float32
+
+
+def test_skip_mask_head_is_full_resolution_and_sees_the_input():
+    net = RefineNet(width=0.125, mask_head="skip")
+    assert net.config["mask_head"] == "skip" and RefineNet(**net.config).mask_head_kind == "skip"
+    x = torch.rand(2, 5, 64, 48, requires_grad=True)
+    out = net(x)
+    assert out.mask_logits.shape == (2, 1, 64, 48)
+    # One output pixel depends on the input pixel under it through the full-resolution skip, not only through the
+    # 1/4 decoder: its gradient is largest at that pixel's neighbourhood.
+    out.mask_logits[0, 0, 30, 20].backward()
+    g = x.grad[0].abs().sum(0)
+    assert g[29:32, 19:22].sum() > 0 and float(g[30, 20]) >= 0.05 * float(g.max())
+    for p in (net.mask_head.at_quarter[0].weight, net.mask_head.at_half[0].weight, net.mask_head.at_full[-1].weight):
+        assert p.grad is not None and p.grad.abs().sum() > 0
+    with pytest.raises(Exception, match="mask_head"):
+        RefineNet(mask_head="half")

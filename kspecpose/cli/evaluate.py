@@ -65,14 +65,23 @@ def run(cfg: DictConfig):
                 raise ValueError(f"boxes: expected gt or detector, got {cfg.boxes!r}")
             if cfg.boxes == "detector" and (ckpt is None or not (ckpt / "detect.ckpt").is_file()):
                 raise FileNotFoundError(f"mode=template boxes=detector needs {ckpt}/detect.ckpt (or boxes=gt)")
+            refine_ckpt = ckpt / "refine.ckpt" if ckpt is not None else None
+            learned = bool(cfg.get("template_refiner", False))
+            if learned and (refine_ckpt is None or not refine_ckpt.is_file()):
+                raise FileNotFoundError(f"mode=template template_refiner=true needs {refine_ckpt} (a trained refiner)")
             est = PoseEstimator.from_checkpoints(
                 detector=(ckpt / "detect.ckpt") if cfg.boxes == "detector" else None,
                 rough="template",
+                refiner=refine_ckpt if learned else None,
                 objects=models,
+                n_iter=cfg.n_iter,
+                render_backend=cfg.render_backend,
                 device=cfg.device,
                 template=OmegaConf.to_container(cfg.template, resolve=True),
             )
             stages = ("GT boxes" if cfg.boxes == "gt" else "detector") + " -> training-free: templates -> EdgeAlign -> spins -> verification"
+            if learned:
+                stages += f" -> refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)} (kept only where it verifies better)"
         else:
             refine_ckpt = ckpt / "refine.ckpt"
             est = PoseEstimator.from_checkpoints(

@@ -4,6 +4,7 @@
 - :mod:`~kspecpose.data.scenes`: synthetic table-top scenes and the on-the-fly :class:`SyntheticScenes` source.
 - :mod:`~kspecpose.data.generate`: :func:`generate_dataset`, writing scenes in the BOP format (resumable).
 - :mod:`~kspecpose.data.samples`: :class:`RoughBatch`, :class:`RefineBatch`, :class:`DetectionBatch` and their datasets.
+- :mod:`~kspecpose.data.init_poses`: :class:`InitMixture` and :class:`PoseErrorSamples`, the refiner's training starts.
 - :mod:`~kspecpose.data.augment`: photometric augmentation through kornia.
 - :mod:`~kspecpose.data.datamodules`: :class:`PoseDataModule`.
 
@@ -14,6 +15,7 @@ from kspecpose.data.augment import PhotometricAugment, seeded_torch_rng
 from kspecpose.data.bop import BopDataset, BopFormatError, SceneImage, load_bop_models
 from kspecpose.data.datamodules import PoseDataModule
 from kspecpose.data.generate import GenerateResult, generate_dataset
+from kspecpose.data.init_poses import InitMixture, PoseErrorSamples
 from kspecpose.data.samples import (
     DetectionBatch,
     DetectionDataset,
@@ -31,8 +33,10 @@ __all__ = [
     "DetectionBatch",
     "DetectionDataset",
     "GenerateResult",
+    "InitMixture",
     "PhotometricAugment",
     "PoseDataModule",
+    "PoseErrorSamples",
     "RefineBatch",
     "RefinePoseDataset",
     "RoughBatch",

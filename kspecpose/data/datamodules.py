@@ -12,6 +12,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 
 from kspecpose.data.augment import PhotometricAugment
 from kspecpose.data.bop import BopDataset, find_models_dir, load_bop_models, resolve_obj_ids
+from kspecpose.data.init_poses import InitMixture, load_init_errors
 from kspecpose.data.samples import DetectionBatch, DetectionDataset, RefineBatch, RefinePoseDataset, RoughBatch, RoughPoseDataset
 from kspecpose.data.scenes import SceneParams, SyntheticScenes, resolve_models
 
@@ -64,6 +65,11 @@ class PoseDataModule(pl.LightningDataModule):
         augment_params: keyword arguments of :class:`~kspecpose.data.augment.PhotometricAugment`.
         n_viewpoints, n_inplane: rough-stage bins.
         rough_crop_pad, refine_crop_pad: crop paddings; jitter_shift, jitter_scale: rough box jitter.
+        init_mixture: weights of the refiner's training starts (``paper``, ``measured``, ``small`` and the
+            ``small_*`` sigmas of :class:`~kspecpose.data.init_poses.InitMixture`); ``None`` = the paper's noise
+            alone. Validation and test always use the paper's noise, so their figures stay comparable.
+        init_errors: a :class:`~kspecpose.data.init_poses.PoseErrorSamples` JSON file for ``measured``, or
+            ``'template'`` for the shipped measurement of the training-free path (``kspecpose/data/init_errors/``).
         render_backend: ``'gl'`` or ``'torch'``.
         seed: base seed (val and test use fixed offsets of it).
 
@@ -109,6 +115,8 @@ class PoseDataModule(pl.LightningDataModule):
         refine_crop_pad: float = 1.5,
         jitter_shift: float = 0.1,
         jitter_scale: float = 0.15,
+        init_mixture: Mapping[str, float] | None = None,
+        init_errors: str | None = None,
         render_backend: str = "gl",
         seed: int = 0,
     ) -> None:
@@ -140,6 +148,10 @@ class PoseDataModule(pl.LightningDataModule):
         self.bins = (int(n_viewpoints), int(n_inplane))
         self.rough_crop_pad, self.refine_crop_pad = float(rough_crop_pad), float(refine_crop_pad)
         self.jitter = (float(jitter_shift), float(jitter_scale))
+        self.init_mixture = InitMixture(**dict(init_mixture)) if init_mixture else None
+        self.init_errors = load_init_errors(init_errors) if init_errors else None
+        if self.init_mixture is not None and self.init_mixture.measured > 0 and self.init_errors is None:
+            raise ValueError("PoseDataModule: init_mixture.measured > 0 needs init_errors=<PoseErrorSamples JSON> or init_errors=template")
         self.render_backend = render_backend
         self.seed = int(seed)
         if source == "synthetic":
@@ -193,6 +205,8 @@ class PoseDataModule(pl.LightningDataModule):
             augment=aug,
             seed=seed,
             render_backend=self.render_backend,
+            init_mixture=self.init_mixture if train else None,
+            init_errors=self.init_errors if train else None,
             **self.noise,
         )
 

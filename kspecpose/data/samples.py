@@ -23,6 +23,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch.utils.data import Dataset
 
 from kspecpose.data.bop import SceneImage
+from kspecpose.data.init_poses import INIT_KINDS, InitMixture, PoseErrorSamples
 from kspecpose.geometry import (
     ViewpointBins,
     canonical_pose,
@@ -447,6 +448,9 @@ class RefinePoseDataset(_StageDataset):
         seed: base seed.
         render_backend: ``'gl'`` or ``'torch'`` (:class:`~kspecpose.render.Renderer`).
         edge_width, sharp_angle_deg: edge rendering settings.
+        init_mixture: where each start comes from (:class:`~kspecpose.data.init_poses.InitMixture`);
+            ``None`` is the paper's noise alone (the sigmas above).
+        init_errors: the measured errors that ``init_mixture.measured`` draws from.
     """
 
     def __init__(
@@ -466,8 +470,16 @@ class RefinePoseDataset(_StageDataset):
         render_backend: str = "gl",
         edge_width: float = 1.0,
         sharp_angle_deg: float = 40.0,
+        init_mixture: InitMixture | None = None,
+        init_errors: PoseErrorSamples | None = None,
     ) -> None:
         KORNIA_CHECK(crop_size >= 8, f"crop_size must be >= 8, got {crop_size}")
+        KORNIA_CHECK(
+            init_mixture is None or init_mixture.measured == 0 or init_errors is not None,
+            "RefinePoseDataset: init_mixture.measured > 0 needs init_errors (measured PoseErrorSamples)",
+        )
+        self.init_mixture = init_mixture
+        self.init_errors = init_errors
         super().__init__(source, models, min_visib_fract, seed, augment)
         self.crop_size = int(crop_size)
         self.crop_pad = float(crop_pad)
@@ -498,6 +510,20 @@ class RefinePoseDataset(_StageDataset):
             )
         return self._renderer
 
+    def _initial_pose(self, R: torch.Tensor, t: torch.Tensor, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        mix = self.init_mixture
+        # The paper's protocol alone draws exactly what it always drew, so existing data sets stay the same.
+        if mix is None or mix.kinds() == ("paper",):
+            return perturb_pose(R, t, rng, **self.noise)
+        kind = INIT_KINDS[int(rng.choice(len(INIT_KINDS), p=mix.probabilities()))]
+        if kind == "measured":
+            assert self.init_errors is not None
+            return self.init_errors.sample(R, t, rng)
+        if kind == "small":
+            small = {"rot_sigma": mix.small_rot_sigma, "xy_sigma": mix.small_xy_sigma, "z_sigma": mix.small_z_sigma}
+            return perturb_pose(R, t, rng, **small, min_depth_ratio=self.noise["min_depth_ratio"])
+        return perturb_pose(R, t, rng, **self.noise)
+
     def __getitem__(self, index: int) -> RefineBatch:
         from kspecpose.render import optical_flow
 
@@ -511,7 +537,7 @@ class RefinePoseDataset(_StageDataset):
         model = self._model(obj_id)
         K = scene.K[None].float()
         R, t = scene.R[g : g + 1].float(), scene.t[g : g + 1].float()
-        R0, t0 = perturb_pose(R, t, rng, **self.noise)
+        R0, t0 = self._initial_pose(R, t, rng)
         box = crop_box_from_pose(t0, K, float(model.diameter), pad=self.crop_pad)
         K_crop = crop_intrinsics(K, box, self.crop_size)
         image = self._augment(crop_and_resize(scene.image[None].float(), box, self.crop_size), index)

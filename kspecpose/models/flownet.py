@@ -43,6 +43,8 @@ class FlowNetOutput:
 
     Attributes:
         features: (B, C6, H/64, W/64) encoder bottleneck (``conv6_1``), the pose head's input.
+        early: (B, C1, H/2, W/2) the first encoder features (``conv1``), for heads that need
+            finer detail than the decoder's 1/4 (the refiner's skip mask head).
         decoder: (B, C2, H/4, W/4) the finest decoder features (``concat2``), the mask head's
             input; ``None`` when the decoder is off.
         flows: flow predictions, finest first: ``[(B, 2, H/4, W/4), (B, 2, H/8, W/8), ...,
@@ -51,6 +53,7 @@ class FlowNetOutput:
     """
 
     features: torch.Tensor
+    early: torch.Tensor | None = None
     decoder: torch.Tensor | None = None
     flows: list[torch.Tensor] | None = None
 
@@ -103,6 +106,7 @@ class FlowNetSimple(nn.Module):
         self.conv6 = _conv(c5, c6, 3, 2, bn)
         self.conv6_1 = _conv(c6, c6, 3, 1, bn)
         self.feature_channels = c6
+        self.early_channels = c1
         self.decoder_channels = 0
         if self.has_decoder:
             self._build_decoder(c2, c3, c4, c5, c6, d5, d4, d3, d2)
@@ -156,13 +160,14 @@ class FlowNetSimple(nn.Module):
         KORNIA_CHECK(
             x.shape[1] == self.in_channels, f"FlowNetSimple: expected {self.in_channels} input channels, got {x.shape[1]}"
         )
-        out2 = self.conv2(self.conv1(x))
+        out1 = self.conv1(x)
+        out2 = self.conv2(out1)
         out3 = self.conv3_1(self.conv3(out2))
         out4 = self.conv4_1(self.conv4(out3))
         out5 = self.conv5_1(self.conv5(out4))
         out6 = self.conv6_1(self.conv6(out5))
         if not self.has_decoder:
-            return FlowNetOutput(features=out6)
+            return FlowNetOutput(features=out6, early=out1)
         pf = self.predict_flow
         flow6 = self.predict_flow6(out6) if pf else None
         cat5 = self._level(out5, out6, flow6, self.deconv5, self.up_flow6 if pf else None)
@@ -173,4 +178,4 @@ class FlowNetSimple(nn.Module):
         flow3 = self.predict_flow3(cat3) if pf else None
         cat2 = self._level(out2, cat3, flow3, self.deconv2, self.up_flow3 if pf else None)
         flows = [self.predict_flow2(cat2), flow3, flow4, flow5, flow6] if pf else None
-        return FlowNetOutput(features=out6, decoder=cat2, flows=flows)
+        return FlowNetOutput(features=out6, early=out1, decoder=cat2, flows=flows)

@@ -8,6 +8,7 @@ the real crop. The flow and mask branches can be switched off for the Table II a
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -22,6 +23,42 @@ from kspecpose.models.flownet import FlowNetSimple
 
 ROT_REPRS = ("axis_angle", "quaternion")
 Z_REPRS = ("log", "scale")
+MASK_HEADS = ("quarter", "skip")
+
+
+class SkipMaskHead(nn.Module):
+    """Mask logits at the crop's own resolution: the decoder's 1/4 features, refined by the first
+    encoder features (1/2) and then the input itself, U-Net style.
+
+    The 1/4 head alone cannot place a boundary better than a few pixels, and a shaft 6 px wide is
+    under two of its cells; the two skip levels give the boundary back the input's detail.
+
+    Args:
+        decoder_channels: channels of the 1/4 decoder features.
+        early_channels: channels of the 1/2 encoder features.
+        in_channels: channels of the network input.
+        hidden: channels of each refinement level.
+
+    Example:
+        >>> head = SkipMaskHead(26, 8, 5, 8)
+        >>> head(torch.rand(2, 26, 16, 16), torch.rand(2, 8, 32, 32), torch.rand(2, 5, 64, 64)).shape
+        torch.Size([2, 1, 64, 64])
+    """
+
+    def __init__(self, decoder_channels: int, early_channels: int, in_channels: int, hidden: int) -> None:
+        super().__init__()
+        act = functools.partial(nn.LeakyReLU, 0.1, inplace=True)
+        self.at_quarter = nn.Sequential(nn.Conv2d(decoder_channels, hidden, 3, 1, 1), act())
+        self.at_half = nn.Sequential(nn.Conv2d(hidden + early_channels, hidden, 3, 1, 1), act())
+        self.at_full = nn.Sequential(nn.Conv2d(hidden + in_channels, hidden, 3, 1, 1), act(), nn.Conv2d(hidden, 1, 1))
+
+    def forward(self, decoder: torch.Tensor, early: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """(B, Cd, H/4, W/4), (B, Ce, H/2, W/2), (B, Cin, H, W) -> (B, 1, H, W) logits."""
+        y = self.at_quarter(decoder)
+        y = F.interpolate(y, size=early.shape[-2:], mode="bilinear", align_corners=False)
+        y = self.at_half(torch.cat([y, early], dim=1))
+        y = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return self.at_full(torch.cat([y, x], dim=1))
 
 
 @dataclass
@@ -93,6 +130,8 @@ class RefineNet(nn.Module):
             the refiner's flows are tens of pixels, and at 20 Adam's first steps throw the predictions
             to hundreds of pixels, so the default is 1.
         pose_hidden: width of the two fully connected pose layers (DeepIM: 256).
+        mask_head: ``'quarter'`` (FlowNetS's finest decoder level, 1/4, upsampled bilinearly) or
+            ``'skip'`` (:class:`SkipMaskHead`: refined at 1/2 and full resolution by skip connections).
         pose_pool: the bottleneck is average-pooled to ``pose_pool x pose_pool`` before the
             fully connected layers (4 x 4 is the bottleneck's own size at 240 x 240), so any crop
             size works.
@@ -123,10 +162,12 @@ class RefineNet(nn.Module):
         flow_scale: float = 1.0,
         pose_hidden: int = 256,
         pose_pool: int = 4,
+        mask_head: str = "quarter",
     ) -> None:
         super().__init__()
         KORNIA_CHECK(rot_repr in ROT_REPRS, f"RefineNet: rot_repr must be one of {ROT_REPRS}, got {rot_repr!r}")
         KORNIA_CHECK(z_repr in Z_REPRS, f"RefineNet: z_repr must be one of {Z_REPRS}, got {z_repr!r}")
+        KORNIA_CHECK(mask_head in MASK_HEADS, f"RefineNet: mask_head must be one of {MASK_HEADS}, got {mask_head!r}")
         KORNIA_CHECK(int(pose_pool) >= 1 and int(pose_hidden) >= 1, "RefineNet: pose_pool and pose_hidden must be >= 1")
         self.config = {
             "in_channels": int(in_channels),
@@ -139,6 +180,7 @@ class RefineNet(nn.Module):
             "flow_scale": float(flow_scale),
             "pose_hidden": int(pose_hidden),
             "pose_pool": int(pose_pool),
+            "mask_head": mask_head,
         }
         self.use_flow = bool(use_flow)
         self.use_mask = bool(use_mask)
@@ -167,9 +209,13 @@ class RefineNet(nn.Module):
         if self.use_mask:
             c2 = self.backbone.decoder_channels
             hidden = max(8, round(32 * width))
-            self.mask_head = nn.Sequential(
-                nn.Conv2d(c2, hidden, 3, 1, 1), nn.LeakyReLU(0.1, inplace=True), nn.Conv2d(hidden, 1, 1)
-            )
+            self.mask_head_kind = mask_head
+            if mask_head == "skip":
+                self.mask_head: nn.Module = SkipMaskHead(c2, self.backbone.early_channels, int(in_channels), hidden)
+            else:
+                self.mask_head = nn.Sequential(
+                    nn.Conv2d(c2, hidden, 3, 1, 1), nn.LeakyReLU(0.1, inplace=True), nn.Conv2d(hidden, 1, 1)
+                )
 
     @staticmethod
     def make_input(image: torch.Tensor, edges: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -204,7 +250,8 @@ class RefineNet(nn.Module):
         """
         KORNIA_CHECK_SHAPE(x, ["B", "C", "H", "W"])
         h, w = int(x.shape[2]), int(x.shape[3])
-        feats = self.backbone(x - 0.5)
+        xc = x - 0.5
+        feats = self.backbone(xc)
         z = self.pose_fc(self.pose_pool(feats.features).flatten(1))
         rot = self.fc_rot(z)
         if self.rot_repr == "quaternion":
@@ -218,7 +265,10 @@ class RefineNet(nn.Module):
         flow = [f * self.flow_scale for f in feats.flows] if self.use_flow and feats.flows is not None else None
         mask_logits = None
         if self.use_mask:
-            mask_logits = F.interpolate(self.mask_head(feats.decoder), size=(h, w), mode="bilinear", align_corners=False)
+            if self.mask_head_kind == "skip":
+                mask_logits = self.mask_head(feats.decoder, feats.early, xc)
+            else:
+                mask_logits = F.interpolate(self.mask_head(feats.decoder), size=(h, w), mode="bilinear", align_corners=False)
         return RefineOutput(
             d_rot=rot, d_xy=d_xy, d_z=d_z, flow=flow, mask_logits=mask_logits, crop_size=(h, w), rot_repr=self.rot_repr
         )
