@@ -14,6 +14,9 @@ train_overrides:
   rough: []
   refine: []
 evaluate_images: 16
+# Extra overrides of every `kspecpose generate` (e.g. [width=320,height=240]) and `kspecpose evaluate` call.
+generate_overrides: []
+evaluate_overrides: []
 template_table: true      # also print `evaluate mode=template boxes=gt` (the training-free cascade) beside the cascade
 output_dir: outputs/demo
 seed: 0

@@ -12,16 +12,22 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from omegaconf import DictConfig, OmegaConf
+
+if TYPE_CHECKING:
+    from kspecpose.training import TrainResult
 
 log = logging.getLogger("kspecpose.demo")
 
 
-def _generate(cfg: DictConfig) -> None:
+def generate_splits(cfg: DictConfig) -> list:
+    """Generate (or complete) the train and test splits under ``cfg.data_root``; returns each split's result."""
     from kspecpose.cli.generate import compose as compose_generate
     from kspecpose.cli.generate import run as run_generate
 
+    results = []
     for split, scenes, seed in (("train", cfg.train_scenes, cfg.seed), ("test", cfg.test_scenes, cfg.seed + 1000)):
         g = compose_generate(
             [
@@ -31,19 +37,27 @@ def _generate(cfg: DictConfig) -> None:
                 f"images_per_scene={cfg.images_per_scene}",
                 f"seed={seed}",
                 f"num_workers={cfg.num_workers}",
+                *[str(o) for o in cfg.get("generate_overrides", [])],
             ]
         )
         res = run_generate(g)
         print(f"[demo] {split}: {res.num_scenes} scenes, {res.images} images ({res.generated} scenes new) in {res.seconds:.0f} s")
+        results.append(res)
+    return results
 
 
-def _train(cfg: DictConfig, stage: str) -> Path:
-    from kspecpose.training import compose_config, train
+def train_stage(cfg: DictConfig, stage: str, extra: list[str] | None = None) -> TrainResult:
+    """Train one stage on the generated train split into ``checkpoint_dir/<stage>.ckpt`` (kept if it exists).
+
+    ``extra`` overrides come after the config's ``train_overrides[stage]``. A kept checkpoint gives a result with no
+    metrics.
+    """
+    from kspecpose.training import TrainResult, compose_config, train
 
     ckpt = Path(cfg.checkpoint_dir) / f"{stage}.ckpt"
     if ckpt.is_file():
         print(f"[demo] {ckpt} exists: skipping stage {stage} (delete it to retrain)")
-        return ckpt
+        return TrainResult(checkpoint=ckpt)
     over = [
         f"stage={stage}",
         f"experiment={cfg.experiment}",
@@ -54,15 +68,17 @@ def _train(cfg: DictConfig, stage: str) -> Path:
         "ckpt_path=last",
         f"seed={cfg.seed}",
         *[str(o) for o in cfg.train_overrides.get(stage, [])],
+        *(extra or []),
     ]
     start = time.perf_counter()
     result = train(compose_config(over))
     shown = {k: round(v, 3) for k, v in sorted(result.metrics.items()) if k.startswith("val/")}
     print(f"[demo] stage {stage}: {time.perf_counter() - start:.0f} s, {shown}")
-    return ckpt
+    return result
 
 
-def _evaluate(cfg: DictConfig, mode: str = "cascade", boxes: str = "detector") -> Path:
+def evaluate_mode(cfg: DictConfig, mode: str = "cascade", boxes: str = "detector") -> Path:
+    """``kspecpose evaluate`` on the test split into ``output_dir/eval/<mode>[_gt_boxes]/``; returns that folder."""
     from kspecpose.cli.evaluate import run as run_evaluate
     from kspecpose.training import compose_config
 
@@ -77,7 +93,9 @@ def _evaluate(cfg: DictConfig, mode: str = "cascade", boxes: str = "detector") -
             f"checkpoint_dir={cfg.checkpoint_dir}",
             f"max_images={cfg.evaluate_images}",
             f"output_dir={out}",
-            f"title=kspecpose demo: mode={mode} boxes={boxes}",
+            # Quoted: an unquoted '=' in a value is an override parse error.
+            f"title='kspecpose demo: mode={mode} boxes={boxes}'",
+            *[str(o) for o in cfg.get("evaluate_overrides", [])],
         ],
         config_name="evaluate",
     )
@@ -87,7 +105,8 @@ def _evaluate(cfg: DictConfig, mode: str = "cascade", boxes: str = "detector") -
     return out
 
 
-def _overlay(cfg: DictConfig) -> Path:
+def draw_overlay(cfg: DictConfig) -> Path:
+    """The cascade's poses on the first test image, drawn into ``output_dir/overlay.png``."""
     import numpy as np
     from PIL import Image
 
@@ -112,14 +131,14 @@ def _overlay(cfg: DictConfig) -> Path:
 
 def run(cfg: DictConfig) -> None:
     start = time.perf_counter()
-    _generate(cfg)
+    generate_splits(cfg)
     for stage in cfg.stages:
-        _train(cfg, str(stage))
-    table = _evaluate(cfg)
+        train_stage(cfg, str(stage))
+    table = evaluate_mode(cfg)
     # Beside the learned cascade (far from trained on a CPU budget), the training-free cascade on the same images:
     # what a CPU user can rely on today.
-    template = _evaluate(cfg, "template", "gt") if cfg.template_table else None
-    overlay = _overlay(cfg)
+    template = evaluate_mode(cfg, "template", "gt") if cfg.template_table else None
+    overlay = draw_overlay(cfg)
     print(f"[demo] done in {(time.perf_counter() - start) / 60:.1f} min: table {table / 'table.md'}"
           + (f", training-free {template / 'table.md'}" if template else "") + f", overlay {overlay}")
 
