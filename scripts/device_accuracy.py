@@ -78,6 +78,17 @@ def stage_budget(cfg: Any, stage: str, elapsed_s: float, remaining: list[str]) -
     return int(max(float(cfg.min_stage_s), want * scale))
 
 
+def train_extra(cfg: Any, stage: str, budget_s: int) -> list[str]:
+    """A stage's overrides after ``train_overrides[stage]``: the common ones, the renderer, the budget and, when the
+    stage it starts from has its checkpoint, ``model.init_checkpoint``."""
+    extra = [str(o) for o in cfg.common_train_overrides]
+    extra += [f"data.render_backend={cfg.render_backend}", f"+trainer.max_time='{max_time(budget_s)}'"]
+    src = cfg.init_from.get(stage)
+    if src and (Path(cfg.checkpoint_dir) / f"{src}.ckpt").is_file():
+        extra.append(f"model.init_checkpoint={Path(cfg.checkpoint_dir) / f'{src}.ckpt'}")
+    return extra
+
+
 def latest_metrics_csv(run_dir: Path) -> Path | None:
     """The newest CSVLogger ``metrics.csv`` under ``run_dir/csv/version_*/`` (a resumed run writes a new version)."""
     found = sorted((run_dir / "csv").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[-1]))
@@ -268,13 +279,10 @@ def run(out_dir: Path, overrides: list[str], tiny: bool, started_at: float, inst
         budget = stage_budget(cfg, stage, rec.elapsed(), stages[i:])
         st = StageRecord(stage, budget)
         rec.stages.append(st)
-        extra = [*cfg.common_train_overrides, f"data.render_backend={cfg.render_backend}", f"+trainer.max_time='{max_time(budget)}'"]
-        src = cfg.init_from.get(stage)
-        if src and (Path(cfg.checkpoint_dir) / f"{src}.ckpt").is_file():
-            extra.append(f"model.init_checkpoint={Path(cfg.checkpoint_dir) / f'{src}.ckpt'}")
+        extra = train_extra(cfg, stage, budget)
 
         def train(stage: str = stage, st: StageRecord = st, extra: list[str] = extra) -> str:
-            res = demo.train_stage(cfg, stage, [str(e) for e in extra])
+            res = demo.train_stage(cfg, stage, extra)
             st.metrics = dict(res.metrics)
             log = latest_metrics_csv(Path(cfg.output_dir) / "runs" / stage)
             if log is not None:

@@ -82,3 +82,28 @@ def test_tiny_run_writes_summary_tables_and_figures(tmp_path):
         line = next(ln for ln in summary.splitlines() if ln.startswith(f"| {stage} |"))
         assert metric in line
     assert (out / "loss_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_paper_stages_compose_and_build_their_trainers(tmp_path):
+    """Each stage's overrides at the paper's sizes compose, and its trainer and callbacks instantiate (no GPU needed)."""
+    import hydra
+
+    from kspecpose.cli import demo
+    from kspecpose.training import _instantiate_dict, compose_config
+
+    drv = _driver()
+    cfg = drv.compose([f"work_dir={tmp_path}", "render_backend=torch"], tiny=False)
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "refine_pretrain.ckpt").write_bytes(b"")
+    for stage in cfg.stages:
+        c = compose_config(demo.stage_overrides(cfg, stage, drv.train_extra(cfg, stage, 75)))
+        assert c.stage_name == stage and c.data.crop_size == 240 and c.data.num_workers == 12
+        assert c.trainer.max_time == "00:00:01:15" and c.data.root == str(tmp_path / "data")
+        callbacks = _instantiate_dict(c.callbacks)
+        trainer = hydra.utils.instantiate(c.trainer, callbacks=callbacks, logger=False)
+        assert not trainer.progress_bar_callback
+        if stage == "rough":
+            assert c.model.net.backbone == "resnet34"
+        if stage.startswith("refine"):
+            assert c.model.net.width == 1.0 and c.model.gate_threshold == 0.85
+        assert (c.model.get("init_checkpoint") == str(tmp_path / "checkpoints" / "refine_pretrain.ckpt")) == (stage == "refine")

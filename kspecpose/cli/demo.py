@@ -58,7 +58,16 @@ def train_stage(cfg: DictConfig, stage: str, extra: list[str] | None = None) -> 
     if ckpt.is_file():
         print(f"[demo] {ckpt} exists: skipping stage {stage} (delete it to retrain)")
         return TrainResult(checkpoint=ckpt)
-    over = [
+    start = time.perf_counter()
+    result = train(compose_config(stage_overrides(cfg, stage, extra)))
+    shown = {k: round(v, 3) for k, v in sorted(result.metrics.items()) if k.startswith("val/")}
+    print(f"[demo] stage {stage}: {time.perf_counter() - start:.0f} s, {shown}")
+    return result
+
+
+def stage_overrides(cfg: DictConfig, stage: str, extra: list[str] | None = None) -> list[str]:
+    """The ``train.py`` overrides of :func:`train_stage`: the stage on the generated train split, then ``extra``."""
+    return [
         f"stage={stage}",
         f"experiment={cfg.experiment}",
         "data=bop",
@@ -70,11 +79,6 @@ def train_stage(cfg: DictConfig, stage: str, extra: list[str] | None = None) -> 
         *[str(o) for o in cfg.train_overrides.get(stage, [])],
         *(extra or []),
     ]
-    start = time.perf_counter()
-    result = train(compose_config(over))
-    shown = {k: round(v, 3) for k, v in sorted(result.metrics.items()) if k.startswith("val/")}
-    print(f"[demo] stage {stage}: {time.perf_counter() - start:.0f} s, {shown}")
-    return result
 
 
 def evaluate_mode(cfg: DictConfig, mode: str = "cascade", boxes: str = "detector") -> Path:
