@@ -17,6 +17,7 @@ import argparse
 import csv
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -152,6 +153,17 @@ def device_name() -> str:
     return f"CPU, {os.cpu_count()} cores (torch {torch.__version__}; no GPU)"
 
 
+def shown_metric(key: str) -> bool:
+    """Whether the summary shows a logged metric: the validation means and the refiner's phase, not the per-object
+    (``/obj_05``) or per-iteration (``_it2``) copies.
+
+    Example:
+        >>> [shown_metric(k) for k in ("val/add_0.1d", "val/add_0.1d/obj_05", "val/add_0.1d_it2", "train/phase")]
+        [True, False, False, True]
+    """
+    return key == "train/phase" or (key.startswith("val/") and "/obj_" not in key and re.search(r"_it\d+$", key) is None)
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
@@ -220,7 +232,7 @@ class DeviceRun:
             "|---|---|---|---|---|",
         ]
         for st in self.stages:
-            shown = ", ".join(f"{k} {_fmt(v)}" for k, v in sorted(st.metrics.items()) if k.startswith("val/"))
+            shown = ", ".join(f"{k} {_fmt(v)}" for k, v in sorted(st.metrics.items()) if shown_metric(k))
             lines.append(f"| {st.stage} | {st.budget_s} | {st.steps if st.steps is not None else '-'} | "
                          f"{st.epochs if st.epochs is not None else '-'} | {shown or '-'} |")
         for name, md in self.tables.items():
