@@ -386,7 +386,9 @@ class PoseEstimator:
         if self.refiner is not None:
             res = self.refiner(imgs, Kb, ids.to(R.device), R, t)
             R, t = res.R, res.t
-            R_iters, t_iters = res.R_iters, res.t_iters
+            # The refiner's step 0 is the pose it was given, the last of the coarse stage's steps.
+            R_iters = torch.cat([R_iters, res.R_iters[1:].to(R_iters)])
+            t_iters = torch.cat([t_iters, res.t_iters[1:].to(t_iters)])
         if self.edge_refiner is not None:
             res = self.edge_refiner(imgs, Kb, ids.to(R.device), R, t)
             R, t = res.R, res.t

@@ -16,9 +16,6 @@ split, seed 2000, never from the test split):
 from __future__ import annotations
 
 import argparse
-import csv
-from collections import defaultdict
-
 import numpy as np
 import torch
 
@@ -26,6 +23,7 @@ import torch
 def main(argv: list[str] | None = None) -> None:
     from kspecpose.data import BopDataset, PoseErrorSamples, load_bop_models
     from kspecpose.data.bop import find_models_dir
+    from kspecpose.evaluation.starts import match_to_instances, read_bop19_csv
     from kspecpose.lit.object_tensors import ObjectTensors, symmetric_rotation_error_deg
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -37,12 +35,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--max_te_rel", type=float, default=0.5, help="estimates further than this x depth from every GT are not matched")
     a = ap.parse_args(argv)
 
-    est: dict[tuple[int, int], list[tuple[int, torch.Tensor, torch.Tensor]]] = defaultdict(list)
-    with open(a.results) as f:
-        for row in csv.DictReader(f):
-            R = torch.tensor([float(v) for v in row["R"].split()]).reshape(3, 3)
-            t = torch.tensor([float(v) for v in row["t"].split()])
-            est[(int(row["scene_id"]), int(row["im_id"]))].append((int(row["obj_id"]), R, t))
+    est = read_bop19_csv(a.results)
     if not est:
         raise SystemExit(f"{a.results}: no estimates")
     models = load_bop_models(find_models_dir(a.data_root))
@@ -51,20 +44,12 @@ def main(argv: list[str] | None = None) -> None:
     R_est, t_est, R_ref, t_ref = [], [], [], []
     for i in range(len(ds)):
         scene = ds[i]
-        used: set[int] = set()
-        for obj_id, R, t in est.get((scene.scene_id, scene.im_id), []):
-            cands = [g for g in range(scene.num_instances) if int(scene.obj_ids[g]) == obj_id and g not in used]
-            if not cands:
-                continue
-            d = torch.stack([(scene.t[g] - t).norm() for g in cands])
-            g = cands[int(d.argmin())]
-            if float(d.min()) > a.max_te_rel * float(scene.t[g, 2]):
-                continue
-            used.add(g)
-            rows = objs.rows(torch.tensor([obj_id]))
-            _, best = symmetric_rotation_error_deg(R[None], scene.R[g][None].float(), objs.sym_R[rows], objs.sym_mask[rows])
+        matched = match_to_instances(est.get((scene.scene_id, scene.im_id), []), scene.obj_ids, scene.t, a.max_te_rel)
+        for g, e in sorted(matched.items()):
+            rows = objs.rows(torch.tensor([e.obj_id]))
+            _, best = symmetric_rotation_error_deg(e.R[None], scene.R[g][None].float(), objs.sym_R[rows], objs.sym_mask[rows])
             S_R, S_t = objs.sym_R[rows, best][0], objs.sym_t[rows, best][0]
-            R_est.append(R), t_est.append(t)
+            R_est.append(e.R), t_est.append(e.t)
             R_ref.append(scene.R[g].float() @ S_R), t_ref.append(scene.R[g].float() @ S_t + scene.t[g].float())
     if not R_est:
         raise SystemExit(f"{a.results}: no estimate matched a GT instance of {a.data_root}/{a.split}")

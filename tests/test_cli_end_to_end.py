@@ -211,3 +211,57 @@ def test_evaluate_template_mode_needs_no_checkpoint(trained, tmp_path, monkeypat
     rc = kspecpose_main(["evaluate", "mode=template", "boxes=detector", f"data_root={data}", "split=test",
                          f"checkpoint_dir={tmp_path / 'none'}", f"output_dir={tmp_path / 'x'}"])
     assert rc == 2
+
+
+def test_refiner_after_the_template_path_and_from_its_poses(trained, tmp_path, monkeypatch):
+    """`mode=template template_refiner=true`, and the convergence study's starts: the template path's own poses."""
+    import torch
+
+    from kspecpose.coarse import PoseVerifier, VerifySettings
+    from kspecpose.data import BopDataset
+    from kspecpose.evaluation.runner import evaluate_noisy_init
+    from kspecpose.evaluation.starts import starts_from_results
+    from kspecpose.lit import RefinerModule
+
+    data, ckpt, _ = trained
+    monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path / "cache"))
+    small = ["+template.templates.n_viewpoints=16", "+template.templates.n_inplane=12", "+template.templates.template_size=64",
+             "template.cascade.crop_sizes=[96]", "template.cascade.spin_step_deg=90", "template.verify.crop_size=64"]
+    out = tmp_path / "tr"
+    rc = kspecpose_main(["evaluate", "mode=template", "boxes=gt", "template_refiner=true", "n_iter=2", f"data_root={data}",
+                         "split=test", f"checkpoint_dir={ckpt}", "num_points=50", f"output_dir={out}", *small])
+    assert rc == 0
+    # the template's 4 stages, then 2 refiner iterations
+    assert {int(r["step"]) for r in _rows(out / "iterations.csv")} == set(range(6))
+    assert "refiner x2" in (out / "table.md").read_text().splitlines()[0]
+    rc = kspecpose_main(["evaluate", "mode=template", "boxes=gt", "template_refiner=true", f"data_root={data}", "split=test",
+                         f"checkpoint_dir={tmp_path / 'none'}", f"output_dir={tmp_path / 'y'}", *small])
+    assert rc == 2
+
+    ds = BopDataset(data, "test")
+    module = RefinerModule.load_from_checkpoint(str(ckpt / "refine.ckpt"), map_location="cpu", objects=ds.models)
+    refiner = module.make_refiner(n_iter=2, render_backend="torch")
+    starts = starts_from_results(out / "results_bop19.csv")
+    tables = evaluate_noisy_init(refiner, ds, ds.models, starts=starts, verifier=PoseVerifier(ds.models, VerifySettings(crop_size=64)),
+                                 min_visib_fract=0.3, num_points=50, progress=False)
+    per = {(int(r["obj_id"]), int(r["scene_id"]), int(r["im_id"])): r for r in _rows(out / "per_instance.csv") if int(r["step"]) == 0}
+    n = 0
+    for obj_id, e in tables.items():
+        assert e.num_steps == 4  # the start, 2 iterations, the guarded pose
+        assert e.at_step(0).num_steps == 1 and e.at_step(-1).num_steps == 4
+        for i in range(e.num_instances):
+            n += 1
+            assert (obj_id, int(e.scene_id[i]), int(e.im_id[i])) in per
+            assert torch.isfinite(e.add[:, i]).all()
+    assert n > 0
+
+
+def test_refine_convergence_script_reads_a_checkpoint(trained, tmp_path):
+    data, ckpt, root = trained
+    out = tmp_path / "conv"
+    r = subprocess.run([sys.executable, "scripts/refine_convergence.py", "--run_dir", str(root / "runs" / "refine"), "--checkpoints",
+                        str(ckpt / "refine.ckpt"), "--data_root", str(data), "--split", "test", "--out", str(out), "--mask_crops", "4"],
+                       capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = _rows(out / "convergence.csv")
+    assert rows and 0.0 <= float(rows[0]["mask_iou"]) <= 1.0

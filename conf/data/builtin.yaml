@@ -19,6 +19,12 @@ xy_sigma: 10.0
 z_sigma: 80.0
 min_depth_ratio: 0.5
 max_depth_ratio: null
+# Where the refiner's training starts come from (kspecpose.data.InitMixture): the noise above, the training-free path's
+# measured errors (init_errors: template, shipped; or a JSON from scripts/measure_init_errors.py), and small nudges
+# (small_rot_sigma rad, small_xy_sigma / small_z_sigma mm) so that a close pose is seen to stay close. Validation and
+# test use the noise above alone. experiment=paper keeps the paper's noise alone.
+init_mixture: {paper: 0.5, measured: 0.3, small: 0.2}
+init_errors: template
 min_visib_fract: 0.3
 detect_min_visib_fract: 0.1
 augment: true

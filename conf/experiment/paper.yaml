@@ -11,3 +11,4 @@ data:
   rot_sigma: 0.3
   xy_sigma: 10.0
   z_sigma: 80.0
+  init_mixture: null     # the paper's noisy-init protocol alone (Table III)

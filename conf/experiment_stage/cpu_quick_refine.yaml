@@ -4,12 +4,11 @@ model:
     width: 0.25
     pose_hidden: 128
   optimizer:
-    lr: 5.0e-4
+    lr: 1.0e-3
   n_iter_train: 2
   n_iter_test: 4
   n_metric_points: 300
-  # The paper gates at 0.85; a few CPU epochs rarely reach it, so cpu_quick opens the pose phase earlier.
-  gate_threshold: 0.6
+  gate_threshold: 0.85      # the paper's gate
 loss:
   n_points: 500
 trainer:

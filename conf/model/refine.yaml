@@ -13,6 +13,9 @@ net:
   flow_scale: 1.0         # flow head unit, px (FlowNetS: 20; see RefineNet)
   pose_hidden: 256
   pose_pool: 4
+  # skip: the mask at the crop's resolution through skip connections (measured better than FlowNetS's 1/4 decoder
+  # level, docs/accuracy.md "Why the mask IoU stopped near 0.45"); quarter: that 1/4 level upsampled
+  mask_head: skip
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true

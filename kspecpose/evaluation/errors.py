@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -73,6 +74,15 @@ class InstanceErrors:
             box_side=torch.cat([p.sides() for p in parts]),
             symmetries=parts[0].symmetries,
         )
+
+    def at_step(self, step: int) -> "InstanceErrors":
+        """The errors as if the stages had stopped after ``step`` (0: the first pose; -1: the final one), e.g. to
+        report a refiner's before and after from one run. ``R``, ``t`` stay the final estimates."""
+        T = self.num_steps
+        k = int(step) % T if -T <= int(step) < T else None
+        if k is None:
+            raise IndexError(f"InstanceErrors.at_step: step {step} out of range for {T} steps")
+        return dataclasses.replace(self, **{n: getattr(self, n)[: k + 1] for n in ("add", "add_s", "mssd", "mspd", "re_deg", "te")})
 
     def sides(self) -> torch.Tensor:
         """(I,) :attr:`box_side`, NaN where it was not recorded."""

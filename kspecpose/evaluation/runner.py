@@ -191,6 +191,20 @@ def evaluate_cascade(
     return CascadeEvaluation(group_by_object(parts), images)
 
 
+def _guarded(
+    verifier: Any, images: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, ids: torch.Tensor, R_iters: torch.Tensor, t_iters: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Append the guarded pose: the last iteration where it verifies better than the start, else the start."""
+    view = verifier.view(images, K, boxes.float())
+    idx = torch.arange(images.shape[0])
+    before = verifier(view, idx, ids, R_iters[0], t_iters[0]).raw
+    after = verifier(view, idx, ids, R_iters[-1], t_iters[-1]).raw
+    worse = after < before
+    R = torch.where(worse[:, None, None], R_iters[0], R_iters[-1])
+    t = torch.where(worse[:, None], t_iters[0], t_iters[-1])
+    return torch.cat([R_iters, R[None]]), torch.cat([t_iters, t[None]])
+
+
 def _box_side(scene: Any, g: int) -> torch.Tensor:
     if scene.bbox_visib is None:
         return torch.tensor([float("nan")])
@@ -205,12 +219,14 @@ def evaluate_noisy_init(
     *,
     noise: NoiseProtocol | None = None,
     seed: int = 0,
+    starts: Callable[[Any, list[int]], tuple[torch.Tensor, torch.Tensor, list[int]]] | None = None,
+    verifier: Any | None = None,
     max_images: int | None = None,
     min_visib_fract: float = 0.3,
     num_points: int = 1000,
     progress: bool = True,
 ) -> ObjectErrorTables:
-    """Score a refiner from GT + noise starts (the paper's ablation protocol, §V-C).
+    """Score a refiner from GT + noise starts (the paper's ablation protocol, §V-C), or from given starts.
 
     Args:
         refine: ``refine(image (B,3,H,W), K (B,3,3), obj_ids (B,), R (B,3,3), t (B,3)) -> RefinerResult``
@@ -218,9 +234,14 @@ def evaluate_noisy_init(
         dataset: a BOP dataset of ``SceneImage`` items.
         noise: the noise protocol (default: the paper's 0.3 rad, 10 mm, 80 mm).
         seed: noise seed; the noise of instance ``g`` of image ``idx`` depends only on ``(seed, idx, g)``.
+        starts: instead of GT + noise, ``starts(scene, keep) -> (R0 (B,3,3), t0 (B,3), kept)`` for the scored
+            instances ``keep`` (e.g. :func:`~kspecpose.evaluation.starts.starts_from_results`, the poses of an
+            earlier stage); instances it leaves out of ``kept`` are not scored.
+        verifier: a :class:`~kspecpose.coarse.PoseVerifier`; then one more step keeps each refined pose only where
+            it verifies better than its start, in the GT visible box (what ``PoseEstimator(guard=True)`` does).
 
     Returns:
-        per-object :class:`InstanceErrors`; step 0 is the noisy start.
+        per-object :class:`InstanceErrors`; step 0 is the start, then each refiner iteration (and the guarded pose).
 
     Raises:
         BopFormatError: the split has no ``scene_gt.json`` (or ``scene_gt_info.json`` with ``min_visib_fract > 0``).
@@ -240,18 +261,28 @@ def evaluate_noisy_init(
         keep = [g for g in range(scene.num_instances) if int(scene.obj_ids[g]) in models and _usable(scene, g, min_visib_fract)]
         if not keep:
             continue
-        rng = np.random.default_rng([seed, idx])
+        if starts is not None:
+            R0, t0, keep = starts(scene, keep)
+            if not keep:
+                continue
+        else:
+            rng = np.random.default_rng([seed, idx])
+            R_gt, t_gt = scene.R[keep].float(), scene.t[keep].float()
+            R0, t0 = perturb_pose(R_gt, t_gt, rng, noise.rot_sigma, noise.xy_sigma, noise.z_sigma, noise.min_depth_ratio)
         R_gt, t_gt = scene.R[keep].float(), scene.t[keep].float()
-        R0, t0 = perturb_pose(R_gt, t_gt, rng, noise.rot_sigma, noise.xy_sigma, noise.z_sigma, noise.min_depth_ratio)
         B = len(keep)
         start = time.perf_counter()
-        res = refine(scene.image[None].expand(B, -1, -1, -1), scene.K[None].expand(B, 3, 3), scene.obj_ids[keep], R0, t0)
+        images, K, ids = scene.image[None].expand(B, -1, -1, -1), scene.K[None].expand(B, 3, 3), scene.obj_ids[keep]
+        res = refine(images, K, ids, R0, t0)
+        R_iters, t_iters = res.R_iters, res.t_iters
+        if verifier is not None:
+            R_iters, t_iters = _guarded(verifier, images, K, scene.bbox_visib[keep], ids, R_iters, t_iters)
         per = (time.perf_counter() - start) / B
         for j, g in enumerate(keep):
             obj_id = int(scene.obj_ids[g])
             parts[obj_id].append(
                 instance_errors(
-                    models[obj_id], res.R_iters[:, j : j + 1], res.t_iters[:, j : j + 1], R_gt[j : j + 1], t_gt[j : j + 1], scene.K,
+                    models[obj_id], R_iters[:, j : j + 1], t_iters[:, j : j + 1], R_gt[j : j + 1], t_gt[j : j + 1], scene.K,
                     scene_id=torch.tensor([scene.scene_id]), im_id=torch.tensor([scene.im_id]), time_s=torch.tensor([per]),
                     image_width=scene.width, points=points[obj_id], box_side=_box_side(scene, g),
                 )
