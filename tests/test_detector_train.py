@@ -87,3 +87,28 @@ def test_fast_dev_run_stage_detect_writes_a_reloadable_checkpoint(tmp_path):
     # The checkpoint is also a weights file for build_detector (fine-tuning, other class counts).
     net = build_detector(num_classes=9, weights=result.checkpoint, min_size=96, max_size=128)
     assert net.head.classification_head.num_classes == 9
+
+
+def test_fast_dev_run_class_agnostic_on_composites_records_it_in_the_checkpoint(tmp_path):
+    cfg = compose_config(
+        [*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}", "data.detect_images=composite",
+         "data.detect_class_agnostic=true", "model.net.num_classes=2",
+         f"++data.sprites={{n_views: 2, n_views_distractor: 0, size: 48, cache_dir: {tmp_path / 'sprites'}}}",
+         "++data.composite={size_range: [10, 40], n_backgrounds: 1}"]
+    )
+    assert cfg.model.class_agnostic is True
+    result = train(cfg)
+    assert result.checkpoint is not None and "val/map_50" in result.metrics
+    assert list((tmp_path / "sprites").glob("*/views_*.npz"))
+    module = DetectorModule.load_from_checkpoint(result.checkpoint)
+    assert module.class_agnostic and module.num_classes == 2
+    dets = module.detect([torch.rand(3, 96, 128)], score_threshold=0.0)
+    assert bool((dets[0].labels == 1).all())
+
+
+def test_class_agnostic_data_with_a_per_class_model_is_refused(tmp_path):
+    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", "data.detect_class_agnostic=true", "model.class_agnostic=false"])
+    with pytest.raises(Exception, match="detect_class_agnostic"):
+        train(cfg)
+    with pytest.raises(Exception, match="num_classes=2"):
+        DetectorModule(build_detector(num_classes=6, min_size=64, max_size=96), class_agnostic=True)

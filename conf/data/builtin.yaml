@@ -21,6 +21,14 @@ min_depth_ratio: 0.5
 max_depth_ratio: null
 min_visib_fract: 0.3
 detect_min_visib_fract: 0.1
+# Detection training images: render (the source's own: full scene renders, or the BOP images) or composite
+# (sprites of the parts pre-rendered once, pasted on backgrounds: kspecpose.data.composite; val/test stay the source's).
+detect_images: render
+# One "part" class for every object (with model.class_agnostic=true model.net.num_classes=2); the pipeline identifies
+# each box by template verification.
+detect_class_agnostic: false
+composite: {}            # CompositeParams overrides, e.g. {size_range: [20, 200], num_parts: [1, 6]}
+sprites: {}              # SpriteSettings overrides, e.g. {n_views: 128}, and cache_dir
 augment: true
 augment_params: {}
 n_viewpoints: 64

@@ -36,6 +36,7 @@ scheduler:
   T_max: ${trainer.max_epochs}
 scheduler_interval: epoch
 
+class_agnostic: ${oc.select:data.detect_class_agnostic,false}   # one "part" class: needs net.num_classes=2
 score_threshold: 0.5      # DetectorModule.detect's default cut for the pipeline (mAP uses every detection)
 min_box_size: 1.0         # GT boxes thinner than this (pixels) are not trained on
 class_metrics: false      # true: also val/map/obj_XX, val/mar_100/obj_XX

@@ -60,6 +60,15 @@ class PoseDataModule(pl.LightningDataModule):
             (std in rad and mm; the paper's ablation protocol by default).
         min_visib_fract: instances less visible than this are not used (rough, refine).
         detect_min_visib_fract: the same for detection targets.
+        detect_images: detection training images: ``'render'`` (the source's own: full scene renders or the
+            BOP images) or ``'composite'`` (:class:`~kspecpose.data.composite.CompositeDetectionDataset`: sprites of
+            the models pasted on backgrounds, about 10x cheaper per image; ``num_train`` of them, 20000 if ``None``).
+            Validation and test images are the source's own either way.
+        detect_class_agnostic: label every part 1 ("part") for a class-agnostic detector
+            (``model.net.num_classes=2``, ``model.class_agnostic=true``); the pipeline then identifies each box
+            by template verification.
+        composite: :class:`~kspecpose.data.composite.CompositeParams` fields; sprites:
+            :class:`~kspecpose.data.sprites.SpriteSettings` fields, plus ``cache_dir``.
         augment: photometric augmentation of training samples.
         augment_params: keyword arguments of :class:`~kspecpose.data.augment.PhotometricAugment`.
         n_viewpoints, n_inplane: rough-stage bins.
@@ -101,6 +110,10 @@ class PoseDataModule(pl.LightningDataModule):
         max_depth_ratio: float | None = None,
         min_visib_fract: float = 0.3,
         detect_min_visib_fract: float = 0.1,
+        detect_images: str = "render",
+        detect_class_agnostic: bool = False,
+        composite: Mapping[str, Any] | None = None,
+        sprites: Mapping[str, Any] | None = None,
         augment: bool = True,
         augment_params: Mapping[str, Any] | None = None,
         n_viewpoints: int = 64,
@@ -135,6 +148,12 @@ class PoseDataModule(pl.LightningDataModule):
         self.noise = dict(rot_sigma=rot_sigma, xy_sigma=xy_sigma, z_sigma=z_sigma, min_depth_ratio=min_depth_ratio, max_depth_ratio=max_depth_ratio)
         self.min_visib_fract = float(min_visib_fract)
         self.detect_min_visib_fract = float(detect_min_visib_fract)
+        if detect_images not in ("render", "composite"):
+            raise ValueError(f"PoseDataModule: detect_images must be 'render' or 'composite', got {detect_images!r}")
+        self.detect_images = detect_images
+        self.detect_class_agnostic = bool(detect_class_agnostic)
+        self.composite_params = dict(composite or {})
+        self.sprite_settings = dict(sprites or {})
         self.augment = bool(augment)
         self.augment_params = dict(augment_params or {})
         self.bins = (int(n_viewpoints), int(n_inplane))
@@ -169,7 +188,9 @@ class PoseDataModule(pl.LightningDataModule):
         aug = PhotometricAugment(**self.augment_params) if (self.augment and train) else None
         seed = self.seed + {"train": 0, "val": _VAL_SEED_OFFSET, "test": _TEST_SEED_OFFSET}[split]
         if self.stage == "detect":
-            return DetectionDataset(source, self.models, min_visib_fract=self.detect_min_visib_fract, augment=aug, seed=seed)
+            return DetectionDataset(
+                source, self.models, min_visib_fract=self.detect_min_visib_fract, augment=aug, seed=seed, class_agnostic=self.detect_class_agnostic
+            )
         if self.stage == "rough":
             return RoughPoseDataset(
                 source,
@@ -216,6 +237,25 @@ class PoseDataModule(pl.LightningDataModule):
                 self.datasets[split] = self._cap(self._stage_dataset(self._scene_source(split), split), self.sizes[split])
         if self.source == "synthetic" or self.splits["test"] is not None:
             self.datasets["test"] = self._cap(self._stage_dataset(self._scene_source("test"), "test"), self.sizes["test"])
+        if self.stage == "detect" and self.detect_images == "composite":
+            self.datasets["train"] = self._composite_train()
+
+    def _composite_train(self) -> Dataset:
+        from kspecpose.data.composite import CompositeDetectionDataset
+        from kspecpose.data.sprites import SpriteBank
+
+        st = dict(self.sprite_settings)
+        cache_dir = st.pop("cache_dir", None)
+        bank = SpriteBank(self.models, st, cache_dir=cache_dir)
+        h, w = self.scene_params.height, self.scene_params.width
+        if self.source == "bop":  # composites at the size of the dataset's own images
+            first = self.datasets["val"][0] if len(self.datasets.get("val", [])) else None
+            if first is not None:
+                h, w = first.images[0].shape[-2:]
+        return CompositeDetectionDataset(
+            bank, int(self.sizes["train"] or 20000), (int(h), int(w)), seed=self.seed, params=self.composite_params,
+            min_visib_fract=self.detect_min_visib_fract, class_agnostic=self.detect_class_agnostic,
+        )
 
     @property
     def collate_fn(self) -> Any:

@@ -303,6 +303,7 @@ class DetectionDataset(_StageDataset):
         box_source: ``'visib'`` (visible part, clipped to the image) or ``'obj'`` (whole silhouette).
         augment: optional photometric augmentation (``(B, 3, H, W) -> same``).
         seed: base seed of the per-index augmentation.
+        class_agnostic: label every part 1 ("part", for a class-agnostic detector) instead of its obj_id.
     """
 
     def __init__(
@@ -313,9 +314,11 @@ class DetectionDataset(_StageDataset):
         box_source: str = "visib",
         augment: Callable | None = None,
         seed: int = 0,
+        class_agnostic: bool = False,
     ) -> None:
         KORNIA_CHECK(box_source in ("visib", "obj"), f"box_source must be 'visib' or 'obj', got {box_source!r}")
         self.box_source = box_source
+        self.class_agnostic = bool(class_agnostic)
         super().__init__(source, models, min_visib_fract, seed, augment)
         self.index = None  # one sample per image
 
@@ -334,7 +337,9 @@ class DetectionDataset(_StageDataset):
             b[:, 0::2] = b[:, 0::2].clamp(-0.5, scene.width - 0.5)
             b[:, 1::2] = b[:, 1::2].clamp(-0.5, scene.height - 0.5)
         image = self._augment(scene.image, index)
-        return DetectionBatch(images=[image], targets=[{"boxes": b.float(), "labels": scene.obj_ids[keep].long()}])
+        labels = scene.obj_ids[keep].long()
+        labels = torch.ones_like(labels) if self.class_agnostic else labels
+        return DetectionBatch(images=[image], targets=[{"boxes": b.float(), "labels": labels}])
 
 
 class RoughPoseDataset(_StageDataset):

@@ -102,6 +102,9 @@ class DetectorModule(pl.LightningModule):
         scheduler_interval: ``'epoch'`` or ``'step'``; scheduler_monitor: metric for ``ReduceLROnPlateau``.
         net_config: :func:`build_detector` arguments; filled in from ``net.build_config`` and saved, so that
             ``DetectorModule.load_from_checkpoint(path)`` rebuilds the net without being given one.
+        class_agnostic: one foreground class, label 1 ("part"), for every object (``num_classes=2``); recorded in
+            the checkpoint, so that :class:`~kspecpose.pipeline.PoseEstimator` identifies each box by template
+            verification instead of reading its label.
 
     Logs:
         ``train/loss`` and its parts ``train/loss_<name>`` (torchvision's loss names, e.g. ``loss_classifier``,
@@ -140,6 +143,7 @@ class DetectorModule(pl.LightningModule):
         scheduler_interval: str = "epoch",
         scheduler_monitor: str | None = None,
         net_config: dict[str, Any] | None = None,
+        class_agnostic: bool = False,
     ) -> None:
         super().__init__()
         KORNIA_CHECK(0.0 <= score_threshold <= 1.0, f"score_threshold must be in [0, 1], got {score_threshold}")
@@ -158,7 +162,13 @@ class DetectorModule(pl.LightningModule):
         self.scheduler_factory = scheduler
         self.obj_ids = sorted(int(k) for k in objects) if objects else None
         self.object_set = object_set_or_none(as_object_models(objects))
-        if self.obj_ids:
+        if class_agnostic:
+            KORNIA_CHECK(
+                self.num_classes == 2,
+                f"DetectorModule: class_agnostic needs a net with num_classes=2 (background + part), got {self.num_classes}: "
+                "set model.net.num_classes=2",
+            )
+        elif self.obj_ids:
             KORNIA_CHECK(
                 self.obj_ids[0] >= 1 and self.obj_ids[-1] < self.num_classes,
                 f"DetectorModule: obj_ids {self.obj_ids} need num_classes >= {self.obj_ids[-1] + 1} (label 0 is the "
@@ -169,6 +179,21 @@ class DetectorModule(pl.LightningModule):
             return MeanAveragePrecision(box_format="xyxy", iou_type="bbox", class_metrics=class_metrics, backend=map_backend)
 
         self.split_metrics = nn.ModuleDict({"val": metric(), "test": metric()})
+
+    @property
+    def class_agnostic(self) -> bool:
+        """True when every detection is labelled 1 ("part") whatever the object (see the ``class_agnostic`` argument)."""
+        return bool(self.hparams.get("class_agnostic", False))
+
+    def setup(self, stage: str) -> None:
+        # Class-agnostic labels (all 1) on a per-class net would silently train "everything is obj_id 1".
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        data_agnostic = getattr(dm, "detect_class_agnostic", None)
+        KORNIA_CHECK(
+            data_agnostic is None or bool(data_agnostic) == self.class_agnostic,
+            f"DetectorModule: data.detect_class_agnostic={bool(data_agnostic)} but model.class_agnostic={self.class_agnostic}: set both "
+            "(with model.net.num_classes=2 for a class-agnostic detector)",
+        )
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         save_object_set(checkpoint, self.object_set)
