@@ -37,6 +37,9 @@ class PoseEstimate:
         R_iters: (N + 1, 3, 3) rotation after each stage step: index 0 the rough pose, then one per
             refiner iteration (and the edge-alignment post-step, if any); t_iters: (N + 1, 3) likewise.
         time_s: wall time of the cascade for this image, divided among its detections.
+        runner_up_id, runner_up_score: with a class-agnostic detector, the object that verified second best in
+            this box and its verification score (the winner's is the identity's margin over it); ``None`` otherwise
+            or with a single known object.
     """
 
     obj_id: int
@@ -48,10 +51,12 @@ class PoseEstimate:
     t_iters: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3))
     time_s: float = 0.0
     detection_score: float = 1.0
+    runner_up_id: int | None = None
+    runner_up_score: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         """Plain values for JSON output (BOP-style keys, mm)."""
-        return {
+        out = {
             "obj_id": int(self.obj_id),
             "score": float(self.score),
             "detection_score": float(self.detection_score),
@@ -59,6 +64,26 @@ class PoseEstimate:
             "cam_t_m2c": [float(v) for v in self.t.reshape(-1).tolist()],
             "box_xyxy": [float(v) for v in self.box.reshape(-1).tolist()],
         }
+        if self.runner_up_id is not None:
+            out.update(runner_up_id=int(self.runner_up_id), runner_up_score=float(self.runner_up_score or 0.0))
+        return out
+
+
+@dataclass
+class Identity:
+    """Which object each of N class-agnostic boxes holds, by template verification.
+
+    Attributes:
+        obj_ids: (N,) long, the object whose verified pose scored best; scores: (N,) its verification score.
+        runner_up_ids: (N,) long, the second best (-1 with one known object); runner_up_scores: (N,) (0 then).
+        result: the :class:`~kspecpose.coarse.CascadeResult` of the winners (poses, verification, per-stage poses).
+    """
+
+    obj_ids: torch.Tensor
+    scores: torch.Tensor
+    runner_up_ids: torch.Tensor
+    runner_up_scores: torch.Tensor
+    result: Any
 
 
 def image_to_tensor(image: Any, name: str = "image") -> torch.Tensor:
@@ -147,6 +172,9 @@ class PoseEstimator:
             training-free pose (template hypotheses -> batched edge alignment at rising crop sizes -> spins
             about a near-symmetry axis -> verification; no trained network); or a ``TemplateMatcher``
             (its top template only).
+            With a class-agnostic detector (``detector.class_agnostic``), every box is first identified by running
+            the training-free cascade of every known object in it and keeping the best-verified one
+            (:meth:`identify`); the rough stage then takes that id (the ``'template'`` path reuses the winner's pose).
         template: settings of the ``'template'`` cascade: ``{"cascade": CascadeSettings fields,
             "verify": VerifySettings fields, "match": MatchSettings fields, "templates": TemplateSettings
             fields}`` (any subset; the defaults are the measured-best ones, ``conf/template/default.yaml``).
@@ -200,6 +228,9 @@ class PoseEstimator:
         self.edge_refiner = edge_refiner
         self.score_threshold = float(score_threshold)
         self.guard = bool(guard)
+        self.class_agnostic = bool(getattr(detector, "class_agnostic", False))
+        self._template = template
+        self._identifier: Any = rough if isinstance(rough, TemplateCascade) else None
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -293,9 +324,52 @@ class PoseEstimator:
             raise PoseEstimatorInputError("no detector: pass boxes= to estimate() or build the estimator with a detector")
         det = self.detector.detect([image.to(self.device)])[0]
         keep = det.scores >= self.score_threshold
+        if self.class_agnostic:  # labels say "part"; identify() tells which
+            return det.boxes[keep].float(), det.scores[keep].float(), torch.full_like(det.labels[keep].long(), -1)
         known = torch.tensor([int(i) in self.objects for i in det.labels.tolist()], dtype=torch.bool, device=det.labels.device)
         keep = keep & known
         return det.boxes[keep].float(), det.scores[keep].float(), det.labels[keep].long()
+
+    @torch.no_grad()
+    def identify(self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor) -> Identity:
+        """Which known object each box holds: the training-free cascade of every object in every box, in one batch.
+
+        Args:
+            image: (3, H, W) float in [0, 1]; K: (3, 3); boxes: (N, 4) ``(x1, y1, x2, y2)``, N >= 1.
+
+        Returns:
+            :class:`Identity`: per box the object whose verified pose scores best (``CascadeResult.score``), the
+            runner-up, and the winner's cascade result.
+        """
+        from kspecpose.coarse import TemplateCascade, TemplateMatcher
+
+        if self._identifier is None:
+            tc = dict(self._template or {})
+            matcher = TemplateMatcher(self.objects, settings=tc.get("templates"), match_settings=tc.get("match"))
+            self._identifier = TemplateCascade(self.objects, matcher, settings=tc.get("cascade"), verify=tc.get("verify"))
+        ids = torch.tensor(sorted(self.objects), dtype=torch.long)
+        N, M = boxes.shape[0], ids.numel()
+        KORNIA_CHECK(N >= 1, "identify: no boxes")
+        # Row n * M + m: box n as object m.
+        res = self._identifier(
+            image[None].expand(N * M, -1, -1, -1).to(self.device),
+            K[None].expand(N * M, 3, 3).to(self.device),
+            boxes.to(self.device).repeat_interleave(M, dim=0),
+            ids.repeat(N),
+        )
+        score = res.score.reshape(N, M).cpu().float()
+        # Ties (e.g. look-alike parts that verify alike) go to the raw score, then to the lower obj_id.
+        order = torch.argsort(score + 1e-6 * res.verification.raw.reshape(N, M).cpu().float(), dim=1, descending=True, stable=True)
+        best = order[:, 0]
+        rows = torch.arange(N) * M + best
+        second = order[:, 1] if M > 1 else None
+        return Identity(
+            obj_ids=ids[best],
+            scores=score[torch.arange(N), best],
+            runner_up_ids=ids[second] if second is not None else torch.full((N,), -1, dtype=torch.long),
+            runner_up_scores=score[torch.arange(N), second] if second is not None else torch.zeros(N),
+            result=_select_result(res, rows.to(res.R.device)),
+        )
 
     @torch.no_grad()
     def rough_poses(self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -370,7 +444,15 @@ class PoseEstimator:
         Kb = Km[None].expand(N, 3, 3).to(self.device)
         imgs = x[None].expand(N, -1, -1, -1).to(self.device)
         start_ver = None
-        if isinstance(self.rough, TemplateCascade):
+        identity = self.identify(x, Km, b) if bool((ids < 0).any()) else None
+        if identity is not None:
+            ids = identity.obj_ids
+        if identity is not None and isinstance(self.rough, TemplateCascade):
+            # The identity already ran this cascade for the winning object: its pose is the answer.
+            res = identity.result
+            R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
+            start_ver = res.verification
+        elif isinstance(self.rough, TemplateCascade):
             res = self.rough(imgs, Kb, b.to(self.device), ids.to(self.device))
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
             start_ver = res.verification
@@ -419,9 +501,22 @@ class PoseEstimator:
                 R_iters=R_iters[:, i].cpu(),
                 t_iters=t_iters[:, i].cpu(),
                 time_s=elapsed,
+                runner_up_id=int(identity.runner_up_ids[i]) if identity is not None and int(identity.runner_up_ids[i]) >= 0 else None,
+                runner_up_score=float(identity.runner_up_scores[i]) if identity is not None and int(identity.runner_up_ids[i]) >= 0 else None,
             )
             for i in range(N)
         ]
+
+
+def _select_result(res: Any, rows: torch.Tensor) -> Any:
+    """The rows ``rows`` of a :class:`~kspecpose.coarse.CascadeResult` (batch dim 0, or 1 for the per-stage poses)."""
+    from dataclasses import replace
+
+    return replace(
+        res, R=res.R[rows], t=res.t[rows], score=res.score[rows], verification=res.verification.select(rows),
+        R_iters=res.R_iters[:, rows], t_iters=res.t_iters[:, rows],
+        n_hypotheses=None if res.n_hypotheses is None else res.n_hypotheses[rows.cpu()],
+    )
 
 
 def _existing(path: str | Path, what: str) -> str:
@@ -431,4 +526,4 @@ def _existing(path: str | Path, what: str) -> str:
     return str(p)
 
 
-__all__ = ["PoseEstimate", "PoseEstimator", "PoseEstimatorInputError", "image_to_tensor", "intrinsics_to_tensor"]
+__all__ = ["Identity", "PoseEstimate", "PoseEstimator", "PoseEstimatorInputError", "image_to_tensor", "intrinsics_to_tensor"]

@@ -125,3 +125,52 @@ def test_training_free_path_with_templates(models, tmp_path):
     out = est.estimate(_image(), K, boxes=torch.tensor([[30.0, 20.0, 90.0, 80.0]]), obj_ids=[2])
     assert len(out) == 1 and out[0].R_iters.shape[0] == 2  # template pose, then edge alignment
     assert torch.allclose(out[0].R @ out[0].R.T, torch.eye(3), atol=1e-4) and float(out[0].t[2]) > 0
+
+
+class AgnosticDetector(FixedDetector):
+    """A class-agnostic detector: every box is labelled 1 ("part")."""
+
+    class_agnostic = True
+
+
+def _two_parts_image():
+    """A 240x320 specular render of the housing (left) and the shaft (right), their visible boxes, K."""
+    from kspecpose.data.scenes import random_rotation
+    from kspecpose.objects import builtin_models
+    from kspecpose.render import render_rgb
+
+    parts = builtin_models(["housing", "shaft"])
+    Ki = torch.tensor([[400.0, 0.0, 159.5], [0.0, 400.0, 119.5], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(3)
+    R = torch.from_numpy(np.stack([random_rotation(rng) for _ in range(2)])).float()
+    t = torch.tensor([[-45.0, 0.0, 330.0], [50.0, 5.0, 380.0]])
+    out = render_rgb(parts, [2, 4], R, t, Ki, 240, 320, seed=5, supersample=2)
+    boxes = []
+    for k in range(2):
+        ys, xs = torch.nonzero(out.instance_ids[0] == k, as_tuple=True)
+        boxes.append([float(xs.min()) - 0.5, float(ys.min()) - 0.5, float(xs.max()) + 0.5, float(ys.max()) + 0.5])
+    return parts, out.image, torch.tensor(boxes), Ki
+
+
+SMALL_TEMPLATES = {"templates": {"n_viewpoints": 24, "n_inplane": 12, "template_size": 64}, "cascade": {"crop_sizes": [128]}}
+
+
+def test_class_agnostic_boxes_are_identified_by_template_verification(tmp_path, monkeypatch):
+    monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path))
+    parts, image, boxes, Ki = _two_parts_image()
+    det = AgnosticDetector(boxes, torch.tensor([0.9, 0.8]), torch.tensor([1, 1]))
+    est = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=SMALL_TEMPLATES)
+    out = est.estimate(image, Ki)
+    assert [p.obj_id for p in out] == [2, 4]
+    for p in out:
+        assert p.runner_up_id is not None and p.runner_up_id != p.obj_id
+        assert p.score > p.runner_up_score
+        assert "runner_up_score" in p.to_json()
+    # The learned path takes the identified id too (here a tiny untrained rough net over the same two parts).
+    rough = RoughPoseModule(RoughPoseNet("resnet18", crop_size=64), objects=parts, crop_size=64, crop_pad=1.2)
+    learned = PoseEstimator(parts, detector=det, rough=rough, device="cpu", template=SMALL_TEMPLATES)
+    assert [p.obj_id for p in learned.estimate(image, Ki)] == [2, 4]
+    # An image with no part: the detector finds nothing, and nothing comes out.
+    empty = PoseEstimator(parts, detector=AgnosticDetector(torch.zeros(0, 4), torch.zeros(0), torch.zeros(0, dtype=torch.long)),
+                          rough="template", device="cpu", template=SMALL_TEMPLATES)
+    assert empty.estimate(_image(), K) == []
