@@ -12,6 +12,7 @@ Nothing renders or touches a GL context at import time.
 
 from kspecpose.data.augment import PhotometricAugment, seeded_torch_rng
 from kspecpose.data.bop import BopDataset, BopFormatError, SceneImage, load_bop_models
+from kspecpose.data.composite import CompositeDetectionDataset, CompositeParams
 from kspecpose.data.datamodules import PoseDataModule
 from kspecpose.data.generate import GenerateResult, generate_dataset
 from kspecpose.data.samples import (
@@ -24,10 +25,13 @@ from kspecpose.data.samples import (
     perturb_pose,
 )
 from kspecpose.data.scenes import SceneParams, SceneRenderer, SyntheticScenes, resolve_models
+from kspecpose.data.sprites import SpriteBank, SpriteSettings
 
 __all__ = [
     "BopDataset",
     "BopFormatError",
+    "CompositeDetectionDataset",
+    "CompositeParams",
     "DetectionBatch",
     "DetectionDataset",
     "GenerateResult",
@@ -40,6 +44,8 @@ __all__ = [
     "SceneImage",
     "SceneParams",
     "SceneRenderer",
+    "SpriteBank",
+    "SpriteSettings",
     "SyntheticScenes",
     "generate_dataset",
     "load_bop_models",

@@ -62,7 +62,8 @@ class PoseDataModule(pl.LightningDataModule):
         detect_min_visib_fract: the same for detection targets.
         detect_images: detection training images: ``'render'`` (the source's own: full scene renders or the
             BOP images) or ``'composite'`` (:class:`~kspecpose.data.composite.CompositeDetectionDataset`: sprites of
-            the models pasted on backgrounds, about 10x cheaper per image; ``num_train`` of them, 20000 if ``None``).
+            the models pasted on backgrounds, about 10x cheaper per image; ``num_train`` of them, or as many as the
+            source's train images).
             Validation and test images are the source's own either way.
         detect_class_agnostic: label every part 1 ("part") for a class-agnostic detector
             (``model.net.num_classes=2``, ``model.class_agnostic=true``); the pipeline then identifies each box
@@ -253,7 +254,8 @@ class PoseDataModule(pl.LightningDataModule):
             if first is not None:
                 h, w = first.images[0].shape[-2:]
         return CompositeDetectionDataset(
-            bank, int(self.sizes["train"] or 20000), (int(h), int(w)), seed=self.seed, params=self.composite_params,
+            # As many composites per epoch as the source had images, so epochs (and schedules) keep their length.
+            bank, int(self.sizes["train"] or len(self.datasets["train"]) or 20000), (int(h), int(w)), seed=self.seed, params=self.composite_params,
             min_visib_fract=self.detect_min_visib_fract, class_agnostic=self.detect_class_agnostic,
         )
 

@@ -10,6 +10,7 @@ _LAZY = {
     "RefinerModule": "kspecpose.lit.refine_module",
     "IoUGateCallback": "kspecpose.lit.iou_gate",
     "DetectorModule": "kspecpose.lit.detector_module",
+    "CpuTimeCheckpoints": "kspecpose.lit.cpu_time_checkpoints",
 }
 
 __all__ = sorted(_LAZY)

@@ -1,0 +1,141 @@
+"""Detector checkpoints scored on a BOP split: recall@IoU0.5 with the right object id and mAP@0.5 (the learning curve).
+
+    python benchmarks/detector_curve.py --data /work/data/acc --split test ckpts/cpu_03.0min.ckpt ckpts/cpu_06.0min.ckpt
+    python benchmarks/detector_curve.py --data /work/data/acc --identify ckpts/agnostic/cpu_15.0min.ckpt
+
+Scored instances are those at least ``--min-visib`` visible (30 %, docs/accuracy.md); a detection whose best match
+(IoU >= 0.5) is a less visible instance is left out, neither a hit nor a false positive. Columns per checkpoint:
+
+* ``recall@0.5`` with the right id at the pipeline's score threshold (``--score-threshold``, 0.5) and at any score
+  (up to 100 detections per image);
+* ``mAP@0.5`` over the objects (COCO, torchmetrics) with the detector's labels;
+* for a class-agnostic checkpoint, without ``--identify``: the same with every id counted as right ("any id"); with
+  ``--identify``: each detection at or above ``--identify-threshold`` is identified by
+  :meth:`kspecpose.pipeline.PoseEstimator.identify` (the template cascade of every object), then scored per object
+  (detections below that threshold are dropped, so the mAP is a lower bound).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torchvision.ops import box_iou
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_info  # noqa: E402
+
+
+def _match(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, gt_boxes: torch.Tensor, gt_labels: torch.Tensor) -> torch.Tensor:
+    """(G,) bool: GT instances matched (IoU >= 0.5, same label) by a detection, greedily by falling score."""
+    hit = torch.zeros(len(gt_boxes), dtype=torch.bool)
+    if len(boxes) == 0 or len(gt_boxes) == 0:
+        return hit
+    iou = box_iou(boxes, gt_boxes)
+    for d in torch.argsort(scores, descending=True).tolist():
+        ok = (iou[d] >= 0.5) & (gt_labels == labels[d]) & ~hit
+        if bool(ok.any()):
+            hit[int(torch.argmax(torch.where(ok, iou[d], torch.zeros_like(iou[d]))))] = True
+    return hit
+
+
+def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dict:
+    from torchmetrics.detection import MeanAveragePrecision
+
+    from kspecpose.lit import DetectorModule
+    from kspecpose.pipeline import PoseEstimator
+
+    module = DetectorModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
+    agnostic = module.class_agnostic
+    est = PoseEstimator(models, rough="template", device="cpu") if (agnostic and a.identify) else None
+    metric = MeanAveragePrecision(box_format="xyxy", iou_type="bbox", iou_thresholds=[0.5], backend="pycocotools")
+    n_gt = hit_thr = hit_any = 0
+    t_det = t_id = 0.0
+    id_right = id_total = 0
+    for scene in data:
+        t0 = time.perf_counter()
+        det = module.detect([scene.image], score_threshold=0.0)[0]
+        t_det += time.perf_counter() - t0
+        vis = scene.visib_fract >= a.min_visib
+        seen = scene.visib_fract > 0
+        gt_b, gt_l = scene.bbox_visib[vis], scene.obj_ids[vis]
+        ign_b = scene.bbox_visib[seen & ~vis]
+        boxes, scores, labels = det.boxes, det.scores, det.labels
+        if len(ign_b) and len(boxes):
+            # Left out: detections of an instance too occluded to score, unless they fit a scored one better.
+            iou_i = box_iou(boxes, ign_b).amax(1)
+            iou_s = box_iou(boxes, gt_b).amax(1) if len(gt_b) else torch.zeros(len(boxes))
+            keep = ~((iou_i >= 0.5) & (iou_i > iou_s))
+            boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
+        if agnostic and est is not None:
+            keep = scores >= a.identify_threshold
+            boxes, scores = boxes[keep], scores[keep]
+            labels = torch.zeros(len(boxes), dtype=torch.long)
+            if len(boxes):
+                t0 = time.perf_counter()
+                labels = est.identify(scene.image, scene.K, boxes).obj_ids
+                t_id += time.perf_counter() - t0
+                iou = box_iou(boxes, gt_b) if len(gt_b) else torch.zeros(len(boxes), 0)
+                for d in range(len(boxes)):
+                    if iou.shape[1] and float(iou[d].max()) >= 0.5:
+                        id_total += 1
+                        id_right += int(labels[d] == gt_l[int(torch.argmax(iou[d]))])
+        elif agnostic:
+            gt_l = torch.ones_like(gt_l)
+        metric.update([{"boxes": boxes, "scores": scores, "labels": labels}], [{"boxes": gt_b, "labels": gt_l}])
+        n_gt += len(gt_b)
+        hit_any += int(_match(boxes, scores, labels, gt_b, gt_l).sum())
+        thr = scores >= a.score_threshold
+        hit_thr += int(_match(boxes[thr], scores[thr], labels[thr], gt_b, gt_l).sum())
+    res = metric.compute()
+    out = {
+        "checkpoint": str(ckpt),
+        "class_agnostic": agnostic,
+        "ids": "identified" if est is not None else ("any id" if agnostic else "detector labels"),
+        "instances": n_gt,
+        f"recall@0.5 (score >= {a.score_threshold})": hit_thr / max(n_gt, 1),
+        "recall@0.5 (any score)": hit_any / max(n_gt, 1),
+        "mAP@0.5": float(res["map_50"]),
+        "detect_ms_per_image": 1e3 * t_det / len(data),
+    }
+    if est is not None:
+        out["identity_accuracy"] = id_right / max(id_total, 1)
+        out["identify_ms_per_image"] = 1e3 * t_id / len(data)
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", nargs="+", type=Path)
+    p.add_argument("--data", type=Path, required=True, help="BOP dataset root (models/ and the split)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--min-visib", type=float, default=0.3)
+    p.add_argument("--score-threshold", type=float, default=0.5)
+    p.add_argument("--identify", action="store_true", help="class-agnostic checkpoints: identify boxes by template verification")
+    p.add_argument("--identify-threshold", type=float, default=0.3)
+    p.add_argument("--max-images", type=int, default=None)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", type=Path, default=None, help="append one JSON line per checkpoint here")
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    from kspecpose.data.bop import BopDataset, find_models_dir, load_bop_models
+
+    print(machine_info(), flush=True)
+    ds = BopDataset(a.data, a.split)
+    n = len(ds) if a.max_images is None else min(len(ds), a.max_images)
+    data = [ds[i] for i in range(n)]
+    models = load_bop_models(find_models_dir(a.data))
+    for ckpt in a.checkpoints:
+        r = evaluate(ckpt, data, models, a)
+        print(json.dumps(r), flush=True)
+        if a.json is not None:
+            with open(a.json, "a") as f:
+                f.write(json.dumps(r) + "\n")
+
+
+if __name__ == "__main__":
+    main()
