@@ -323,7 +323,8 @@ class PoseEstimator:
         if self.detector is None:
             raise PoseEstimatorInputError("no detector: pass boxes= to estimate() or build the estimator with a detector")
         det = self.detector.detect([image.to(self.device)])[0]
-        keep = det.scores >= self.score_threshold
+        # A box clipped to nothing at the image border (an untrained net's) holds no part to pose.
+        keep = (det.scores >= self.score_threshold) & ((det.boxes[:, 2:] - det.boxes[:, :2]) >= 1.0).all(dim=1)
         if self.class_agnostic:  # labels say "part"; identify() tells which
             return det.boxes[keep].float(), det.scores[keep].float(), torch.full_like(det.labels[keep].long(), -1)
         known = torch.tensor([int(i) in self.objects for i in det.labels.tolist()], dtype=torch.bool, device=det.labels.device)

@@ -16,7 +16,7 @@ from kspecpose.training import compose_config, train
 
 COMMON = ["debug=fast_dev_run", "data.num_val=2", "data.num_test=2", "data.batch_size=2", "data.num_workers=0"]
 STAGE_TINY = {
-    "detect": ["model.net.min_size=96", "model.net.max_size=128"],
+    "detect": ["model.net.min_size=96", "model.net.max_size=128", "++data.composite={size_range: [10, 40], n_backgrounds: 1}"],
     "rough": ["model.net.backbone=resnet18", "data.crop_size=64", "model.n_metric_points=50"],
     "refine": ["model.net.width=0.125", "data.crop_size=64", "model.n_iter_test=2", "data.render_backend=torch", "model.n_metric_points=50"],
 }
@@ -33,8 +33,10 @@ def trained(tmp_path_factory):
         )
         assert rc == 0
     ckpt = root / "ckpt"
+    # The detector's default recipe composites sprites: a handful of small ones, cached beside the test data.
+    sprites = [f"++data.sprites={{n_views: 2, n_views_distractor: 0, size: 48, cache_dir: {root / 'sprites'}}}"]
     for stage, tiny in STAGE_TINY.items():
-        cfg = compose_config([f"stage={stage}", "data=bop", f"data.root={data}", *COMMON, *tiny,
+        cfg = compose_config([f"stage={stage}", "data=bop", f"data.root={data}", *COMMON, *tiny, *(sprites if stage == "detect" else []),
                               f"paths.output_dir={root / 'runs' / stage}", f"checkpoint_dir={ckpt}"])
         assert train(cfg).checkpoint == ckpt / f"{stage}.ckpt"
     return data, ckpt, root

@@ -67,11 +67,20 @@ TINY = [
     "data.objects=[nut,shaft]",
     # LearningRateMonitor needs a logger, which fast_dev_run runs without.
     "~callbacks.lr_monitor",
+    # The default recipe composites sprites: a handful of small ones.
+    "++data.sprites={n_views: 2, n_views_distractor: 0, size: 48}",
+    "++data.composite={size_range: [10, 40], n_backgrounds: 1}",
 ]
+PER_CLASS = ["data.detect_images=render", "data.detect_class_agnostic=false", "model.net.num_classes=6"]
+
+
+@pytest.fixture(autouse=True)
+def _sprite_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path / "cache"))
 
 
 def test_fast_dev_run_stage_detect_writes_a_reloadable_checkpoint(tmp_path):
-    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
+    cfg = compose_config([*TINY, *PER_CLASS, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
     assert cfg.stage_name == "detect" and cfg.monitor == "val/map_50" and cfg.data.stage == "detect"
     result = train(cfg)
     assert cfg.model.net.arch == "fcos_resnet18_fpn" and cfg.model.net.min_size == 96 and cfg.model.net.max_size == 128
@@ -89,17 +98,13 @@ def test_fast_dev_run_stage_detect_writes_a_reloadable_checkpoint(tmp_path):
     assert net.head.classification_head.num_classes == 9
 
 
-def test_fast_dev_run_class_agnostic_on_composites_records_it_in_the_checkpoint(tmp_path):
-    cfg = compose_config(
-        [*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}", "data.detect_images=composite",
-         "data.detect_class_agnostic=true", "model.net.num_classes=2",
-         f"++data.sprites={{n_views: 2, n_views_distractor: 0, size: 48, cache_dir: {tmp_path / 'sprites'}}}",
-         "++data.composite={size_range: [10, 40], n_backgrounds: 1}"]
-    )
-    assert cfg.model.class_agnostic is True
+def test_fast_dev_run_default_recipe_is_class_agnostic_on_composites(tmp_path):
+    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
+    assert cfg.data.detect_images == "composite" and cfg.data.detect_class_agnostic and cfg.model.class_agnostic
+    assert cfg.model.net.num_classes == 2
     result = train(cfg)
     assert result.checkpoint is not None and "val/map_50" in result.metrics
-    assert list((tmp_path / "sprites").glob("*/views_*.npz"))
+    assert list((tmp_path / "cache" / "sprites").glob("*/views_*.npz"))
     module = DetectorModule.load_from_checkpoint(result.checkpoint)
     assert module.class_agnostic and module.num_classes == 2
     dets = module.detect([torch.rand(3, 96, 128)], score_threshold=0.0)
@@ -107,7 +112,7 @@ def test_fast_dev_run_class_agnostic_on_composites_records_it_in_the_checkpoint(
 
 
 def test_class_agnostic_data_with_a_per_class_model_is_refused(tmp_path):
-    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", "data.detect_class_agnostic=true", "model.class_agnostic=false"])
+    cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", "model.class_agnostic=false", "model.net.num_classes=6"])
     with pytest.raises(Exception, match="detect_class_agnostic"):
         train(cfg)
     with pytest.raises(Exception, match="num_classes=2"):
