@@ -1,0 +1,47 @@
+"""Plot ``benchmarks/detector_curve.py --json`` lines: recall@IoU0.5 (right id) and mAP@0.5 against CPU-minutes.
+
+    python benchmarks/plot_detector_curve.py curve.jsonl docs/images/detector_curve.png
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+
+def main() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    src, dst = Path(sys.argv[1]), Path(sys.argv[2])
+    runs: dict[str, list[dict]] = defaultdict(list)
+    for line in src.read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            if r.get("cpu_min") is not None:
+                runs[f"{r['label']} ({r['ids']})"].append(r)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    keys = [("recall@0.5 (score >= 0.5)", "recall@IoU0.5, score >= 0.5"), ("recall@0.5 (any score)", "recall@IoU0.5, any score"), ("mAP@0.5", "mAP@0.5")]
+    for ax, (key, title) in zip(axes, keys):
+        for name, rs in sorted(runs.items()):
+            rs = sorted(rs, key=lambda r: r["cpu_min"])
+            ax.plot([0] + [r["cpu_min"] for r in rs], [0] + [r[key] for r in rs], marker="o", label=name)
+        ax.set_xlabel("training CPU-minutes (1 thread)")
+        ax.set_title(title)
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="upper left")
+    fig.suptitle("Detector learning curves, built-in test split (80 images, 280 instances >= 30 % visible)")
+    fig.tight_layout()
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    tmp.replace(dst)
+
+
+if __name__ == "__main__":
+    main()
