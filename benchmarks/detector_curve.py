@@ -108,6 +108,14 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     return out
 
 
+def _cpu_minutes(ckpt: Path) -> float | None:
+    """CPU-minutes of a ``CpuTimeCheckpoints`` file (``cpu_06.0min.ckpt``), else None."""
+    import re
+
+    m = re.fullmatch(r"cpu_([0-9.]+)min\.ckpt", ckpt.name)
+    return float(m.group(1)) if m else None
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoints", nargs="+", type=Path)
@@ -120,6 +128,7 @@ def main() -> None:
     p.add_argument("--max-images", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path, default=None, help="append one JSON line per checkpoint here")
+    p.add_argument("--label", default="", help="the candidate's name, written into the JSON lines")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     from kspecpose.data.bop import BopDataset, find_models_dir, load_bop_models
@@ -130,7 +139,7 @@ def main() -> None:
     data = [ds[i] for i in range(n)]
     models = load_bop_models(find_models_dir(a.data))
     for ckpt in a.checkpoints:
-        r = evaluate(ckpt, data, models, a)
+        r = {"label": a.label, "cpu_min": _cpu_minutes(ckpt), **evaluate(ckpt, data, models, a)}
         print(json.dumps(r), flush=True)
         if a.json is not None:
             with open(a.json, "a") as f:
