@@ -31,7 +31,9 @@ common_train_overrides:
   - +trainer.limit_train_batches=2
   - +trainer.limit_val_batches=1
 train_overrides:
-  detect: [model.net.min_size=96, model.net.max_size=128]
+  # The default recipe composites sprites: a handful of small ones (the full bank takes minutes to render).
+  detect: [model.net.min_size=96, model.net.max_size=128, "++data.composite={size_range: [10, 40], n_backgrounds: 1}",
+           "++data.sprites={n_views: 2, n_views_distractor: 0, size: 48}"]
   rough: [model.net.backbone=resnet18, model.n_metric_points=50]
   refine_pretrain: [model.net.width=0.125, model.n_iter_test=2, model.n_metric_points=50]
   refine: [model.net.width=0.125, model.n_iter_test=2, model.n_metric_points=50, callbacks.iou_gate.max_phase1_steps=1]
