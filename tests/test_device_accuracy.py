@@ -4,6 +4,7 @@ import csv
 import importlib.util
 import math
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -50,8 +51,17 @@ def test_check_out_dir_refuses_checkpoints_and_folders(tmp_path):
 def test_tiny_run_writes_summary_tables_and_figures(tmp_path):
     out, work = tmp_path / "out", tmp_path / "work"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHON": sys.executable, "KSPECPOSE_CACHE_DIR": str(tmp_path / "cache")}
-    proc = subprocess.run(["bash", str(REPO / "scripts" / "device_accuracy.sh"), str(out), "--tiny", f"work_dir={work}"],
-                          env=env, capture_output=True, text=True, timeout=600)
+    # Its own session, so that a run past the time limit is killed with its children (the driver, the trainers),
+    # not only the bash that started them.
+    popen = subprocess.Popen(["bash", str(REPO / "scripts" / "device_accuracy.sh"), str(out), "--tiny", f"work_dir={work}"],
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        stdout, stderr = popen.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        os.killpg(popen.pid, signal.SIGKILL)
+        stdout, stderr = popen.communicate()
+        pytest.fail("the tiny device run took over 600 s:\n" + stdout[-4000:] + stderr[-4000:])
+    proc = subprocess.CompletedProcess(popen.args, popen.returncode, stdout, stderr)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     assert "where the time went" in proc.stdout
 
