@@ -439,7 +439,7 @@ class PoseEstimator:
             b, s, ids = self.detect(x)
         if b.shape[0] == 0:
             return []
-        from kspecpose.coarse import TemplateCascade
+        from kspecpose.coarse import TemplateCascade, keep_better
 
         N = b.shape[0]
         Kb = Km[None].expand(N, 3, 3).to(self.device)
@@ -485,9 +485,7 @@ class PoseEstimator:
             if self.guard:
                 # The refiners' own verification guards them: a refined pose that explains the image worse than
                 # its start is dropped for the start (the step is still in R_iters / t_iters).
-                worse = (after.raw < start_ver.raw).to(R.device)
-                R = torch.where(worse[:, None, None], R_in, R)
-                t = torch.where(worse[:, None], t_in, t)
+                R, t, worse = keep_better(start_ver, after, R_in, t_in, R, t)
                 verified = torch.where(worse, start_ver.score, after.score)
         elapsed = (time.perf_counter() - start) / N
         bad = ~(torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1))

@@ -18,8 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-import os
-import tempfile
+import io
 from pathlib import Path
 
 import torch
@@ -53,7 +52,7 @@ def mask_iou_on_split(module, masked, models, n: int, crop_size: int, crop_pad: 
 def main(argv: list[str] | None = None) -> None:
     from kspecpose.coarse import PoseVerifier
     from kspecpose.data import BopDataset
-    from kspecpose.evaluation.report import build_report
+    from kspecpose.evaluation.report import _atomic_write_text, build_report
     from kspecpose.evaluation.runner import NoiseProtocol, evaluate_noisy_init
     from kspecpose.evaluation.starts import starts_from_results
     from kspecpose.lit import RefinerModule
@@ -79,6 +78,8 @@ def main(argv: list[str] | None = None) -> None:
     models = dataset.models
     names = {k: m.name for k, m in models.items()}
     kw = dict(max_images=a.max_images, min_visib_fract=0.3, progress=False)
+    # The template starts and the guard's verifier are the same for every checkpoint.
+    template = (starts_from_results(a.template_results), PoseVerifier(models)) if a.template_results else None
     rows: list[dict[str, object]] = []
     for ckpt in sorted(ckpts, key=lambda p: p.stat().st_mtime):
         module = RefinerModule.load_from_checkpoint(str(ckpt), map_location="cpu", objects=models)
@@ -92,9 +93,8 @@ def main(argv: list[str] | None = None) -> None:
             rows.append({**base, "start": "-", "object": "mean"})
             continue
         runs = [("noisy_init", evaluate_noisy_init(refine, dataset, models, noise=NoiseProtocol(), **kw))]
-        if a.template_results:
-            verifier = PoseVerifier(models)
-            runs.append(("template", evaluate_noisy_init(refine, dataset, models, starts=starts_from_results(a.template_results), verifier=verifier, **kw)))
+        if template is not None:
+            runs.append(("template", evaluate_noisy_init(refine, dataset, models, starts=template[0], verifier=template[1], **kw)))
         for start, tables in runs:
             steps = {"before": 0, "after": refine.n_iter}
             if start == "template":
@@ -107,16 +107,13 @@ def main(argv: list[str] | None = None) -> None:
                                  "mean_te_mm": r["mean_te_mm"], "mean_re_deg": r["mean_re_deg"]})
                 mean = next(r for r in rep.rows if r["object"] == "mean")
                 print(f"  {start:10s} {label:8s} ADD@0.1d {mean['ADD@0.1d']}  ADD-S@0.1d {mean['ADD-S@0.1d']}  te {mean['mean_te_mm']} mm", flush=True)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cols = sorted({k for r in rows for k in r}, key=lambda k: list(rows[-1]).index(k) if k in rows[-1] else 99)
-    fd, tmp = tempfile.mkstemp(dir=out, suffix=".tmp")
-    with os.fdopen(fd, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, out / "convergence.csv")
-    print(f"wrote {out / 'convergence.csv'}")
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))  # every column, first-seen order
+    w.writeheader()
+    w.writerows(rows)
+    path = Path(a.out) / "convergence.csv"
+    _atomic_write_text(path, buf.getvalue())
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

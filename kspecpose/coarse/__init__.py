@@ -11,7 +11,16 @@ matches a crop with its box in one batched gather over all templates::
 
 from kspecpose.coarse.cascade import CascadeResult, CascadeSettings, TemplateCascade
 from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
-from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, calibrate, calibrated, edge_weight
+from kspecpose.coarse.verify import (
+    PoseVerifier,
+    Verification,
+    VerifySettings,
+    VerifyView,
+    calibrate,
+    calibrated,
+    edge_weight,
+    keep_better,
+)
 from kspecpose.coarse.bin_hits import symmetric_rotation_error_deg, within_one_bin
 from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps
 from kspecpose.coarse.matcher import MatchSettings, TemplateMatch, TemplateMatcher, chamfer_scores, ray_rotation
@@ -45,6 +54,7 @@ __all__ = [
     "calibrate",
     "calibrated",
     "edge_weight",
+    "keep_better",
     "pose_nms",
     "spin_angles",
     "spin_poses",

@@ -132,6 +132,29 @@ class Verification:
         return Verification(*(torch.cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Verification)))
 
 
+def keep_better(
+    start: Verification, refined: Verification, R_start: torch.Tensor, t_start: torch.Tensor, R: torch.Tensor, t: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The refiners' guard: each refined pose that verifies worse than its start is replaced by the start.
+
+    Args:
+        start, refined: the verification of the N starts and of the N refined poses.
+        R_start, R: (N, 3, 3); t_start, t: (N, 3).
+
+    Returns:
+        R: (N, 3, 3), t: (N, 3) the kept poses; worse: (N,) bool, True where the start was kept.
+
+    Example:
+        >>> v = lambda x: Verification(*(torch.tensor(x),) * 5)
+        >>> R, t, worse = keep_better(v([0.5, 0.5]), v([0.4, 0.6]), torch.zeros(2, 3, 3), torch.zeros(2, 3),
+        ...                           torch.ones(2, 3, 3), torch.ones(2, 3))
+        >>> worse.tolist(), t[:, 0].tolist()
+        ([True, False], [0.0, 1.0])
+    """
+    worse = (refined.raw < start.raw).to(R.device)
+    return torch.where(worse[:, None, None], R_start, R), torch.where(worse[:, None], t_start, t), worse
+
+
 def edge_weight(d: torch.Tensor, tolerance: float) -> torch.Tensor:
     """Soft count of an edge ``d`` px away: 1 within ``tolerance / 2``, 0 beyond ``2 * tolerance``.
 
@@ -326,4 +349,4 @@ def calibrate(raw: torch.Tensor, correct: torch.Tensor, steps: int = 500) -> tup
     return float(a.detach()), float(b.detach())
 
 
-__all__ = ["PoseVerifier", "Verification", "VerifySettings", "VerifyView", "calibrate", "calibrated", "edge_weight"]
+__all__ = ["PoseVerifier", "Verification", "VerifySettings", "VerifyView", "calibrate", "calibrated", "edge_weight", "keep_better"]

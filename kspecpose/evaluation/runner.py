@@ -197,11 +197,11 @@ def _guarded(
     """Append the guarded pose: the last iteration where it verifies better than the start, else the start."""
     view = verifier.view(images, K, boxes.float())
     idx = torch.arange(images.shape[0])
-    before = verifier(view, idx, ids, R_iters[0], t_iters[0]).raw
-    after = verifier(view, idx, ids, R_iters[-1], t_iters[-1]).raw
-    worse = after < before
-    R = torch.where(worse[:, None, None], R_iters[0], R_iters[-1])
-    t = torch.where(worse[:, None], t_iters[0], t_iters[-1])
+    from kspecpose.coarse.verify import keep_better
+
+    before = verifier(view, idx, ids, R_iters[0], t_iters[0])
+    after = verifier(view, idx, ids, R_iters[-1], t_iters[-1])
+    R, t, _ = keep_better(before, after, R_iters[0], t_iters[0], R_iters[-1], t_iters[-1])
     return torch.cat([R_iters, R[None]]), torch.cat([t_iters, t[None]])
 
 
