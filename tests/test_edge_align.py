@@ -16,7 +16,7 @@ from kspecpose.metrics import add
 from kspecpose.models import RefineNet
 from kspecpose.objects import ObjectModel, builtin
 from kspecpose.refine import EdgeAlignRefiner, Refiner, RefinerResult
-from kspecpose.edges import orientation_channel, oriented_distance_maps, sample_binned, sample_map
+from kspecpose.edges import orientation_channel, oriented_distance_at, oriented_distance_maps, sample_binned, sample_map
 from kspecpose.render import Renderer
 
 S = 64
@@ -62,6 +62,23 @@ def test_oriented_distance_maps():
     assert dist[0, 4, 20, 16] == 4.0  # the pi / 2 bin sees the line 4 px away
     assert (dist[0, 0] == 99.0).all()  # the horizontal-normal bin has no edges
     assert orientation_channel(torch.tensor([math.pi / 2, math.pi - 0.01, -0.01]), 8).tolist() == [4, 0, 0]
+
+
+def test_oriented_distance_at_equals_the_full_maps_within_its_radius():
+    g = torch.Generator().manual_seed(0)
+    edges = (torch.rand(3, 1, 40, 40, generator=g) < 0.05).float()
+    theta = torch.rand(3, 1, 40, 40, generator=g) * math.pi
+    query = torch.rand(3, 1, 40, 40, generator=g) < 0.2
+    q_theta = torch.rand(3, 1, 40, 40, generator=g) * math.pi
+    full = torch.gather(oriented_distance_maps(edges, theta, 8), 1, orientation_channel(q_theta[:, 0], 8)[:, None])
+    got = oriented_distance_at(edges, theta, query, q_theta, 8, 3.0)
+    near = query & (full <= 3.0)
+    assert near.sum() > 20 and (query & (full > 3.0)).sum() > 20  # both cases occur
+    torch.testing.assert_close(got[near], full[near], atol=1e-5, rtol=0)
+    assert bool((got[query & (full > 3.0)] > 3.0).all())
+    assert float(got[~query].abs().max()) == 0.0
+    with pytest.raises(Exception, match="query"):
+        oriented_distance_at(edges, theta, query[:, :, :10], q_theta)
 
 
 def test_reduces_add_from_a_noisy_start(housing):

@@ -32,7 +32,14 @@ import torch.nn.functional as F
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
 from kspecpose.coarse.templates import settings_from_dict
-from kspecpose.edges import edge_orientation, image_edges, orientation_channel, oriented_distance_maps, subpixel_edge_offsets
+from kspecpose.edges import (
+    edge_orientation,
+    image_edges,
+    orientation_channel,
+    oriented_distance_at,
+    oriented_distance_maps,
+    subpixel_edge_offsets,
+)
 from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box
 from kspecpose.geometry.camera import check_intrinsics
 from kspecpose.geometry.crops import check_boxes
@@ -296,8 +303,10 @@ class PoseVerifier:
         grown = F.max_pool2d(mask, 2 * g + 1, 1, g) > 0.5 if g > 0 else mask > 0.5
         img_edges = view.edges[index, 0] > 0.5
         bwd_where = img_edges & grown[:, 0]
-        m_dist = oriented_distance_maps(m_edges.float(), m_theta, st.n_orientations)
-        backward = _masked_mean(edge_weight(_read_oriented(m_dist, view.theta[index], bwd_where), tol), bwd_where, min_count)
+        # Only distances below 2 * tolerance count, so the model edges are searched that far around each image
+        # edge pixel instead of distance-transformed whole (the same numbers, a tenth of the time).
+        m_dist = oriented_distance_at(m_edges.float(), m_theta, bwd_where[:, None], view.theta[index], st.n_orientations, 2.0 * tol)
+        backward = _masked_mean(edge_weight(m_dist[:, 0], tol), bwd_where, min_count)
         wf, wb, ws = float(st.weight_forward), float(st.weight_backward), float(st.weight_silhouette)
         eps = 1e-6
         log_raw = (wf * forward.clamp_min(eps).log() + wb * backward.clamp_min(eps).log() + ws * silhouette.clamp_min(eps).log()) / (wf + wb + ws)

@@ -10,10 +10,11 @@ from kspecpose.edges.maps import (
     edge_orientation,
     image_edges,
     orientation_channel,
+    oriented_distance_at,
     oriented_distance_maps,
     sample_binned,
     sample_map,
     subpixel_edge_offsets,
 )
 
-__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_maps", "sample_binned", "sample_map", "subpixel_edge_offsets"]
+__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_at", "oriented_distance_maps", "sample_binned", "sample_map", "subpixel_edge_offsets"]

@@ -141,6 +141,17 @@ def orientation_channel(theta: torch.Tensor, n_orientations: int) -> torch.Tenso
     return torch.remainder(torch.round(theta / step).long(), n_orientations)
 
 
+def _orientation_channels(on: torch.Tensor, theta: torch.Tensor | None, n: int) -> torch.Tensor:
+    # (B, 1, H, W) bool edge pixels -> (B, n, H, W) bool: channel c holds those within one channel width of its
+    # centre c * pi / n, so each pixel lands in its two nearest channels.
+    if n == 1:
+        return on
+    step = math.pi / n
+    centres = torch.arange(n, device=on.device, dtype=theta.dtype) * step
+    diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
+    return on & (diff.abs() <= step * (1.0 + 1e-4))
+
+
 def oriented_distance_maps(
     edges: torch.Tensor,
     theta: torch.Tensor | None = None,
@@ -183,15 +194,9 @@ def oriented_distance_maps(
     n = int(n_orientations)
     H, W = edges.shape[-2:]
     on = edges > 0.5
-    if n == 1:
-        channels = on.float()
-    else:
-        step = math.pi / n
-        if theta is None:
-            theta = edge_orientation(on.float())
-        centres = torch.arange(n, device=edges.device, dtype=theta.dtype) * step
-        diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
-        channels = (on & (diff.abs() <= step * (1.0 + 1e-4))).float()
+    if n > 1 and theta is None:
+        theta = edge_orientation(on.float())
+    channels = _orientation_channels(on, theta, n).float()
     if offsets is not None:
         KORNIA_CHECK_SHAPE(offsets, ["B", "2", "H", "W"])
         if theta is None:
@@ -200,6 +205,61 @@ def oriented_distance_maps(
     empty = channels.flatten(2).amax(dim=2) == 0  # (B, n)
     fill = float(H + W) if empty_distance is None else float(empty_distance)
     return torch.where(empty[..., None, None], torch.full_like(dist, fill), dist)
+
+
+def oriented_distance_at(
+    edges: torch.Tensor,
+    theta: torch.Tensor,
+    query: torch.Tensor,
+    query_theta: torch.Tensor,
+    n_orientations: int = 8,
+    max_distance: float = 3.0,
+) -> torch.Tensor:
+    """:func:`oriented_distance_maps` read at a few query pixels, searched only up to ``max_distance``.
+
+    Equal to reading ``oriented_distance_maps(edges, theta, n_orientations)`` in each query's own orientation
+    channel (:func:`orientation_channel` of ``query_theta``) wherever that distance is at most ``max_distance``;
+    farther (or with no edge of that orientation) it reads ``H + W``. A score that stops counting edges beyond a
+    few px needs no whole distance transform: the verifier reads the model edges of 34 hypotheses this way in
+    a tenth of the time of 34 x 8 scipy transforms.
+
+    Args:
+        edges: (B, 1, H, W) binary edge map; theta: (B, 1, H, W) its normal angles in ``[0, pi)``.
+        query: (B, 1, H, W) bool pixels to read; query_theta: (B, 1, H, W) their normal angles.
+        n_orientations: orientation channels; max_distance: search radius in px.
+
+    Returns:
+        (B, 1, H, W) distances in px at the query pixels, 0 elsewhere.
+
+    Example:
+        >>> e = torch.zeros(1, 1, 9, 9); e[..., 4] = 1.0
+        >>> q = torch.zeros(1, 1, 9, 9, dtype=torch.bool); q[0, 0, 4, 2] = q[0, 0, 4, 8] = True
+        >>> d = oriented_distance_at(e, edge_orientation(e), q, torch.zeros(1, 1, 9, 9), 4, 3.0)
+        >>> round(float(d[0, 0, 4, 2]), 3), round(float(d[0, 0, 4, 8]), 3)  # 2 px; 4 px is beyond the search
+        (2.0, 18.0)
+    """
+    KORNIA_CHECK_SHAPE(edges, ["B", "1", "H", "W"])
+    for name, x in (("theta", theta), ("query", query), ("query_theta", query_theta)):
+        KORNIA_CHECK(x.shape == edges.shape, f"oriented_distance_at: {name} must have the shape {tuple(edges.shape)}, got {tuple(x.shape)}")
+    KORNIA_CHECK(int(n_orientations) >= 1 and float(max_distance) >= 0, "oriented_distance_at: n_orientations >= 1, max_distance >= 0")
+    n = int(n_orientations)
+    B, _, H, W = edges.shape
+    channels = _orientation_channels(edges > 0.5, theta, n)
+    r = int(math.floor(float(max_distance)))
+    dy, dx = torch.meshgrid(torch.arange(-r, r + 1), torch.arange(-r, r + 1), indexing="ij")
+    dy, dx = dy.flatten(), dx.flatten()
+    delta = torch.sqrt((dy * dy + dx * dx).to(torch.float32))
+    inside = delta <= float(max_distance) + 1e-6
+    dy, dx, delta = dy[inside].to(edges.device), dx[inside].to(edges.device), delta[inside].to(edges.device)
+    padded = F.pad(channels.to(torch.uint8), (r, r, r, r))
+    b, _, v, u = query.nonzero(as_tuple=True)
+    ch = orientation_channel(query_theta[b, 0, v, u], n) if n > 1 else torch.zeros_like(b)
+    hit = padded[b[:, None], ch[:, None], v[:, None] + r + dy, u[:, None] + r + dx] > 0  # (Q, K)
+    far = float(H + W)
+    d = torch.where(hit, delta, torch.full_like(delta, far)).amin(1)  # (Q,): K >= 1, the (0, 0) offset is always in
+    out = torch.zeros((B, 1, H, W), dtype=d.dtype, device=edges.device)
+    out[b, 0, v, u] = d
+    return out
 
 
 def _distance_transform(channels: torch.Tensor, offsets: torch.Tensor | None = None, theta: torch.Tensor | None = None) -> torch.Tensor:
