@@ -245,7 +245,7 @@ def oriented_distance_at(
     n = int(n_orientations)
     B, _, H, W = edges.shape
     channels = _orientation_channels(edges > 0.5, theta, n)
-    r = int(math.floor(float(max_distance)))
+    r = math.floor(float(max_distance))
     dy, dx = torch.meshgrid(torch.arange(-r, r + 1), torch.arange(-r, r + 1), indexing="ij")
     dy, dx = dy.flatten(), dx.flatten()
     delta = torch.sqrt((dy * dy + dx * dx).to(torch.float32))
