@@ -210,6 +210,19 @@ def test_evaluate_template_mode_needs_no_checkpoint(trained, tmp_path, monkeypat
     assert {int(r["step"]) for r in _rows(out / "iterations.csv")} == {0, 1, 2, 3}
     assert "training-free" in (out / "table.md").read_text().splitlines()[0]
     assert _rows(out / "table_by_size.csv")
+    # The diagnostics read that run: depth / tilt errors of the shaft, and how observable each spin is.
+    repo = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "scripts/depth_tilt_errors.py", str(data), "--results", str(out / "results_bop19.csv"),
+                        "--object", "shaft"], capture_output=True, text=True, cwd=repo)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "long axis z" in r.stdout and "median abs dz" in r.stdout
+    r = subprocess.run([sys.executable, "scripts/spin_observability.py", str(data), "--results", str(out / "results_bop19.csv"),
+                        "--images", "2", "--step", "30", "--csv", str(tmp_path / "obs.csv")], capture_output=True, text=True, cwd=repo,
+                       env={**os.environ, "KSPECPOSE_CACHE_DIR": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr[-2000:]
+    obs = _rows(tmp_path / "obs.csv")
+    assert obs and all(int(o["observability_px"]) >= -1 and 0.0 < float(o["chance"]) <= 1.0 for o in obs)
+    assert "ceiling if >= 5 px decide" in r.stdout
     rc = kspecpose_main(["evaluate", "mode=template", "boxes=detector", f"data_root={data}", "split=test",
                          f"checkpoint_dir={tmp_path / 'none'}", f"output_dir={tmp_path / 'x'}"])
     assert rc == 2

@@ -1,0 +1,147 @@
+"""Can the image tell a near-symmetric part's spin at all? Render each instance at its true pose and turned about the
+part's near-symmetry axis, count the edge pixels that differ, and set the cascade's MSSD success beside it.
+
+    python scripts/spin_observability.py DATA --split test --results eval/template/results_bop19.csv
+    python scripts/spin_observability.py DATA --results R.csv --objects pulley pulley_with_screw --images 20
+
+For every GT instance at least ``--min-visib`` visible of a part with a near-symmetry axis
+(:func:`kspecpose.objects.near_symmetries`, as the cascade's spins use it), in the verification crop of its GT box
+(``VerifySettings``: the resolution at which the cascade decides): the visible rendered edges at the true pose and at
+every turn (``--step`` degrees) whose MSSD from the truth is at least 0.1 d (a turn the metric counts as wrong) are
+compared, and the instance's **observability** is the smallest number of edge pixels, over those turns, that lie
+more than 2 px (``--distance``) from the other render's edges, counted inside the instance's visible mask. An
+instance near 0 px has a wrong turn that looks the same as the truth from this view (a set screw on the hidden
+side): no edge-based method can choose its spin, and MSSD there is chance. The table puts the cascade's MSSD@0.1d
+(from ``--results``) in bins of observability, and writes the per-instance figures to ``--csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+BINS = ((0, 5), (5, 15), (15, 40), (40, 10**9))
+
+
+def _far_pixels(a: np.ndarray, b: np.ndarray, where: np.ndarray, distance: float) -> int:
+    # Edge pixels of a (inside where) farther than distance from every edge pixel of b.
+    from scipy.ndimage import distance_transform_edt
+
+    if not b.any():
+        return int((a & where).sum())
+    return int(((distance_transform_edt(~b) > distance) & a & where).sum())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("data_root", type=Path)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--results", type=Path, required=True, help="results_bop19.csv of kspecpose evaluate mode=template")
+    ap.add_argument("--objects", nargs="*", default=None, help="names or ids (default: every part with a near axis)")
+    ap.add_argument("--images", type=int, default=None)
+    ap.add_argument("--min-visib", type=float, default=0.3)
+    ap.add_argument("--step", type=float, default=10.0, help="turns tested, degrees")
+    ap.add_argument("--distance", type=float, default=2.0, help="px of the verification crop")
+    ap.add_argument("--csv", type=Path, default=None)
+    a = ap.parse_args()
+    from tqdm import tqdm
+
+    from kspecpose.coarse import TemplateCascade
+    from kspecpose.coarse.hypotheses import spin_poses
+    from kspecpose.data.bop import BopDataset, resolve_obj_ids
+    from kspecpose.evaluation.starts import match_to_instances, read_bop19_csv
+    from kspecpose.geometry import bop_symmetry_step_deg, crop_and_resize, symmetry_transforms
+    from kspecpose.metrics import mssd
+
+    ds = BopDataset(a.data_root, a.split, load_masks=True)
+    models = ds.models
+    cascade = TemplateCascade(models)
+    wanted = resolve_obj_ids(a.objects, a.data_root / "models") if a.objects else sorted(models)
+    axes = {o: cascade.near_axis(o) for o in wanted}
+    axes = {o: ax for o, ax in axes.items() if ax is not None}
+    if not axes:
+        raise SystemExit(f"none of the objects {wanted} has a near-symmetry axis")
+    results = read_bop19_csv(a.results)
+    ver = cascade.verifier
+    angles = torch.arange(a.step, 360.0 - 1e-6, a.step) * math.pi / 180.0
+    syms = {o: symmetry_transforms(models[o].symmetries, bop_symmetry_step_deg(0.01)) for o in axes}
+    pts = {o: models[o].sample_points(1000) for o in axes}
+    rows = []
+    n_img = len(ds) if a.images is None else min(len(ds), a.images)
+    for i in tqdm(range(n_img), desc="images", unit="image"):
+        sc = ds[i]
+        got = match_to_instances(results.get((int(sc.scene_id), int(sc.im_id)), []), sc.obj_ids, sc.t)
+        for g in range(sc.num_instances):
+            o = int(sc.obj_ids[g])
+            if o not in axes or float(sc.visib_fract[g]) < a.min_visib:
+                continue
+            R, t = sc.R[g : g + 1].float(), sc.t[g : g + 1].float()
+            Rs, ts = spin_poses(R, t, axes[o][0].float(), axes[o][1].float(), angles)
+            Rs, ts = Rs[0], ts[0]
+            d = float(models[o].diameter)
+            sR, st = syms[o]
+            wrong = mssd(Rs, ts, R.expand_as(Rs), t.expand_as(ts), pts[o], sR, st) >= 0.1 * d
+            box = sc.bbox_visib[g : g + 1].float()
+            view = ver.view(sc.image[None], sc.K[None], box)
+            S = int(ver.settings.crop_size)
+            vis = crop_and_resize(sc.masks_visib[g][None, None].float(), view.crop_box, S)[0, 0] > 0.5
+            vis = (F.max_pool2d(vis[None, None].float(), 5, 1, 2)[0, 0] > 0.5).numpy()
+            allR, allt = torch.cat([R, Rs]), torch.cat([t, ts])
+            r = ver.renderer.render(ver.models, torch.full((len(allR),), o), allR, allt, view.K_crop.expand(len(allR), 3, 3), edges=True)
+            e = (r.edges[:, 0] > 0.5).numpy()
+            diffs = [
+                _far_pixels(e[0], e[k + 1], vis, a.distance) + _far_pixels(e[k + 1], e[0], vis, a.distance)
+                for k in range(len(angles))
+                if bool(wrong[k])
+            ]
+            obs = min(diffs) if diffs else -1  # -1: no turn is wrong by MSSD (nothing to tell apart)
+            # Chance: the share of all turns (0 included) that MSSD counts as right, what a blind spin scores.
+            chance = (1.0 + float((~wrong).sum())) / (1.0 + len(angles))
+            est = got.get(g)
+            ok = None
+            if est is not None:
+                ok = bool(mssd(est.R[None].float(), est.t[None].float(), R, t, pts[o], sR, st)[0] < 0.1 * d)
+            box_px = float((box[0, 2:] - box[0, :2]).max())
+            rows.append(dict(obj_id=o, scene_id=int(sc.scene_id), im_id=int(sc.im_id), inst=g, box_px=round(box_px, 1),
+                             observability_px=obs, chance=round(chance, 3), cascade_mssd_ok=ok))
+    if a.csv:
+        a.csv.parent.mkdir(parents=True, exist_ok=True)
+        tmp = a.csv.with_name(a.csv.name + ".tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        tmp.replace(a.csv)
+    print(f"\nturns every {a.step:g}°, edge pixels more than {a.distance:g} px apart in the {ver.settings.crop_size}-px "
+          "verification crop, inside the visible mask; MSSD@0.1d of --results per bin\n")
+    head = " | ".join(f"{lo}-{hi - 1} px" if hi < 10**8 else f">= {lo} px" for lo, hi in BINS)
+    print(f"| object | instances | {head} | MSSD@0.1d | ceiling if >= 5 px decide | ceiling if >= 15 px decide |\n|---|---|"
+          + "---|" * (len(BINS) + 3))
+    for o in axes:
+        sel = [r for r in rows if r["obj_id"] == o and r["observability_px"] >= 0]
+        cells = []
+        for lo, hi in BINS:
+            b = [r for r in sel if lo <= r["observability_px"] < hi]
+            scored = [r for r in b if r["cascade_mssd_ok"] is not None]
+            rate = f"{100.0 * sum(r['cascade_mssd_ok'] for r in scored) / len(scored):.0f} %" if scored else "-"
+            cells.append(f"{len(b)} ({rate})")
+        every = [r for r in rows if r["obj_id"] == o]
+        ok = 100.0 * sum(bool(r["cascade_mssd_ok"]) for r in every) / max(len(every), 1)
+        # An instance whose every wrong turn differs by at least k px is decidable; the rest score chance.
+        ceil = [100.0 * sum(1.0 if r["observability_px"] >= k or r["observability_px"] < 0 else r["chance"] for r in every)
+                / max(len(every), 1) for k in (5, 15)]
+        print(f"| {getattr(models[o], 'name', o)} | {len(every)} | " + " | ".join(cells)
+              + f" | {ok:.1f} | {ceil[0]:.1f} | {ceil[1]:.1f} |")
+    print("\ncells: instances in the bin by observability (the cascade's MSSD@0.1d among them); ceilings: the best MSSD@0.1d "
+          "an edge-based method can expect when the instances with every wrong turn at least 5 (15) px apart are decided "
+          "right and the others score chance")
+
+
+if __name__ == "__main__":
+    main()
