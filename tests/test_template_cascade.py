@@ -151,3 +151,42 @@ def test_tiny_or_outside_boxes_give_a_finite_pose_with_a_low_score(parts, box):
     p = PoseEstimator(models, rough=cascade).estimate(image, K, boxes=[box], obj_ids=[model.obj_id])[0]
     assert torch.isfinite(p.R).all() and torch.isfinite(p.t).all() and float(p.t[2]) > 0
     assert p.score < 0.3
+
+
+def test_duel_picks_the_spin_that_shows_the_screw(parts):
+    """On the edges where two spins differ, the spin whose screw head the image shows beats the others."""
+    from kspecpose.coarse import spin_poses
+    from kspecpose.coarse.duel import duel_scores
+
+    models, cascade = parts
+    model = next(m for m in models.values() if m.name == "pulley_with_screw")
+    R_gt = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]])
+    img, box, t_gt = scene(model, R_gt, 140.0)
+    view = cascade.verifier.view(img, K[None], box)
+    axis, offset = cascade.near_axis(model.obj_id)
+    Rs, ts = spin_poses(R_gt, t_gt, axis, offset, torch.tensor([0.0, math.pi / 2, math.pi, 3 * math.pi / 2]))
+    d = duel_scores(cascade.verifier, view, torch.zeros(4, dtype=torch.long), torch.full((4,), model.obj_id), Rs[0], ts[0])
+    assert int(d.argmax()) == 0 and float(d[0]) > 0.0 and torch.isfinite(d).all()
+    # Hypotheses of other boxes never meet: one per box scores 0.
+    two = cascade.verifier.view(img.expand(2, -1, -1, -1), K[None].expand(2, 3, 3), box.expand(2, 4))
+    alone = duel_scores(cascade.verifier, two, torch.tensor([0, 1]), torch.full((2,), model.obj_id), Rs[0, :2], ts[0, :2])
+    assert alone.abs().max() == 0.0
+    with pytest.raises(Exception, match="box indices"):
+        duel_scores(cascade.verifier, view, torch.zeros(3, dtype=torch.long), torch.full((4,), model.obj_id), Rs[0], ts[0])
+
+
+def test_fine_guard_and_duel_settings_keep_the_cascade_accurate(parts):
+    """With the duel off and the fine guard on or off, the cascade still recovers a clean render (the settings are live)."""
+    models, _ = parts
+    model = next(m for m in models.values() if m.name == "housing")
+    R_gt = random_rotations(1, torch.Generator().manual_seed(11)).float()
+    img, box, t_gt = scene(model, R_gt)
+    pts = model.sample_points(400)
+    for extra in ({"duel_top": 0, "fine_guard": False}, {"duel_top": 4, "fine_guard": True}):
+        settings = CascadeSettings(**{**CASCADE.__dict__, **extra})
+        cascade = TemplateCascade(models, parts[1].matcher, settings)
+        res = cascade(img, K[None], box, torch.tensor([model.obj_id]))
+        assert float(add_s(res.R, res.t, R_gt, t_gt, pts)) / model.diameter < 0.1, extra
+    with pytest.raises(Exception, match="duel_top"):
+        CascadeSettings(duel_top=-1)
+

@@ -9,6 +9,8 @@ cascade:
   spin_step_deg: 20.0    # spins about the near-symmetry axis (0: none)
   coarse_crop: 96        # first EdgeAlign crop, px
   crop_sizes: [160, 256] # fine EdgeAlign crops, rising
+  fine_guard: false      # true: a fine alignment that verifies worse than its start is undone (no gain measured)
+  duel_top: 0            # e.g. 6: each choice re-ranks the best few hypotheses on the edges where they differ (no gain measured)
 verify:
   crop_size: 160         # verification crop, px: small features are several px wide
   tolerance: 1.5         # px of the crop

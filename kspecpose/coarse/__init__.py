@@ -10,6 +10,7 @@ matches a crop with its box in one batched gather over all templates::
 """
 
 from kspecpose.coarse.cascade import CascadeResult, CascadeSettings, TemplateCascade
+from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
 from kspecpose.coarse.verify import (
     PoseVerifier,
@@ -53,6 +54,7 @@ __all__ = [
     "VerifyView",
     "calibrate",
     "calibrated",
+    "duel_scores",
     "edge_weight",
     "keep_better",
     "pose_nms",

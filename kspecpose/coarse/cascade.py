@@ -23,9 +23,10 @@ from typing import Any
 import torch
 from kornia.core.check import KORNIA_CHECK
 
+from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
 from kspecpose.coarse.templates import settings_from_dict
-from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings
+from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, keep_better
 from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box
 
 
@@ -47,6 +48,12 @@ class CascadeSettings:
             image (the coarse crop always): the rising sizes stop at the image's own resolution.
         align_pad: the alignment crops are ``square_box(box, align_pad)``: one crop per box and stage, so the
             edge maps are computed once and shared by all the box's hypotheses.
+        duel_top: at each choice (the hypotheses kept after a stage, and the answer), the best ``duel_top`` distinct
+            hypotheses per box by verification are re-ranked by :func:`~kspecpose.coarse.duel.duel_scores`, on
+            the edges where they differ (0, the default: by the verification alone; measured in docs/accuracy.md,
+            no gain on a 304-instance split).
+        fine_guard: a fine alignment that verifies worse than its start is undone for that hypothesis (off by
+            default: no gain on the same split).
     """
 
     n_templates: int = 40
@@ -63,10 +70,13 @@ class CascadeSettings:
     fine_steps: int = 15
     align_pad: float = 1.5
     max_upsample: float = 2.5
+    duel_top: int = 0
+    fine_guard: bool = False
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
                      "CascadeSettings: n_templates, n_hypotheses and n_keep must be >= 1")
+        KORNIA_CHECK(int(self.duel_top) >= 0, f"CascadeSettings.duel_top must be >= 0, got {self.duel_top}")
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
         KORNIA_CHECK(all(int(s) >= 16 for s in self.crop_sizes) and int(self.coarse_crop) >= 16,
                      f"CascadeSettings: crop sizes must be >= 16 px, got {self.coarse_crop}, {self.crop_sizes}")
@@ -174,6 +184,23 @@ class TemplateCascade:
             keep.append(rows[sel])
         return torch.cat(keep)
 
+    def _choose(
+        self, ver: Verification, owner: torch.Tensor, B: int, n: int, R: torch.Tensor, t: torch.Tensor, ids: torch.Tensor, view: Any
+    ) -> torch.Tensor:
+        # The kept rows, best first per box: the best duel_top distinct ones by verification, re-ranked by their duels.
+        M = int(self.settings.duel_top)
+        if M < 2:
+            return self._select(ver, owner, B, n, R, ids)
+        cand = self._select(ver, owner, B, max(M, n), R, ids)
+        duel = duel_scores(self.verifier, view, owner[cand], ids[cand], R[cand], t[cand])
+        keep = []
+        for b in range(B):
+            rows = (owner[cand] == b).nonzero().flatten()
+            # Equal duels (a box with one hypothesis) keep the verification's order.
+            order = torch.argsort(duel[rows].double() - 1e-9 * torch.arange(len(rows), dtype=torch.float64), descending=True)
+            keep.append(cand[rows[order[:n]]])
+        return torch.cat(keep)
+
     @staticmethod
     def _best(ver: Verification, owner: torch.Tensor, B: int) -> torch.Tensor:
         # (B,) row of the best-verified hypothesis of each box.
@@ -252,7 +279,7 @@ class TemplateCascade:
         R, t = align(self.coarse, R, t, owner, limit=False)
         ver = verify(R, t, owner)
         record(f"edge_align@{st.coarse_crop}", ver, R, t, owner)
-        keep = self._select(ver, owner, B, int(st.n_keep), R, ids[owner])
+        keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
         owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
         # Spins about the near-symmetry axis of each kept hypothesis (the unspun ones keep their verification).
         if float(st.spin_step_deg) > 0:
@@ -271,14 +298,21 @@ class TemplateCascade:
                 ver = Verification.cat([ver, verify(spun[1], spun[2], spun[0])])
                 owner, R, t = torch.cat([owner, spun[0]]), torch.cat([R, spun[1]]), torch.cat([t, spun[2]])
                 record("spins", ver, R, t, owner)
-                keep = self._select(ver, owner, B, int(st.n_keep), R, ids[owner])
-                owner, R, t = owner[keep], R[keep], t[keep]
+                keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
+                owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
         # Fine alignment at rising crop sizes; the last verification picks the answer.
         for size, refiner in zip(st.crop_sizes, self.fine):
-            R, t = align(refiner, R, t, owner)
-            ver = verify(R, t, owner)
+            R_new, t_new = align(refiner, R, t, owner)
+            ver_new = verify(R_new, t_new, owner)
+            if st.fine_guard:
+                # A finer alignment that verifies worse than its start (edges of a lit side pulling the outline in,
+                # and the depth with it) is undone for that hypothesis.
+                R, t, worse = keep_better(ver, ver_new, R, t, R_new, t_new)
+                ver = Verification.where(worse, ver, ver_new)
+            else:
+                R, t, ver = R_new, t_new, ver_new
             record(f"edge_align@{size}", ver, R, t, owner)
-        best = self._best(ver, owner, B)
+        best = self._choose(ver, owner, B, 1, R, t, ids[owner], view) if int(st.duel_top) >= 2 else self._best(ver, owner, B)
         final = ver.select(best)
         return CascadeResult(
             R=R[best], t=t[best], score=final.score, verification=final,

@@ -134,6 +134,12 @@ class Verification:
         return Verification(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
 
     @staticmethod
+    def where(condition: torch.Tensor, a: "Verification", b: "Verification") -> "Verification":
+        """Per hypothesis, ``a``'s entries where ``condition`` (N,) holds, else ``b``'s."""
+        return Verification(*(torch.where(condition.to(getattr(a, f.name).device), getattr(a, f.name), getattr(b, f.name))
+                              for f in dataclasses.fields(Verification)))
+
+    @staticmethod
     def cat(parts: list["Verification"]) -> "Verification":
         """Several verifications' hypotheses in one, in order."""
         return Verification(*(torch.cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Verification)))
