@@ -6,8 +6,6 @@ Kept apart from ``@hydra.main`` (``train.py``) so that tests and other programs 
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,6 +14,8 @@ import hydra
 import pytorch_lightning as pl
 import torch
 from omegaconf import DictConfig, OmegaConf
+
+from kspecpose.atomic import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -61,15 +61,7 @@ def _instantiate_dict(cfg: DictConfig | None) -> list[Any]:
 
 
 def _atomic_save_checkpoint(trainer: pl.Trainer, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        trainer.save_checkpoint(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    atomic_write(path, lambda tmp: trainer.save_checkpoint(str(tmp)))
 
 
 def _resolve_ckpt_path(cfg: DictConfig) -> str | None:

@@ -52,7 +52,8 @@ def mask_iou_on_split(module, masked, models, n: int, crop_size: int, crop_pad: 
 def main(argv: list[str] | None = None) -> None:
     from kspecpose.coarse import PoseVerifier
     from kspecpose.data import BopDataset
-    from kspecpose.evaluation.report import _atomic_write_text, build_report
+    from kspecpose.atomic import atomic_write_text
+    from kspecpose.evaluation.report import build_report
     from kspecpose.evaluation.runner import NoiseProtocol, evaluate_noisy_init
     from kspecpose.evaluation.starts import starts_from_results
     from kspecpose.lit import RefinerModule
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     w.writeheader()
     w.writerows(rows)
     path = Path(a.out) / "convergence.csv"
-    _atomic_write_text(path, buf.getvalue())
+    atomic_write_text(path, buf.getvalue())
     print(f"wrote {path}")
 
 

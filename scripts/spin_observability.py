@@ -13,6 +13,9 @@ more than 2 px (``--distance``) from the other render's edges, counted inside th
 instance near 0 px has a wrong turn that looks the same as the truth from this view (a set screw on the hidden
 side): no edge-based method can choose its spin, and MSSD there is chance. The table puts the cascade's MSSD@0.1d
 (from ``--results``) in bins of observability, and writes the per-instance figures to ``--csv``.
+
+With ``--versus OTHER`` the look-alikes are the other part at the instance's pose, turned every step: can a box be
+named at all (the pulley against the pulley_with_screw, whose only difference is the screw in the hole)?
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ def main() -> None:
     ap.add_argument("--step", type=float, default=10.0, help="turns tested, degrees")
     ap.add_argument("--distance", type=float, default=2.0, help="px of the verification crop")
     ap.add_argument("--csv", type=Path, default=None)
+    ap.add_argument("--versus", default=None, help="another part (name or id): compare each instance with that part at the "
+                    "same pose, turned by every step (0 included): can the image tell the two parts apart at all?")
     a = ap.parse_args()
     from tqdm import tqdm
 
@@ -68,6 +73,9 @@ def main() -> None:
     if not axes:
         raise SystemExit(f"none of the objects {wanted} has a near-symmetry axis")
     results = read_bop19_csv(a.results)
+    other = resolve_obj_ids([a.versus], a.data_root / "models")[0] if a.versus else None
+    if other is not None:
+        axes.pop(other, None)
     ver = cascade.verifier
     angles = torch.arange(a.step, 360.0 - 1e-6, a.step) * math.pi / 180.0
     syms = {o: symmetry_transforms(models[o].symmetries, bop_symmetry_step_deg(0.01)) for o in axes}
@@ -82,30 +90,39 @@ def main() -> None:
             if o not in axes or float(sc.visib_fract[g]) < a.min_visib:
                 continue
             R, t = sc.R[g : g + 1].float(), sc.t[g : g + 1].float()
-            Rs, ts = spin_poses(R, t, axes[o][0].float(), axes[o][1].float(), angles)
+            # The look-alikes: this part turned (MSSD-wrong turns only), or the other part at every turn.
+            turns = angles if other is None else torch.cat([torch.zeros(1), angles])
+            Rs, ts = spin_poses(R, t, axes[o][0].float(), axes[o][1].float(), turns)
             Rs, ts = Rs[0], ts[0]
             d = float(models[o].diameter)
             sR, st = syms[o]
-            wrong = mssd(Rs, ts, R.expand_as(Rs), t.expand_as(ts), pts[o], sR, st) >= 0.1 * d
+            if other is None:
+                wrong = mssd(Rs, ts, R.expand_as(Rs), t.expand_as(ts), pts[o], sR, st) >= 0.1 * d
+            else:
+                wrong = torch.ones(len(turns), dtype=torch.bool)
             box = sc.bbox_visib[g : g + 1].float()
             view = ver.view(sc.image[None], sc.K[None], box)
             S = int(ver.settings.crop_size)
             vis = crop_and_resize(sc.masks_visib[g][None, None].float(), view.crop_box, S)[0, 0] > 0.5
             vis = (F.max_pool2d(vis[None, None].float(), 5, 1, 2)[0, 0] > 0.5).numpy()
             allR, allt = torch.cat([R, Rs]), torch.cat([t, ts])
-            r = ver.renderer.render(ver.models, torch.full((len(allR),), o), allR, allt, view.K_crop.expand(len(allR), 3, 3), edges=True)
+            rendered = torch.full((len(allR),), o)
+            if other is not None:
+                rendered[1:] = other
+            r = ver.renderer.render(ver.models, rendered, allR, allt, view.K_crop.expand(len(allR), 3, 3), edges=True)
             e = (r.edges[:, 0] > 0.5).numpy()
             diffs = [
                 _far_pixels(e[0], e[k + 1], vis, a.distance) + _far_pixels(e[k + 1], e[0], vis, a.distance)
-                for k in range(len(angles))
+                for k in range(len(turns))
                 if bool(wrong[k])
             ]
             obs = min(diffs) if diffs else -1  # -1: no turn is wrong by MSSD (nothing to tell apart)
-            # Chance: the share of all turns (0 included) that MSSD counts as right, what a blind spin scores.
-            chance = (1.0 + float((~wrong).sum())) / (1.0 + len(angles))
+            # Chance: the share of all turns (0 included) that MSSD counts as right, what a blind spin scores; a
+            # blind choice between two parts that look the same is right half the time.
+            chance = (1.0 + float((~wrong).sum())) / (1.0 + len(angles)) if other is None else 0.5
             est = got.get(g)
             ok = None
-            if est is not None:
+            if est is not None and other is None:
                 ok = bool(mssd(est.R[None].float(), est.t[None].float(), R, t, pts[o], sR, st)[0] < 0.1 * d)
             box_px = float((box[0, 2:] - box[0, :2]).max())
             rows.append(dict(obj_id=o, scene_id=int(sc.scene_id), im_id=int(sc.im_id), inst=g, box_px=round(box_px, 1),
@@ -121,6 +138,9 @@ def main() -> None:
     print(f"\nturns every {a.step:g}°, edge pixels more than {a.distance:g} px apart in the {ver.settings.crop_size}-px "
           "verification crop, inside the visible mask; MSSD@0.1d of --results per bin\n")
     head = " | ".join(f"{lo}-{hi - 1} px" if hi < 10**8 else f">= {lo} px" for lo, hi in BINS)
+    if other is not None:
+        print(f"--versus {getattr(models[other], 'name', other)}: each instance against that part at its pose turned every "
+              f"{a.step:g}°; the ceilings are those of naming the part right (a look-alike is a coin flip)\n")
     print(f"| object | instances | {head} | MSSD@0.1d | ceiling if >= 5 px decide | ceiling if >= 15 px decide |\n|---|---|"
           + "---|" * (len(BINS) + 3))
     for o in axes:
@@ -132,15 +152,15 @@ def main() -> None:
             rate = f"{100.0 * sum(r['cascade_mssd_ok'] for r in scored) / len(scored):.0f} %" if scored else "-"
             cells.append(f"{len(b)} ({rate})")
         every = [r for r in rows if r["obj_id"] == o]
-        ok = 100.0 * sum(bool(r["cascade_mssd_ok"]) for r in every) / max(len(every), 1)
+        ok = f"{100.0 * sum(bool(r['cascade_mssd_ok']) for r in every) / max(len(every), 1):.1f}" if other is None else "-"
         # An instance whose every wrong turn differs by at least k px is decidable; the rest score chance.
         ceil = [100.0 * sum(1.0 if r["observability_px"] >= k or r["observability_px"] < 0 else r["chance"] for r in every)
                 / max(len(every), 1) for k in (5, 15)]
         print(f"| {getattr(models[o], 'name', o)} | {len(every)} | " + " | ".join(cells)
-              + f" | {ok:.1f} | {ceil[0]:.1f} | {ceil[1]:.1f} |")
-    print("\ncells: instances in the bin by observability (the cascade's MSSD@0.1d among them); ceilings: the best MSSD@0.1d "
-          "an edge-based method can expect when the instances with every wrong turn at least 5 (15) px apart are decided "
-          "right and the others score chance")
+              + f" | {ok} | {ceil[0]:.1f} | {ceil[1]:.1f} |")
+    print("\ncells: instances in the bin by observability (the cascade's MSSD@0.1d among them); ceilings: the best score "
+          "an edge-based method can expect when the instances whose every look-alike is at least 5 (15) px apart are "
+          "decided right and the others score chance (a turn MSSD accepts; with --versus, 0.5)")
 
 
 if __name__ == "__main__":

@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING
 
 from omegaconf import DictConfig, OmegaConf
 
+from kspecpose.atomic import atomic_write
+
 if TYPE_CHECKING:
     from kspecpose.training import TrainResult
 
@@ -125,10 +127,7 @@ def draw_overlay(cfg: DictConfig) -> Path:
     poses = est.estimate(image, scene.K)
     pic = draw_pose_overlay(image, scene.K, poses, est.objects)
     out = Path(cfg.output_dir) / "overlay.png"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(".overlay.tmp.png")
-    Image.fromarray(pic).save(tmp)
-    tmp.replace(out)
+    atomic_write(out, lambda tmp: Image.fromarray(pic).save(tmp))
     print(f"[demo] {len(poses)} poses in scene {scene.scene_id} image {scene.im_id}; overlay: {out}")
     return out
 

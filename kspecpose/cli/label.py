@@ -10,6 +10,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from kspecpose.atomic import atomic_write
+
 log = logging.getLogger(__name__)
 
 REQUIRED = ("images", "K", "board", "output_dir")
@@ -61,9 +63,8 @@ def _align(cfg: DictConfig, photos, poses, K, models, aliases, parts, out: Path)
     (out / "align").mkdir(parents=True, exist_ok=True)
     names = {i: str(p) for i, p in zip(obj_ids, parts)}
     save_part_poses(out / "align" / "part_poses.json", found, names)
-    tmp = out / "align" / ".overlay.tmp.png"
-    write_image(tmp, draw_pose_overlay(photos[k].image, torch.from_numpy(K).float(), est, models, render_backend=str(cfg.backend)))
-    tmp.replace(out / "align" / "overlay.png")
+    pic = draw_pose_overlay(photos[k].image, torch.from_numpy(K).float(), est, models, render_backend=str(cfg.backend))
+    atomic_write(out / "align" / "overlay.png", lambda tmp: write_image(tmp, pic))
     if not bool(a.confirm):
         return AlignOutcome(out / "align" / "overlay.png", out / "align" / "part_poses.json")
     return found
@@ -73,7 +74,17 @@ def run(cfg: DictConfig):
     """Label as configured; returns a :class:`~kspecpose.label.LabelResult`, or :class:`AlignOutcome` when the
     manual alignment waits for confirmation. Everything is validated before anything is written."""
     from kspecpose.data.scenes import resolve_models
-    from kspecpose.label import LabelError, detect_boards, intrinsics_matrix, load_board, load_part_poses, load_photos, part_aliases, part_names_in_file, write_label_scene
+    from kspecpose.label import (
+        LabelError,
+        detect_boards,
+        intrinsics_matrix,
+        load_board,
+        load_part_poses,
+        load_photos,
+        part_aliases,
+        part_names_in_file,
+        write_label_scene,
+    )
 
     missing = [k for k in REQUIRED if OmegaConf.is_missing(cfg, k)]
     if missing:

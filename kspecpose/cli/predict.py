@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kspecpose.atomic import atomic_write
+
 log = logging.getLogger(__name__)
 
 class PredictError(Exception):
@@ -132,9 +134,6 @@ def _run(args: argparse.Namespace) -> int:
 
         pic = draw_pose_overlay(image, K, poses, est.objects)
         out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp.png")
-        Image.fromarray(pic).save(tmp)
-        tmp.replace(out)
+        atomic_write(out, lambda tmp: Image.fromarray(pic).save(tmp), suffix=".png")
         print(f"wrote {out}", file=sys.stderr)
     return 0

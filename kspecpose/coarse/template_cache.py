@@ -12,7 +12,6 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from kspecpose.coarse.templates import TEMPLATE_FORMAT_VERSION, EdgeTemplates, TemplateSettings, build_templates
+from kspecpose.atomic import atomic_write
+from kspecpose.coarse.templates import (
+    TEMPLATE_FORMAT_VERSION,
+    EdgeTemplates,
+    TemplateSettings,
+    build_templates,
+)
 
 log = logging.getLogger(__name__)
 
@@ -72,17 +77,13 @@ def save_templates(path: str | Path, templates: EdgeTemplates) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"format": TEMPLATE_FORMAT_VERSION, "key": templates.key, "settings": templates.settings.to_dict()}
     arrays = {name: getattr(templates, name).detach().cpu().numpy() for name in EdgeTemplates.TENSOR_FIELDS}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
             np.savez(fh, meta=np.asarray(json.dumps(meta, sort_keys=True)), **arrays)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+
+    return atomic_write(path, write)
 
 
 _DTYPES = {

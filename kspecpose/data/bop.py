@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -31,6 +30,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from kspecpose.atomic import atomic_write_text
 from kspecpose.geometry import bop_bbox_to_box
 
 IMAGE_DIRS = ("rgb", "gray")
@@ -66,9 +66,7 @@ def save_json(path: str | Path, content: Mapping[Any, Any]) -> None:
     for k in sorted(content, key=lambda k: int(k)):
         lines.append(f'  "{int(k)}": {json.dumps(content[k], sort_keys=True)}')
     text = "{\n" + ",\n".join(lines) + "\n}\n" if lines else "{}\n"
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, p)
+    atomic_write_text(p, text)
 
 
 def _where(path: Path, *keys: Any) -> str:

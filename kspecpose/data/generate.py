@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from kspecpose.atomic import atomic_write_text
 from kspecpose.data.bop import (
     MODEL_NAMES,
     save_json,
@@ -144,9 +145,7 @@ def _check_manifest(root: Path, manifest: dict[str, Any]) -> None:
                 )
             return
     runs[manifest["split"]] = manifest
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(runs, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(runs, indent=2, sort_keys=True))
 
 
 def _pid_alive(pid: int) -> bool:

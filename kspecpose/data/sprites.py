@@ -26,6 +26,8 @@ import numpy as np
 import torch
 from kornia.core.check import KORNIA_CHECK
 
+from kspecpose.atomic import atomic_write
+
 log = logging.getLogger(__name__)
 
 _VERSION = 1  # bump when the rendering of sprites changes: old cache files are then ignored
@@ -134,11 +136,8 @@ def render_sprite(model: Any, R: np.ndarray, settings: SpriteSettings, seed: int
 
 def _save_chunk(path: Path, rgb: list[np.ndarray], alpha: list[np.ndarray], R: np.ndarray) -> None:
     shapes = np.array([a.shape for a in alpha], dtype=np.int64).reshape(-1, 2)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
-    np.savez_compressed(
-        tmp, shapes=shapes, R=R, rgb=np.concatenate([x.reshape(-1) for x in rgb]), alpha=np.concatenate([x.reshape(-1) for x in alpha])
-    )
-    os.replace(tmp, path)
+    flat_rgb, flat_alpha = np.concatenate([x.reshape(-1) for x in rgb]), np.concatenate([x.reshape(-1) for x in alpha])
+    atomic_write(path, lambda tmp: np.savez_compressed(tmp, shapes=shapes, R=R, rgb=flat_rgb, alpha=flat_alpha), suffix=".npz")
 
 
 def _load_chunk(path: Path) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray] | None:

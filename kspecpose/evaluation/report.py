@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
+from kspecpose.atomic import atomic_write_text
 from kspecpose.evaluation.errors import ObjectErrorTables
 from kspecpose.evaluation.runner import CascadeEvaluation, ImageEstimates
 from kspecpose.metrics import auc_curve, success_rate
@@ -160,18 +159,6 @@ def _mspd_recall(e) -> float:
     return float((e.mspd[-1].double()[None, :] < thr).float().mean()) * 100.0
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 def _csv_text(rows: list[dict[str, object]], columns: list[str]) -> str:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
@@ -209,7 +196,7 @@ def write_bop19_csv(path: str | Path, results: ObjectErrorTables | CascadeEvalua
             for est in sorted(img.estimates, key=lambda e: (e.obj_id, -e.score)):
                 lines.append(_bop19_line(img.scene_id, img.im_id, est.obj_id, est.score, est.R, est.t, img.time_s))
     p = Path(path)
-    _atomic_write_text(p, "\n".join(lines) + "\n")
+    atomic_write_text(p, "\n".join(lines) + "\n")
     return p
 
 
@@ -228,7 +215,7 @@ def write_per_instance_csv(path: str | Path, tables: ObjectErrorTables) -> Path:
                     }
                 )
     p = Path(path)
-    _atomic_write_text(p, _csv_text(rows, cols))
+    atomic_write_text(p, _csv_text(rows, cols))
     return p
 
 
@@ -250,11 +237,11 @@ def write_report(
     out = Path(output_dir)
     rep = build_report(tables, names, add_threshold, add_s_threshold)
     header = f"# {title}\n\n" if title else ""
-    _atomic_write_text(out / "table.md", header + rep.markdown())
-    _atomic_write_text(out / "table.csv", _csv_text(rep.rows, list(TABLE_COLUMNS)))
-    _atomic_write_text(out / "table_by_size.md", header + rep.size_markdown())
-    _atomic_write_text(out / "table_by_size.csv", _csv_text(rep.size_rows, list(SIZE_COLUMNS)))
-    _atomic_write_text(out / "iterations.csv", _csv_text(rep.iteration_rows, ["step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d"]))
+    atomic_write_text(out / "table.md", header + rep.markdown())
+    atomic_write_text(out / "table.csv", _csv_text(rep.rows, list(TABLE_COLUMNS)))
+    atomic_write_text(out / "table_by_size.md", header + rep.size_markdown())
+    atomic_write_text(out / "table_by_size.csv", _csv_text(rep.size_rows, list(SIZE_COLUMNS)))
+    atomic_write_text(out / "iterations.csv", _csv_text(rep.iteration_rows, ["step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d"]))
     write_per_instance_csv(out / "per_instance.csv", tables)
     write_bop19_csv(out / "results_bop19.csv", results)
     return rep

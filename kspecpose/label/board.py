@@ -9,12 +9,13 @@ Convention:
 
 from __future__ import annotations
 
-import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from kspecpose.atomic import atomic_write
 
 BOARD_FILE = "board.yaml"
 MM_PER_INCH = 25.4
@@ -119,12 +120,6 @@ def board_image(spec: BoardSpec, px_per_mm: float, margin_mm: float = 0.0) -> np
     return spec.cv_board().generateImage(size, marginSize=margin, borderBits=1)
 
 
-def _atomic_write(path: Path, write: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 def write_board(spec: BoardSpec, output_dir: str | Path, dpi: float = 300.0, margin_mm: float = 10.0) -> Path:
     """Write ``board.png``, ``board.pdf`` (true size when printed at 100 %) and ``board.yaml``; returns the yaml path.
 
@@ -141,12 +136,12 @@ def write_board(spec: BoardSpec, output_dir: str | Path, dpi: float = 300.0, mar
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     img = Image.fromarray(board_image(spec, px_per_mm=dpi / MM_PER_INCH, margin_mm=margin_mm))
-    _atomic_write(out / "board.png", lambda p: img.save(p, format="PNG", dpi=(dpi, dpi)))
+    atomic_write(out / "board.png", lambda p: img.save(p, format="PNG", dpi=(dpi, dpi)))
     # PIL sizes the PDF page from the resolution: pixels / dpi inches = the board's true size.
-    _atomic_write(out / "board.pdf", lambda p: img.save(p, format="PDF", resolution=float(dpi)))
+    atomic_write(out / "board.pdf", lambda p: img.save(p, format="PDF", resolution=float(dpi)))
     content = {**spec.to_dict(), "print": {"dpi": float(dpi), "margin_mm": float(margin_mm)}}
     header = f"# ChArUco board for `kspecpose label board=...`: {spec.describe()}.\n# Print board.pdf at 100 % (no fit-to-page) and measure a square: it must be {spec.square_mm:g} mm.\n"
-    _atomic_write(out / BOARD_FILE, lambda p: p.write_text(header + yaml.safe_dump(content, sort_keys=False), encoding="utf-8"))
+    atomic_write(out / BOARD_FILE, lambda p: p.write_text(header + yaml.safe_dump(content, sort_keys=False), encoding="utf-8"))
     return out / BOARD_FILE
 
 

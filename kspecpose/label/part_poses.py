@@ -9,13 +9,14 @@ Convention:
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from kspecpose.atomic import atomic_write_text
 
 
 class PartPoseError(ValueError):
@@ -140,9 +141,7 @@ def save_part_poses(path: str | Path, parts: Sequence[PartOnBoard], names: Mappi
     """Write a part pose file (the format :func:`load_part_poses` reads) atomically."""
     p = Path(path)
     text = "[\n" + ",\n".join("  " + json.dumps(part.to_json(names[part.obj_id])) for part in parts) + "\n]\n"
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, p)
+    atomic_write_text(p, text)
 
 
 def parts_in_camera(R_b2c: np.ndarray, t_b2c: np.ndarray, parts: Sequence[PartOnBoard]) -> tuple[np.ndarray, np.ndarray]:

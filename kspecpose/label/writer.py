@@ -19,7 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from kspecpose.data.bop import save_json, scene_camera_entry, scene_gt_entry, write_image, write_mask
+from kspecpose.atomic import atomic_write_text
+from kspecpose.data.bop import (
+    save_json,
+    scene_camera_entry,
+    scene_gt_entry,
+    write_image,
+    write_mask,
+)
 from kspecpose.label.board import BoardSpec
 from kspecpose.label.board_pose import BoardPose
 from kspecpose.label.masks import InstanceMaskRenderer
@@ -68,9 +75,7 @@ def _settings_key(photos: Sequence[Photo], K: np.ndarray, spec: BoardSpec, poses
 
 
 def _write_json(path: Path, content: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(content, indent=1), encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(content, indent=1))
 
 
 @dataclass
