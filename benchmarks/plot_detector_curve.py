@@ -37,10 +37,9 @@ def main() -> None:
     axes[0].legend(fontsize=7, loc="upper left")
     fig.suptitle("Detector learning curves, built-in test split (80 images, 280 instances >= 30 % visible)")
     fig.tight_layout()
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    tmp.replace(dst)
+    from kspecpose.atomic import atomic_write
+
+    atomic_write(dst, lambda tmp: fig.savefig(tmp, dpi=110))
 
 
 if __name__ == "__main__":

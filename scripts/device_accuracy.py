@@ -129,10 +129,10 @@ def plot_losses(runs: dict[str, Path], out: Path) -> list[str]:
         ax.set_yscale("log")
         ax.legend(fontsize=6)
     fig.tight_layout()
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
+    from kspecpose.atomic import atomic_write
+
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=90))
     plt.close(fig)
-    tmp.replace(out)
     return list(logs)
 
 
@@ -162,12 +162,6 @@ def shown_metric(key: str) -> bool:
         [True, False, False, True]
     """
     return key == "train/phase" or (key.startswith("val/") and "/obj_" not in key and re.search(r"_it\d+$", key) is None)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def _fmt(v: float) -> str:
@@ -239,7 +233,9 @@ class DeviceRun:
             lines += ["", f"## Evaluation: {name}", "", md.strip()]
         if self.figures:
             lines += ["", "## Figures", "", *[f"![{f}]({f})" for f in self.figures]]
-        _write_atomic(self.out / "summary.md", "\n".join(lines) + "\n")
+        from kspecpose.atomic import atomic_write_text
+
+        atomic_write_text(self.out / "summary.md", "\n".join(lines) + "\n")
         with open(self.out / ".timings.csv.tmp", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["step", "seconds", "status", "detail"])

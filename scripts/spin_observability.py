@@ -128,13 +128,15 @@ def main() -> None:
             rows.append(dict(obj_id=o, scene_id=int(sc.scene_id), im_id=int(sc.im_id), inst=g, box_px=round(box_px, 1),
                              observability_px=obs, chance=round(chance, 3), cascade_mssd_ok=ok))
     if a.csv:
-        a.csv.parent.mkdir(parents=True, exist_ok=True)
-        tmp = a.csv.with_name(a.csv.name + ".tmp")
-        with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        tmp.replace(a.csv)
+        from kspecpose.atomic import atomic_write
+
+        def write(tmp: Path) -> None:
+            with tmp.open("w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(rows)
+
+        atomic_write(a.csv, write)
     print(f"\nturns every {a.step:g}°, edge pixels more than {a.distance:g} px apart in the {ver.settings.crop_size}-px "
           "verification crop, inside the visible mask; MSSD@0.1d of --results per bin\n")
     head = " | ".join(f"{lo}-{hi - 1} px" if hi < 10**8 else f">= {lo} px" for lo, hi in BINS)
