@@ -32,13 +32,11 @@ import torch.nn.functional as F
 BINS = ((0, 5), (5, 15), (15, 40), (40, 10**9))
 
 
-def _far_pixels(a: np.ndarray, b: np.ndarray, where: np.ndarray, distance: float) -> int:
-    # Edge pixels of a (inside where) farther than distance from every edge pixel of b.
+def _far_from(b: np.ndarray, distance: float) -> np.ndarray:
+    # Pixels farther than distance from every edge pixel of b (all of them when b has none).
     from scipy.ndimage import distance_transform_edt
 
-    if not b.any():
-        return int((a & where).sum())
-    return int(((distance_transform_edt(~b) > distance) & a & where).sum())
+    return distance_transform_edt(~b) > distance if b.any() else np.ones_like(b)
 
 
 def main() -> None:
@@ -111,8 +109,9 @@ def main() -> None:
                 rendered[1:] = other
             r = ver.renderer.render(ver.models, rendered, allR, allt, view.K_crop.expand(len(allR), 3, 3), edges=True)
             e = (r.edges[:, 0] > 0.5).numpy()
+            far_truth = _far_from(e[0], a.distance)  # once, shared by every turn
             diffs = [
-                _far_pixels(e[0], e[k + 1], vis, a.distance) + _far_pixels(e[k + 1], e[0], vis, a.distance)
+                int((_far_from(e[k + 1], a.distance) & e[0] & vis).sum()) + int((far_truth & e[k + 1] & vis).sum())
                 for k in range(len(turns))
                 if bool(wrong[k])
             ]

@@ -21,8 +21,8 @@ from __future__ import annotations
 import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
-from kspecpose.coarse.verify import edge_weight
-from kspecpose.edges import edge_orientation, orientation_channel, oriented_distance_at
+from kspecpose.coarse.verify import _read_oriented, edge_weight
+from kspecpose.edges import edge_orientation, oriented_distance_at
 
 
 @torch.no_grad()
@@ -70,34 +70,28 @@ def duel_scores(
     obj_ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1)
     KORNIA_CHECK(index.numel() == N and obj_ids.numel() == N, f"duel_scores: {N} poses need {N} box indices and ids")
     KORNIA_CHECK(float(separation) > 0, f"duel_scores: separation must be > 0 px, got {separation}")
-    out = torch.zeros(N)
     # Pairs of hypotheses of the same box, both orders.
     same = (index[:, None] == index[None, :]) & ~torch.eye(N, dtype=torch.bool)
     if N < 2 or not bool(same.any()):
-        return out
+        return torch.zeros(N)
     ii, jj = same.nonzero(as_tuple=True)
     st = verifier.settings
     r = verifier.renderer.render(verifier.models, obj_ids, R.float(), t.float(), view.K_crop[index].float(), edges=True)
     edges = (r.edges > 0.5) & view.valid[index]  # (N, 1, S, S)
     theta = edge_orientation(edges.float())
     # Forward support of every rendered edge pixel, in its own orientation channel (the verifier's forward term).
-    ch = orientation_channel(theta[:, 0], view.dist.shape[1])
-    d_img = torch.gather(view.dist[index], 1, ch[:, None])
-    support = edge_weight(d_img, float(st.tolerance)) * edges  # (N, 1, S, S)
+    support = edge_weight(_read_oriented(view.dist[index], theta, edges[:, 0]), float(st.tolerance))[:, None] * edges  # (N, 1, S, S)
     # i's edge pixels within `separation` of any of j's edges (orientation-agnostic) are shared, the rest are i's own.
     zero = torch.zeros_like(theta[ii])
     d_pair = oriented_distance_at(edges[jj].float(), zero, edges[ii], zero, 1, float(separation))
     own = edges[ii] & (d_pair > float(separation))
     n_own = own.flatten(1).sum(1).float()
     hits = (support[ii] * own).flatten(1).sum(1)
-    p = (hits + 1.0) / (n_own + 2.0)  # (P,) support of i's own edges against j
-    # The same pair in the other order gives j's own support against i.
-    pair_id = {(int(a), int(b)): k for k, (a, b) in enumerate(zip(ii.tolist(), jj.tolist()))}
-    back = torch.tensor([pair_id[(int(b), int(a))] for a, b in zip(ii.tolist(), jj.tolist())])
-    margin = p - p[back]
-    out.index_add_(0, ii, margin.cpu().float())
-    count = torch.zeros(N).index_add_(0, ii, torch.ones(len(ii)))
-    return out / count.clamp_min(1.0)
+    # p[i, j]: the support of i's own edges against j; i's margin over j is p[i, j] - p[j, i].
+    p = torch.zeros(N, N)
+    p[ii, jj] = ((hits + 1.0) / (n_own + 2.0)).cpu().float()
+    margin = (p - p.T) * same
+    return margin.sum(1) / same.sum(1).clamp_min(1)
 
 
 __all__ = ["duel_scores"]

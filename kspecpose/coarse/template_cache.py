@@ -74,9 +74,9 @@ def template_cache_path(cache_dir: str | Path, key: str) -> Path:
 def save_templates(path: str | Path, templates: EdgeTemplates) -> Path:
     """Write ``templates`` to ``path`` atomically (temporary file in the same folder + ``os.replace``)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"format": TEMPLATE_FORMAT_VERSION, "key": templates.key, "settings": templates.settings.to_dict()}
     arrays = {name: getattr(templates, name).detach().cpu().numpy() for name in EdgeTemplates.TENSOR_FIELDS}
+
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
             np.savez(fh, meta=np.asarray(json.dumps(meta, sort_keys=True)), **arrays)
