@@ -155,6 +155,11 @@ def test_bop_dataset_layouts(tmp_path, layout):
     assert models[1].symmetries["symmetries_discrete"]
     if layout.get("gray"):
         assert torch.equal(s.image[0], s.image[1])
+    # One instance's mask alone is the same as the loaded ones.
+    assert torch.equal(ds.read_instance_mask(1, 0), s.masks_visib[0])
+    assert torch.equal(ds.read_instance_mask(1, 0, visible=False), s.masks[0])
+    with pytest.raises(IndexError, match="instance 1 out of range"):
+        ds.read_instance_mask(1, 1)
 
 
 def test_bop_dataset_errors(tmp_path):

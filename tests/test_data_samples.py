@@ -224,6 +224,39 @@ def test_datamodule_from_bop_folder(tmp_path):
     dm = PoseDataModule("refine", source="bop", root=str(tmp_path), objects=[3], crop_size=32, num_val=1, batch_size=2)
     b = next(iter(dm.train_dataloader()))
     assert isinstance(b, RefineBatch) and (b.obj_id == 3).all() and b.mask_visib.sum() > 0
+    # The refiner's source reads only the sampled instance's mask; the samples equal those of a source with every mask.
+    dm.setup()
+    ds = dm.datasets["train"].dataset
+    assert not ds.source.load_masks and ds.augment is None
+    lean = [ds[i] for i in range(len(ds))]
+    ds.source.load_masks = True
+    for a, full in zip(lean, [ds[i] for i in range(len(ds))]):
+        assert torch.equal(a.mask_visib, full.mask_visib) and torch.equal(a.image, full.image)
+    # Training crops are augmented per batch after the transfer, validation crops are not.
+    trainer = type("T", (), {"training": True})()
+    dm.trainer = trainer
+    x = b.image.clone()
+    torch.manual_seed(0)
+    assert not torch.equal(dm.on_after_batch_transfer(b, 0).image, x)
+    trainer.training = False
+    assert torch.equal(dm.on_after_batch_transfer(b, 0).image, b.image)
+    ds.source.load_masks = False
+    # Precomputed: every training sample once per variant, the first variant equal to the live samples.
+    from kspecpose.data.precomputed import PrecomputedSamples
+
+    pre = PoseDataModule("refine", source="bop", root=str(tmp_path), objects=[3], crop_size=32, num_val=1, batch_size=2, precompute_variants=2)
+    pre.setup()
+    cached, train = pre.datasets["train"], dm.datasets["train"]
+    lean = [train[i] for i in range(len(train))]
+    assert isinstance(cached, PrecomputedSamples) and len(cached) == 2 * len(lean)
+    for i, live in enumerate(lean):
+        c = cached[i]
+        assert torch.equal(c.mask_visib, live.mask_visib) and torch.allclose(c.image, live.image, atol=1e-3)
+        assert c.image.dtype == torch.float32 and torch.equal(c.R_init, live.R_init)
+    assert not torch.equal(cached[len(lean)].R_init, lean[0].R_init)  # another start
+    assert isinstance(next(iter(pre.train_dataloader())), RefineBatch)
+    with pytest.raises(ValueError, match="precompute_variants"):
+        PoseDataModule("refine", source="bop", root=str(tmp_path), objects=[3], precompute_variants=-1)
     with pytest.raises(ValueError, match="'housing' is not a model"):
         PoseDataModule("rough", source="bop", root=str(tmp_path), objects=["housing"])
     with pytest.raises(ValueError, match="obj_id 2"):

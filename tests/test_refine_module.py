@@ -181,8 +181,10 @@ def test_fit_logs_per_iteration_metrics_and_resumes_in_phase(models, tmp_path):
     m = trainer.callback_metrics
     for key in ("val/add_0.1d", "val/add_s_0.01d", "val/mask_iou", "val/flow_epe", "val/rot_err_deg", "val/trans_err_mm", "val/loss"):
         assert key in m, key
-    for k in range(4):
+    # Phase 1 validates one iteration: the untrained pose head predicts the identity, so more would repeat it.
+    for k in range(2):
         assert f"val/add_0.1d_it{k}" in m and f"val/trans_err_mm_it{k}" in m
+    assert "val/add_0.1d_it2" not in m
     assert "val/add_0.1d/obj_02" in m and "train/phase" in m and float(m["train/phase"]) == 1.0
 
     module.set_phase(2)

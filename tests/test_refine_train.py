@@ -37,11 +37,13 @@ def test_fast_dev_run(overrides, tmp_path):
     cfg = compose_config(overrides + TINY + [f"paths.output_dir={tmp_path}"])
     result = train(cfg)
     m = result.metrics
-    assert "train/loss" in m and "val/add_0.1d" in m and "val/add_0.1d_it2" in m and "val/rot_err_deg" in m
     use_flow, use_mask = cfg.model.net.use_flow, cfg.model.net.use_mask
+    phase2 = int(cfg.model.phase) == 2 or not use_mask
+    assert "train/loss" in m and "val/add_0.1d" in m and "val/rot_err_deg" in m
+    # Every test iteration is validated in phase 2; phase 1 validates one (its pose head predicts the identity).
+    assert ("val/add_0.1d_it2" in m) == phase2 and "val/add_0.1d_it1" in m
     assert ("val/flow_epe" in m) == use_flow and ("train/loss_flow" in m) == use_flow
     assert ("val/mask_iou" in m) == use_mask and ("train/loss_mask" in m) == use_mask
-    phase2 = int(cfg.model.phase) == 2 or not use_mask
     assert float(m["train/phase"]) == (2.0 if phase2 else 1.0)
     assert ("train/loss_pose" in m) == phase2
 

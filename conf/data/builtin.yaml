@@ -45,3 +45,7 @@ jitter_shift: 0.1
 jitter_scale: 0.15
 render_backend: gl
 seed: ${seed}
+# 0: training samples are computed as the loader asks for them. k >= 1: k differently seeded copies (other starts) of
+# every rough/refine training sample are computed once at setup and held in memory (kspecpose.data.PrecomputedSamples),
+# so steps stop waiting for the loader; augmentation stays fresh per batch. experiment=cpu_quick sets it for refine.
+precompute_variants: 0

@@ -681,3 +681,27 @@ class BopDataset(torch.utils.data.Dataset):
                         raise BopFormatError(f"{d / sub / f'{im_id:06d}_{g:06d}.png'}: mask is {m.shape}, image is {(h, w)}")
                 setattr(out, attr, torch.from_numpy(np.stack(ms)) if n else torch.zeros(0, h, w, dtype=torch.bool))
         return out
+
+    def read_instance_mask(self, index: int, gt_idx: int, visible: bool = True) -> torch.Tensor:
+        """One instance's mask of item ``index``, without reading the image or the other masks.
+
+        A stage that uses one instance per sample (the refiner) reads one PNG instead of two per
+        instance of the image (``load_masks=True``), which was most of its loading time.
+
+        Args:
+            index: item index, as in ``__getitem__``.
+            gt_idx: the instance's index in that item's :class:`SceneImage` (after the ``obj_ids`` filter).
+            visible: ``mask_visib/`` (True) or ``mask/`` (the whole silhouette).
+
+        Returns:
+            (H, W) bool.
+        """
+        if not 0 <= index < len(self.items):
+            raise IndexError(f"BopDataset index {index} out of range [0, {len(self.items)})")
+        sid, im_id = self.items[index]
+        gt_all, _ = self._gt_cache(sid)
+        keep = [g for g, row in enumerate(gt_all.get(im_id, [])) if self.obj_ids is None or row["obj_id"] in self.obj_ids]
+        if not 0 <= gt_idx < len(keep):
+            raise IndexError(f"scene {sid} image {im_id}: instance {gt_idx} out of range [0, {len(keep)})")
+        path = self.scene_dir(sid) / ("mask_visib" if visible else "mask") / f"{im_id:06d}_{keep[gt_idx]:06d}.png"
+        return torch.from_numpy(read_mask(path))

@@ -21,6 +21,10 @@ _VAL_SEED_OFFSET = 1_000_003
 _TEST_SEED_OFFSET = 2_000_003
 
 
+# Stages whose training crops are augmented per batch in on_after_batch_transfer rather than per sample.
+BATCH_AUGMENTED = ("rough", "refine")
+
+
 def _holdout(ds: Dataset, n_val: int) -> tuple[list[int], list[int]]:
     """Split a stage dataset into train/val indices at an image boundary (about ``n_val`` val samples).
 
@@ -71,7 +75,8 @@ class PoseDataModule(pl.LightningDataModule):
             by template verification.
         composite: :class:`~kspecpose.data.composite.CompositeParams` fields; sprites:
             :class:`~kspecpose.data.sprites.SpriteSettings` fields, plus ``cache_dir``.
-        augment: photometric augmentation of training samples.
+        augment: photometric augmentation of training samples (rough and refine crops: per batch, after the
+            transfer to the device, so a precomputed sample is augmented afresh every epoch).
         augment_params: keyword arguments of :class:`~kspecpose.data.augment.PhotometricAugment`.
         n_viewpoints, n_inplane: rough-stage bins.
         rough_crop_pad, refine_crop_pad: crop paddings; jitter_shift, jitter_scale: rough box jitter.
@@ -82,6 +87,10 @@ class PoseDataModule(pl.LightningDataModule):
             ``'template'`` for the shipped measurement of the training-free path (``kspecpose/data/init_errors/``).
         render_backend: ``'gl'`` or ``'torch'``.
         seed: base seed (val and test use fixed offsets of it).
+        precompute_variants: 0 computes training samples as the loader asks for them; ``k >= 1`` computes
+            ``k`` differently seeded copies of every rough or refine training sample once, at setup, and
+            holds them in memory (:class:`~kspecpose.data.precomputed.PrecomputedSamples`), so training
+            steps no longer wait for the loader (about 140 kB per 96 px refiner sample).
 
     Example:
         >>> import trimesh
@@ -133,6 +142,7 @@ class PoseDataModule(pl.LightningDataModule):
         init_errors: str | None = None,
         render_backend: str = "gl",
         seed: int = 0,
+        precompute_variants: int = 0,
     ) -> None:
         super().__init__()
         if stage not in STAGES:
@@ -182,6 +192,10 @@ class PoseDataModule(pl.LightningDataModule):
             names = None if objects is None or isinstance(objects, Mapping) else [objects] if isinstance(objects, (str, int)) else objects
             self.models = load_bop_models(mdir, None if names is None else resolve_obj_ids(names, mdir))
         self.datasets: dict[str, Dataset] = {}
+        self._batch_augment: PhotometricAugment | None = None
+        if int(precompute_variants) < 0:
+            raise ValueError(f"PoseDataModule: precompute_variants must be >= 0, got {precompute_variants}")
+        self.precompute_variants = int(precompute_variants)
 
     # ------------------------------------------------------------------ datasets
     def _scene_source(self, split: str) -> Dataset:
@@ -192,13 +206,18 @@ class PoseDataModule(pl.LightningDataModule):
                 raise ValueError(f"PoseDataModule: num_{split} must be >= 1 for the synthetic source")
             return SyntheticScenes(self.models, int(n), seed=self.seed + offset, params=self.scene_params, backend=self.render_backend)
         name = self.splits[split] or self.splits["train"]
-        ds = BopDataset(self.root, name, obj_ids=sorted(self.models), load_masks=self.stage == "refine")  # type: ignore[arg-type]
+        # The refiner reads only its sampled instance's visible mask (BopDataset.read_instance_mask), not every mask.
+        ds = BopDataset(self.root, name, obj_ids=sorted(self.models))  # type: ignore[arg-type]
         ds.check_ground_truth()
         return ds
 
     def _stage_dataset(self, source: Dataset, split: str) -> Dataset:
         train = split == "train"
         aug = PhotometricAugment(**self.augment_params) if (self.augment and train) else None
+        if self.stage in BATCH_AUGMENTED:
+            # Crops are augmented per batch after the transfer (on_after_batch_transfer): one kornia call for the
+            # batch instead of one per sample, which was a quarter of a refiner sample's loading time.
+            aug = None
         seed = self.seed + {"train": 0, "val": _VAL_SEED_OFFSET, "test": _TEST_SEED_OFFSET}[split]
         if self.stage == "detect":
             return DetectionDataset(
@@ -254,6 +273,12 @@ class PoseDataModule(pl.LightningDataModule):
             self.datasets["test"] = self._cap(self._stage_dataset(self._scene_source("test"), "test"), self.sizes["test"])
         if self.stage == "detect" and self.detect_images == "composite":
             self.datasets["train"] = self._composite_train()
+        if self.precompute_variants and self.stage in BATCH_AUGMENTED:
+            from kspecpose.data.precomputed import PrecomputedSamples
+
+            self.datasets["train"] = PrecomputedSamples(
+                self.datasets["train"], self.collate_fn, variants=self.precompute_variants, num_workers=self.num_workers
+            )
 
     def _composite_train(self) -> Dataset:
         from kspecpose.data.composite import CompositeDetectionDataset
@@ -281,14 +306,18 @@ class PoseDataModule(pl.LightningDataModule):
         self.setup()
         if split not in self.datasets:
             raise ValueError(f"PoseDataModule: no {split} data (set {split}_split for a BOP source)")
+        from kspecpose.data.precomputed import PrecomputedSamples
+
+        # Precomputed samples are slices of tensors in memory: worker processes would only add copies.
+        workers = 0 if isinstance(self.datasets[split], PrecomputedSamples) else self.num_workers
         return DataLoader(
             self.datasets[split],
             batch_size=self.batch_size,
             shuffle=shuffle,
-            num_workers=self.num_workers,
+            num_workers=workers,
             collate_fn=self.collate_fn,
             pin_memory=self.pin_memory,
-            persistent_workers=self.num_workers > 0,
+            persistent_workers=workers > 0,
             drop_last=False,
         )
 
@@ -300,6 +329,16 @@ class PoseDataModule(pl.LightningDataModule):
 
     def test_dataloader(self) -> DataLoader:
         return self._loader("test", shuffle=False)
+
+    def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        """Photometric augmentation of training crops, per batch on the batch's device (rough and refine stages)."""
+        trainer = getattr(self, "trainer", None)
+        if self.stage not in BATCH_AUGMENTED or not self.augment or trainer is None or not trainer.training:
+            return batch
+        if self._batch_augment is None:
+            self._batch_augment = PhotometricAugment(**self.augment_params)
+        batch.image = self._batch_augment(batch.image)
+        return batch
 
     def transfer_batch_to_device(self, batch: Any, device: torch.device, dataloader_idx: int) -> Any:
         if hasattr(batch, "to") and hasattr(batch, "__dataclass_fields__"):

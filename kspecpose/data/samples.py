@@ -442,7 +442,8 @@ class RefinePoseDataset(_StageDataset):
     valid where the GT render sees the same surface.
 
     Args:
-        source: dataset of :class:`SceneImage` with ``masks_visib`` (``BopDataset(load_masks=True)``).
+        source: dataset of :class:`SceneImage` with ``masks_visib`` (``BopDataset(load_masks=True)``), or a
+            :class:`~kspecpose.data.bop.BopDataset` without them, which then reads only the sampled instance's mask.
         models: ``{obj_id: ObjectModel}``.
         crop_size: output side ``S``.
         crop_pad: crop padding around the projected diameter.
@@ -529,15 +530,30 @@ class RefinePoseDataset(_StageDataset):
             return perturb_pose(R, t, rng, **small, min_depth_ratio=self.noise["min_depth_ratio"])
         return perturb_pose(R, t, rng, **self.noise)
 
+    def _visible_mask(self, index: int, scene: SceneImage, g: int) -> torch.Tensor:
+        """(H, W) bool visible mask of instance ``g``: from the scene, else read alone from the source."""
+        if scene.masks_visib is not None:
+            return scene.masks_visib[g]
+        read = getattr(self.source, "read_instance_mask", None)
+        if read is None or self.index is None:
+            raise ValueError(
+                f"scene {scene.scene_id} image {scene.im_id}: RefinePoseDataset needs visible masks; use a source that "
+                "loads them (BopDataset(..., load_masks=True)) or one with read_instance_mask"
+            )
+        mask = read(self.index[index][0], g)
+        if tuple(mask.shape) != (scene.height, scene.width):
+            raise ValueError(
+                f"scene {scene.scene_id} image {scene.im_id} instance {g}: visible mask is {tuple(mask.shape)}, "
+                f"image is {(scene.height, scene.width)}"
+            )
+        return mask
+
     def __getitem__(self, index: int) -> RefineBatch:
         from kspecpose.render import optical_flow
 
         rng = sample_rng(self.seed, index, salt=2)
         scene, g = self._scene_and_instance(index, rng)
-        if scene.masks_visib is None:
-            raise ValueError(
-                f"scene {scene.scene_id} image {scene.im_id}: RefinePoseDataset needs visible masks; use BopDataset(..., load_masks=True)"
-            )
+        mask_visib = self._visible_mask(index, scene, g)
         obj_id = int(scene.obj_ids[g])
         model = self._model(obj_id)
         K = scene.K[None].float()
@@ -546,7 +562,7 @@ class RefinePoseDataset(_StageDataset):
         box = crop_box_from_pose(t0, K, float(model.diameter), pad=self.crop_pad)
         K_crop = crop_intrinsics(K, box, self.crop_size)
         image = self._augment(crop_and_resize(scene.image[None].float(), box, self.crop_size), index)
-        mvis = crop_and_resize(scene.masks_visib[g][None, None].float(), box, self.crop_size)
+        mvis = crop_and_resize(mask_visib[None, None].float(), box, self.crop_size)
         out = self.renderer.render(self.models, [obj_id, obj_id], torch.cat([R0, R]), torch.cat([t0, t]), K_crop.expand(2, 3, 3))
         depth = out.depth.float()
         fl = optical_flow(depth[:1], R0, t0, R, t, K_crop, depth_tgt=depth[1:])

@@ -479,7 +479,9 @@ class RefinerModule(pl.LightningModule):
 
     def _eval_step(self, batch: Any, split: str) -> None:
         hp = self.hparams
-        res, outs = self.refine_batch(batch)
+        # In phase 1 the pose head is untrained (it predicts the identity), so iterating only re-renders the same
+        # pose: one iteration gives the same figures, and validation no longer costs a quarter of the phase.
+        res, outs = self.refine_batch(batch, n_iter=1 if self.phase == 1 else None)
         B = int(res.R.shape[0])
         diam = self._need_objects().diameter[self.metric_objects.rows(_field(batch, "obj_id"))]
         a_key, s_key = f"add_{hp.add_threshold:g}d", f"add_s_{hp.add_s_threshold:g}d"
