@@ -280,3 +280,27 @@ def test_refine_convergence_script_reads_a_checkpoint(trained, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     rows = _rows(out / "convergence.csv")
     assert rows and 0.0 <= float(rows[0]["mask_iou"]) <= 1.0
+
+
+def test_plot_mask_iou_reads_a_run(tmp_path):
+    """scripts/plot_mask_iou.py: IoU from the CSV log, minutes from the timed checkpoints' save times."""
+    import os
+
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text("x: 1\n")
+    start = (run / ".hydra" / "config.yaml").stat().st_mtime
+    (run / "csv" / "version_0").mkdir(parents=True)
+    (run / "csv" / "version_0" / "metrics.csv").write_text("epoch,step,val/mask_iou,train/loss\n0,99,0.4,\n0,100,,1.0\n1,199,0.6,\n")
+    (run / "checkpoints" / "timed").mkdir(parents=True)
+    for step, minutes in ((100, 3.0), (200, 5.0)):
+        p = run / "checkpoints" / "timed" / f"step_{step:06d}.ckpt"
+        p.write_bytes(b"")
+        os.utime(p, (start + 60 * minutes, start + 60 * minutes))
+    out = tmp_path / "iou.png"
+    r = subprocess.run([sys.executable, "scripts/plot_mask_iou.py", "--out", str(out), f"a={run}"], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert out.stat().st_size > 0
+    # 1 minute start + 50 steps per minute: step 99 at 2.98 min, 1 step every 1.2 s.
+    assert "0.83 steps/s" in r.stdout and "step 99 3.0 min 0.400" in r.stdout and "step 199 5.0 min 0.600" in r.stdout

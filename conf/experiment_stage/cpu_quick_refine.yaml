@@ -13,3 +13,7 @@ loss:
   n_points: 500
 trainer:
   max_epochs: 5
+data:
+  # Four starts of every training instance computed once and held in memory (about 140 kB each at 96 px): the
+  # network's step, not the loader, then sets the pace (docs/accuracy.md, "Why the mask IoU stops").
+  precompute_variants: 4

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,8 @@ from kspecpose.data.bop import BopDataset, find_models_dir, load_bop_models, res
 from kspecpose.data.init_poses import InitMixture, load_init_errors
 from kspecpose.data.samples import DetectionBatch, DetectionDataset, RefineBatch, RefinePoseDataset, RoughBatch, RoughPoseDataset
 from kspecpose.data.scenes import SceneParams, SyntheticScenes, resolve_models
+
+log = logging.getLogger(__name__)
 
 STAGES = {"detect": "detect", "detection": "detect", "rough": "rough", "refine": "refine", "refine_pretrain": "refine"}
 _VAL_SEED_OFFSET = 1_000_003
@@ -88,7 +91,7 @@ class PoseDataModule(pl.LightningDataModule):
         render_backend: ``'gl'`` or ``'torch'``.
         seed: base seed (val and test use fixed offsets of it).
         precompute_variants: 0 computes training samples as the loader asks for them; ``k >= 1`` computes
-            ``k`` differently seeded copies of every rough or refine training sample once, at setup, and
+            ``k`` differently seeded copies of every rough or refine training sample of a BOP source once, at setup, and
             holds them in memory (:class:`~kspecpose.data.precomputed.PrecomputedSamples`), so training
             steps no longer wait for the loader (about 140 kB per 96 px refiner sample).
 
@@ -273,7 +276,13 @@ class PoseDataModule(pl.LightningDataModule):
             self.datasets["test"] = self._cap(self._stage_dataset(self._scene_source("test"), "test"), self.sizes["test"])
         if self.stage == "detect" and self.detect_images == "composite":
             self.datasets["train"] = self._composite_train()
-        if self.precompute_variants and self.stage in BATCH_AUGMENTED:
+        if self.precompute_variants and self.stage in BATCH_AUGMENTED and self.source == "synthetic":
+            log.warning(
+                "PoseDataModule: precompute_variants=%d is ignored for the synthetic source (each of its samples renders "
+                "a whole scene); generate a split with `kspecpose generate` and use data=bop to precompute",
+                self.precompute_variants,
+            )
+        elif self.precompute_variants and self.stage in BATCH_AUGMENTED:
             from kspecpose.data.precomputed import PrecomputedSamples
 
             self.datasets["train"] = PrecomputedSamples(

@@ -1,0 +1,86 @@
+"""Validation mask IoU of refiner runs against training minutes, from their CSV logs.
+
+Each run is ``LABEL=RUN_DIR`` (a ``paths.output_dir`` of ``python train.py stage=refine[_pretrain] callbacks=timed``):
+the IoU comes from ``RUN_DIR/csv/**/metrics.csv``, and the minutes from the run's timed checkpoints
+(``checkpoints/timed/step_*.ckpt``, whose save times against the run's start give its steps per minute).
+
+    python scripts/plot_mask_iou.py --out docs/images/accuracy/mask_iou_minutes.png \\
+        "width 0.25=runs/w025" "width 0.5=runs/w05"
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+from pathlib import Path
+
+
+def iou_by_step(run_dir: Path) -> list[tuple[int, float]]:
+    """``(step, val/mask_iou)`` of every validation in the run's CSV logs."""
+    out = []
+    for f in sorted(run_dir.glob("csv/**/metrics.csv")):
+        for row in csv.DictReader(f.open()):
+            if row.get("val/mask_iou"):
+                out.append((int(row["step"]), float(row["val/mask_iou"])))
+    return sorted(out)
+
+
+def step_minutes(run_dir: Path) -> tuple[float, float]:
+    """``(a, b)`` with wall-clock minutes ``a + b * step``, fitted to the timed checkpoints' save times.
+
+    The intercept is the one-off start (precompute, sanity check); with one checkpoint the fit goes through 0.
+    """
+    ckpts = sorted((run_dir / "checkpoints" / "timed").glob("step_*.ckpt"))
+    configs = list(run_dir.rglob(".hydra/config.yaml"))
+    if not ckpts or not configs:
+        raise SystemExit(f"{run_dir}: needs checkpoints/timed/step_*.ckpt and .hydra/config.yaml (a callbacks=timed run)")
+    start = min(p.stat().st_mtime for p in configs)
+    pts = [(int(re.findall(r"\d+", c.stem)[0]), (c.stat().st_mtime - start) / 60.0) for c in ckpts]
+    if len(pts) == 1:
+        return 0.0, pts[0][1] / max(1, pts[0][0])
+    n = len(pts)
+    ms = sum(s for s, _ in pts) / n
+    mm = sum(m for _, m in pts) / n
+    b = sum((s - ms) * (m - mm) for s, m in pts) / sum((s - ms) ** 2 for s, _ in pts)
+    return mm - b * ms, b
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+", help="LABEL=RUN_DIR")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--gate", type=float, default=0.85)
+    args = ap.parse_args(argv)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from kspecpose.atomic import atomic_write
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for spec in args.runs:
+        label, _, d = spec.partition("=")
+        run = Path(d)
+        pts = iou_by_step(run)
+        if not pts:
+            raise SystemExit(f"{run}: no val/mask_iou in csv/**/metrics.csv")
+        a, b = step_minutes(run)
+        ax.plot([a + b * s for s, _ in pts], [v for _, v in pts], marker="o", ms=3, label=f"{label} ({1 / (60 * b):.1f} steps/s)")
+        print(f"{label}: {1 / (60 * b):.2f} steps/s; " + ", ".join(f"step {s} {a + b * s:.1f} min {v:.3f}" for s, v in pts))
+    ax.axhline(args.gate, color="grey", ls="--", lw=1, label=f"gate {args.gate:g}")
+    ax.set_xlabel("training minutes (wall clock, including the one-off precompute)")
+    ax.set_ylabel("validation mask IoU (paper noise)")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(args.out, lambda tmp: fig.savefig(tmp, dpi=110), suffix=".png")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
