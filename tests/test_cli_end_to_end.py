@@ -282,6 +282,16 @@ def test_refine_convergence_script_reads_a_checkpoint(trained, tmp_path):
     assert rows and 0.0 <= float(rows[0]["mask_iou"]) <= 1.0
 
 
+def test_mask_iou_report_script(trained, tmp_path):
+    data, ckpt, _ = trained
+    pic = tmp_path / "rows.png"
+    r = subprocess.run([sys.executable, "scripts/mask_iou_report.py", str(ckpt / "refine.ckpt"), "--data_root", str(data), "--split", "test",
+                        "--crops", "6", "--rows", "2", "--picture", str(pic)],
+                       capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "mean IoU" in r.stdout and "| the start's own IoU |" in r.stdout and pic.stat().st_size > 0
+
+
 def test_plot_mask_iou_reads_a_run(tmp_path):
     """scripts/plot_mask_iou.py: IoU from the CSV log, minutes from the timed checkpoints' save times."""
     import os
