@@ -284,3 +284,20 @@ def test_cli_help_and_errors(capsys, tmp_path):
     assert main([f"output_dir={tmp_path}", "num_scenes=1", "objects=[gear]", "progress=false"]) == 2
     assert "unknown builtin object 'gear'" in capsys.readouterr().err
     assert main(["no_such_key=1"]) == 2
+
+
+def test_precomputed_samples_errors_and_reseeding(source, models):
+    from kspecpose.data.precomputed import PrecomputedSamples, reseeded
+
+    ds = RefinePoseDataset(source, models, crop_size=16, render_backend="torch")
+    other = reseeded(torch.utils.data.Subset(ds, [0, 1]), 5)
+    assert other.dataset.seed == ds.seed + 5 and other.indices == [0, 1] and ds.seed == 0
+    with pytest.raises(Exception, match="variants must be >= 1"):
+        PrecomputedSamples(ds, RefineBatch.collate, variants=0)
+    with pytest.raises(Exception, match="empty"):
+        PrecomputedSamples(torch.utils.data.Subset(ds, []), RefineBatch.collate)
+    with pytest.raises(Exception, match="no seed"):
+        reseeded(torch.utils.data.TensorDataset(torch.zeros(2)), 1)
+    cached = PrecomputedSamples(torch.utils.data.Subset(ds, [0]), RefineBatch.collate, progress=False)
+    with pytest.raises(IndexError, match="out of range"):
+        cached[1]
