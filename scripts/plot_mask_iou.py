@@ -26,24 +26,27 @@ def iou_by_step(run_dir: Path) -> list[tuple[int, float]]:
     return sorted(out)
 
 
-def step_minutes(run_dir: Path) -> tuple[float, float]:
-    """``(a, b)`` with wall-clock minutes ``a + b * step``, fitted to the timed checkpoints' save times.
-
-    The intercept is the one-off start (precompute, sanity check); with one checkpoint the fit goes through 0.
-    """
+def checkpoint_minutes(run_dir: Path) -> list[tuple[int, float]]:
+    """``(step, wall-clock minutes since the run started)`` of each timed checkpoint, by step."""
     ckpts = sorted((run_dir / "checkpoints" / "timed").glob("step_*.ckpt"))
     configs = list(run_dir.rglob(".hydra/config.yaml"))
     if not ckpts or not configs:
         raise SystemExit(f"{run_dir}: needs checkpoints/timed/step_*.ckpt and .hydra/config.yaml (a callbacks=timed run)")
     start = min(p.stat().st_mtime for p in configs)
-    pts = [(int(re.findall(r"\d+", c.stem)[0]), (c.stat().st_mtime - start) / 60.0) for c in ckpts]
-    if len(pts) == 1:
-        return 0.0, pts[0][1] / max(1, pts[0][0])
-    n = len(pts)
-    ms = sum(s for s, _ in pts) / n
-    mm = sum(m for _, m in pts) / n
-    b = sum((s - ms) * (m - mm) for s, m in pts) / sum((s - ms) ** 2 for s, _ in pts)
-    return mm - b * ms, b
+    return sorted((int(re.findall(r"\d+", c.stem)[0]), (c.stat().st_mtime - start) / 60.0) for c in ckpts)
+
+
+def minutes_at(step: int, points: list[tuple[int, float]]) -> float:
+    """Minutes at ``step``, linear between the checkpoints (the rate changes at the IoU gate) and beyond the ends
+    along the nearest segment; one checkpoint: through the start."""
+    if len(points) == 1:
+        s1, m1 = points[0]
+        return m1 * step / max(1, s1)
+    k = 1
+    while k < len(points) - 1 and step > points[k][0]:
+        k += 1
+    (s0, m0), (s1, m1) = points[k - 1], points[k]
+    return m0 + (m1 - m0) * (step - s0) / max(1, s1 - s0)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -67,9 +70,10 @@ def main(argv: list[str] | None = None) -> None:
         pts = iou_by_step(run)
         if not pts:
             raise SystemExit(f"{run}: no val/mask_iou in csv/**/metrics.csv")
-        a, b = step_minutes(run)
-        ax.plot([a + b * s for s, _ in pts], [v for _, v in pts], marker="o", ms=3, label=f"{label} ({1 / (60 * b):.1f} steps/s)")
-        print(f"{label}: {1 / (60 * b):.2f} steps/s; " + ", ".join(f"step {s} {a + b * s:.1f} min {v:.3f}" for s, v in pts))
+        cp = checkpoint_minutes(run)
+        rate = (cp[-1][0] - cp[0][0]) / max(1e-9, 60 * (cp[-1][1] - cp[0][1])) if len(cp) > 1 else cp[0][0] / max(1e-9, 60 * cp[0][1])
+        ax.plot([minutes_at(s, cp) for s, _ in pts], [v for _, v in pts], marker="o", ms=3, label=f"{label} ({rate:.1f} steps/s)")
+        print(f"{label}: {rate:.2f} steps/s; " + ", ".join(f"step {s} {minutes_at(s, cp):.1f} min {v:.3f}" for s, v in pts))
     ax.axhline(args.gate, color="grey", ls="--", lw=1, label=f"gate {args.gate:g}")
     ax.set_xlabel("training minutes (wall clock, including the one-off precompute)")
     ax.set_ylabel("validation mask IoU (paper noise)")
