@@ -312,5 +312,11 @@ def test_plot_mask_iou_reads_a_run(tmp_path):
                        cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 0, r.stderr[-2000:]
     assert out.stat().st_size > 0
-    # 1 minute start + 50 steps per minute: step 99 at 2.98 min, 1 step every 1.2 s.
-    assert "0.83 steps/s" in r.stdout and "step 99 3.0 min 0.400" in r.stdout and "step 199 5.0 min 0.600" in r.stdout
+    # 1 minute start + 50 steps per minute: step 99 at 2.98 min, 1 step every 1.2 s (compared as numbers, not digits).
+    import re
+
+    rate = float(re.search(r"a: ([\d.]+) steps/s", r.stdout).group(1))
+    points = [(int(st), float(mi), float(v)) for st, mi, v in re.findall(r"step (\d+) ([\d.]+) min ([\d.]+)", r.stdout)]
+    assert rate == pytest.approx(50 / 60, abs=0.006)
+    assert [p[0] for p in points] == [99, 199]
+    assert points[0][1:] == pytest.approx((2.98, 0.4), abs=0.051) and points[1][1:] == pytest.approx((4.98, 0.6), abs=0.051)

@@ -6,6 +6,7 @@
 - :mod:`~kspecpose.data.samples`: :class:`RoughBatch`, :class:`RefineBatch`, :class:`DetectionBatch` and their datasets.
 - :mod:`~kspecpose.data.init_poses`: :class:`InitMixture` and :class:`PoseErrorSamples`, the refiner's training starts.
 - :mod:`~kspecpose.data.augment`: photometric augmentation through kornia.
+- :mod:`~kspecpose.data.precomputed`: :class:`PrecomputedSamples`, a stage's training samples computed once.
 - :mod:`~kspecpose.data.datamodules`: :class:`PoseDataModule`.
 
 Nothing renders or touches a GL context at import time.
@@ -17,6 +18,7 @@ from kspecpose.data.composite import CompositeDetectionDataset, CompositeParams
 from kspecpose.data.datamodules import PoseDataModule
 from kspecpose.data.generate import GenerateResult, generate_dataset
 from kspecpose.data.init_poses import InitMixture, PoseErrorSamples
+from kspecpose.data.precomputed import PrecomputedSamples
 from kspecpose.data.samples import (
     DetectionBatch,
     DetectionDataset,
@@ -41,6 +43,7 @@ __all__ = [
     "PhotometricAugment",
     "PoseDataModule",
     "PoseErrorSamples",
+    "PrecomputedSamples",
     "RefineBatch",
     "RefinePoseDataset",
     "RoughBatch",

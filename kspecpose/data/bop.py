@@ -602,6 +602,10 @@ class BopDataset(torch.utils.data.Dataset):
                     )
         return gt, info
 
+    def _kept(self, rows: Sequence[Mapping[str, Any]]) -> list[int]:
+        """Indices of an image's GT rows whose object this dataset keeps (``obj_ids``); SceneImage instance ``k`` is row ``[k]``."""
+        return [g for g, row in enumerate(rows) if self.obj_ids is None or row["obj_id"] in self.obj_ids]
+
     def _image_path(self, scene_id: int, im_id: int) -> Path:
         d = self.scene_dir(scene_id)
         for sub in IMAGE_DIRS:
@@ -631,7 +635,7 @@ class BopDataset(torch.utils.data.Dataset):
         out = []
         for idx, (sid, im_id) in enumerate(self.items):
             gt, info = self._gt_cache(sid)
-            kept = [g for g, row in enumerate(gt.get(im_id, [])) if self.obj_ids is None or row["obj_id"] in self.obj_ids]
+            kept = self._kept(gt.get(im_id, []))
             for k, g in enumerate(kept):
                 if narrow is not None and gt[im_id][g]["obj_id"] not in narrow:
                     continue
@@ -650,7 +654,7 @@ class BopDataset(torch.utils.data.Dataset):
         cam = self._cameras[sid][im_id]
         gt_all, info_all = self._gt_cache(sid)
         gts = gt_all.get(im_id, [])
-        keep = [g for g, row in enumerate(gts) if self.obj_ids is None or row["obj_id"] in self.obj_ids]
+        keep = self._kept(gts)
         img = torch.from_numpy(read_image(self._image_path(sid, im_id))).permute(2, 0, 1).contiguous()
         n = len(keep)
         out = SceneImage(
@@ -700,7 +704,7 @@ class BopDataset(torch.utils.data.Dataset):
             raise IndexError(f"BopDataset index {index} out of range [0, {len(self.items)})")
         sid, im_id = self.items[index]
         gt_all, _ = self._gt_cache(sid)
-        keep = [g for g, row in enumerate(gt_all.get(im_id, [])) if self.obj_ids is None or row["obj_id"] in self.obj_ids]
+        keep = self._kept(gt_all.get(im_id, []))
         if not 0 <= gt_idx < len(keep):
             raise IndexError(f"scene {sid} image {im_id}: instance {gt_idx} out of range [0, {len(keep)})")
         path = self.scene_dir(sid) / ("mask_visib" if visible else "mask") / f"{im_id:06d}_{keep[gt_idx]:06d}.png"

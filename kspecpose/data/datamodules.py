@@ -14,6 +14,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from kspecpose.data.augment import PhotometricAugment
 from kspecpose.data.bop import BopDataset, find_models_dir, load_bop_models, resolve_obj_ids
 from kspecpose.data.init_poses import InitMixture, load_init_errors
+from kspecpose.data.precomputed import PrecomputedSamples
 from kspecpose.data.samples import DetectionBatch, DetectionDataset, RefineBatch, RefinePoseDataset, RoughBatch, RoughPoseDataset
 from kspecpose.data.scenes import SceneParams, SyntheticScenes, resolve_models
 
@@ -216,11 +217,10 @@ class PoseDataModule(pl.LightningDataModule):
 
     def _stage_dataset(self, source: Dataset, split: str) -> Dataset:
         train = split == "train"
-        aug = PhotometricAugment(**self.augment_params) if (self.augment and train) else None
-        if self.stage in BATCH_AUGMENTED:
-            # Crops are augmented per batch after the transfer (on_after_batch_transfer): one kornia call for the
-            # batch instead of one per sample, which was a quarter of a refiner sample's loading time.
-            aug = None
+        # Rough and refine crops are augmented per batch after the transfer (on_after_batch_transfer): one kornia call
+        # for the batch instead of one per sample, which was a quarter of a refiner sample's loading time.
+        per_sample = self.augment and train and self.stage not in BATCH_AUGMENTED
+        aug = PhotometricAugment(**self.augment_params) if per_sample else None
         seed = self.seed + {"train": 0, "val": _VAL_SEED_OFFSET, "test": _TEST_SEED_OFFSET}[split]
         if self.stage == "detect":
             return DetectionDataset(
@@ -283,8 +283,6 @@ class PoseDataModule(pl.LightningDataModule):
                 self.precompute_variants,
             )
         elif self.precompute_variants and self.stage in BATCH_AUGMENTED:
-            from kspecpose.data.precomputed import PrecomputedSamples
-
             self.datasets["train"] = PrecomputedSamples(
                 self.datasets["train"], self.collate_fn, variants=self.precompute_variants, num_workers=self.num_workers
             )
@@ -315,8 +313,6 @@ class PoseDataModule(pl.LightningDataModule):
         self.setup()
         if split not in self.datasets:
             raise ValueError(f"PoseDataModule: no {split} data (set {split}_split for a BOP source)")
-        from kspecpose.data.precomputed import PrecomputedSamples
-
         # Precomputed samples are slices of tensors in memory: worker processes would only add copies.
         workers = 0 if isinstance(self.datasets[split], PrecomputedSamples) else self.num_workers
         return DataLoader(

@@ -44,6 +44,16 @@ def reseeded(dataset: Dataset, offset: int) -> Dataset:
     return out
 
 
+def _compact(batch: Any) -> Any:
+    """A copy of a batch with its float32 images and maps (4-D fields) as float16, to hold many crops."""
+    out = copy.copy(batch)
+    for f in fields(batch):
+        v = getattr(batch, f.name)
+        if torch.is_tensor(v) and v.dtype == torch.float32 and v.dim() == 4:
+            setattr(out, f.name, v.to(torch.float16))
+    return out
+
+
 class PrecomputedSamples(Dataset):
     """Samples of ``dataset`` (and of ``variants - 1`` reseeded copies) computed once, held compactly.
 
@@ -93,28 +103,18 @@ class PrecomputedSamples(Dataset):
         chunks: list[Any] = []
         t0 = last = time.monotonic()
         done, total = 0, n * self.variants
+        self._dtypes: dict[str, torch.dtype] = {}
         for batch in loader:
-            chunks.append(self._compact(batch))
+            if not self._dtypes:
+                self._dtypes = {f.name: v.dtype for f in fields(batch) if torch.is_tensor(v := getattr(batch, f.name))}
+            chunks.append(_compact(batch))
             done += next(v.shape[0] for v in vars(batch).values() if torch.is_tensor(v))
             if progress and time.monotonic() - last > 10:
                 last = time.monotonic()
                 log.info("precomputing samples: %d / %d (%.0f s)", done, total, last - t0)
         self._store = chunks[0] if len(chunks) == 1 else collate(chunks)
-        self._dtypes = self._original_dtypes
         if progress:
             log.info("precomputed %d samples (%d variants) in %.0f s", total, self.variants, time.monotonic() - t0)
-
-    def _compact(self, batch: Any) -> Any:
-        # float32 images and maps -> float16, to hold many crops; remember what to give back.
-        self._original_dtypes = {}
-        out = copy.copy(batch)
-        for f in fields(batch):
-            v = getattr(batch, f.name)
-            if torch.is_tensor(v):
-                self._original_dtypes[f.name] = v.dtype
-                if v.dtype == torch.float32 and v.dim() == 4:
-                    setattr(out, f.name, v.to(torch.float16))
-        return out
 
     def __len__(self) -> int:
         return self.base_len * self.variants
