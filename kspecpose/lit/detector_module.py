@@ -45,7 +45,11 @@ def detector_num_classes(net: nn.Module) -> int:
     head = getattr(getattr(net, "head", None), "classification_head", None)
     if head is not None:
         return int(head.num_classes)
-    raise TypeError(f"detector_num_classes: {type(net).__name__} is not a torchvision FasterRCNN, FCOS or RetinaNet")
+    from kspecpose.models.centernet import CenterNet
+
+    if isinstance(net, CenterNet):
+        return net.num_classes
+    raise TypeError(f"detector_num_classes: {type(net).__name__} is not a torchvision FasterRCNN, FCOS or RetinaNet, nor a CenterNet")
 
 
 def _unpack(batch: Any) -> tuple[list[torch.Tensor], list[dict[str, torch.Tensor]]]:
@@ -88,7 +92,7 @@ class DetectorModule(pl.LightningModule):
     """Train a torchvision detector on obj_id-labelled boxes; validate with COCO mAP; :meth:`detect` for inference.
 
     Args:
-        net: a torchvision FasterRCNN / FCOS / RetinaNet, usually from :func:`build_detector`; ``None`` builds one
+        net: a torchvision FasterRCNN / FCOS / RetinaNet or a :class:`~kspecpose.models.centernet.CenterNet`, usually from :func:`build_detector`; ``None`` builds one
             from ``net_config`` (how checkpoints are reloaded).
         optimizer: a factory ``params -> Optimizer`` (Hydra ``_partial_: true``); default ``AdamW(lr=1e-3)``.
             Only parameters that require gradients are given (a partly frozen backbone stays frozen).

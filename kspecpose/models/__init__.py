@@ -17,6 +17,7 @@ _LAZY = {
     "RefineNet": "kspecpose.models.refine_net",
     "RefineOutput": "kspecpose.models.refine_net",
     "build_detector": "kspecpose.models.detector",
+    "CenterNet": "kspecpose.models.centernet",
 }
 
 __all__ = sorted(_LAZY)

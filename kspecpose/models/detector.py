@@ -5,6 +5,9 @@ Nothing is ever downloaded: every torchvision builder is called with ``weights=N
 
 Candidates (speed: ``python benchmarks/detector.py``; the choice of the default: :func:`build_detector`):
 
+* ``centernet_s4``: :class:`~kspecpose.models.centernet.CenterNet`, a small anchor-free heat-map detector on a
+  stride-4 map, ours; the fastest to train from scratch on a CPU (``experiment=cpu_quick`` uses it).
+* ``centernet_s8``: the same with its heads on the stride-8 map (cheaper, for larger parts).
 * ``fcos_resnet18_fpn`` (default): FCOS, anchor-free, on a ResNet18 FPN with P3-P7 (stride-8 features for small
   parts); built here from torchvision parts, as ``fcos_resnet50_fpn`` but on the lighter backbone.
 * ``retinanet_resnet18_fpn``: RetinaNet on the same backbone.
@@ -194,16 +197,27 @@ def _mobilenet_320_s16(num_classes: int, **kwargs: Any) -> nn.Module:
     return tvd.FasterRCNN(backbone, num_classes, rpn_anchor_generator=anchors, **{**defaults, **kwargs})
 
 
+def _centernet(stride: int) -> Callable[..., nn.Module]:
+    def build(num_classes: int, **kwargs: Any) -> nn.Module:
+        from kspecpose.models.centernet import CenterNet
+
+        return CenterNet(num_classes, stride=stride, **kwargs)
+
+    return build
+
+
 @dataclass(frozen=True)
 class _Arch:
     build: Callable[..., nn.Module]
-    family: str  # 'fasterrcnn' | 'fcos' | 'retinanet'
-    backbone: str  # 'mobilenet' | 'resnet'
+    family: str  # 'fasterrcnn' | 'fcos' | 'retinanet' | 'centernet'
+    backbone: str  # 'mobilenet' | 'resnet' | 'centernet'
     min_size: int
     max_size: int
 
 
 _ARCHS: dict[str, _Arch] = {
+    "centernet_s4": _Arch(_centernet(4), "centernet", "centernet", 480, 640),
+    "centernet_s8": _Arch(_centernet(8), "centernet", "centernet", 480, 640),
     "fasterrcnn_mobilenet_v3_large_320_fpn": _Arch(_torchvision_builder("fasterrcnn_mobilenet_v3_large_320_fpn"), "fasterrcnn", "mobilenet", 320, 640),
     "fasterrcnn_mobilenet_v3_large_320_s16_fpn": _Arch(_mobilenet_320_s16, "fasterrcnn", "mobilenet", 320, 640),
     "fasterrcnn_mobilenet_v3_large_fpn": _Arch(_torchvision_builder("fasterrcnn_mobilenet_v3_large_fpn"), "fasterrcnn", "mobilenet", 480, 640),
@@ -223,6 +237,7 @@ _CLASS_HEADS = {
     "fasterrcnn": ("roi_heads.box_predictor.",),
     "fcos": ("head.classification_head.cls_logits.",),
     "retinanet": ("head.classification_head.cls_logits.",),
+    "centernet": ("heat_head.2.",),
 }
 
 
@@ -232,9 +247,13 @@ def _check_kwargs(family: str, kwargs: dict[str, Any], mapped: set[str]) -> None
 
     import torchvision.models.detection as tvd
 
-    cls = {"fasterrcnn": tvd.FasterRCNN, "fcos": tvd.FCOS, "retinanet": tvd.RetinaNet}[family]
+    from kspecpose.models.centernet import CenterNet
+
+    cls = {"fasterrcnn": tvd.FasterRCNN, "fcos": tvd.FCOS, "retinanet": tvd.RetinaNet, "centernet": CenterNet}[family]
     known = {n for n, p in inspect.signature(cls.__init__).parameters.items() if p.kind is p.POSITIONAL_OR_KEYWORD} - {"self", "backbone", "num_classes"}
-    known |= {"fixed_size", "size_divisible"}  # GeneralizedRCNNTransform's own
+    if family != "centernet":
+        known |= {"fixed_size", "size_divisible"}  # GeneralizedRCNNTransform's own
+    known -= {"stride"}  # set by the arch's name
     bad = sorted(set(kwargs) - known)
     KORNIA_CHECK(not bad, f"build_detector: unknown keyword(s) {bad} for {cls.__name__}; known: {', '.join(sorted(known))}")
     twice = sorted(set(kwargs) & (mapped | {"min_size", "max_size"}))
@@ -269,6 +288,7 @@ def _freeze_backbone(model: nn.Module, backbone: str, trainable_layers: int) -> 
     """Freeze all but the last ``trainable_layers`` backbone stages and their batch norms (torchvision's rule)."""
     from torchvision.ops.misc import FrozenBatchNorm2d
 
+    KORNIA_CHECK(backbone != "centernet", "trainable_backbone_layers: not supported for the CenterNet archs (train all layers)")
     body = model.backbone.body
     if backbone == "resnet":
         KORNIA_CHECK(0 <= trainable_layers <= 5, f"trainable_backbone_layers: expected 0..5 for a ResNet, got {trainable_layers}")

@@ -1,0 +1,98 @@
+"""CenterNet: targets, loss, decoding conventions, the torchvision API and a tiny overfit."""
+
+import pytest
+import torch
+
+from kspecpose.lit.detector_module import DetectorModule, detector_num_classes
+from kspecpose.models.centernet import CenterNet, centre_focal_loss, centre_heatmap_targets
+from kspecpose.models.detector import build_detector
+
+
+def test_targets_put_each_centre_in_its_cell_with_its_size_and_offset():
+    boxes = [torch.tensor([[10.0, 6.0, 30.0, 14.0], [0.0, 0.0, 4.0, 4.0]]), torch.zeros(0, 4)]
+    labels = [torch.tensor([2, 1]), torch.zeros(0, dtype=torch.long)]
+    heat, index, log_size, offset = centre_heatmap_targets(boxes, labels, 2, (6, 10), 4)
+    assert heat.shape == (2, 2, 6, 10) and float(heat[1].max()) == 0.0
+    # Centre (20, 10) px -> (5.0, 2.5) cells: cell x 5, y 2, offset (0, 0.5).
+    assert index.tolist() == [[0, 1, 2, 5], [0, 0, 0, 0]]
+    torch.testing.assert_close(offset[0], torch.tensor([0.0, 0.5]))
+    torch.testing.assert_close(log_size[0].exp(), torch.tensor([5.0, 2.0]))
+    assert float(heat[0, 1, 2, 5]) == pytest.approx(1.0) and float(heat[0, 0, 0, 0]) == pytest.approx(1.0)
+    assert 0.0 < float(heat[0, 1, 2, 6]) < 1.0  # the Gaussian around it
+
+
+def test_focal_loss_is_lowest_for_the_target_peaks_and_finite_without_boxes():
+    heat, index, _, _ = centre_heatmap_targets([torch.tensor([[8.0, 8.0, 24.0, 24.0]])], [torch.tensor([1])], 1, (8, 8), 4)
+    right = torch.full((1, 1, 8, 8), -6.0)
+    right[0, 0, 4, 4] = 6.0
+    wrong = torch.full((1, 1, 8, 8), -6.0)
+    wrong[0, 0, 0, 7] = 6.0
+    assert float(centre_focal_loss(right, heat, index)) < float(centre_focal_loss(wrong, heat, index))
+    empty = centre_focal_loss(torch.zeros(1, 1, 8, 8), torch.zeros(1, 1, 8, 8), torch.zeros(0, 4, dtype=torch.long))
+    assert torch.isfinite(empty)
+
+
+def test_focal_loss_gradcheck():
+    heat, index, _, _ = centre_heatmap_targets([torch.tensor([[2.0, 2.0, 10.0, 10.0]])], [torch.tensor([1])], 1, (4, 4), 4)
+    logits = torch.randn(1, 1, 4, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: centre_focal_loss(x, heat.double(), index), (logits,))
+
+
+@pytest.mark.parametrize("arch", ["centernet_s4", "centernet_s8"])
+def test_builds_through_build_detector_and_speaks_torchvision(arch):
+    net = build_detector(arch, num_classes=3, min_size=48, max_size=64)
+    assert isinstance(net, CenterNet) and detector_num_classes(net) == 3 and net.stride == int(arch[-1])
+    out = net.eval()([torch.rand(3, 48, 64), torch.rand(3, 40, 50)])
+    assert len(out) == 2
+    for o, (h, w) in zip(out, [(48, 64), (40, 50)]):
+        assert set(o) == {"boxes", "scores", "labels"} and o["boxes"].shape[1] == 4
+        assert bool((o["boxes"][:, 0::2] <= w).all() and (o["boxes"][:, 1::2] <= h).all() and (o["boxes"] >= 0).all())
+        assert bool(((o["labels"] >= 1) & (o["labels"] <= 2)).all())
+
+
+def test_decoding_inverts_the_targets_at_any_input_scale():
+    # Write the targets into the net's outputs by hand: the decoded box must be the box given, in the input's pixels.
+    net = CenterNet(num_classes=2, min_size=96, max_size=128).eval()  # a 48x64 image is scaled by 2
+    box = torch.tensor([[13.0, 9.0, 37.0, 29.0]])
+    heat, index, log_size, offset = centre_heatmap_targets([box * 2], [torch.tensor([1])], 1, (24, 32), 4)
+    logits = torch.logit(heat.clamp(1e-4, 1 - 1e-4)) - 0.5 * (heat < 1)  # a single clear peak
+    maps = torch.zeros(1, 4, 24, 32)
+    b, _, y, x = index[0]
+    maps[b, :2, y, x] = log_size[0]
+    maps[b, 2:, y, x] = torch.logit(offset[0].clamp(1e-4, 1 - 1e-4))
+    out = net._decode(logits, maps, [2.0], [(48, 64)])[0]
+    torch.testing.assert_close(out["boxes"][0], box[0], atol=1e-2, rtol=0)
+    assert float(out["scores"][0]) > 0.99 and int(out["labels"][0]) == 1
+
+
+def test_training_needs_targets_with_valid_labels():
+    net = CenterNet(num_classes=2, min_size=48, max_size=64).train()
+    with pytest.raises(Exception, match="one target dict per image"):
+        net([torch.rand(3, 48, 64)])
+    with pytest.raises(Exception, match="labels"):
+        net([torch.rand(3, 48, 64)], [{"boxes": torch.tensor([[1.0, 1.0, 9.0, 9.0]]), "labels": torch.tensor([2])}])
+    with pytest.raises(Exception, match="stride"):
+        CenterNet(stride=16)
+    losses = net([torch.rand(3, 48, 64)], [{"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.long)}])
+    assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_overfits_one_image_and_finds_the_part():
+    torch.manual_seed(0)
+    image = torch.full((3, 64, 96), 0.2)
+    image[:, 20:44, 30:62] = 0.9  # one bright part on a dark table
+    module = DetectorModule(CenterNet(num_classes=2, min_size=64, max_size=96, width=16), class_agnostic=True)
+    target = [{"boxes": torch.tensor([[29.5, 19.5, 61.5, 43.5]]), "labels": torch.tensor([1])}]  # kspecpose boxes
+    opt = torch.optim.Adam(module.net.parameters(), lr=3e-3)
+    first = None
+    for _ in range(150):
+        loss = sum(module.compute_loss([image], target).values())
+        first = float(loss.detach()) if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss.detach()) < 0.3 * first
+    det = module.detect([image], score_threshold=0.0)[0]
+    from torchvision.ops import box_iou
+
+    assert float(box_iou(det.boxes[:1], target[0]["boxes"])[0, 0]) > 0.7
