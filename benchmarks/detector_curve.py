@@ -9,6 +9,8 @@ Scored instances are those at least ``--min-visib`` visible (30 %, docs/accuracy
 * ``recall@0.5`` with the right id at the pipeline's score threshold (``--score-threshold``, 0.5) and at any score
   (up to 100 detections per image);
 * ``mAP@0.5`` over the objects (COCO, torchmetrics) with the detector's labels;
+* with ``--sweep 0.2,0.3,...``: recall and precision at each score threshold (to choose ``model.score_threshold`` on a
+  split that is not the test split);
 * for a class-agnostic checkpoint, without ``--identify``: the same with every id counted as right ("any id"); with
   ``--identify``: each detection at or above ``--identify-threshold`` is identified by
   :meth:`kspecpose.pipeline.PoseEstimator.identify` (the template cascade of every object), then scored per object
@@ -53,6 +55,10 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     agnostic = module.class_agnostic
     est = PoseEstimator(models, rough="template", device="cpu") if (agnostic and a.identify) else None
     metric = MeanAveragePrecision(box_format="xyxy", iou_type="bbox", iou_thresholds=[0.5], backend="pycocotools")
+    thr_default = float(module.hparams.score_threshold) if a.score_threshold is None else float(a.score_threshold)
+    sweep = [float(x) for x in a.sweep.split(",")] if a.sweep else []
+    sweep_hits = [0] * len(sweep)
+    sweep_dets = [0] * len(sweep)
     n_gt = hit_thr = hit_any = 0
     t_det = t_id = 0.0
     id_right = id_total = 0
@@ -89,19 +95,30 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         metric.update([{"boxes": boxes, "scores": scores, "labels": labels}], [{"boxes": gt_b, "labels": gt_l}])
         n_gt += len(gt_b)
         hit_any += int(_match(boxes, scores, labels, gt_b, gt_l).sum())
-        thr = scores >= a.score_threshold
+        thr = scores >= thr_default
         hit_thr += int(_match(boxes[thr], scores[thr], labels[thr], gt_b, gt_l).sum())
+        for j, s_min in enumerate(sweep):
+            k = scores >= s_min
+            sweep_hits[j] += int(_match(boxes[k], scores[k], labels[k], gt_b, gt_l).sum())
+            sweep_dets[j] += int(k.sum())
     res = metric.compute()
     out = {
         "checkpoint": str(ckpt),
         "class_agnostic": agnostic,
         "ids": "identified" if est is not None else ("any id" if agnostic else "detector labels"),
         "instances": n_gt,
-        f"recall@0.5 (score >= {a.score_threshold})": hit_thr / max(n_gt, 1),
+        "score_threshold": thr_default,
+        f"recall@0.5 (score >= {thr_default:g})": hit_thr / max(n_gt, 1),
         "recall@0.5 (any score)": hit_any / max(n_gt, 1),
         "mAP@0.5": float(res["map_50"]),
         "detect_ms_per_image": 1e3 * t_det / len(data),
     }
+    if sweep:
+        # Precision: detections at or above the threshold that found an instance (each instance counted once).
+        out["sweep"] = [
+            {"score_threshold": s_min, "recall": h / max(n_gt, 1), "precision": h / max(d, 1), "detections": d}
+            for s_min, h, d in zip(sweep, sweep_hits, sweep_dets)
+        ]
     if est is not None:
         out["identity_accuracy"] = id_right / max(id_total, 1)
         out["identify_ms_per_image"] = 1e3 * t_id / len(data)
@@ -122,7 +139,8 @@ def main() -> None:
     p.add_argument("--data", type=Path, required=True, help="BOP dataset root (models/ and the split)")
     p.add_argument("--split", default="test")
     p.add_argument("--min-visib", type=float, default=0.3)
-    p.add_argument("--score-threshold", type=float, default=0.5)
+    p.add_argument("--score-threshold", type=float, default=None, help="default: the checkpoint's own (model.score_threshold)")
+    p.add_argument("--sweep", default="", help="comma-separated score thresholds: recall and precision at each")
     p.add_argument("--identify", action="store_true", help="class-agnostic checkpoints: identify boxes by template verification")
     p.add_argument("--identify-threshold", type=float, default=0.3)
     p.add_argument("--max-images", type=int, default=None)

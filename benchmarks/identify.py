@@ -2,6 +2,7 @@
 
     python benchmarks/identify.py --data-root DATA --split test --threads 1
     python benchmarks/identify.py --data-root DATA --images 8            # a quick look
+    python benchmarks/identify.py --data-root DATA --images 16 --top 0   # every object through the whole cascade
 
 The class-agnostic detector (``python train.py stage=detect``) finds "a part"; the pipeline then names it by running
 the training-free cascade of every known object in the box and keeping the best-verified pose. Given the GT visible
@@ -30,6 +31,7 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=None, help="the first N images (default: all)")
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--top", type=int, default=None, help="cascade.identify_top: objects per box given the whole cascade (0: all; default: conf)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -40,13 +42,14 @@ def main() -> None:
 
     ds = BopDataset(Path(args.data_root), args.split)
     models = ds.models
-    est = PoseEstimator(models, rough="template", device="cpu")
+    template = None if args.top is None else {"cascade": {"identify_top": args.top}}
+    est = PoseEstimator(models, rough="template", device="cpu", template=template)
     ids = sorted(models)
     col = {o: i for i, o in enumerate(ids)}
     confusion = torch.zeros(len(ids), len(ids), dtype=torch.long)
     margins: dict[int, list[float]] = {o: [] for o in ids}
     n_img = len(ds) if args.images is None else min(len(ds), args.images)
-    print(machine_info("cpu"), f"threads {torch.get_num_threads()}")
+    print(machine_info("cpu"), f"threads {torch.get_num_threads()}", f"identify_top {args.top if args.top is not None else 'conf default'}")
     seconds, boxes = 0.0, 0
     for i in tqdm(range(n_img), desc="images", unit="image"):
         sc = ds[i]
@@ -62,7 +65,7 @@ def main() -> None:
             confusion[col[truth], col[named]] += 1
             margins[truth].append(float(ident.scores[k] - ident.runner_up_scores[k]) * (1 if truth == named else -1))
     names = [getattr(models[o], "name", str(o)) for o in ids]
-    print(f"\n{boxes} boxes in {n_img} images; {seconds / max(boxes, 1):.2f} s per box ({len(ids)} cascades each, batched per image)\n")
+    print(f"\n{boxes} boxes in {n_img} images; {seconds / max(boxes, 1):.2f} s per box ({len(ids)} objects screened, batched per image)\n")
     print("| object | boxes | named right | median signed margin to the runner-up |\n|---|---|---|---|")
     for o, name in zip(ids, names):
         n = int(confusion[col[o]].sum())

@@ -25,11 +25,16 @@ def main() -> None:
             if r.get("cpu_min") is not None:
                 runs[f"{r['label']} ({r['ids']})"].append(r)
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    keys = [("recall@0.5 (score >= 0.5)", "recall@IoU0.5, score >= 0.5"), ("recall@0.5 (any score)", "recall@IoU0.5, any score"), ("mAP@0.5", "mAP@0.5")]
-    for ax, (key, title) in zip(axes, keys):
+    def at_threshold(r: dict) -> float:
+        # The recall at the checkpoint's own score threshold (older lines: 0.5, in the key's name).
+        return next(v for k, v in r.items() if k.startswith("recall@0.5 (score >="))
+
+    keys = [(at_threshold, "recall@IoU0.5, at the pipeline's score threshold"), (lambda r: r["recall@0.5 (any score)"], "recall@IoU0.5, any score"),
+            (lambda r: r["mAP@0.5"], "mAP@0.5")]
+    for ax, (value, title) in zip(axes, keys):
         for name, rs in sorted(runs.items()):
             rs = sorted(rs, key=lambda r: r["cpu_min"])
-            ax.plot([0] + [r["cpu_min"] for r in rs], [0] + [r[key] for r in rs], marker="o", label=name)
+            ax.plot([0] + [r["cpu_min"] for r in rs], [0] + [value(r) for r in rs], marker="o", label=name)
         ax.set_xlabel("training CPU-minutes (1 thread)")
         ax.set_title(title)
         ax.set_ylim(0, 1)

@@ -244,7 +244,7 @@ class PoseEstimator:
         edge_align: bool = False,
         render_backend: str = "torch",
         device: str | torch.device | None = None,
-        score_threshold: float = 0.5,
+        score_threshold: float | None = None,
         template: Mapping[str, Any] | None = None,
     ) -> "PoseEstimator":
         """Build the cascade from stage checkpoints written by ``python train.py stage=S checkpoint_dir=DIR``.
@@ -257,6 +257,9 @@ class PoseEstimator:
                 built-in parts for checkpoints that do not record them.
             n_iter: refiner iterations (default: the checkpoint's test setting).
             edge_align: run :class:`~kspecpose.refine.EdgeAlignRefiner` after the refiner.
+            score_threshold: detections below it are dropped; ``None``: the detector checkpoint's own
+                (``model.score_threshold`` of its training config, chosen per recipe on a calibration split), 0.5
+                without a detector.
             template: settings of the training-free cascade when ``rough='template'`` (see :class:`PoseEstimator`).
 
         Raises:
@@ -273,6 +276,8 @@ class PoseEstimator:
             from kspecpose.lit import DetectorModule
 
             det = DetectorModule.load_from_checkpoint(_existing(detector, "detector"), map_location=map_location, objects=models)
+        if score_threshold is None:
+            score_threshold = float(det.hparams.score_threshold) if det is not None else 0.5
         if rough is None:
             raise PoseEstimatorInputError("rough: give a rough.ckpt path or 'template'")
         if str(rough) == "template":
@@ -338,9 +343,13 @@ class PoseEstimator:
         Args:
             image: (3, H, W) float in [0, 1]; K: (3, 3); boxes: (N, 4) ``(x1, y1, x2, y2)``, N >= 1.
 
+        With ``cascade.identify_top`` = k (default 2) of fewer than the known objects, every object is first
+        screened by :meth:`~kspecpose.coarse.TemplateCascade.coarse_scores` and only the best k per box go through
+        the whole cascade (about 2x faster for five objects; accuracy in docs/accuracy.md).
+
         Returns:
             :class:`Identity`: per box the object whose verified pose scores best (``CascadeResult.score``), the
-            runner-up, and the winner's cascade result.
+            runner-up among the candidates, and the winner's cascade result.
         """
         from kspecpose.coarse import TemplateCascade, TemplateMatcher
 
@@ -351,24 +360,31 @@ class PoseEstimator:
         ids = torch.tensor(sorted(self.objects), dtype=torch.long)
         N, M = boxes.shape[0], ids.numel()
         KORNIA_CHECK(N >= 1, "identify: no boxes")
-        # Row n * M + m: box n as object m.
-        res = self._identifier(
-            image[None].expand(N * M, -1, -1, -1).to(self.device),
-            K[None].expand(N * M, 3, 3).to(self.device),
-            boxes.to(self.device).repeat_interleave(M, dim=0),
-            ids.repeat(N),
-        )
-        score = res.score.reshape(N, M).cpu().float()
-        # Ties (e.g. look-alike parts that verify alike) go to the raw score, then to the lower obj_id.
-        order = torch.argsort(score + 1e-6 * res.verification.raw.reshape(N, M).cpu().float(), dim=1, descending=True, stable=True)
+        img, Kd, bx = image.to(self.device), K.to(self.device), boxes.to(self.device)
+        # Candidates per box, (N, C) indices into ids: every object, or the best few by the cheap coarse stage.
+        top = int(self._identifier.settings.identify_top)
+        cand = torch.arange(M).expand(N, M)
+        if 0 < top < M:
+            coarse = self._identifier.coarse_scores(
+                img[None].expand(N * M, -1, -1, -1), Kd[None].expand(N * M, 3, 3), bx.repeat_interleave(M, dim=0), ids.repeat(N)
+            ).reshape(N, M).cpu().float()
+            # Ties (look-alike parts that verify alike) keep the lower obj_id first.
+            cand = torch.argsort(coarse, dim=1, descending=True, stable=True)[:, :top]
+        C = cand.shape[1]
+        # Row n * C + c: box n as object ids[cand[n, c]].
+        res = self._identifier(img[None].expand(N * C, -1, -1, -1), Kd[None].expand(N * C, 3, 3), bx.repeat_interleave(C, dim=0), ids[cand].reshape(-1))
+        score = res.score.reshape(N, C).cpu().float()
+        # Ties (e.g. look-alike parts that verify alike) go to the raw score, then to the earlier candidate.
+        order = torch.argsort(score + 1e-6 * res.verification.raw.reshape(N, C).cpu().float(), dim=1, descending=True, stable=True)
         best = order[:, 0]
-        rows = torch.arange(N) * M + best
-        second = order[:, 1] if M > 1 else None
+        rows = torch.arange(N) * C + best
+        n = torch.arange(N)
+        second = order[:, 1] if C > 1 else None
         return Identity(
-            obj_ids=ids[best],
-            scores=score[torch.arange(N), best],
-            runner_up_ids=ids[second] if second is not None else torch.full((N,), -1, dtype=torch.long),
-            runner_up_scores=score[torch.arange(N), second] if second is not None else torch.zeros(N),
+            obj_ids=ids[cand[n, best]],
+            scores=score[n, best],
+            runner_up_ids=ids[cand[n, second]] if second is not None else torch.full((N,), -1, dtype=torch.long),
+            runner_up_scores=score[n, second] if second is not None else torch.zeros(N),
             result=_select_result(res, rows.to(res.R.device)),
         )
 

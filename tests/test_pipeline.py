@@ -174,3 +174,25 @@ def test_class_agnostic_boxes_are_identified_by_template_verification(tmp_path, 
     empty = PoseEstimator(parts, detector=AgnosticDetector(torch.zeros(0, 4), torch.zeros(0), torch.zeros(0, dtype=torch.long)),
                           rough="template", device="cpu", template=SMALL_TEMPLATES)
     assert empty.estimate(_image(), K) == []
+
+
+def test_identity_screens_by_the_coarse_stage_and_names_the_same_parts(tmp_path, monkeypatch):
+    """With a third known part (the nut), identify_top=1 runs the whole cascade for one object per box only."""
+    monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path))
+    from kspecpose.objects import builtin
+
+    parts, image, boxes, Ki = _two_parts_image()
+    known = {**parts, 3: builtin("nut")}
+    named = {}
+    for top in (0, 1):
+        template = {**SMALL_TEMPLATES, "cascade": {**SMALL_TEMPLATES["cascade"], "identify_top": top}}
+        est = PoseEstimator(known, rough="template", device="cpu", template=template)
+        ident = est.identify(image, Ki, boxes)
+        named[top] = ident.obj_ids.tolist()
+        assert torch.isfinite(ident.scores).all() and ident.result.R.shape == (2, 3, 3)
+        if top == 1:
+            assert ident.runner_up_ids.tolist() == [-1, -1]  # one candidate per box: no runner-up
+            coarse = est._identifier.coarse_scores(image[None].expand(3, -1, -1, -1), Ki[None].expand(3, 3, 3), boxes[:1].expand(3, 4),
+                                                   torch.tensor([2, 3, 4]))
+            assert coarse.shape == (3,) and bool(((coarse >= 0) & (coarse <= 1)).all()) and int(coarse.argmax()) == 0
+    assert named[0] == named[1] == [2, 4]

@@ -11,6 +11,7 @@ cascade:
   crop_sizes: [160, 256] # fine EdgeAlign crops, rising
   fine_guard: false      # true: a fine alignment that verifies worse than its start is undone (no gain measured)
   duel_top: 0            # e.g. 6: each choice re-ranks the best few hypotheses on the edges where they differ (no gain measured)
+  identify_top: 2        # PoseEstimator.identify: objects per box given the whole cascade after a coarse screen (0: all)
 verify:
   crop_size: 160         # verification crop, px: small features are several px wide
   tolerance: 1.5         # px of the crop

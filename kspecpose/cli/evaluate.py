@@ -77,6 +77,7 @@ def run(cfg: DictConfig):
                 n_iter=cfg.n_iter,
                 render_backend=cfg.render_backend,
                 device=cfg.device,
+                score_threshold=cfg.get("score_threshold"),
                 template=OmegaConf.to_container(cfg.template, resolve=True),
             )
             stages = ("GT boxes" if cfg.boxes == "gt" else "detector") + " -> training-free: templates -> EdgeAlign -> spins -> verification"
@@ -93,6 +94,7 @@ def run(cfg: DictConfig):
                 edge_align=bool(cfg.edge_align) and cfg.mode == "cascade",
                 render_backend=cfg.render_backend,
                 device=cfg.device,
+                score_threshold=cfg.get("score_threshold"),
             )
             stages = _cascade_stages(cfg, est, refine_ckpt)
         log.info("kspecpose evaluate: %s", stages)

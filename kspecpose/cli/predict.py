@@ -70,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--obj-id", type=int, default=None, help="object id of --box")
     ap.add_argument("--n-iter", type=int, default=None, help="refiner iterations")
     ap.add_argument("--edge-align", action="store_true", help="run the edge-alignment refiner after the cascade")
-    ap.add_argument("--score-threshold", type=float, default=0.5)
+    ap.add_argument("--score-threshold", type=float, default=None, help="default: the detector checkpoint's own (model.score_threshold)")
     ap.add_argument("--device", default=None)
     return ap
 

@@ -54,6 +54,9 @@ class CascadeSettings:
             no gain on a 304-instance split).
         fine_guard: a fine alignment that verifies worse than its start is undone for that hypothesis (off by
             default: no gain on the same split).
+        identify_top: :meth:`PoseEstimator.identify <kspecpose.pipeline.PoseEstimator.identify>` runs the whole
+            cascade for this many objects per box, the best by :meth:`TemplateCascade.coarse_scores`; 0 = every
+            known object.
     """
 
     n_templates: int = 40
@@ -72,11 +75,13 @@ class CascadeSettings:
     max_upsample: float = 2.5
     duel_top: int = 0
     fine_guard: bool = False
+    identify_top: int = 2
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
                      "CascadeSettings: n_templates, n_hypotheses and n_keep must be >= 1")
         KORNIA_CHECK(int(self.duel_top) >= 0, f"CascadeSettings.duel_top must be >= 0, got {self.duel_top}")
+        KORNIA_CHECK(int(self.identify_top) >= 0, f"CascadeSettings.identify_top must be >= 0, got {self.identify_top}")
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
         KORNIA_CHECK(all(int(s) >= 16 for s in self.crop_sizes) and int(self.coarse_crop) >= 16,
                      f"CascadeSettings: crop sizes must be >= 16 px, got {self.coarse_crop}, {self.crop_sizes}")
@@ -212,6 +217,64 @@ class TemplateCascade:
                 top[b], best[b] = s[i], i
         return best
 
+    def _hypotheses(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        # Distinct hypotheses per box, best template first: (owner, R, t) with owner the box of each row.
+        m = self.matcher.match(image, box, K, ids, k=int(self.settings.n_templates))
+        owner_l, R_l, t_l = [], [], []
+        for b in range(box.shape[0]):
+            sym = getattr(self.models[int(ids[b])], "symmetries", None)
+            sel = pose_nms(m.R[b], m.scores[b], sym, float(self.settings.nms_deg), int(self.settings.n_hypotheses))
+            owner_l.append(torch.full((len(sel),), b, dtype=torch.long))
+            R_l.append(m.R[b, sel])
+            t_l.append(m.t[b, sel])
+        return torch.cat(owner_l), torch.cat(R_l), torch.cat(t_l)
+
+    def _align(
+        self, refiner: Any, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor,
+        R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, limit: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        # One crop around each box, its edge distance maps shared by all the box's hypotheses.
+        st = self.settings
+        S = int(refiner.crop_size)
+        cb = square_box(box.to(image.dtype), float(st.align_pad))
+        # A crop far finer than the image only magnifies blur: a box gets the stages up to max_upsample x its pixels.
+        fine_enough = (S <= float(st.max_upsample) * (cb[:, 2] - cb[:, 0]).clamp_min(1.0)) | (not limit)
+        rows = fine_enough[owner].nonzero().flatten()
+        if rows.numel() == 0:
+            return R, t
+        crop = crop_and_resize(image, cb, S)
+        valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
+        dist = refiner.distance_maps(crop, valid=valid)
+        K_crop = crop_intrinsics(K.to(cb), cb, S)
+        o = owner[rows]
+        res = refiner.refine_crop(None, K_crop[o], ids[o], R[rows], t[rows], dist=dist[o])
+        R, t = R.clone(), t.clone()
+        R[rows], t[rows] = res.R, res.t
+        return R, t
+
+    @torch.no_grad()
+    def coarse_scores(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> torch.Tensor:
+        """The calibrated verification of each box's best hypothesis after the coarse alignment: a cheap first look.
+
+        The template match, the pose NMS and the coarse EdgeAlign with its verification are about a sixth of the
+        cascade's time (the spins and the fine crops are the rest), so :meth:`PoseEstimator.identify
+        <kspecpose.pipeline.PoseEstimator.identify>` screens every known object in a box with it and runs the
+        whole cascade only for the best few.
+
+        Args:
+            image: (B, 3, H, W); K: (B, 3, 3); box: (B, 4); obj_ids: (B,) long (as :meth:`__call__`).
+
+        Returns:
+            (B,) score in [0, 1].
+        """
+        B = box.shape[0]
+        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
+        KORNIA_CHECK(ids.numel() == B, f"TemplateCascade.coarse_scores: {ids.numel()} ids for {B} boxes")
+        owner, R, t = self._hypotheses(image, K, box, ids)
+        R, t = self._align(self.coarse, image, K, box, ids, R, t, owner, limit=False)
+        ver = self.verifier(self.verifier.view(image, K, box), owner, ids[owner], R, t)
+        return ver.score[self._best(ver, owner, B)]
+
     @torch.no_grad()
     def __call__(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> CascadeResult:
         """Poses of B objects given their boxes.
@@ -225,17 +288,8 @@ class TemplateCascade:
         B = box.shape[0]
         ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         KORNIA_CHECK(ids.numel() == B, f"TemplateCascade: {ids.numel()} ids for {B} boxes")
-        m = self.matcher.match(image, box, K, ids, k=int(st.n_templates))
+        owner, R, t = self._hypotheses(image, K, box, ids)
         view = self.verifier.view(image, K, box)
-        # Distinct hypotheses per box, best template first.
-        owner_l, R_l, t_l = [], [], []
-        for b in range(B):
-            sym = getattr(self.models[int(ids[b])], "symmetries", None)
-            sel = pose_nms(m.R[b], m.scores[b], sym, float(st.nms_deg), int(st.n_hypotheses))
-            owner_l.append(torch.full((len(sel),), b, dtype=torch.long))
-            R_l.append(m.R[b, sel])
-            t_l.append(m.t[b, sel])
-        owner, R, t = torch.cat(owner_l), torch.cat(R_l), torch.cat(t_l)
         n_verified = torch.zeros(B, dtype=torch.long)
         stages = ["template"]
         stage_s = [time.perf_counter() - clock]
@@ -248,23 +302,7 @@ class TemplateCascade:
             return self.verifier(view, owner, ids[owner], R, t)
 
         def align(refiner: Any, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, limit: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-            # One crop around each box, its edge distance maps shared by all the box's hypotheses.
-            S = int(refiner.crop_size)
-            cb = square_box(box.to(image.dtype), float(st.align_pad))
-            # A crop far finer than the image only magnifies blur: a box gets the stages up to max_upsample x its pixels.
-            fine_enough = (S <= float(st.max_upsample) * (cb[:, 2] - cb[:, 0]).clamp_min(1.0)) | (not limit)
-            rows = fine_enough[owner].nonzero().flatten()
-            if rows.numel() == 0:
-                return R, t
-            crop = crop_and_resize(image, cb, S)
-            valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
-            dist = refiner.distance_maps(crop, valid=valid)
-            K_crop = crop_intrinsics(K.to(cb), cb, S)
-            o = owner[rows]
-            res = refiner.refine_crop(None, K_crop[o], ids[o], R[rows], t[rows], dist=dist[o])
-            R, t = R.clone(), t.clone()
-            R[rows], t[rows] = res.R, res.t
-            return R, t
+            return self._align(refiner, image, K, box, ids, R, t, owner, limit)
 
         def record(name: str, ver: Verification, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> None:
             nonlocal clock
