@@ -3,6 +3,7 @@
     python benchmarks/detector.py                         # CPU, every candidate, 1 thread
     python benchmarks/detector.py --archs fcos_resnet18_fpn --batch-sizes 1 8 --threads 2
     python benchmarks/detector.py --device cuda --threads 0 --train
+    python benchmarks/detector.py --archs centernet_s4 --resize 240 320 --train   # the cpu_quick detector
     python benchmarks/detector.py --accuracy --archs fcos_resnet18_fpn fasterrcnn_mobilenet_v3_large_320_s16_fpn
 
 ``--accuracy`` is how the default arch was chosen: it renders a fixed synthetic set (``--height/--width``, default
@@ -33,6 +34,7 @@ from kspecpose.lit import DetectorModule  # noqa: E402
 from kspecpose.models import build_detector  # noqa: E402
 
 CANDIDATES = [
+    "centernet_s4",
     "fasterrcnn_mobilenet_v3_large_320_fpn",
     "fasterrcnn_mobilenet_v3_large_320_s16_fpn",
     "fasterrcnn_mobilenet_v3_large_fpn",
@@ -120,6 +122,7 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=3)
     p.add_argument("--device", default=None)
     p.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
+    p.add_argument("--resize", type=int, nargs=2, default=None, metavar=("MIN", "MAX"), help="the net's own resize (default: the arch's)")
     a = p.parse_args()
     if a.threads > 0:
         torch.set_num_threads(a.threads)
@@ -138,7 +141,7 @@ def main() -> None:
     images = [torch.rand(3, a.height, a.width, generator=g).to(device) for _ in range(max(a.batch_sizes + [a.train_batch]))]
     for arch in a.archs:
         torch.manual_seed(0)
-        net = build_detector(arch, num_classes=6)
+        net = build_detector(arch, num_classes=6, **({"min_size": a.resize[0], "max_size": a.resize[1]} if a.resize else {}))
         module = DetectorModule(net).to(device)
         cfg = net.build_config
         n_params = sum(p.numel() for p in net.parameters()) / 1e6

@@ -59,6 +59,8 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     sweep = [float(x) for x in a.sweep.split(",")] if a.sweep else []
     sweep_hits = [0] * len(sweep)
     sweep_dets = [0] * len(sweep)
+    by_obj: dict[int, list[int]] = {}  # obj_id -> [instances, found at any score, found at the threshold]
+    by_size: dict[str, list[int]] = {}
     n_gt = hit_thr = hit_any = 0
     t_det = t_id = 0.0
     id_right = id_total = 0
@@ -69,6 +71,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         vis = scene.visib_fract >= a.min_visib
         seen = scene.visib_fract > 0
         gt_b, gt_l = scene.bbox_visib[vis], scene.obj_ids[vis]
+        gt_obj = gt_l.clone()
         ign_b = scene.bbox_visib[seen & ~vis]
         boxes, scores, labels = det.boxes, det.scores, det.labels
         if len(ign_b) and len(boxes):
@@ -94,9 +97,18 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
             gt_l = torch.ones_like(gt_l)
         metric.update([{"boxes": boxes, "scores": scores, "labels": labels}], [{"boxes": gt_b, "labels": gt_l}])
         n_gt += len(gt_b)
-        hit_any += int(_match(boxes, scores, labels, gt_b, gt_l).sum())
+        found_any = _match(boxes, scores, labels, gt_b, gt_l)
+        hit_any += int(found_any.sum())
         thr = scores >= thr_default
-        hit_thr += int(_match(boxes[thr], scores[thr], labels[thr], gt_b, gt_l).sum())
+        found_thr = _match(boxes[thr], scores[thr], labels[thr], gt_b, gt_l)
+        hit_thr += int(found_thr.sum())
+        side = (gt_b[:, 2:] - gt_b[:, :2]).amax(1) if len(gt_b) else torch.zeros(0)
+        for g in range(len(gt_b)):
+            for table, key in ((by_obj, int(gt_obj[g])), (by_size, _size_bin(float(side[g])))):
+                row = table.setdefault(key, [0, 0, 0])
+                row[0] += 1
+                row[1] += int(found_any[g])
+                row[2] += int(found_thr[g])
         for j, s_min in enumerate(sweep):
             k = scores >= s_min
             sweep_hits[j] += int(_match(boxes[k], scores[k], labels[k], gt_b, gt_l).sum())
@@ -113,6 +125,11 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         "mAP@0.5": float(res["map_50"]),
         "detect_ms_per_image": 1e3 * t_det / len(data),
     }
+    def recall_rows(table: dict) -> dict:
+        return {str(k): {"instances": v[0], "recall_any_score": v[1] / v[0], "recall_at_threshold": v[2] / v[0]} for k, v in sorted(table.items())}
+
+    out["recall_by_object"] = {(getattr(models.get(int(k)), "name", None) or k): v for k, v in recall_rows(by_obj).items()}
+    out["recall_by_size"] = recall_rows(by_size)
     if sweep:
         # Precision: detections at or above the threshold that found an instance (each instance counted once).
         out["sweep"] = [
@@ -123,6 +140,11 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         out["identity_accuracy"] = id_right / max(id_total, 1)
         out["identify_ms_per_image"] = 1e3 * t_id / len(data)
     return out
+
+
+def _size_bin(side: float) -> str:
+    """The apparent-size bin of a box's longer side (px), as the pose tables of docs/accuracy.md."""
+    return "a <40 px" if side < 40 else "b 40-80 px" if side < 80 else "c 80-160 px" if side < 160 else "d >160 px"
 
 
 def _cpu_minutes(ckpt: Path) -> float | None:
