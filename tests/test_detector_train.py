@@ -117,3 +117,18 @@ def test_class_agnostic_data_with_a_per_class_model_is_refused(tmp_path):
         train(cfg)
     with pytest.raises(Exception, match="num_classes=2"):
         DetectorModule(build_detector(num_classes=6, min_size=64, max_size=96), class_agnostic=True)
+
+
+def test_fast_dev_run_cpu_quick_detect_is_the_centernet_and_reloads(tmp_path):
+    cfg = compose_config([*TINY, "experiment=cpu_quick", "model.net.min_size=48", "model.net.max_size=64",
+                          f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
+    assert cfg.model.net.arch == "centernet_s4" and cfg.model.class_agnostic
+    result = train(cfg)
+    assert result.checkpoint is not None and "val/map_50" in result.metrics
+    module = DetectorModule.load_from_checkpoint(result.checkpoint)
+    from kspecpose.models import CenterNet
+
+    assert isinstance(module.net, CenterNet) and module.num_classes == 2 and module.net.max_size == 64
+    assert 0.0 < float(module.hparams.score_threshold) < 1.0
+    dets = module.detect([torch.rand(3, 96, 128)], score_threshold=0.0)
+    assert bool((dets[0].labels == 1).all()) and bool(torch.isfinite(dets[0].boxes).all())

@@ -1,13 +1,19 @@
 # @package _global_
-# From-scratch detection is the slowest stage on a CPU: the mobile Faster R-CNN with a stride-16 level at its own
-# 320-px input trains about 4x faster per image than the default FCOS-ResNet18 (benchmarks/detector.py --train),
-# at a lower mAP for equal CPU time; experiment=paper keeps FCOS-ResNet18.
+# From-scratch detection is the slowest stage on a CPU. The measured-best recipe for a CPU-hour (docs/accuracy.md,
+# "The detector: recipes against CPU-minutes", session 7): the small anchor-free CenterNet on a stride-4 map, the
+# 640x480 image halved (min_size/max_size: set them to half of data.image_size for other image sizes), class-agnostic
+# on composites (conf/stage/detect.yaml). It makes about 6 images per second of one CPU thread, against 2 for the mobile
+# Faster R-CNN (fasterrcnn_mobilenet_v3_large_320_s16_fpn), and reached mAP@0.5 0.44 after 15 CPU-minutes where that
+# one had 0.06. experiment=paper keeps FCOS-ResNet18.
 model:
   net:
-    arch: fasterrcnn_mobilenet_v3_large_320_s16_fpn
-    min_size: null
-    max_size: null
+    arch: centernet_s4
+    min_size: 240
+    max_size: 320
+  # A heat-map peak is a calibrated-looking but low score early in training: the cut that the pipeline uses,
+  # chosen on the generated calib split (not the test split) by benchmarks/detector_curve.py --sweep.
+  score_threshold: 0.3
 data:
-  batch_size: 4
+  batch_size: 8
 trainer:
   max_epochs: 6

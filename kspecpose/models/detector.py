@@ -389,8 +389,10 @@ def build_detector(
     Most parts there are small (64% of the boxes under 32x32 px), where
     stride-8 features and dense one-stage training pay off. The price is speed: at 640x480, one CPU thread,
     FCOS-ResNet18 takes about 0.8 s per image against 0.13 s for the mobile Faster R-CNN (train step 2.5 s
-    against 0.6 s per image); the ResNet50 nets take 1.2-1.5 s (``python benchmarks/detector.py``). With little CPU for inference, ``fasterrcnn_mobilenet_v3_large_320_s16_fpn`` is the fast
-    choice.
+    against 0.6 s per image); the ResNet50 nets take 1.2-1.5 s (``python benchmarks/detector.py``). For a CPU-hour of
+    training, ``centernet_s4`` at half resolution (``min_size=240, max_size=320``; ``experiment=cpu_quick``) learns
+    far faster than any of these (docs/accuracy.md, session 7: mAP@0.5 0.44 after 15 CPU-minutes against 0.06 for
+    the mobile Faster R-CNN) and infers in about 70 ms per 640x480 image on one thread.
 
     Args:
         arch: one of :data:`DETECTOR_ARCHS`.
