@@ -327,7 +327,12 @@ class PoseEstimator:
         """(3, H, W) -> boxes (N, 4), scores (N,), obj_ids (N,) above the score threshold, known objects only."""
         if self.detector is None:
             raise PoseEstimatorInputError("no detector: pass boxes= to estimate() or build the estimator with a detector")
-        det = self.detector.detect([image.to(self.device)])[0]
+        # The estimator's threshold decides: a DetectorModule would otherwise first cut at its own default, and a
+        # lower estimator threshold (evaluate score_threshold=...) would never see the boxes between the two.
+        import inspect
+
+        takes_threshold = "score_threshold" in inspect.signature(self.detector.detect).parameters
+        det = self.detector.detect([image.to(self.device)], **({"score_threshold": 0.0} if takes_threshold else {}))[0]
         # A box clipped to nothing at the image border (an untrained net's) holds no part to pose.
         keep = (det.scores >= self.score_threshold) & ((det.boxes[:, 2:] - det.boxes[:, :2]) >= 1.0).all(dim=1)
         if self.class_agnostic:  # labels say "part"; identify() tells which

@@ -196,3 +196,22 @@ def test_identity_screens_by_the_coarse_stage_and_names_the_same_parts(tmp_path,
                                                    torch.tensor([2, 3, 4]))
             assert coarse.shape == (3,) and bool(((coarse >= 0) & (coarse <= 1)).all()) and int(coarse.argmax()) == 0
     assert named[0] == named[1] == [2, 4]
+
+
+class CuttingDetector(FixedDetector):
+    """Like DetectorModule: its own default cut (0.5) unless the caller gives a score_threshold."""
+
+    def detect(self, images, score_threshold=None):
+        thr = 0.5 if score_threshold is None else score_threshold
+        keep = self.out.scores >= thr
+        return [_Det(self.out.boxes[keep], self.out.scores[keep], self.out.labels[keep]) for _ in images]
+
+
+def test_the_estimators_threshold_decides_not_the_detectors_default(models):
+    det = CuttingDetector(torch.tensor([[10.0, 10.0, 40.0, 40.0], [50.0, 20.0, 90.0, 60.0]]), torch.tensor([0.9, 0.35]), torch.tensor([2, 2]))
+    low = PoseEstimator(models, detector=det, rough="template", device="cpu", score_threshold=0.3)
+    image = image_to_tensor(_image())
+    boxes, scores, _ = low.detect(image)
+    assert scores.tolist() == pytest.approx([0.9, 0.35])
+    high = PoseEstimator(models, detector=det, rough="template", device="cpu", score_threshold=0.6)
+    assert high.detect(image)[1].tolist() == pytest.approx([0.9])
