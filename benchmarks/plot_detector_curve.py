@@ -29,7 +29,9 @@ def main() -> None:
         # The recall at the checkpoint's own score threshold (older lines: 0.5, in the key's name).
         return next(v for k, v in r.items() if k.startswith("recall@0.5 (score >="))
 
-    keys = [(at_threshold, "recall@IoU0.5, at the pipeline's score threshold"), (lambda r: r["recall@0.5 (any score)"], "recall@IoU0.5, any score"),
+    cuts = sorted({k.split(">=")[1].strip(" )") for rs in runs.values() for r in rs for k in r if k.startswith("recall@0.5 (score >=")})
+    cut_title = f"recall@IoU0.5, score >= {cuts[0]}" if len(cuts) == 1 else "recall@IoU0.5, at each run's score threshold"
+    keys = [(at_threshold, cut_title), (lambda r: r["recall@0.5 (any score)"], "recall@IoU0.5, any score"),
             (lambda r: r["mAP@0.5"], "mAP@0.5")]
     for ax, (value, title) in zip(axes, keys):
         for name, rs in sorted(runs.items()):
