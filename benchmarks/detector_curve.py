@@ -31,6 +31,8 @@ from torchvision.ops import box_iou
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_info  # noqa: E402
 
+from kspecpose.evaluation.report import SIZE_BUCKETS  # noqa: E402
+
 
 def _match(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, gt_boxes: torch.Tensor, gt_labels: torch.Tensor) -> torch.Tensor:
     """(G,) bool: GT instances matched (IoU >= 0.5, same label) by a detection, greedily by falling score."""
@@ -71,7 +73,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         vis = scene.visib_fract >= a.min_visib
         seen = scene.visib_fract > 0
         gt_b, gt_l = scene.bbox_visib[vis], scene.obj_ids[vis]
-        gt_obj = gt_l.clone()
+        gt_obj = gt_l  # gt_l is relabelled below for class-agnostic scoring; the true ids stay here
         ign_b = scene.bbox_visib[seen & ~vis]
         boxes, scores, labels = det.boxes, det.scores, det.labels
         if len(ign_b) and len(boxes):
@@ -104,7 +106,9 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         hit_thr += int(found_thr.sum())
         side = (gt_b[:, 2:] - gt_b[:, :2]).amax(1) if len(gt_b) else torch.zeros(0)
         for g in range(len(gt_b)):
-            for table, key in ((by_obj, int(gt_obj[g])), (by_size, _size_bin(float(side[g])))):
+            # Every bucket the box falls in (the pose tables' SIZE_BUCKETS, whose last one overlaps the others).
+            keys = [(by_obj, int(gt_obj[g]))] + [(by_size, label) for lo, hi, label in SIZE_BUCKETS if lo <= float(side[g]) < hi]
+            for table, key in keys:
                 row = table.setdefault(key, [0, 0, 0])
                 row[0] += 1
                 row[1] += int(found_any[g])
@@ -125,11 +129,11 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         "mAP@0.5": float(res["map_50"]),
         "detect_ms_per_image": 1e3 * t_det / len(data),
     }
-    def recall_rows(table: dict) -> dict:
-        return {str(k): {"instances": v[0], "recall_any_score": v[1] / v[0], "recall_at_threshold": v[2] / v[0]} for k, v in sorted(table.items())}
+    def recall_rows(table: dict, keys: list) -> dict:
+        return {str(k): {"instances": v[0], "recall_any_score": v[1] / v[0], "recall_at_threshold": v[2] / v[0]} for k in keys if (v := table.get(k))}
 
-    out["recall_by_object"] = {(getattr(models.get(int(k)), "name", None) or k): v for k, v in recall_rows(by_obj).items()}
-    out["recall_by_size"] = recall_rows(by_size)
+    out["recall_by_object"] = {(getattr(models.get(int(k)), "name", None) or k): v for k, v in recall_rows(by_obj, sorted(by_obj)).items()}
+    out["recall_by_size"] = recall_rows(by_size, [label for _, _, label in SIZE_BUCKETS])
     if sweep:
         # Precision: detections at or above the threshold that found an instance (each instance counted once).
         out["sweep"] = [
@@ -140,11 +144,6 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         out["identity_accuracy"] = id_right / max(id_total, 1)
         out["identify_ms_per_image"] = 1e3 * t_id / len(data)
     return out
-
-
-def _size_bin(side: float) -> str:
-    """The apparent-size bin of a box's longer side (px), as the pose tables of docs/accuracy.md."""
-    return "a <40 px" if side < 40 else "b 40-80 px" if side < 80 else "c 80-160 px" if side < 160 else "d >160 px"
 
 
 def _cpu_minutes(ckpt: Path) -> float | None:
