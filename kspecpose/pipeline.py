@@ -37,9 +37,10 @@ class PoseEstimate:
         R_iters: (N + 1, 3, 3) rotation after each stage step: index 0 the rough pose, then one per
             refiner iteration (and the edge-alignment post-step, if any); t_iters: (N + 1, 3) likewise.
         time_s: wall time of the cascade for this image, divided among its detections.
-        runner_up_id, runner_up_score: with a class-agnostic detector, the object that verified second best in
+        runner_up_id, runner_up_score: where the identity was verified (a class-agnostic detector's boxes, or a
+            label the detector was unsure of, ``cascade.label_trust``), the object that verified second best in
             this box and its verification score (the winner's is the identity's margin over it); ``None`` otherwise
-            or with a single known object.
+            or with a single candidate.
     """
 
     obj_id: int
@@ -76,7 +77,8 @@ class Identity:
     Attributes:
         obj_ids: (N,) long, the object whose verified pose scored best; scores: (N,) its verification score.
         runner_up_ids: (N,) long, the second best (-1 with one known object); runner_up_scores: (N,) (0 then).
-        result: the :class:`~kspecpose.coarse.CascadeResult` of the winners (poses, verification, per-stage poses).
+        result: the :class:`~kspecpose.coarse.CascadeResult` of the winners (poses, verification, per-stage poses);
+            ``None`` where only the detector's unsure boxes were verified (a learned rough stage then poses them).
     """
 
     obj_ids: torch.Tensor
@@ -324,7 +326,14 @@ class PoseEstimator:
     # ---------------------------------------------------------------- inference
     @torch.no_grad()
     def detect(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(3, H, W) -> boxes (N, 4), scores (N,), obj_ids (N,) above the score threshold, known objects only."""
+        """(3, H, W) -> boxes (N, 4), scores (N,), obj_ids (N,) above the score threshold, known objects only
+        (obj_id -1 for a class-agnostic detector's boxes: :meth:`identify` tells which)."""
+        b, s, ids, _ = self._detections(image)
+        return b, s, ids
+
+    def _detections(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """:meth:`detect` and each box's probabilities over the known objects (N, M; columns in sorted obj_id
+        order), or ``None`` when the detector gives none."""
         if self.detector is None:
             raise PoseEstimatorInputError("no detector: pass boxes= to estimate() or build the estimator with a detector")
         # The estimator's threshold decides: a DetectorModule would otherwise first cut at its own default, and a
@@ -336,17 +345,41 @@ class PoseEstimator:
         # A box clipped to nothing at the image border (an untrained net's) holds no part to pose.
         keep = (det.scores >= self.score_threshold) & ((det.boxes[:, 2:] - det.boxes[:, :2]) >= 1.0).all(dim=1)
         if self.class_agnostic:  # labels say "part"; identify() tells which
-            return det.boxes[keep].float(), det.scores[keep].float(), torch.full_like(det.labels[keep].long(), -1)
-        known = torch.tensor([int(i) in self.objects for i in det.labels.tolist()], dtype=torch.bool, device=det.labels.device)
+            return det.boxes[keep].float(), det.scores[keep].float(), torch.full_like(det.labels[keep].long(), -1), None
+        probs = None
+        labels = det.labels.long()
+        label_scores = getattr(det, "label_scores", None)
+        if label_scores is not None:
+            # Columns are obj_ids 1..C; the known objects' share, renormalised: the label is the best known one.
+            known_ids = [i for i in sorted(self.objects) if 1 <= i <= label_scores.shape[1]]
+            if known_ids:
+                probs = label_scores[:, [i - 1 for i in known_ids]].float()
+                mass = probs.sum(1, keepdim=True)
+                keep = keep & (mass[:, 0] > 0)
+                probs = probs / mass.clamp(min=1e-12)
+                labels = torch.tensor(known_ids, dtype=torch.long, device=probs.device)[probs.argmax(1)] if len(probs) else labels
+                # Objects the detector has no column for get probability 0.
+                probs = self._object_columns(probs, known_ids)
+        known = torch.tensor([int(i) in self.objects for i in labels.tolist()], dtype=torch.bool, device=labels.device)
         keep = keep & known
-        return det.boxes[keep].float(), det.scores[keep].float(), det.labels[keep].long()
+        return det.boxes[keep].float(), det.scores[keep].float(), labels[keep], None if probs is None else probs[keep]
+
+    def _object_columns(self, probs: torch.Tensor, ids: list[int]) -> torch.Tensor:
+        """(N, len(ids)) probabilities of ``ids`` -> (N, M) over every known object, in sorted obj_id order."""
+        order = sorted(self.objects)
+        out = probs.new_zeros(probs.shape[0], len(order))
+        for j, i in enumerate(ids):
+            out[:, order.index(i)] = probs[:, j]
+        return out
 
     @torch.no_grad()
-    def identify(self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor) -> Identity:
+    def identify(self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, candidates: torch.Tensor | None = None) -> Identity:
         """Which known object each box holds: the training-free cascade of every object in every box, in one batch.
 
         Args:
             image: (3, H, W) float in [0, 1]; K: (3, 3); boxes: (N, 4) ``(x1, y1, x2, y2)``, N >= 1.
+            candidates: optional (N, C) obj_ids to verify per box (e.g. the detector's best labels), -1 for none;
+                every row needs at least one. ``None``: every known object, screened as below.
 
         With ``cascade.identify_top`` = k (default 2) of fewer than the known objects, every object is first
         screened by :meth:`~kspecpose.coarse.TemplateCascade.coarse_scores` and only the best k per box go through
@@ -366,32 +399,88 @@ class PoseEstimator:
         N, M = boxes.shape[0], ids.numel()
         KORNIA_CHECK(N >= 1, "identify: no boxes")
         img, Kd, bx = image.to(self.device), K.to(self.device), boxes.to(self.device)
-        # Candidates per box, (N, C) indices into ids: every object, or the best few by the cheap coarse stage.
+        # Candidates per box, (N, C) indices into ids (-1: none): every object, or the best few by the cheap coarse
+        # stage, or the given ones.
         top = int(self._identifier.settings.identify_top)
         cand = torch.arange(M).expand(N, M)
-        if 0 < top < M:
+        if candidates is not None:
+            candidates = torch.as_tensor(candidates, dtype=torch.long).cpu().reshape(N, -1)
+            unknown = sorted({int(i) for i in candidates.reshape(-1).tolist() if i >= 0} - set(self.objects))
+            KORNIA_CHECK(not unknown, f"identify: candidates hold unknown obj_ids {unknown}; known: {sorted(self.objects)}")
+            KORNIA_CHECK(bool((candidates >= 0).any(1).all()), "identify: every box needs at least one candidate (-1 = none)")
+            lookup = {int(i): j for j, i in enumerate(ids.tolist())}
+            cand = torch.tensor([[lookup.get(int(i), -1) for i in row] for row in candidates.tolist()], dtype=torch.long)
+        elif 0 < top < M:
             coarse = self._identifier.coarse_scores(
                 img[None].expand(N * M, -1, -1, -1), Kd[None].expand(N * M, 3, 3), bx.repeat_interleave(M, dim=0), ids.repeat(N)
             ).reshape(N, M).cpu().float()
             # Ties (look-alike parts that verify alike) keep the lower obj_id first.
             cand = torch.argsort(coarse, dim=1, descending=True, stable=True)[:, :top]
         C = cand.shape[1]
-        # Row n * C + c: box n as object ids[cand[n, c]].
-        res = self._identifier(img[None].expand(N * C, -1, -1, -1), Kd[None].expand(N * C, 3, 3), bx.repeat_interleave(C, dim=0), ids[cand].reshape(-1))
-        score = res.score.reshape(N, C).cpu().float()
+        # One cascade row per valid (box, candidate) pair, all in one batch.
+        bn, bc = (cand >= 0).nonzero(as_tuple=True)
+        L = bn.numel()
+        res = self._identifier(img[None].expand(L, -1, -1, -1), Kd[None].expand(L, 3, 3), bx[bn.to(bx.device)], ids[cand[bn, bc]])
+        score = torch.full((N, C), -float("inf"))
+        score[bn, bc] = res.score.cpu().float()
+        raw = torch.zeros(N, C)
+        raw[bn, bc] = res.verification.raw.cpu().float()
+        pos = torch.full((N, C), -1, dtype=torch.long)
+        pos[bn, bc] = torch.arange(L)
         # Ties (e.g. look-alike parts that verify alike) go to the raw score, then to the earlier candidate.
-        order = torch.argsort(score + 1e-6 * res.verification.raw.reshape(N, C).cpu().float(), dim=1, descending=True, stable=True)
-        best = order[:, 0]
-        rows = torch.arange(N) * C + best
+        order = torch.argsort(score + 1e-6 * raw, dim=1, descending=True, stable=True)
         n = torch.arange(N)
-        second = order[:, 1] if C > 1 else None
+        best = order[:, 0]
+        runner_ids = torch.full((N,), -1, dtype=torch.long)
+        runner_scores = torch.zeros(N)
+        if C > 1:
+            second = order[:, 1]
+            has = torch.isfinite(score[n, second])
+            runner_ids = torch.where(has, ids[cand[n, second].clamp(min=0)], runner_ids)
+            runner_scores = torch.where(has, score[n, second], runner_scores)
         return Identity(
             obj_ids=ids[cand[n, best]],
             scores=score[n, best],
-            runner_up_ids=ids[cand[n, second]] if second is not None else torch.full((N,), -1, dtype=torch.long),
-            runner_up_scores=score[n, second] if second is not None else torch.zeros(N),
-            result=_select_result(res, rows.to(res.R.device)),
+            runner_up_ids=runner_ids,
+            runner_up_scores=runner_scores,
+            result=_select_result(res, pos[n, best].to(res.R.device)),
         )
+
+    def _identify_detections(self, x: torch.Tensor, K: torch.Tensor, b: torch.Tensor, ids: torch.Tensor, probs: torch.Tensor | None) -> Identity | None:
+        """The identity of the boxes whose label is missing (-1) or unsure (probability below ``label_trust``).
+
+        A sure box keeps its label as its only candidate, so that the template path still gets every box's pose
+        from one cascade batch; with a learned rough stage only the unsure boxes are verified.
+        """
+        from kspecpose.coarse import TemplateCascade
+
+        if probs is None:
+            return self.identify(x, K, b) if bool((ids < 0).any()) else None
+        settings = self._identifier.settings if self._identifier is not None else None
+        from kspecpose.coarse import CascadeSettings
+
+        settings = settings or CascadeSettings.from_dict(dict(self._template or {}).get("cascade") or {})
+        top_p, top_j = probs.cpu().topk(min(max(int(settings.identify_top), 1), probs.shape[1]), dim=1)
+        unsure = top_p[:, 0] < float(settings.label_trust)
+        if not bool(unsure.any()):
+            return None
+        order = torch.tensor(sorted(self.objects), dtype=torch.long)
+        cand = torch.where(top_p > 0, order[top_j], torch.full_like(top_j, -1))
+        cand[~unsure, 1:] = -1
+        cand[:, 0] = ids.cpu()
+        if isinstance(self.rough, TemplateCascade):
+            return self.identify(x, K, b, candidates=cand)
+        sub = unsure.nonzero().flatten()
+        part = self.identify(x, K, b[sub.to(b.device)], candidates=cand[sub])
+        out_ids = ids.cpu().clone()
+        out_ids[sub] = part.obj_ids
+        runner_ids = torch.full_like(out_ids, -1)
+        runner_ids[sub] = part.runner_up_ids
+        runner_scores = torch.zeros(out_ids.shape[0])
+        runner_scores[sub] = part.runner_up_scores
+        scores = torch.ones(out_ids.shape[0])
+        scores[sub] = part.scores
+        return Identity(obj_ids=out_ids, scores=scores, runner_up_ids=runner_ids, runner_up_scores=runner_scores, result=None)
 
     @torch.no_grad()
     def rough_poses(self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -456,8 +545,9 @@ class PoseEstimator:
             if not bool(torch.isfinite(b).all()) or not bool(((b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1])).all()):
                 raise PoseEstimatorInputError("boxes: expected finite (x1, y1, x2, y2) with x2 > x1 and y2 > y1")
             s = torch.ones(b.shape[0]) if scores is None else torch.as_tensor(scores, dtype=torch.float32).reshape(-1)
+            probs = None
         else:
-            b, s, ids = self.detect(x)
+            b, s, ids, probs = self._detections(x)
         if b.shape[0] == 0:
             return []
         from kspecpose.coarse import TemplateCascade, keep_better
@@ -466,10 +556,10 @@ class PoseEstimator:
         Kb = Km[None].expand(N, 3, 3).to(self.device)
         imgs = x[None].expand(N, -1, -1, -1).to(self.device)
         start_ver = None
-        identity = self.identify(x, Km, b) if bool((ids < 0).any()) else None
+        identity = self._identify_detections(x, Km, b, ids, probs)
         if identity is not None:
             ids = identity.obj_ids
-        if identity is not None and isinstance(self.rough, TemplateCascade):
+        if identity is not None and identity.result is not None and isinstance(self.rough, TemplateCascade):
             # The identity already ran this cascade for the winning object: its pose is the answer.
             res = identity.result
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters

@@ -13,7 +13,7 @@ from typing import Any
 import hydra
 import pytorch_lightning as pl
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from kspecpose.atomic import atomic_write
 
@@ -80,6 +80,17 @@ def _resolve_ckpt_path(cfg: DictConfig) -> str | None:
     return str(ckpt)
 
 
+def _fill_num_classes(cfg: DictConfig, models: Any) -> None:
+    """``model.net.num_classes: null`` means "the data's largest obj_id + 1" (a detector that labels a user's own parts)."""
+    if OmegaConf.select(cfg, "model.net.num_classes", default="missing") is not None:
+        return
+    if not models:
+        raise ValueError("model.net.num_classes is null (the data's largest obj_id + 1), but the datamodule has no objects: set it")
+    with open_dict(cfg):
+        cfg.model.net.num_classes = max(int(k) for k in models) + 1
+    log.info("model.net.num_classes = %d (largest obj_id + 1)", cfg.model.net.num_classes)
+
+
 def train(cfg: DictConfig) -> TrainResult:
     """Train one stage as the config says.
 
@@ -96,6 +107,7 @@ def train(cfg: DictConfig) -> TrainResult:
 
     datamodule: pl.LightningDataModule = hydra.utils.instantiate(cfg.data)
     models = getattr(datamodule, "models", None)
+    _fill_num_classes(cfg, models)
     # Passed after instantiation: as an instantiate kwarg Hydra would turn each ObjectModel into a DictConfig.
     module: pl.LightningModule = hydra.utils.instantiate(cfg.model, _partial_=True)(objects=models)
 

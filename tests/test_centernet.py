@@ -60,7 +60,7 @@ def test_decoding_inverts_the_targets_at_any_input_scale():
     b, _, y, x = index[0]
     maps[b, :2, y, x] = log_size[0]
     maps[b, 2:, y, x] = torch.logit(offset[0].clamp(1e-4, 1 - 1e-4))
-    out = net._decode(logits, maps, [2.0], [(48, 64)])[0]
+    out = net._decode(logits, maps, None, [2.0], [(48, 64)])[0]
     torch.testing.assert_close(out["boxes"][0], box[0], atol=1e-2, rtol=0)
     assert float(out["scores"][0]) > 0.99 and int(out["labels"][0]) == 1
 
@@ -96,3 +96,46 @@ def test_overfits_one_image_and_finds_the_part():
     from torchvision.ops import box_iou
 
     assert float(box_iou(det.boxes[:1], target[0]["boxes"])[0, 0]) > 0.7
+
+
+def test_identity_head_shares_one_heat_map_and_labels_each_part():
+    """Two parts of two labels: one "part" heat map finds both, the identity head names each."""
+    torch.manual_seed(0)
+    net = CenterNet(num_classes=4, min_size=64, max_size=64, width=16, identity_head=True)
+    assert net.heat_head[-1].out_channels == 1 and net.id_head[-1].out_channels == 3
+    image = torch.full((3, 64, 64), 0.15)
+    image[:, 10:30, 10:30] = 0.9
+    image[:, 40:56, 36:60] = 0.5
+    image[0, 40:56, 36:60] = 0.1
+    target = [{"boxes": torch.tensor([[10.0, 10.0, 30.0, 30.0], [36.0, 40.0, 60.0, 56.0]]), "labels": torch.tensor([2, 3])}]
+    losses = net.train()([image], target)
+    assert sorted(losses) == ["loss_heatmap", "loss_identity", "loss_offset", "loss_size"]
+    # Untrained, the identity is a guess among 3 labels: cross-entropy near log(3).
+    assert float(losses["loss_identity"].detach()) == pytest.approx(float(torch.log(torch.tensor(3.0))), abs=0.3)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(120):
+        loss = sum(net([image], target).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = net.eval()([image])[0]
+    keep = out["scores"] > 0.3
+    assert int(keep.sum()) == 2
+    order = out["boxes"][keep, 0].argsort()
+    assert out["labels"][keep][order].tolist() == [2, 3]
+    probs = out["label_scores"][keep]
+    assert probs.shape == (2, 3) and torch.allclose(probs.sum(1), torch.ones(2), atol=1e-5) and float(probs.max(1).values.min()) > 0.9
+    # No part in the image: an empty list, with a label_scores of matching shape.
+    empty = net([torch.full((3, 64, 64), 0.15)])[0]
+    assert empty["label_scores"].shape == (empty["boxes"].shape[0], 3)
+
+
+def test_identity_head_reloads_through_build_detector(tmp_path):
+    net = build_detector("centernet_s4", num_classes=6, min_size=48, max_size=64, identity_head=True)
+    assert net.build_config["identity_head"] is True
+    path = tmp_path / "w.pt"
+    torch.save(net.state_dict(), path)
+    # Another class count: the identity classifier is left at random, the rest loads.
+    other = build_detector("centernet_s4", num_classes=9, min_size=48, max_size=64, identity_head=True, weights=path)
+    assert other.id_head[-1].out_channels == 8
+    torch.testing.assert_close(other.heat_head[-1].weight, net.heat_head[-1].weight)

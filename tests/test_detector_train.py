@@ -122,13 +122,29 @@ def test_class_agnostic_data_with_a_per_class_model_is_refused(tmp_path):
 def test_fast_dev_run_cpu_quick_detect_is_the_centernet_and_reloads(tmp_path):
     cfg = compose_config([*TINY, "experiment=cpu_quick", "model.net.min_size=48", "model.net.max_size=64",
                           f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
-    assert cfg.model.net.arch == "centernet_s4" and cfg.model.class_agnostic
+    assert cfg.model.net.arch == "centernet_s4" and cfg.model.net.identity_head and not cfg.model.class_agnostic
+    assert cfg.model.net.num_classes is None and cfg.model.scheduler is None and "budget_lr" in cfg.callbacks
     result = train(cfg)
-    assert result.checkpoint is not None and "val/map_50" in result.metrics
+    # num_classes: null is filled in from the data's objects (nut = 3, shaft = 4).
+    assert cfg.model.net.num_classes == 5
+    assert result.checkpoint is not None and "val/map_50" in result.metrics and "train/loss_identity" in result.metrics
     module = DetectorModule.load_from_checkpoint(result.checkpoint)
     from kspecpose.models import CenterNet
 
-    assert isinstance(module.net, CenterNet) and module.num_classes == 2 and module.net.max_size == 64
-    assert 0.0 < float(module.hparams.score_threshold) < 1.0
+    assert isinstance(module.net, CenterNet) and module.net.identity_head and module.num_classes == 5 and module.net.max_size == 64
+    assert not module.class_agnostic and 0.0 < float(module.hparams.score_threshold) < 1.0
     dets = module.detect([torch.rand(3, 96, 128)], score_threshold=0.0)
-    assert bool((dets[0].labels == 1).all()) and bool(torch.isfinite(dets[0].boxes).all())
+    det = dets[0]
+    assert bool(torch.isfinite(det.boxes).all()) and det.label_scores is not None and det.label_scores.shape == (len(det), 4)
+    assert torch.allclose(det.label_scores.sum(1), torch.ones(len(det)), atol=1e-4)
+    assert bool((det.labels == det.label_scores.argmax(1) + 1).all())
+
+
+def test_num_classes_null_needs_objects():
+    from kspecpose.training import _fill_num_classes
+
+    cfg = compose_config([*TINY, "experiment=cpu_quick"])
+    with pytest.raises(ValueError, match="num_classes"):
+        _fill_num_classes(cfg, {})
+    _fill_num_classes(cfg, {2: None, 7: None})
+    assert cfg.model.net.num_classes == 8

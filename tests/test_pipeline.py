@@ -198,6 +198,53 @@ def test_identity_screens_by_the_coarse_stage_and_names_the_same_parts(tmp_path,
     assert named[0] == named[1] == [2, 4]
 
 
+@dataclass
+class _LabelledDet(_Det):
+    label_scores: torch.Tensor
+
+
+class LabellingDetector(FixedDetector):
+    """A detector with an identity head: each box's label probabilities (columns obj_id 1..C)."""
+
+    def __init__(self, boxes, scores, label_scores):
+        self.out = _LabelledDet(boxes, scores, label_scores.argmax(1) + 1, label_scores)
+
+
+def test_detector_labels_are_trusted_when_sure_and_verified_when_not(tmp_path, monkeypatch):
+    monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path))
+    parts, image, boxes, Ki = _two_parts_image()  # obj_ids 2 and 4, in this order
+    # Box 0: sure, and right. Box 1 (truly 4): the detector leans to 2, unsure; a column for obj_id 5, not known.
+    probs = torch.tensor([[0.0, 0.95, 0.0, 0.03, 0.02], [0.0, 0.5, 0.0, 0.4, 0.1]])
+    det = LabellingDetector(boxes, torch.tensor([0.9, 0.8]), probs)
+    est = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=SMALL_TEMPLATES)
+    b, s, ids, p = est._detections(image)
+    assert ids.tolist() == [2, 2] and torch.allclose(p.sum(1), torch.ones(2)) and p.shape == (2, 2)
+    out = est.estimate(image, Ki)
+    assert [q.obj_id for q in out] == [2, 4]
+    assert out[0].runner_up_id is None and out[1].runner_up_id == 2
+    # label_trust 0: every label is taken as it is (the unsure box stays wrong, nothing is verified for identity).
+    trusting = {**SMALL_TEMPLATES, "cascade": {**SMALL_TEMPLATES["cascade"], "label_trust": 0.0}}
+    est0 = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=trusting)
+    assert [q.obj_id for q in est0.estimate(image, Ki)] == [2, 2]
+    # A learned rough stage: only the unsure box is verified, and it takes the verified id.
+    rough = RoughPoseModule(RoughPoseNet("resnet18", crop_size=64), objects=parts, crop_size=64, crop_pad=1.2)
+    learned = PoseEstimator(parts, detector=det, rough=rough, device="cpu", template=SMALL_TEMPLATES)
+    calls = []
+    real = learned.identify
+    monkeypatch.setattr(learned, "identify", lambda *a, **k: calls.append(a[2].shape[0]) or real(*a, **k))
+    assert [q.obj_id for q in learned.estimate(image, Ki)] == [2, 4] and calls == [1]
+
+
+def test_identify_refuses_bad_candidates(tmp_path, monkeypatch):
+    monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path))
+    parts, image, boxes, Ki = _two_parts_image()
+    est = PoseEstimator(parts, rough="template", device="cpu", template=SMALL_TEMPLATES)
+    with pytest.raises(Exception, match="unknown obj_ids"):
+        est.identify(image, Ki, boxes, candidates=torch.tensor([[2], [9]]))
+    with pytest.raises(Exception, match="at least one candidate"):
+        est.identify(image, Ki, boxes, candidates=torch.tensor([[2, 4], [-1, -1]]))
+
+
 class CuttingDetector(FixedDetector):
     """Like DetectorModule: its own default cut (0.5) unless the caller gives a score_threshold."""
 

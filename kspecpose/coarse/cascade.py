@@ -56,7 +56,11 @@ class CascadeSettings:
             default: no gain on the same split).
         identify_top: :meth:`PoseEstimator.identify <kspecpose.pipeline.PoseEstimator.identify>` runs the whole
             cascade for this many objects per box, the best by :meth:`TemplateCascade.coarse_scores`; 0 = every
-            known object.
+            known object. With a detector that labels its boxes with probabilities (``Detections.label_scores``),
+            the candidates are its best ``identify_top`` labels instead.
+        label_trust: a detector label whose probability is at least this is taken as it is; a box below it is
+            identified by verifying the detector's best ``identify_top`` labels (1.0: verify every box; 0.0:
+            trust every label).
     """
 
     n_templates: int = 40
@@ -76,12 +80,14 @@ class CascadeSettings:
     duel_top: int = 0
     fine_guard: bool = False
     identify_top: int = 2
+    label_trust: float = 0.9
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
                      "CascadeSettings: n_templates, n_hypotheses and n_keep must be >= 1")
         KORNIA_CHECK(int(self.duel_top) >= 0, f"CascadeSettings.duel_top must be >= 0, got {self.duel_top}")
         KORNIA_CHECK(int(self.identify_top) >= 0, f"CascadeSettings.identify_top must be >= 0, got {self.identify_top}")
+        KORNIA_CHECK(0.0 <= float(self.label_trust) <= 1.0, f"CascadeSettings.label_trust must be in [0, 1], got {self.label_trust}")
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
         KORNIA_CHECK(all(int(s) >= 16 for s in self.crop_sizes) and int(self.coarse_crop) >= 16,
                      f"CascadeSettings: crop sizes must be >= 16 px, got {self.coarse_crop}, {self.crop_sizes}")

@@ -11,6 +11,8 @@ _LAZY = {
     "IoUGateCallback": "kspecpose.lit.iou_gate",
     "DetectorModule": "kspecpose.lit.detector_module",
     "CpuTimeCheckpoints": "kspecpose.lit.cpu_time_checkpoints",
+    "BudgetLR": "kspecpose.lit.budget_lr",
+    "budget_lr_factor": "kspecpose.lit.budget_lr",
 }
 
 __all__ = sorted(_LAZY)

@@ -237,7 +237,7 @@ class DetectorModule(pl.LightningModule):
             self.net.train(was_training)
         out = []
         for im, r in zip(images, raw):
-            det = Detections(boxes_from_torchvision(r["boxes"].float()), r["scores"].float(), r["labels"])
+            det = Detections(boxes_from_torchvision(r["boxes"].float()), r["scores"].float(), r["labels"], r.get("label_scores"))
             det = det.select(torch.argsort(det.scores, descending=True))
             det = det.select(det.scores >= thr)
             if nms_iou is not None and len(det) > 1:

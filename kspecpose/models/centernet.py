@@ -8,6 +8,11 @@ targets and the penalty-reduced focal loss of Zhou et al., "Objects as Points", 
 centre's sub-cell offset; decoding is a 3x3 max-pool peak search, no anchors and no RoI heads. The backbone is a
 ResNet-style pyramid of torchvision ``BasicBlock`` s (16-192 channels) with a top-down path back to stride 4.
 
+With ``identity_head=True`` the heat map is one "part" channel for every class (what is easy to learn from scratch:
+where a part is) and a separate head classifies, at each peak, which part it is (cross-entropy at the box centres).
+A box then has the recall of the class-agnostic detector and a label of its own, and the label's probabilities
+(``label_scores``) say how sure it is, so the pipeline verifies only the look-alikes it cannot tell apart.
+
 It speaks torchvision's detection API, so :class:`~kspecpose.lit.DetectorModule`, the benchmarks and
 :class:`~kspecpose.pipeline.PoseEstimator` use it unchanged: ``net(images, targets)`` in training mode returns a dict
 of losses, ``net(images)`` in eval mode a list of ``{'boxes', 'scores', 'labels'}`` dicts.
@@ -15,7 +20,8 @@ of losses, ``net(images)`` in eval mode a list of ``{'boxes', 'scores', 'labels'
 Convention:
     Boxes in and out are torchvision's (pixel ``u`` covers ``[u, u + 1]``; see
     :func:`~kspecpose.models.detector.boxes_to_torchvision`), in the pixels of the image as given. Labels are
-    ``1 .. num_classes - 1`` (0 is the background, as in torchvision); heat map ``k`` holds label ``k + 1``.
+    ``1 .. num_classes - 1`` (0 is the background, as in torchvision); heat map ``k`` holds label ``k + 1``
+    (with ``identity_head``: the one heat map holds every label, and identity logit ``k`` is label ``k + 1``).
     A box centre ``c`` (pixels, after the resize) lies in output cell ``floor(c / stride)``.
 """
 
@@ -137,6 +143,9 @@ class CenterNet(nn.Module):
         score_thresh, nms_thresh, detections_per_img: post-processing (a peak's score is its heat; a per-class NMS
             at ``nms_thresh`` removes the rare second peak on one part).
         size_weight, offset_weight: weights of the L1 losses beside the focal loss.
+        identity_head: one shared heat map and a per-cell identity classifier (see the module docstring); the
+            detections then also carry ``label_scores`` (N, num_classes - 1), the softmax over labels ``1..``.
+        identity_weight: weight of the identity cross-entropy.
 
     Example:
         >>> net = CenterNet(num_classes=2, min_size=48, max_size=64).eval()
@@ -160,6 +169,8 @@ class CenterNet(nn.Module):
         detections_per_img: int = 100,
         size_weight: float = 1.0,
         offset_weight: float = 1.0,
+        identity_head: bool = False,
+        identity_weight: float = 1.0,
     ) -> None:
         super().__init__()
         KORNIA_CHECK(int(num_classes) >= 2, f"CenterNet: num_classes must be >= 2 (background + classes), got {num_classes}")
@@ -170,6 +181,7 @@ class CenterNet(nn.Module):
         self.stride = int(stride)
         self.score_thresh, self.nms_thresh, self.detections_per_img = float(score_thresh), float(nms_thresh), int(detections_per_img)
         self.size_weight, self.offset_weight = float(size_weight), float(offset_weight)
+        self.identity_head, self.identity_weight = bool(identity_head), float(identity_weight)
         c2, c3, c4, c5 = width, 2 * width, 4 * width, 6 * width
         self.stem = nn.Sequential(_conv_bn_relu(3, width // 2, 2), _conv_bn_relu(width // 2, c2, 2), BasicBlock(c2, c2))
         self.layer3, self.layer4, self.layer5 = _stage(c2, c3), _stage(c3, c4), _stage(c4, c5)
@@ -181,7 +193,13 @@ class CenterNet(nn.Module):
         else:
             d_out = d
         self.smooth = _conv_bn_relu(d_out, d_out)
-        self.heat_head = nn.Sequential(nn.Conv2d(d_out, d_out, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(d_out, self.num_classes - 1, 1))
+        num_heat = 1 if self.identity_head else self.num_classes - 1
+        self.heat_head = nn.Sequential(nn.Conv2d(d_out, d_out, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(d_out, num_heat, 1))
+        self.id_head = (
+            nn.Sequential(nn.Conv2d(d_out, d_out, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(d_out, self.num_classes - 1, 1))
+            if self.identity_head
+            else None
+        )
         self.box_head = nn.Sequential(nn.Conv2d(d_out, d_out, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(d_out, 4, 1))
         # A prior of 0.1 on every cell, as CenterNet: an untrained head neither floods nor starves the focal loss.
         nn.init.constant_(self.heat_head[-1].bias, -math.log((1 - 0.1) / 0.1))
@@ -215,8 +233,9 @@ class CenterNet(nn.Module):
         return batch, scales, sizes
 
     # ------------------------------------------------------------------ network
-    def features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Heat-map logits (B, C, h, w) and box maps (B, 4, h, w) (log-size x, y; offset x, y) of a normalised batch."""
+    def features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Heat-map logits (B, C, h, w), box maps (B, 4, h, w) (log-size x, y; offset x, y) and identity logits
+        (B, num_classes - 1, h, w; ``None`` without ``identity_head``) of a normalised batch."""
         c2 = self.stem(x)
         c3 = self.layer3(c2)
         c4 = self.layer4(c3)
@@ -227,17 +246,19 @@ class CenterNet(nn.Module):
         if self.stride == 4:
             p = self.lat2(c2) + F.interpolate(self.reduce3(p), size=c2.shape[-2:], mode="nearest")
         p = self.smooth(p)
-        return self.heat_head(p), self.box_head(p)
+        return self.heat_head(p), self.box_head(p), None if self.id_head is None else self.id_head(p)
 
     def forward(self, images: Sequence[torch.Tensor], targets: Sequence[dict[str, torch.Tensor]] | None = None):  # noqa: ANN201
         batch, scales, sizes = self._batch(list(images))
-        logits, box = self.features(batch)
+        logits, box, ident = self.features(batch)
         if self.training:
             KORNIA_CHECK(targets is not None and len(targets) == len(images), "CenterNet: training needs one target dict per image")
-            return self._losses(logits, box, targets, scales)
-        return self._decode(logits, box, scales, sizes)
+            return self._losses(logits, box, ident, targets, scales)
+        return self._decode(logits, box, ident, scales, sizes)
 
-    def _losses(self, logits: torch.Tensor, box: torch.Tensor, targets: Sequence[dict[str, torch.Tensor]], scales: list[float]) -> dict[str, torch.Tensor]:
+    def _losses(
+        self, logits: torch.Tensor, box: torch.Tensor, ident: torch.Tensor | None, targets: Sequence[dict[str, torch.Tensor]], scales: list[float]
+    ) -> dict[str, torch.Tensor]:
         boxes = [t["boxes"].to(logits.device).float() * s for t, s in zip(targets, scales)]
         labels = [t["labels"].to(logits.device) for t in targets]
         for i, lb in enumerate(labels):
@@ -246,7 +267,8 @@ class CenterNet(nn.Module):
                     int(lb.min()) >= 1 and int(lb.max()) < self.num_classes,
                     f"CenterNet: targets[{i}]['labels'] must be in [1, {self.num_classes - 1}], got [{int(lb.min())}, {int(lb.max())}]",
                 )
-        heat, index, log_size, offset = centre_heatmap_targets(boxes, labels, self.num_classes - 1, tuple(logits.shape[-2:]), self.stride)
+        heat_labels = [torch.ones_like(lb) for lb in labels] if ident is not None else labels
+        heat, index, log_size, offset = centre_heatmap_targets(boxes, heat_labels, logits.shape[1], tuple(logits.shape[-2:]), self.stride)
         loss_heat = centre_focal_loss(logits.float(), heat, index)
         if index.numel():
             at = box[index[:, 0], :, index[:, 2], index[:, 3]].float()
@@ -254,10 +276,20 @@ class CenterNet(nn.Module):
             loss_offset = F.l1_loss(at[:, 2:].sigmoid(), offset)
         else:  # an image with no part: only the heat map learns (zero, but in the graph for DDP)
             loss_size = loss_offset = box.sum() * 0.0
-        return {"loss_heatmap": loss_heat, "loss_size": self.size_weight * loss_size, "loss_offset": self.offset_weight * loss_offset}
+        out = {"loss_heatmap": loss_heat, "loss_size": self.size_weight * loss_size, "loss_offset": self.offset_weight * loss_offset}
+        if ident is not None:
+            # centre_heatmap_targets lists the boxes image by image, in order: the same order as torch.cat(labels).
+            if index.numel():
+                loss_id = F.cross_entropy(ident[index[:, 0], :, index[:, 2], index[:, 3]].float(), torch.cat(labels).long() - 1)
+            else:
+                loss_id = ident.sum() * 0.0
+            out["loss_identity"] = self.identity_weight * loss_id
+        return out
 
     @torch.no_grad()
-    def _decode(self, logits: torch.Tensor, box: torch.Tensor, scales: list[float], sizes: list[tuple[int, int]]) -> list[dict[str, torch.Tensor]]:
+    def _decode(
+        self, logits: torch.Tensor, box: torch.Tensor, ident: torch.Tensor | None, scales: list[float], sizes: list[tuple[int, int]]
+    ) -> list[dict[str, torch.Tensor]]:
         from torchvision.ops import batched_nms
 
         heat = logits.float().sigmoid()
@@ -277,11 +309,20 @@ class CenterNet(nn.Module):
             H, W = sizes[b]
             boxes[:, 0::2] = boxes[:, 0::2].clamp(0, W)
             boxes[:, 1::2] = boxes[:, 1::2].clamp(0, H)
-            labels = cls + 1
+            det: dict[str, torch.Tensor]
+            if ident is None:
+                labels = cls + 1
+                det = {"boxes": boxes, "scores": scores, "labels": labels.long()}
+            else:
+                # One heat map: NMS over all peaks (a part has one box whatever its label), the label from the identity head.
+                probs = ident[b, :, y, x].float().softmax(0).T  # (N, num_classes - 1)
+                labels = probs.argmax(1) + 1 if probs.shape[0] else cls + 1
+                det = {"boxes": boxes, "scores": scores, "labels": labels.long(), "label_scores": probs}
+                cls = torch.zeros_like(cls)
             if boxes.shape[0] > 1 and self.nms_thresh < 1.0:
-                order = batched_nms(boxes, scores, labels, self.nms_thresh)
-                boxes, scores, labels = boxes[order], scores[order], labels[order]
-            out.append({"boxes": boxes, "scores": scores, "labels": labels.long()})
+                order = batched_nms(boxes, scores, cls, self.nms_thresh)
+                det = {k: v[order] for k, v in det.items()}
+            out.append(det)
         return out
 
 

@@ -57,6 +57,9 @@ class Detections:
         boxes: (N, 4) float ``(x1, y1, x2, y2)`` continuous pixels.
         scores: (N,) float confidence (``1.0`` for given boxes).
         labels: (N,) int64 obj_id.
+        label_scores: ``None``, or (N, C) float: each box's probability of each label, column ``k`` for obj_id
+            ``k + 1`` (a :class:`~kspecpose.models.centernet.CenterNet` with ``identity_head``); the pipeline
+            verifies only the labels a box is unsure between.
 
     Example:
         >>> det = Detections(torch.tensor([[10., 20., 50., 60.]]), torch.tensor([0.9]), torch.tensor([3]))
@@ -69,6 +72,7 @@ class Detections:
     boxes: torch.Tensor
     scores: torch.Tensor
     labels: torch.Tensor
+    label_scores: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         for name in ("boxes", "scores", "labels"):
@@ -79,6 +83,10 @@ class Detections:
         KORNIA_CHECK(tuple(self.labels.shape) == (n,), f"Detections.labels: expected ({n},), got {tuple(self.labels.shape)}")
         KORNIA_CHECK(self.boxes.is_floating_point(), f"Detections.boxes: expected a float tensor, got {self.boxes.dtype}")
         KORNIA_CHECK(not self.labels.is_floating_point(), f"Detections.labels: expected integer obj_ids, got {self.labels.dtype}")
+        if self.label_scores is not None:
+            ls = self.label_scores
+            KORNIA_CHECK(torch.is_tensor(ls) and ls.ndim == 2 and ls.shape[0] == n, f"Detections.label_scores: expected ({n}, C), got {tuple(getattr(ls, 'shape', ()))}")
+            self.label_scores = ls.to(self.boxes.dtype)
         self.labels = self.labels.long()
         self.scores = self.scores.to(self.boxes.dtype)
 
@@ -105,10 +113,11 @@ class Detections:
 
     def select(self, keep: torch.Tensor) -> "Detections":
         """The detections at ``keep`` (a bool mask or indices)."""
-        return Detections(self.boxes[keep], self.scores[keep], self.labels[keep])
+        ls = None if self.label_scores is None else self.label_scores[keep]
+        return Detections(self.boxes[keep], self.scores[keep], self.labels[keep], ls)
 
     def to(self, device: torch.device | str) -> "Detections":
-        return Detections(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        return Detections(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device) for f in fields(self)})
 
 
 # ----------------------------------------------------------------------------------------- boxes
@@ -237,7 +246,7 @@ _CLASS_HEADS = {
     "fasterrcnn": ("roi_heads.box_predictor.",),
     "fcos": ("head.classification_head.cls_logits.",),
     "retinanet": ("head.classification_head.cls_logits.",),
-    "centernet": ("heat_head.2.",),
+    "centernet": ("heat_head.2.", "id_head.2."),
 }
 
 
