@@ -14,7 +14,11 @@ Scored instances are those at least ``--min-visib`` visible (30 %, docs/accuracy
 * for a class-agnostic checkpoint, without ``--identify``: the same with every id counted as right ("any id"); with
   ``--identify``: each detection at or above ``--identify-threshold`` is identified by
   :meth:`kspecpose.pipeline.PoseEstimator.identify` (the template cascade of every object), then scored per object
-  (detections below that threshold are dropped, so the mAP is a lower bound).
+  (detections below that threshold are dropped, so the mAP is a lower bound);
+* for a checkpoint whose boxes carry label probabilities (a CenterNet with ``identity_head``): ``--any-id`` scores it
+  as class-agnostic, and ``--identify`` keeps the labels the detector is sure of (``--label-trust``) and verifies the
+  others among its best two, as :class:`~kspecpose.pipeline.PoseEstimator` does;
+* ``identity_accuracy``: of the detections that hit a scored instance (IoU >= 0.5), the share labelled with its id.
 """
 
 from __future__ import annotations
@@ -54,8 +58,10 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     from kspecpose.pipeline import PoseEstimator
 
     module = DetectorModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
-    agnostic = module.class_agnostic
-    est = PoseEstimator(models, rough="template", device="cpu") if (agnostic and a.identify) else None
+    agnostic = module.class_agnostic or a.any_id
+    labelled = getattr(module.net, "identity_head", False)
+    template = {"cascade": {"label_trust": a.label_trust}}
+    est = PoseEstimator(models, rough="template", device="cpu", template=template) if a.identify and (module.class_agnostic or labelled) else None
     metric = MeanAveragePrecision(box_format="xyxy", iou_type="bbox", iou_thresholds=[0.5], backend="pycocotools")
     thr_default = float(module.hparams.score_threshold) if a.score_threshold is None else float(a.score_threshold)
     sweep = [float(x) for x in a.sweep.split(",")] if a.sweep else []
@@ -66,6 +72,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     n_gt = hit_thr = hit_any = 0
     t_det = t_id = 0.0
     id_right = id_total = 0
+    trust_rows: list[tuple[float, bool, bool]] = []
     for scene in data:
         t0 = time.perf_counter()
         det = module.detect([scene.image], score_threshold=0.0)[0]
@@ -75,28 +82,43 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         gt_b, gt_l = scene.bbox_visib[vis], scene.obj_ids[vis]
         gt_obj = gt_l  # gt_l is relabelled below for class-agnostic scoring; the true ids stay here
         ign_b = scene.bbox_visib[seen & ~vis]
-        boxes, scores, labels = det.boxes, det.scores, det.labels
-        if len(ign_b) and len(boxes):
+        if len(ign_b) and len(det):
             # Left out: detections of an instance too occluded to score, unless they fit a scored one better.
-            iou_i = box_iou(boxes, ign_b).amax(1)
-            iou_s = box_iou(boxes, gt_b).amax(1) if len(gt_b) else torch.zeros(len(boxes))
-            keep = ~((iou_i >= 0.5) & (iou_i > iou_s))
-            boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
-        if agnostic and est is not None:
-            keep = scores >= a.identify_threshold
-            boxes, scores = boxes[keep], scores[keep]
-            labels = torch.zeros(len(boxes), dtype=torch.long)
+            iou_i = box_iou(det.boxes, ign_b).amax(1)
+            iou_s = box_iou(det.boxes, gt_b).amax(1) if len(gt_b) else torch.zeros(len(det))
+            det = det.select(~((iou_i >= 0.5) & (iou_i > iou_s)))
+        boxes, scores, labels = det.boxes, det.scores, det.labels
+        if est is not None:
+            det = det.select(det.scores >= a.identify_threshold)
+            boxes, scores, labels = det.boxes, det.scores, det.labels
+            probs = None
+            if labelled:  # the detector's probabilities over the known objects, as the pipeline reads them
+                probs = det.label_scores[:, [i - 1 for i in sorted(models)]]
+                probs = probs / probs.sum(1, keepdim=True).clamp(min=1e-12)
+                labels = torch.tensor(sorted(models), dtype=torch.long)[probs.argmax(1)] if len(det) else labels
             if len(boxes):
                 t0 = time.perf_counter()
-                labels = est.identify(scene.image, scene.K, boxes).obj_ids
+                det_labels = labels
+                ident = est._identify_detections(scene.image, scene.K, boxes, labels, probs) if labelled else est.identify(scene.image, scene.K, boxes)
+                if ident is not None:
+                    labels = ident.obj_ids
                 t_id += time.perf_counter() - t0
-                iou = box_iou(boxes, gt_b) if len(gt_b) else torch.zeros(len(boxes), 0)
-                for d in range(len(boxes)):
-                    if iou.shape[1] and float(iou[d].max()) >= 0.5:
-                        id_total += 1
-                        id_right += int(labels[d] == gt_l[int(torch.argmax(iou[d]))])
+                if labelled and len(gt_b):
+                    # For --trust-sweep: each hitting box's label confidence, and whether the label / the verified id is right.
+                    iou = box_iou(boxes, gt_b)
+                    for d in range(len(boxes)):
+                        if float(iou[d].max()) >= 0.5:
+                            truth = int(gt_l[int(torch.argmax(iou[d]))])
+                            trust_rows.append((float(probs[d].max()), int(det_labels[d]) == truth, int(labels[d]) == truth))
         elif agnostic:
             gt_l = torch.ones_like(gt_l)
+            labels = torch.ones_like(labels)
+        if not agnostic or est is not None:
+            iou = box_iou(boxes, gt_b) if len(gt_b) and len(boxes) else torch.zeros(len(boxes), 0)
+            for d in range(len(boxes)):
+                if iou.shape[1] and float(iou[d].max()) >= 0.5 and (est is not None or float(scores[d]) >= thr_default):
+                    id_total += 1
+                    id_right += int(labels[d] == gt_l[int(torch.argmax(iou[d]))])
         metric.update([{"boxes": boxes, "scores": scores, "labels": labels}], [{"boxes": gt_b, "labels": gt_l}])
         n_gt += len(gt_b)
         found_any = _match(boxes, scores, labels, gt_b, gt_l)
@@ -121,7 +143,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     out = {
         "checkpoint": str(ckpt),
         "class_agnostic": agnostic,
-        "ids": "identified" if est is not None else ("any id" if agnostic else "detector labels"),
+        "ids": ("identified" if not labelled else f"labels, verified below {a.label_trust:g}") if est is not None else ("any id" if agnostic else "detector labels"),
         "instances": n_gt,
         "score_threshold": thr_default,
         f"recall@0.5 (score >= {thr_default:g})": hit_thr / max(n_gt, 1),
@@ -140,9 +162,19 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
             {"score_threshold": s_min, "recall": h / max(n_gt, 1), "precision": h / max(d, 1), "detections": d}
             for s_min, h, d in zip(sweep, sweep_hits, sweep_dets)
         ]
-    if est is not None:
+    if not agnostic or est is not None:
         out["identity_accuracy"] = id_right / max(id_total, 1)
+        out["identity_boxes"] = id_total
+    if est is not None:
         out["identify_ms_per_image"] = 1e3 * t_id / len(data)
+    if trust_rows and a.trust_sweep:
+        # With --label-trust 1 every box was verified: any other trust level is read off the same boxes, the label
+        # where it is at least that sure and the verified id elsewhere.
+        out["trust_sweep"] = [
+            {"label_trust": tau, "identity_accuracy": sum(dr if p >= tau else vr for p, dr, vr in trust_rows) / len(trust_rows),
+             "verified_share": sum(p < tau for p, _, _ in trust_rows) / len(trust_rows)}
+            for tau in (float(x) for x in a.trust_sweep.split(","))
+        ]
     return out
 
 
@@ -164,6 +196,9 @@ def main() -> None:
     p.add_argument("--sweep", default="", help="comma-separated score thresholds: recall and precision at each")
     p.add_argument("--identify", action="store_true", help="class-agnostic checkpoints: identify boxes by template verification")
     p.add_argument("--identify-threshold", type=float, default=0.3)
+    p.add_argument("--any-id", action="store_true", help="score a labelling checkpoint as class-agnostic (every id right)")
+    p.add_argument("--label-trust", type=float, default=0.9, help="--identify on a labelling checkpoint: labels at least this sure are kept")
+    p.add_argument("--trust-sweep", default="", help="with --identify --label-trust 1: identity accuracy at each of these label_trust levels")
     p.add_argument("--max-images", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path, default=None, help="append one JSON line per checkpoint here")
