@@ -197,7 +197,7 @@ def main() -> None:
     p.add_argument("--identify", action="store_true", help="class-agnostic checkpoints: identify boxes by template verification")
     p.add_argument("--identify-threshold", type=float, default=0.3)
     p.add_argument("--any-id", action="store_true", help="score a labelling checkpoint as class-agnostic (every id right)")
-    p.add_argument("--label-trust", type=float, default=0.9, help="--identify on a labelling checkpoint: labels at least this sure are kept")
+    p.add_argument("--label-trust", type=float, default=0.6, help="--identify on a labelling checkpoint: labels at least this sure are kept")
     p.add_argument("--trust-sweep", default="", help="with --identify --label-trust 1: identity accuracy at each of these label_trust levels")
     p.add_argument("--max-images", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)

@@ -12,6 +12,8 @@ cascade:
   fine_guard: false      # true: a fine alignment that verifies worse than its start is undone (no gain measured)
   duel_top: 0            # e.g. 6: each choice re-ranks the best few hypotheses on the edges where they differ (no gain measured)
   identify_top: 2        # PoseEstimator.identify: objects per box given the whole cascade after a coarse screen (0: all)
+  label_trust: 0.6       # a detector label at least this sure is kept; below, its best identify_top labels are verified
+                         # (calib split, benchmarks/detector_curve.py --trust-sweep: 71.1 % right at 0.6-0.9, 65.9 % labels alone)
 verify:
   crop_size: 160         # verification crop, px: small features are several px wide
   tolerance: 1.5         # px of the crop

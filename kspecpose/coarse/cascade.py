@@ -80,7 +80,7 @@ class CascadeSettings:
     duel_top: int = 0
     fine_guard: bool = False
     identify_top: int = 2
-    label_trust: float = 0.9
+    label_trust: float = 0.6
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
