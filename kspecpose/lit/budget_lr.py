@@ -27,7 +27,7 @@ def budget_lr_factor(progress: float, warmup: float = 0.0, final: float = 0.0) -
     Example:
         >>> [round(budget_lr_factor(p), 2) for p in (0.0, 0.5, 1.0)]
         [1.0, 0.5, 0.0]
-        >>> round(budget_lr_factor(0.05, warmup=0.1), 2), round(budget_lr_factor(1.0, final=0.1), 2)
+        >>> round(budget_lr_factor(0.05, warmup=0.1, final=1.0), 2), round(budget_lr_factor(1.0, final=0.1), 2)
         (0.5, 0.1)
     """
     p = min(max(float(progress), 0.0), 1.0)
