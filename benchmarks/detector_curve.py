@@ -60,7 +60,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     module = DetectorModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
     agnostic = module.class_agnostic or a.any_id
     labelled = getattr(module.net, "identity_head", False)
-    template = {"cascade": {"label_trust": a.label_trust}}
+    template = {"cascade": {"label_trust": a.label_trust, "identify_top": a.identify_top}}
     est = PoseEstimator(models, rough="template", device="cpu", template=template) if a.identify and (module.class_agnostic or labelled) else None
     metric = MeanAveragePrecision(box_format="xyxy", iou_type="bbox", iou_thresholds=[0.5], backend="pycocotools")
     thr_default = float(module.hparams.score_threshold) if a.score_threshold is None else float(a.score_threshold)
@@ -198,6 +198,7 @@ def main() -> None:
     p.add_argument("--identify-threshold", type=float, default=0.3)
     p.add_argument("--any-id", action="store_true", help="score a labelling checkpoint as class-agnostic (every id right)")
     p.add_argument("--label-trust", type=float, default=0.6, help="--identify on a labelling checkpoint: labels at least this sure are kept")
+    p.add_argument("--identify-top", type=int, default=2, help="--identify: candidates verified per box (template.cascade.identify_top)")
     p.add_argument("--trust-sweep", default="", help="with --identify --label-trust 1: identity accuracy at each of these label_trust levels")
     p.add_argument("--max-images", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
