@@ -122,6 +122,7 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=3)
     p.add_argument("--device", default=None)
     p.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
+    p.add_argument("--identity-head", action="store_true", help="CenterNet archs: with the identity head (the cpu_quick default)")
     p.add_argument("--resize", type=int, nargs=2, default=None, metavar=("MIN", "MAX"), help="the net's own resize (default: the arch's)")
     a = p.parse_args()
     if a.threads > 0:
@@ -141,7 +142,8 @@ def main() -> None:
     images = [torch.rand(3, a.height, a.width, generator=g).to(device) for _ in range(max(a.batch_sizes + [a.train_batch]))]
     for arch in a.archs:
         torch.manual_seed(0)
-        net = build_detector(arch, num_classes=6, **({"min_size": a.resize[0], "max_size": a.resize[1]} if a.resize else {}))
+        extra = {"identity_head": True} if a.identity_head and arch.startswith("centernet") else {}
+        net = build_detector(arch, num_classes=6, **({"min_size": a.resize[0], "max_size": a.resize[1]} if a.resize else {}), **extra)
         module = DetectorModule(net).to(device)
         cfg = net.build_config
         n_params = sum(p.numel() for p in net.parameters()) / 1e6
