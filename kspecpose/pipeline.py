@@ -460,7 +460,9 @@ class PoseEstimator:
         from kspecpose.coarse import CascadeSettings
 
         settings = settings or CascadeSettings.from_dict(dict(self._template or {}).get("cascade") or {})
-        top_p, top_j = probs.cpu().topk(min(max(int(settings.identify_top), 1), probs.shape[1]), dim=1)
+        k = int(settings.identify_top)
+        # identify_top 0 means every known object, as for a class-agnostic box.
+        top_p, top_j = probs.cpu().topk(probs.shape[1] if k <= 0 else min(k, probs.shape[1]), dim=1)
         unsure = top_p[:, 0] < float(settings.label_trust)
         if not bool(unsure.any()):
             return None
