@@ -55,7 +55,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     from torchmetrics.detection import MeanAveragePrecision
 
     from kspecpose.lit import DetectorModule
-    from kspecpose.pipeline import PoseEstimator
+    from kspecpose.pipeline import PoseEstimator, known_label_probs
 
     module = DetectorModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
     agnostic = module.class_agnostic or a.any_id
@@ -93,9 +93,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
             boxes, scores, labels = det.boxes, det.scores, det.labels
             probs = None
             if labelled:  # the detector's probabilities over the known objects, as the pipeline reads them
-                probs = det.label_scores[:, [i - 1 for i in sorted(models)]]
-                probs = probs / probs.sum(1, keepdim=True).clamp(min=1e-12)
-                labels = torch.tensor(sorted(models), dtype=torch.long)[probs.argmax(1)] if len(det) else labels
+                probs, labels, _ = known_label_probs(det.label_scores, sorted(models))
             if len(boxes):
                 t0 = time.perf_counter()
                 det_labels = labels

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -75,7 +76,8 @@ class Identity:
     """Which object each of N class-agnostic boxes holds, by template verification.
 
     Attributes:
-        obj_ids: (N,) long, the object whose verified pose scored best; scores: (N,) its verification score.
+        obj_ids: (N,) long, the object whose verified pose scored best; scores: (N,) its verification score (1.0 for
+            a detector label that was trusted without verification, where ``result`` is ``None``).
         runner_up_ids: (N,) long, the second best (-1 with one known object); runner_up_scores: (N,) (0 then).
         result: the :class:`~kspecpose.coarse.CascadeResult` of the winners (poses, verification, per-stage poses);
             ``None`` where only the detector's unsure boxes were verified (a learned rough stage then poses them).
@@ -86,6 +88,32 @@ class Identity:
     runner_up_ids: torch.Tensor
     runner_up_scores: torch.Tensor
     result: Any
+
+
+def known_label_probs(label_scores: torch.Tensor, obj_ids: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A detector's label probabilities restricted to the known objects, renormalised over them.
+
+    Args:
+        label_scores: (N, C) probabilities, column ``k`` for obj_id ``k + 1`` (``Detections.label_scores``).
+        obj_ids: the M known obj_ids, sorted; an id without a column gets probability 0.
+
+    Returns:
+        probs: (N, M) over ``obj_ids``; labels: (N,) the most probable known obj_id; has_known: (N,) bool, the box
+        gives some known object a probability above 0 (otherwise its row of ``probs`` is 0).
+
+    Example:
+        >>> probs, labels, ok = known_label_probs(torch.tensor([[0.2, 0.6, 0.2]]), [1, 3])
+        >>> labels.tolist(), [round(v, 2) for v in probs[0].tolist()], ok.tolist()
+        ([1], [0.5, 0.5], [True])
+    """
+    N, C = label_scores.shape
+    probs = label_scores.new_zeros(N, len(obj_ids), dtype=torch.float32)
+    for j, i in enumerate(obj_ids):
+        if 1 <= int(i) <= C:
+            probs[:, j] = label_scores[:, int(i) - 1].float()
+    mass = probs.sum(1, keepdim=True)
+    labels = torch.as_tensor(list(obj_ids), dtype=torch.long, device=probs.device)[probs.argmax(1)]
+    return probs / mass.clamp(min=1e-12), labels, mass[:, 0] > 0
 
 
 def image_to_tensor(image: Any, name: str = "image") -> torch.Tensor:
@@ -338,8 +366,6 @@ class PoseEstimator:
             raise PoseEstimatorInputError("no detector: pass boxes= to estimate() or build the estimator with a detector")
         # The estimator's threshold decides: a DetectorModule would otherwise first cut at its own default, and a
         # lower estimator threshold (evaluate score_threshold=...) would never see the boxes between the two.
-        import inspect
-
         takes_threshold = "score_threshold" in inspect.signature(self.detector.detect).parameters
         det = self.detector.detect([image.to(self.device)], **({"score_threshold": 0.0} if takes_threshold else {}))[0]
         # A box clipped to nothing at the image border (an untrained net's) holds no part to pose.
@@ -350,27 +376,11 @@ class PoseEstimator:
         labels = det.labels.long()
         label_scores = getattr(det, "label_scores", None)
         if label_scores is not None:
-            # Columns are obj_ids 1..C; the known objects' share, renormalised: the label is the best known one.
-            known_ids = [i for i in sorted(self.objects) if 1 <= i <= label_scores.shape[1]]
-            if known_ids:
-                probs = label_scores[:, [i - 1 for i in known_ids]].float()
-                mass = probs.sum(1, keepdim=True)
-                keep = keep & (mass[:, 0] > 0)
-                probs = probs / mass.clamp(min=1e-12)
-                labels = torch.tensor(known_ids, dtype=torch.long, device=probs.device)[probs.argmax(1)] if len(probs) else labels
-                # Objects the detector has no column for get probability 0.
-                probs = self._object_columns(probs, known_ids)
+            probs, labels, has_known = known_label_probs(label_scores, sorted(self.objects))
+            keep = keep & has_known
         known = torch.tensor([int(i) in self.objects for i in labels.tolist()], dtype=torch.bool, device=labels.device)
         keep = keep & known
         return det.boxes[keep].float(), det.scores[keep].float(), labels[keep], None if probs is None else probs[keep]
-
-    def _object_columns(self, probs: torch.Tensor, ids: list[int]) -> torch.Tensor:
-        """(N, len(ids)) probabilities of ``ids`` -> (N, M) over every known object, in sorted obj_id order."""
-        order = sorted(self.objects)
-        out = probs.new_zeros(probs.shape[0], len(order))
-        for j, i in enumerate(ids):
-            out[:, order.index(i)] = probs[:, j]
-        return out
 
     @torch.no_grad()
     def identify(self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, candidates: torch.Tensor | None = None) -> Identity:
@@ -452,14 +462,15 @@ class PoseEstimator:
         A sure box keeps its label as its only candidate, so that the template path still gets every box's pose
         from one cascade batch; with a learned rough stage only the unsure boxes are verified.
         """
-        from kspecpose.coarse import TemplateCascade
+        from kspecpose.coarse import CascadeSettings, TemplateCascade
 
         if probs is None:
             return self.identify(x, K, b) if bool((ids < 0).any()) else None
-        settings = self._identifier.settings if self._identifier is not None else None
-        from kspecpose.coarse import CascadeSettings
-
-        settings = settings or CascadeSettings.from_dict(dict(self._template or {}).get("cascade") or {})
+        # The identity cascade's settings, without building its matcher when no box turns out unsure.
+        if self._identifier is not None:
+            settings = self._identifier.settings
+        else:
+            settings = CascadeSettings.from_dict(dict(self._template or {}).get("cascade") or {})
         k = int(settings.identify_top)
         # identify_top 0 means every known object, as for a class-agnostic box.
         top_p, top_j = probs.cpu().topk(probs.shape[1] if k <= 0 else min(k, probs.shape[1]), dim=1)
@@ -640,4 +651,4 @@ def _existing(path: str | Path, what: str) -> str:
     return str(p)
 
 
-__all__ = ["Identity", "PoseEstimate", "PoseEstimator", "PoseEstimatorInputError", "image_to_tensor", "intrinsics_to_tensor"]
+__all__ = ["Identity", "PoseEstimate", "PoseEstimator", "PoseEstimatorInputError", "image_to_tensor", "intrinsics_to_tensor", "known_label_probs"]

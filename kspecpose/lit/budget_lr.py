@@ -67,8 +67,9 @@ class BudgetLR(pl.Callback):
 
     @staticmethod
     def _timer(trainer: pl.Trainer) -> pl.callbacks.Timer | None:
+        """Lightning's ``Timer`` of ``trainer.max_time`` (one with a duration: its ``time_remaining`` is not None)."""
         for cb in trainer.callbacks:
-            if isinstance(cb, pl.callbacks.Timer) and cb._duration is not None:
+            if isinstance(cb, pl.callbacks.Timer) and cb.time_remaining("train") is not None:
                 return cb
         return None
 
@@ -77,7 +78,8 @@ class BudgetLR(pl.Callback):
         shares = []
         timer = self._timer(trainer)
         if timer is not None:
-            shares.append(timer.time_elapsed("train") / max(float(timer._duration), 1e-9))
+            elapsed = timer.time_elapsed("train")
+            shares.append(elapsed / max(elapsed + float(timer.time_remaining("train")), 1e-9))
         total = trainer.estimated_stepping_batches
         if total is not None and math.isfinite(float(total)) and float(total) > 0:
             shares.append(trainer.global_step / float(total))

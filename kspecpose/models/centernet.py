@@ -309,17 +309,15 @@ class CenterNet(nn.Module):
             H, W = sizes[b]
             boxes[:, 0::2] = boxes[:, 0::2].clamp(0, W)
             boxes[:, 1::2] = boxes[:, 1::2].clamp(0, H)
-            det: dict[str, torch.Tensor]
             if ident is None:
-                labels = cls + 1
-                det = {"boxes": boxes, "scores": scores, "labels": labels.long()}
+                det = {"boxes": boxes, "scores": scores, "labels": (cls + 1).long()}
             else:
-                # One heat map: NMS over all peaks (a part has one box whatever its label), the label from the identity head.
+                # One heat map (cls is 0 throughout): the label comes from the identity head.
                 probs = ident[b, :, y, x].float().softmax(0).T  # (N, num_classes - 1)
-                labels = probs.argmax(1) + 1 if probs.shape[0] else cls + 1
-                det = {"boxes": boxes, "scores": scores, "labels": labels.long(), "label_scores": probs}
-                cls = torch.zeros_like(cls)
+                det = {"boxes": boxes, "scores": scores, "labels": (probs.argmax(1) + 1).long(), "label_scores": probs}
             if boxes.shape[0] > 1 and self.nms_thresh < 1.0:
+                # NMS per heat map: per class without the identity head, over all peaks with it (a part has one box
+                # whatever its label).
                 order = batched_nms(boxes, scores, cls, self.nms_thresh)
                 det = {k: v[order] for k, v in det.items()}
             out.append(det)
