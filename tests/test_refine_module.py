@@ -85,6 +85,36 @@ def test_ablation_switches(models, batch):
         no_mask.set_phase(1)
 
 
+@pytest.mark.parametrize("loss", ["cosine", "l1"])
+def test_pose_head_learns_eight_crops(models, loss):
+    # Evidence that the pose branch learns at all: phase 2 alone on eight fixed crops must remove most of the
+    # start's error after one iteration, measured in eval mode (the running BatchNorm statistics, as at test time).
+    torch.manual_seed(0)
+    crops = make_refine_batch(models, 2, 8, seed=3)
+    module = RefinerModule(RefineNet(width=0.125, pose_hidden=64), objects=models, loss={"name": loss}, n_iter_train=1)
+    module.set_phase(2)
+    opt = torch.optim.Adam(module.net.parameters(), lr=1e-3)
+
+    def errors() -> tuple[float, float, float, float]:
+        module.eval()
+        res, _ = module.refine_batch(crops, n_iter=1)
+        e0 = module.pose_errors(res.R_iters[0], res.t_iters[0], crops)
+        e1 = module.pose_errors(res.R_iters[1], res.t_iters[1], crops)
+        module.train()
+        return tuple(float(e[k].mean()) for k in ("trans_err_mm", "rot_err_deg") for e in (e0, e1))
+
+    t0, t_before, r0, r_before = errors()
+    assert abs(t_before - t0) < 1e-3 and abs(r_before - r0) < 1e-3  # phase 2 starts from the identity delta
+    for _ in range(60):
+        res, _ = module.compute_loss(crops)
+        opt.zero_grad()
+        res.total.backward()
+        opt.step()
+    _, t1, _, r1 = errors()
+    assert t1 < 0.4 * t0, (t0, t1)
+    assert r1 < 0.5 * r0, (r0, r1)
+
+
 def test_needs_objects(batch):
     module = RefinerModule(RefineNet(width=0.125))
     with pytest.raises(Exception, match="needs objects"):
@@ -181,6 +211,8 @@ def test_fit_logs_per_iteration_metrics_and_resumes_in_phase(models, tmp_path):
     m = trainer.callback_metrics
     for key in ("val/add_0.1d", "val/add_s_0.01d", "val/mask_iou", "val/flow_epe", "val/rot_err_deg", "val/trans_err_mm", "val/loss"):
         assert key in m, key
+    # The loss terms apart, as in training (phase 1 has no pose term), so over-fitting shows in the logs.
+    assert "val/loss_mask" in m and "val/loss_flow" in m and "val/loss_pose" not in m
     # Phase 1 validates one iteration: the untrained pose head predicts the identity, so more would repeat it.
     for k in range(2):
         assert f"val/add_0.1d_it{k}" in m and f"val/trans_err_mm_it{k}" in m

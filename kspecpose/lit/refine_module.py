@@ -137,8 +137,8 @@ class RefinerModule(pl.LightningModule):
         ``{split}/add_0.1d``, ``{split}/add_s_0.01d``, ``{split}/rot_err_deg``, ``{split}/trans_err_mm`` after the
         last iteration and each with ``_it{k}``; ADD, rotation and translation errors are against the GT's
         symmetric equivalent nearest in rotation (as the rough stage logs them). ``{split}/mask_iou`` and
-        ``{split}/flow_epe`` of the first iteration (against the batch's targets), ``{split}/loss``, and per
-        object ``{split}/add_0.1d/obj_XX``.
+        ``{split}/flow_epe`` of the first iteration (against the batch's targets), ``{split}/loss`` and its terms
+        ``{split}/loss_pose``, ``_flow``, ``_mask`` (as in training), and per object ``{split}/add_0.1d/obj_XX``.
 
     Checkpoints:
         The phase is a buffer (``phase_state``) in the state dict, so ``ckpt_path=last`` resumes in the phase
@@ -504,6 +504,8 @@ class RefinerModule(pl.LightningModule):
         out = outs[0]
         first = self.losses(out, res.R_iters[1], res.t_iters[1], batch, _field(batch, "flow"), _field(batch, "flow_valid"))
         logs[f"{split}/loss"] = first.total
+        # Each term apart, beside train/loss_*: a mask loss that falls in training and not here is over-fitting.
+        logs.update({f"{split}/loss_{k}": getattr(first, k) for k in ("pose", "flow", "mask") if getattr(first, k) is not None})
         if out.mask_logits is not None:
             logs[f"{split}/mask_iou"] = mask_iou(out.mask_logits, _field(batch, "mask_visib")).mean()
         if out.flow is not None:
