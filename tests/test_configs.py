@@ -29,6 +29,16 @@ def test_refine_runs_both_phases_with_the_iou_gate():
     assert pre.callbacks.iou_gate.stop_when_reached and int(pre.model.phase) == 1
 
 
+def test_the_l1_ablation_changes_only_the_pose_term():
+    # Table III compares the pose losses: the flow and mask terms must be trained the same way in both.
+    from omegaconf import OmegaConf
+
+    cos = OmegaConf.to_container(compose_config(["stage=refine", "loss=cosine"]).loss)
+    l1 = OmegaConf.to_container(compose_config(["stage=refine", "loss=l1"]).loss)
+    differ = sorted(k for k in set(cos) | set(l1) if cos.get(k) != l1.get(k))
+    assert differ == ["name"], differ
+
+
 def test_paper_experiment_matches_the_paper():
     cfg = compose_config(["stage=rough", "experiment=paper"])
     assert cfg.data.crop_size == 240 and cfg.model.net.backbone == "resnet34"
