@@ -208,8 +208,9 @@ class PoseEstimator:
         template: settings of the ``'template'`` cascade: ``{"cascade": CascadeSettings fields,
             "verify": VerifySettings fields, "match": MatchSettings fields, "templates": TemplateSettings
             fields}`` (any subset; the defaults are the measured-best ones, ``conf/template/default.yaml``).
-        guard: keep the pose before the refiner(s) where the verification scores the refined one lower (a refiner
-            then never returns a pose that explains the image worse than its start); False returns the refined pose.
+        guard: keep the pose before the refiner(s) where the verification does not score the refined one higher (a
+            refiner then never returns a pose that explains the image worse than its start, and a tie keeps the start);
+            False returns the refined pose.
         refiner: a :class:`~kspecpose.refine.Refiner` (its net already loaded), or ``None`` to stop at the rough pose.
         edge_refiner: an :class:`~kspecpose.refine.EdgeAlignRefiner` run after the refiner (or alone).
         score_threshold: detections below it are dropped.

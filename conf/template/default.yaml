@@ -9,7 +9,7 @@ cascade:
   spin_step_deg: 20.0    # spins about the near-symmetry axis (0: none)
   coarse_crop: 96        # first EdgeAlign crop, px
   crop_sizes: [160, 256] # fine EdgeAlign crops, rising
-  fine_guard: false      # true: a fine alignment that verifies worse than its start is undone (no gain measured)
+  fine_guard: false      # true: a fine alignment that does not verify better than its start is undone (no gain measured)
   duel_top: 0            # e.g. 6: each choice re-ranks the best few hypotheses on the edges where they differ (no gain measured)
   identify_top: 2        # PoseEstimator.identify: objects per box given the whole cascade after a coarse screen (0: all)
   label_trust: 0.6       # a detector label at least this sure is kept; below, its best identify_top labels are verified

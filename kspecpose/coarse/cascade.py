@@ -52,7 +52,7 @@ class CascadeSettings:
             hypotheses per box by verification are re-ranked by :func:`~kspecpose.coarse.duel.duel_scores`, on
             the edges where they differ (0, the default: by the verification alone; measured in docs/accuracy.md,
             no gain on a 304-instance split).
-        fine_guard: a fine alignment that verifies worse than its start is undone for that hypothesis (off by
+        fine_guard: a fine alignment that does not verify better than its start is undone for that hypothesis (off by
             default: no gain on the same split).
         identify_top: :meth:`PoseEstimator.identify <kspecpose.pipeline.PoseEstimator.identify>` runs the whole
             cascade for this many objects per box, the best by :meth:`TemplateCascade.coarse_scores`; 0 = every

@@ -148,7 +148,11 @@ class Verification:
 def keep_better(
     start: Verification, refined: Verification, R_start: torch.Tensor, t_start: torch.Tensor, R: torch.Tensor, t: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The refiners' guard: each refined pose that verifies worse than its start is replaced by the start.
+    """The refiners' guard: a refined pose is kept only where it verifies better than its start.
+
+    A tie keeps the start: it means the two poses draw the same edges at the verification's resolution (a small
+    part moved in depth), which is no evidence for the move, and on the calib split such moves were more often
+    worse than better (docs/accuracy.md, "How much a verification gain says": 17 against 6 of 32 ties).
 
     Args:
         start, refined: the verification of the N starts and of the N refined poses.
@@ -159,12 +163,12 @@ def keep_better(
 
     Example:
         >>> v = lambda x: Verification(*(torch.tensor(x),) * 5)
-        >>> R, t, worse = keep_better(v([0.5, 0.5]), v([0.4, 0.6]), torch.zeros(2, 3, 3), torch.zeros(2, 3),
-        ...                           torch.ones(2, 3, 3), torch.ones(2, 3))
+        >>> R, t, worse = keep_better(v([0.5, 0.5, 0.5]), v([0.4, 0.6, 0.5]), torch.zeros(3, 3, 3), torch.zeros(3, 3),
+        ...                           torch.ones(3, 3, 3), torch.ones(3, 3))
         >>> worse.tolist(), t[:, 0].tolist()
-        ([True, False], [0.0, 1.0])
+        ([True, False, True], [0.0, 1.0, 0.0])
     """
-    worse = (refined.raw < start.raw).to(R.device)
+    worse = (refined.raw <= start.raw).to(R.device)
     return torch.where(worse[:, None, None], R_start, R), torch.where(worse[:, None], t_start, t), worse
 
 
