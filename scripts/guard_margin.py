@@ -3,9 +3,8 @@
     python scripts/guard_margin.py DATA_ROOT [--split calib] [--max-images 32] [--moves 16]
 
 The guard (``PoseEstimator(guard=True)``, :func:`kspecpose.coarse.keep_better`) keeps a refined pose where its raw
-verification is at least its start's (a tie keeps the refined pose); a margin would ask for a gain of at least
-``margin``. A refiner that has not learned moves a good pose by a few
-millimetres and degrees in no useful direction. This script plays that refiner: from each pose of the training-free
+verification is above its start's (a tie keeps the start); a margin would ask for a gain above ``margin``. A
+refiner that has not learned moves a good pose by a few millimetres and degrees in no useful direction. This script plays that refiner: from each pose of the training-free
 cascade (GT visible boxes) it makes ``--moves`` random moves of the size such a refiner makes (``--rot-deg`` about a
 random axis through the centre, ``--xy-mm`` sideways, ``--z-mm`` in depth; the defaults are of the size by which the
 CPU-trained refiners moved template poses, docs/accuracy.md), verifies every moved pose the same way, and counts per
@@ -61,6 +60,7 @@ def main() -> None:
     ds = BopDataset(args.data_root, args.split)
     models = ds.models
     est = PoseEstimator(models, rough="template")
+    points = {i: m.sample_points(300, seed=0) for i, m in models.items()}
     gen = torch.Generator().manual_seed(args.seed)
     gains, changes = [], []
     for idx in tqdm(range(min(len(ds), args.max_images)), desc="guard margin"):
@@ -75,14 +75,13 @@ def main() -> None:
         res = est.rough(x, K, b, ids)
         R0, t0 = res.R.float(), res.t.float()
         R1, t1 = random_moves(R0, t0, args.moves, args.rot_deg, args.xy_mm, args.z_mm, gen)
+        # As the guard does: the cascade's own verification of its poses against the moved poses' in the box.
         view = est.verifier.view(x, K, b)
         rows = torch.arange(n).repeat_interleave(args.moves)
-        v0 = est.verifier(view, torch.arange(n), ids, R0, t0).raw
         v1 = est.verifier(view, rows, ids[rows], R1, t1).raw
-        gains.append(v1 - v0[rows])
+        gains.append(v1 - res.verification.raw.to(v1)[rows])
         for j, g in enumerate(keep):
-            m = models[int(ids[j])]
-            pts = m.sample_points(300, seed=0)
+            m, pts = models[int(ids[j])], points[int(ids[j])]
             R_gt, t_gt = sc.R[g : g + 1].float(), sc.t[g : g + 1].float()
             e0 = add_s(R0[j : j + 1], t0[j : j + 1], R_gt, t_gt, pts)
             sl = slice(j * args.moves, (j + 1) * args.moves)
@@ -95,10 +94,10 @@ def main() -> None:
     print(f"exact ties (gain 0: the moved pose draws the same edges): {int((gain == 0).sum())}")
     q = torch.quantile(gain, torch.tensor([0.5, 0.9, 0.95, 0.99]))
     print("verification gain of the moves: median {:.4f}, 90 % {:.4f}, 95 % {:.4f}, 99 % {:.4f}".format(*q.tolist()))
-    print("| margin | moves kept | false accepts (further) | true accepts (closer) |\n|---|---|---|---|")
-    for mg in args.margins:
-        kept = gain >= mg
-        print(f"| {mg:g} | {int(kept.sum())} ({100.0 * float(kept.float().mean()):.1f} %) | {int((kept & worse).sum())} "
+    print("| a move is kept when its gain is | moves kept | false accepts (further) | true accepts (closer) |\n|---|---|---|---|")
+    rules = [(">= 0 (ties kept)", gain >= 0)] + [(f"> {mg:g}", gain > mg) for mg in args.margins]
+    for rule, kept in rules:
+        print(f"| {rule} | {int(kept.sum())} ({100.0 * float(kept.float().mean()):.1f} %) | {int((kept & worse).sum())} "
               f"({100.0 * float((kept & worse).sum()) / max(int(worse.sum()), 1):.1f} % of the further) | {int((kept & better).sum())} "
               f"({100.0 * float((kept & better).sum()) / max(int(better.sum()), 1):.1f} % of the closer) |")
 

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from device_accuracy import read_log  # noqa: E402  (the CSVLogger reader the GPU run uses)
+from device_accuracy import latest_metrics_csv, read_log  # noqa: E402  (the CSVLogger readers the GPU run uses)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -34,10 +34,10 @@ def main(argv: list[str] | None = None) -> None:
     fig, (ax_l, ax_t) = plt.subplots(1, 2, figsize=(10, 3.6))
     for k, spec in enumerate(args.runs):
         label, _, d = spec.partition("=")
-        files = sorted(Path(d).glob("csv/**/metrics.csv"))
-        if not files:
-            raise SystemExit(f"{d}: no csv/**/metrics.csv (train with logger=csv)")
-        log = read_log(files[-1])
+        csv_path = latest_metrics_csv(Path(d))
+        if csv_path is None:
+            raise SystemExit(f"{d}: no csv/version_*/metrics.csv (train with logger=csv)")
+        log = read_log(csv_path)
         colour = f"C{k}"
         loss = log.get("train/loss_pose", [])
         if loss:
