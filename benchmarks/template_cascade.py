@@ -31,6 +31,8 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=10)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--quick", action="store_true", help="3 images")
+    ap.add_argument("--cascade", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="CascadeSettings fields as YAML values, e.g. turn_orders=[] n_hypotheses=8")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -48,7 +50,7 @@ def main() -> None:
         generate_dataset(root, num_scenes=3, images_per_scene=4, split=args.split, seed=1000, progress=False)
     ds = BopDataset(root, args.split)
     models = ds.models
-    print(machine_info("cpu"), f"threads {torch.get_num_threads()}")
+    print(machine_info("cpu"), f"threads {torch.get_num_threads()}", " ".join(args.cascade))
     with tempfile.TemporaryDirectory() as cache:
         matcher = TemplateMatcher(models, cache_dir=cache)
         print("| part | cold template build, s |\n|---|---|")
@@ -56,7 +58,12 @@ def main() -> None:
             t0 = time.perf_counter()
             matcher.prepare([oid])
             print(f"| {models[oid].name} | {time.perf_counter() - t0:.2f} |")
-        cascade = TemplateCascade(models, matcher)
+        import yaml
+
+        settings = {k: yaml.safe_load(v) for k, _, v in (c.partition("=") for c in args.cascade)}
+        cascade = TemplateCascade(models, matcher, settings=settings)
+        for oid in sorted(models):  # the near-symmetry axes are found once per part, outside the timing
+            cascade.near_axis(oid)
         n_img = 3 if args.quick else args.images
         per_object, stage_sum, n_obj = [], defaultdict(float), 0
         for idx in range(min(n_img, len(ds))):

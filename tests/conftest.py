@@ -29,3 +29,16 @@ def rng() -> torch.Generator:
 @pytest.fixture
 def K64() -> torch.Tensor:
     return torch.tensor([[[80.0, 0.0, 31.5], [0.0, 80.0, 31.5], [0.0, 0.0, 1.0]]])
+
+
+def bracket_model(obj_id: int = 1, name: str = "bracket"):
+    """The L-bracket of scripts/make_bracket.py (a part with no symmetry and a near half-turn look-alike)."""
+    import importlib.util
+    from pathlib import Path
+
+    from kspecpose.objects import ObjectModel
+
+    spec = importlib.util.spec_from_file_location("make_bracket", Path(__file__).resolve().parents[1] / "scripts" / "make_bracket.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return ObjectModel.from_trimesh(mod.bracket(), obj_id=obj_id, name=name)

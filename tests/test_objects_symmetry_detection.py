@@ -6,6 +6,8 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from conftest import bracket_model
+
 from kspecpose.geometry import canonical_pose, symmetry_transforms
 from kspecpose.objects import ObjectModel, detect_symmetries, symmetry_error
 
@@ -154,3 +156,22 @@ def test_bad_inputs():
 def test_accepts_a_plain_trimesh_and_is_deterministic():
     box = trimesh.creation.box(extents=(30.0, 20.0, 10.0))
     assert detect_symmetries(box) == detect_symmetries(_model(box))
+
+
+def test_near_symmetries_reports_a_near_half_turn():
+    """The L-bracket has no symmetry, but a half turn about the bisector of its L swaps plate and wall: a near
+    2-fold axis, reported only when discrete orders are asked for, with its deviation and its look-alike angle."""
+    from kspecpose.objects import near_symmetries
+
+    m = bracket_model()
+    assert detect_symmetries(m) == {"symmetries_discrete": [], "symmetries_continuous": []}
+    assert near_symmetries(m, n_points=600, n_reference=6000) == []
+    ns = near_symmetries(m, n_points=600, n_reference=6000, orders=(2, 3, 4, 6))
+    assert len(ns) == 1 and ns[0].order == 2 and not ns[0].exact
+    assert 0.02 * m.diameter < ns[0].deviation_mm < 0.15 * m.diameter
+    assert ns[0].angles == pytest.approx((math.pi,))
+    bisector = np.array([0.0, 1.0, 1.0]) / math.sqrt(2.0)
+    assert math.degrees(math.acos(abs(float(np.dot(ns[0].axis, bisector))))) < 15.0
+    # An exact 2-fold axis is reported as exact (the cascade leaves those to the part's declared symmetries).
+    box = near_symmetries(_model(trimesh.creation.box((10.0, 20.0, 30.0))), n_points=600, n_reference=6000, orders=(2,))
+    assert len(box) == 3 and all(n.exact and n.order == 2 for n in box)

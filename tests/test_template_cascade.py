@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 import trimesh
-from conftest import random_rotations
+from conftest import bracket_model, random_rotations
 
 from kspecpose.coarse import CascadeSettings, PoseVerifier, TemplateCascade, TemplateMatcher, TemplateSettings, VerifySettings, pose_nms
 from kspecpose.coarse.clean_renders import shade_depth
@@ -190,3 +190,36 @@ def test_fine_guard_and_duel_settings_keep_the_cascade_accurate(parts):
     with pytest.raises(Exception, match="duel_top"):
         CascadeSettings(duel_top=-1)
 
+
+
+def test_look_alike_turns_of_a_part_with_no_symmetry(tmp_path):
+    """A part with no symmetry but a near half-turn look-alike (the L-bracket) gets that turn of each kept hypothesis
+    as a stage of its own; the verification tells the truth from its turned look-alike once both are aligned; and
+    ``turn_orders=()`` removes the stage."""
+    from kspecpose.coarse import spin_poses
+
+    model = bracket_model(obj_id=9)
+    models = {model.obj_id: model}
+    matcher = TemplateMatcher(models, TEMPLATES, cache_dir=tmp_path)
+    cascade = TemplateCascade(models, matcher, CASCADE)
+    turns = cascade.near_turns(model.obj_id)
+    assert len(turns) == 1 and turns[0][2].tolist() == pytest.approx([math.pi])
+    axis, offset, angles = turns[0]
+    ids = torch.tensor([model.obj_id])
+    R_gt = random_rotations(3, torch.Generator().manual_seed(5)).float()
+    for i in range(3):
+        img, box, t_gt = scene(model, R_gt[i : i + 1])
+        Rs, ts = spin_poses(R_gt[i : i + 1], t_gt, axis, offset, angles)
+        assert float(rotation_error_deg(Rs[0], R_gt[i : i + 1])) > 170.0
+        R2, t2, owner = torch.cat([R_gt[i : i + 1], Rs[0]]), torch.cat([t_gt, ts[0]]), torch.zeros(2, dtype=torch.long)
+        R2, t2 = cascade._align(cascade.coarse, img, K[None], box, ids, R2, t2, owner, limit=False)
+        v = cascade.verifier(cascade.verifier.view(img, K[None], box), owner, ids.expand(2), R2, t2)
+        assert float(v.raw[0]) > float(v.raw[1]), f"pose {i}: truth {float(v.raw[0]):.3f}, look-alike {float(v.raw[1]):.3f}"
+        res = cascade(img, K[None], box, ids)
+        assert "turns" in res.stages and res.R_iters.shape[0] == len(res.stages)
+    plain = TemplateCascade(models, matcher, CascadeSettings(**{**CASCADE.__dict__, "turn_orders": ()}))
+    assert plain.near_turns(model.obj_id) == []
+    res0 = plain(img, K[None], box, ids)
+    assert "turns" not in res0.stages
+    # The turns are hypotheses verified on top of the others: n_keep of them for this box.
+    assert int(res.n_hypotheses[0]) == int(res0.n_hypotheses[0]) + CASCADE.n_keep

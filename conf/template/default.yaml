@@ -1,5 +1,6 @@
 # The training-free cascade (`PoseEstimator(objects, rough="template", template=...)`, `kspecpose evaluate mode=template`):
-# template hypotheses -> pose NMS -> EdgeAlign at rising crop sizes -> spins about a near-symmetry axis -> verification.
+# template hypotheses -> pose NMS -> EdgeAlign -> look-alike turns -> spins about a near-symmetry axis -> EdgeAlign at rising
+# crop sizes -> verification.
 # Fields of kspecpose.coarse.CascadeSettings / VerifySettings / MatchSettings; omitted ones keep the code's defaults.
 cascade:
   n_templates: 40        # template matches read per box
@@ -7,6 +8,8 @@ cascade:
   nms_deg: 25.0
   n_keep: 2              # hypotheses kept after each verification
   spin_step_deg: 20.0    # spins about the near-symmetry axis (0: none)
+  turn_orders: [2, 3, 4, 6]  # look-alike turns about near n-fold axes (an L turned half-way round), each kept
+                         # hypothesis turned, aligned and verified ([]: none); docs/accuracy.md, "Look-alike turns"
   coarse_crop: 96        # first EdgeAlign crop, px
   crop_sizes: [160, 256] # fine EdgeAlign crops, rising
   fine_guard: false      # true: a fine alignment that does not verify better than its start is undone (no gain measured)

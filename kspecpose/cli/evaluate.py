@@ -80,7 +80,7 @@ def run(cfg: DictConfig):
                 score_threshold=cfg.get("score_threshold"),
                 template=OmegaConf.to_container(cfg.template, resolve=True),
             )
-            stages = ("GT boxes" if cfg.boxes == "gt" else "detector") + " -> training-free: templates -> EdgeAlign -> spins -> verification"
+            stages = ("GT boxes" if cfg.boxes == "gt" else "detector") + " -> training-free: templates -> EdgeAlign -> look-alike turns -> spins -> verification"
             if learned:
                 stages += f" -> refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)} (kept only where it verifies better)"
         else:

@@ -10,11 +10,15 @@ Every hypothesis is scored by the same :class:`~kspecpose.coarse.verify.PoseVeri
 templates, spins and stages compare directly. The near-symmetry axis of each part comes from
 :func:`~kspecpose.objects.near_symmetries` (computed once per part): a pulley whose only asymmetry is a
 set-screw hole has similar template scores at every spin about its axis, and only the verification at
-a resolution where the hole is several pixels wide tells them apart.
+a resolution where the hole is several pixels wide tells them apart. A part that looks like itself only
+after a half turn (an L-bracket whose plate and wall swap, a boss apart) gets that turn of each kept
+hypothesis as a hypothesis of its own: the template ranking and its pose NMS often keep only the
+look-alike's neighbourhood (``scripts/miss_causes.py``), and no alignment turns a pose half-way round.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -41,7 +45,10 @@ class CascadeSettings:
         n_keep: hypotheses kept after each verification.
         spin_step_deg: step of the spins about a near-symmetry axis (0 = no spins).
         max_spin_deviation: a part's axis counts as near-symmetric below this deviation (fraction of the
-            diameter, :func:`~kspecpose.objects.near_symmetries`).
+            diameter, :func:`~kspecpose.objects.near_symmetries`), for the spins and the turns.
+        turn_orders: n-fold turns tried about the axes that are not near-continuous
+            (:func:`~kspecpose.objects.near_symmetries` ``orders``); each kept hypothesis turned by the look-alike
+            angles of every such axis is aligned at the coarse crop and verified beside it (() = none).
         coarse_crop: crop side of the first EdgeAlign; coarse_outer, coarse_steps: its schedule.
         crop_sizes: crop sides of the fine EdgeAlign stages, rising; fine_outer, fine_steps: their schedule.
         max_upsample: a box is aligned only in the crops at most this many times finer than its pixels in the
@@ -69,6 +76,7 @@ class CascadeSettings:
     n_keep: int = 2
     spin_step_deg: float = 20.0
     max_spin_deviation: float = 0.15
+    turn_orders: tuple[int, ...] = (2, 3, 4, 6)
     coarse_crop: int = 96
     coarse_outer: int = 2
     coarse_steps: int = 20
@@ -105,7 +113,7 @@ class CascadeResult:
         R: (B, 3, 3), t: (B, 3) object-to-camera, mm.
         score: (B,) calibrated verification score in [0, 1]; verification: all its terms.
         R_iters: (T, B, 3, 3), t_iters: (T, B, 3): the best hypothesis after each stage (0: the top
-            template, then the coarse alignment, the spins, and each fine crop size).
+            template, then the coarse alignment, the look-alike turns, the spins, and each fine crop size).
         stages: the T stage names.
         stage_s: (T,) wall seconds each stage took for the whole batch (the template match, each alignment with
             its verification, the spins' verification).
@@ -170,6 +178,7 @@ class TemplateCascade:
             for s in st.crop_sizes
         ]
         self._axes: dict[int, tuple[torch.Tensor, torch.Tensor] | None] = {}
+        self._turns: dict[int, list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]] = {}
 
     def near_axis(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The model-frame near-symmetry axis and a point on it of ``obj_id`` (None if it has none)."""
@@ -177,11 +186,58 @@ class TemplateCascade:
         if obj_id not in self._axes:
             from kspecpose.objects import near_symmetries
 
-            ns = near_symmetries(self.models[obj_id], self.settings.max_spin_deviation, n_points=600, n_reference=6000)
-            # An exact continuous axis needs no spins: every spin is the same pose up to symmetry.
-            ns = [n for n in ns if not n.exact]
-            self._axes[obj_id] = (torch.tensor(ns[0].axis), torch.tensor(ns[0].offset)) if ns else None
+            ns = near_symmetries(self.models[obj_id], self.settings.max_spin_deviation, n_points=600, n_reference=6000,
+                                 orders=tuple(int(o) for o in self.settings.turn_orders))
+            # An exact axis needs no spins or turns: every one is the same pose up to symmetry.
+            cont = [n for n in ns if not n.exact and n.order == 0]
+            self._axes[obj_id] = (torch.tensor(cont[0].axis), torch.tensor(cont[0].offset)) if cont else None
+            self._turns[obj_id] = self._new_turns(obj_id, [n for n in ns if not n.exact and n.order >= 2])
         return self._axes[obj_id]
+
+    def near_turns(self, obj_id: int) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """The look-alike turns of ``obj_id``: (axis (3,), a point on it (3,), angles (A,) radians) per near n-fold
+        axis, those that are the part's declared symmetries (``models_info``) left out."""
+        self.near_axis(obj_id)
+        return self._turns[int(obj_id)]
+
+    def _new_turns(self, obj_id: int, near: list[Any]) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+        from kspecpose.geometry import symmetry_transforms
+
+        # A turn is new unless a declared symmetry (models_info), composed with the turns already taken and with
+        # a spin about the near-continuous axis, gives it: the NMS or the spins already try that pose.
+        known = symmetry_transforms(getattr(self.models[obj_id], "symmetries", None) or {}, 5.0)[0].float()
+        spin_axis = self._axes[obj_id][0].float() if self._axes.get(obj_id) is not None else None
+        tol = math.sin(math.radians(5.0))
+        out = []
+        for n in near:
+            axis = torch.tensor(n.axis, dtype=torch.float32)
+            angles = torch.tensor(n.angles, dtype=torch.float32)
+            rot = axis_angle_to_rotation_matrix(axis[None] * angles[:, None])
+            new = []
+            for r in rot:
+                q = known.transpose(-1, -2) @ r  # (S, 3, 3): what is left of r after each known look-alike
+                same = (q - torch.eye(3)).flatten(1).norm(dim=1) < 2 * tol
+                if spin_axis is not None:
+                    same |= (q @ spin_axis - spin_axis).norm(dim=1) < 2 * tol
+                new.append(not bool(same.any()))
+            new_t = torch.tensor(new)
+            if bool(new_t.any()):
+                out.append((axis, torch.tensor(n.offset, dtype=torch.float32), angles[new_t]))
+                known = torch.cat([known] + [k for r in rot[new_t] for k in (known @ r, r @ known)])
+        return out
+
+    def _turned(self, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        # (owner, R, t) of every hypothesis turned by every look-alike angle of its part's near n-fold axes.
+        o_l, R_l, t_l = [], [], []
+        for i in range(len(owner)):
+            for axis, offset, angles in self.near_turns(int(ids[owner[i]])):
+                Rs, ts = spin_poses(R[i : i + 1], t[i : i + 1], axis, offset, angles)
+                o_l.append(owner[i].expand(len(angles)))
+                R_l.append(Rs[0])
+                t_l.append(ts[0])
+        return (torch.cat(o_l), torch.cat(R_l), torch.cat(t_l)) if o_l else None
 
     def _select(self, ver: Verification, owner: torch.Tensor, B: int, n: int, R: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         # Per box, the best n hypotheses by verification that are distinct up to symmetry.
@@ -325,6 +381,15 @@ class TemplateCascade:
         record(f"edge_align@{st.coarse_crop}", ver, R, t, owner)
         keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
         owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
+        # The look-alike turns of the kept hypotheses, aligned like them, then the best few of both.
+        turned = self._turned(R, t, owner, ids)
+        if turned is not None:
+            tu_R, tu_t = align(self.coarse, turned[1], turned[2], turned[0], limit=False)
+            ver = Verification.cat([ver, verify(tu_R, tu_t, turned[0])])
+            owner, R, t = torch.cat([owner, turned[0]]), torch.cat([R, tu_R]), torch.cat([t, tu_t])
+            record("turns", ver, R, t, owner)
+            keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
+            owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
         # Spins about the near-symmetry axis of each kept hypothesis (the unspun ones keep their verification).
         if float(st.spin_step_deg) > 0:
             angles = spin_angles(float(st.spin_step_deg))[1:]
