@@ -58,14 +58,18 @@ def main() -> None:
     a, b = calibrate(r, targets[args.target])
     print(f"{len(r)} poses; right: {int(targets['adds'].sum())} by ADD-S < 0.1 d, {int(targets['mssd'].sum())} by MSSD < 0.1 d")
     print(f"calibration on {args.target}: [{a:.3f}, {b:.4f}]   # VerifySettings.calibration (conf/template/default.yaml verify.calibration)")
-    s = calibrated(r, (a, b))
-    print("| score | poses | right by ADD-S | right by MSSD |\n|---|---|---|---|")
-    for lo in (0.0, 0.2, 0.4, 0.6, 0.8):
-        sel = (s >= lo) & (s < lo + 0.2 + (1e-6 if lo == 0.8 else 0))
-        n = int(sel.sum())
-        pct = lambda y: f"{int(y[sel].sum())} ({100.0 * float(y[sel].float().mean()):.0f} %)" if n else "-"  # noqa: E731
-        print(f"| {lo:.1f}-{lo + 0.2:.1f} | {n} | {pct(targets['adds'])} | {pct(targets['mssd'])} |")
-
+    # The fit's own reliability, and the shipped calibration's on the same poses (on a part it was not fitted on,
+    # the second is what a user's robot would see).
+    shipped = tuple(est.verifier.settings.calibration)
+    for title, cal in ((f"fitted here {a:.3f}, {b:.4f}", (a, b)), (f"shipped {shipped[0]:g}, {shipped[1]:g}", shipped)):
+        s = calibrated(r, cal)
+        print(f"\nscores with the calibration {title}")
+        print("| score | poses | right by ADD-S | right by MSSD |\n|---|---|---|---|")
+        for lo in (0.0, 0.2, 0.4, 0.6, 0.8):
+            sel = (s >= lo) & (s < lo + 0.2 + (1e-6 if lo == 0.8 else 0))
+            n = int(sel.sum())
+            pct = lambda y: f"{int(y[sel].sum())} ({100.0 * float(y[sel].float().mean()):.0f} %)" if n else "-"  # noqa: E731
+            print(f"| {lo:.1f}-{lo + 0.2:.1f} | {n} | {pct(targets['adds'])} | {pct(targets['mssd'])} |")
 
 if __name__ == "__main__":
     main()
