@@ -176,13 +176,14 @@ def test_duel_picks_the_spin_that_shows_the_screw(parts):
 
 
 def test_fine_guard_and_duel_settings_keep_the_cascade_accurate(parts):
-    """With the duel off and the fine guard on or off, the cascade still recovers a clean render (the settings are live)."""
+    """With the duel, the fine guard or the verified template ranking on or off, the cascade still recovers a clean
+    render (the settings are live)."""
     models, _ = parts
     model = next(m for m in models.values() if m.name == "housing")
     R_gt = random_rotations(1, torch.Generator().manual_seed(11)).float()
     img, box, t_gt = scene(model, R_gt)
     pts = model.sample_points(400)
-    for extra in ({"duel_top": 0, "fine_guard": False}, {"duel_top": 4, "fine_guard": True}):
+    for extra in ({"duel_top": 0, "fine_guard": False}, {"duel_top": 4, "fine_guard": True}, {"verify_templates": True}):
         settings = CascadeSettings(**{**CASCADE.__dict__, **extra})
         cascade = TemplateCascade(models, parts[1].matcher, settings)
         res = cascade(img, K[None], box, torch.tensor([model.obj_id]))

@@ -10,6 +10,8 @@ cascade:
   spin_step_deg: 20.0    # spins about the near-symmetry axis (0: none)
   turn_orders: [2, 3, 4, 6]  # look-alike turns about near n-fold axes (an L turned half-way round), each kept
                          # hypothesis turned, aligned and verified ([]: none); docs/accuracy.md, "Look-alike turns"
+  verify_templates: false  # true: the template matches ranked by the verification before the pose NMS (a gain on the
+                         # L-bracket, a loss on the built-in parts, 1.5x the time; docs/accuracy.md)
   coarse_crop: 96        # first EdgeAlign crop, px
   crop_sizes: [160, 256] # fine EdgeAlign crops, rising
   fine_guard: false      # true: a fine alignment that does not verify better than its start is undone (no gain measured)

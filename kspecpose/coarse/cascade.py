@@ -49,6 +49,9 @@ class CascadeSettings:
         turn_orders: n-fold turns tried about the axes that are not near-continuous
             (:func:`~kspecpose.objects.near_symmetries` ``orders``); each kept hypothesis turned by the look-alike
             angles of every such axis is aligned at the coarse crop and verified beside it (() = none).
+        verify_templates: rank the ``n_templates`` matches by the verification instead of the matcher's chamfer score
+            before the pose NMS (off by default: on a held-out split of the L-bracket it found 8 poses and lost 4 of
+            105, on the built-in calib split it lost 5 and found 4, at about 1.5x the time; docs/accuracy.md).
         coarse_crop: crop side of the first EdgeAlign; coarse_outer, coarse_steps: its schedule.
         crop_sizes: crop sides of the fine EdgeAlign stages, rising; fine_outer, fine_steps: their schedule.
         max_upsample: a box is aligned only in the crops at most this many times finer than its pixels in the
@@ -77,6 +80,7 @@ class CascadeSettings:
     spin_step_deg: float = 20.0
     max_spin_deviation: float = 0.15
     turn_orders: tuple[int, ...] = (2, 3, 4, 6)
+    verify_templates: bool = False
     coarse_crop: int = 96
     coarse_outer: int = 2
     coarse_steps: int = 20
@@ -279,13 +283,19 @@ class TemplateCascade:
                 top[b], best[b] = s[i], i
         return best
 
-    def _hypotheses(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _hypotheses(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor, view: Any = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         # Distinct hypotheses per box, best template first: (owner, R, t) with owner the box of each row.
-        m = self.matcher.match(image, box, K, ids, k=int(self.settings.n_templates))
+        k = int(self.settings.n_templates)
+        m = self.matcher.match(image, box, K, ids, k=k)
+        scores = m.scores
+        if self.settings.verify_templates and view is not None:
+            B = box.shape[0]
+            rows = torch.arange(B).repeat_interleave(m.R.shape[1])
+            scores = self.verifier(view, rows, ids[rows], m.R.reshape(-1, 3, 3), m.t.reshape(-1, 3)).raw.reshape(B, -1)
         owner_l, R_l, t_l = [], [], []
         for b in range(box.shape[0]):
             sym = getattr(self.models[int(ids[b])], "symmetries", None)
-            sel = pose_nms(m.R[b], m.scores[b], sym, float(self.settings.nms_deg), int(self.settings.n_hypotheses))
+            sel = pose_nms(m.R[b], scores[b], sym, float(self.settings.nms_deg), int(self.settings.n_hypotheses))
             owner_l.append(torch.full((len(sel),), b, dtype=torch.long))
             R_l.append(m.R[b, sel])
             t_l.append(m.t[b, sel])
@@ -350,8 +360,8 @@ class TemplateCascade:
         B = box.shape[0]
         ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         KORNIA_CHECK(ids.numel() == B, f"TemplateCascade: {ids.numel()} ids for {B} boxes")
-        owner, R, t = self._hypotheses(image, K, box, ids)
         view = self.verifier.view(image, K, box)
+        owner, R, t = self._hypotheses(image, K, box, ids, view)
         n_verified = torch.zeros(B, dtype=torch.long)
         stages = ["template"]
         stage_s = [time.perf_counter() - clock]
