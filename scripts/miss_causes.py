@@ -86,20 +86,26 @@ def main() -> None:
         x = sc.image[None].expand(n, -1, -1, -1)
         K = sc.K[None].expand(n, 3, 3).float()
         res = cascade(x, K, b, ids)
+        view = cascade.verifier.view(x, K, b)
         # Where the search lost the truth: the template hypotheses, and the same after the coarse alignment.
-        h_owner, h_R, h_t = cascade._hypotheses(x, K, b, ids)
+        h_owner, h_R, h_t = cascade._hypotheses(x, K, b, ids, view)
         c_R, c_t = cascade._align(cascade.coarse, x, K, b, ids, h_R, h_t, h_owner, limit=False)
         R_gt, t_gt = sc.R[keep].float(), sc.t[keep].float()
         owner = torch.arange(n)
         R_al, t_al = cascade._align(cascade.fine[-1] if cascade.fine else cascade.coarse, x, K, b, ids, R_gt, t_gt, owner)
-        view = cascade.verifier.view(x, K, b)
         v_ans = res.verification.raw
         v_gt = cascade.verifier(view, owner, ids, R_al, t_al).raw
         for j in range(n):
             oid = int(ids[j])
             m = models[oid]
             sR, st = syms[oid]
-            e = float(mssd(res.R[j : j + 1].float(), res.t[j : j + 1].float(), R_gt[j : j + 1], t_gt[j : j + 1], points[oid], sR, st)) / m.diameter
+
+            def err(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                # (N,) MSSD of N poses of this instance, in diameters.
+                N = R.shape[0]
+                return mssd(R.float(), t.float(), R_gt[j : j + 1].expand(N, 3, 3), t_gt[j : j + 1].expand(N, 3), points[oid], sR, st) / m.diameter
+
+            e = float(err(res.R[j : j + 1], res.t[j : j + 1]))
             n_inst += 1
             name = getattr(m, "name", str(oid))
             c = by_obj.setdefault(name, Counter())
@@ -107,21 +113,17 @@ def main() -> None:
             if e < a.threshold:
                 c["right"] += 1
                 continue
-            e_al = float(mssd(R_al[j : j + 1], t_al[j : j + 1], R_gt[j : j + 1], t_gt[j : j + 1], points[oid], sR, st)) / m.diameter
+            e_al = float(err(R_al[j : j + 1], t_al[j : j + 1]))
             rot = float(rotation_error_deg(res.R[j : j + 1].float(), R_gt[j : j + 1]))
             kind = "flip" if rot > 30 else "near"
             rows = (h_owner == j).nonzero().flatten()
-            nr = len(rows)
-            e_tpl = mssd(h_R[rows].float(), h_t[rows].float(), R_gt[j : j + 1].expand(nr, 3, 3), t_gt[j : j + 1].expand(nr, 3),
-                         points[oid], sR, st).min() / m.diameter
-            e_crs = mssd(c_R[rows].float(), c_t[rows].float(), R_gt[j : j + 1].expand(nr, 3, 3), t_gt[j : j + 1].expand(nr, 3),
-                         points[oid], sR, st).min() / m.diameter
+            e_tpl = err(h_R[rows], h_t[rows]).min()
+            e_crs = err(c_R[rows], c_t[rows]).min()
             if float(e_tpl) >= 0.3:
                 # How deep in the template ranking the truth's neighbourhood lies: among all matches, and among
                 # the distinct ones the pose NMS would keep.
                 mm = cascade.matcher.match(x[j : j + 1], b[j : j + 1], K[j : j + 1], ids[j : j + 1], k=int(a.rank_depth))
-                e_all = mssd(mm.R[0].float(), mm.t[0].float(), R_gt[j : j + 1].expand(mm.R.shape[1], 3, 3),
-                             t_gt[j : j + 1].expand(mm.R.shape[1], 3), points[oid], sR, st) / m.diameter
+                e_all = err(mm.R[0], mm.t[0])
                 near = (e_all < 0.3).nonzero().flatten()
                 sel = pose_nms(mm.R[0], mm.scores[0], m.symmetries, float(cascade.settings.nms_deg), 1000)
                 near_sel = (e_all[sel] < 0.3).nonzero().flatten()

@@ -195,7 +195,7 @@ class TemplateCascade:
             # An exact axis needs no spins or turns: every one is the same pose up to symmetry.
             cont = [n for n in ns if not n.exact and n.order == 0]
             self._axes[obj_id] = (torch.tensor(cont[0].axis), torch.tensor(cont[0].offset)) if cont else None
-            self._turns[obj_id] = self._new_turns(obj_id, [n for n in ns if not n.exact and n.order >= 2])
+            self._turns[obj_id] = self._new_turns(obj_id, [n for n in ns if not n.exact and n.order >= 2], self._axes[obj_id])
         return self._axes[obj_id]
 
     def near_turns(self, obj_id: int) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
@@ -204,7 +204,9 @@ class TemplateCascade:
         self.near_axis(obj_id)
         return self._turns[int(obj_id)]
 
-    def _new_turns(self, obj_id: int, near: list[Any]) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    def _new_turns(
+        self, obj_id: int, near: list[Any], spin: tuple[torch.Tensor, torch.Tensor] | None
+    ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
         from kspecpose.geometry import symmetry_transforms
@@ -212,7 +214,7 @@ class TemplateCascade:
         # A turn is new unless a declared symmetry (models_info), composed with the turns already taken and with
         # a spin about the near-continuous axis, gives it: the NMS or the spins already try that pose.
         known = symmetry_transforms(getattr(self.models[obj_id], "symmetries", None) or {}, 5.0)[0].float()
-        spin_axis = self._axes[obj_id][0].float() if self._axes.get(obj_id) is not None else None
+        spin_axis = spin[0].float() if spin is not None else None
         tol = math.sin(math.radians(5.0))
         out = []
         for n in near:
@@ -283,12 +285,11 @@ class TemplateCascade:
                 top[b], best[b] = s[i], i
         return best
 
-    def _hypotheses(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor, view: Any = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _hypotheses(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor, view: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         # Distinct hypotheses per box, best template first: (owner, R, t) with owner the box of each row.
-        k = int(self.settings.n_templates)
-        m = self.matcher.match(image, box, K, ids, k=k)
+        m = self.matcher.match(image, box, K, ids, k=int(self.settings.n_templates))
         scores = m.scores
-        if self.settings.verify_templates and view is not None:
+        if self.settings.verify_templates:
             B = box.shape[0]
             rows = torch.arange(B).repeat_interleave(m.R.shape[1])
             scores = self.verifier(view, rows, ids[rows], m.R.reshape(-1, 3, 3), m.t.reshape(-1, 3)).raw.reshape(B, -1)
@@ -342,9 +343,10 @@ class TemplateCascade:
         B = box.shape[0]
         ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         KORNIA_CHECK(ids.numel() == B, f"TemplateCascade.coarse_scores: {ids.numel()} ids for {B} boxes")
-        owner, R, t = self._hypotheses(image, K, box, ids)
+        view = self.verifier.view(image, K, box)
+        owner, R, t = self._hypotheses(image, K, box, ids, view)
         R, t = self._align(self.coarse, image, K, box, ids, R, t, owner, limit=False)
-        ver = self.verifier(self.verifier.view(image, K, box), owner, ids[owner], R, t)
+        ver = self.verifier(view, owner, ids[owner], R, t)
         return ver.score[self._best(ver, owner, B)]
 
     @torch.no_grad()
