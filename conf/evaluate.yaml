@@ -13,6 +13,7 @@ objects: null            # null: every object of the dataset's models folder
 checkpoint_dir: checkpoints
 boxes: detector          # cascade and template: detector | gt
 score_threshold: null    # boxes=detector: detections below it are dropped (null: the detector checkpoint's own)
+identifier: true         # boxes=detector: label the boxes with checkpoint_dir/identify.ckpt (stage=identify) when it exists
 predict_only: false      # cascade only: write results_bop19.csv without scoring (splits without scene_gt.json)
 n_iter: null             # refiner iterations (null: the checkpoint's setting)
 edge_align: false        # cascade only: run EdgeAlignRefiner after the refiner

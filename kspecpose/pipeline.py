@@ -277,6 +277,7 @@ class PoseEstimator:
         device: str | torch.device | None = None,
         score_threshold: float | None = None,
         template: Mapping[str, Any] | None = None,
+        identifier: str | Path | None = None,
     ) -> "PoseEstimator":
         """Build the cascade from stage checkpoints written by ``python train.py stage=S checkpoint_dir=DIR``.
 
@@ -292,6 +293,9 @@ class PoseEstimator:
                 (``model.score_threshold`` of its training config, chosen per recipe on a calibration split), 0.5
                 without a detector.
             template: settings of the training-free cascade when ``rough='template'`` (see :class:`PoseEstimator`).
+            identifier: an ``identify.ckpt`` (``python train.py stage=identify``): the box classifier that labels the
+                detector's boxes (:class:`~kspecpose.models.part_classifier.IdentifiedDetector`) in place of the
+                detector's own labels.
 
         Raises:
             ObjectSetMismatchError: ``objects`` holds an object a checkpoint was not trained on, or one with a
@@ -299,7 +303,7 @@ class PoseEstimator:
         """
         from kspecpose.lit.checkpoint_objects import checkpoint_models
 
-        ckpts = [p for p in (detector, None if str(rough) == "template" else rough, refiner) if p is not None]
+        ckpts = [p for p in (detector, identifier, None if str(rough) == "template" else rough, refiner) if p is not None]
         models = checkpoint_models(ckpts, _resolve_objects(objects))
         map_location = torch.device("cpu")
         det = None
@@ -309,6 +313,13 @@ class PoseEstimator:
             det = DetectorModule.load_from_checkpoint(_existing(detector, "detector"), map_location=map_location, objects=models)
         if score_threshold is None:
             score_threshold = float(det.hparams.score_threshold) if det is not None else 0.5
+        if identifier is not None:
+            KORNIA_CHECK(det is not None, "from_checkpoints: identifier labels a detector's boxes; give the detector too")
+            from kspecpose.lit import IdentityModule
+            from kspecpose.models.part_classifier import IdentifiedDetector
+
+            ident = IdentityModule.load_from_checkpoint(_existing(identifier, "identifier"), map_location=map_location, objects=models)
+            det = IdentifiedDetector(det, ident.net)
         if rough is None:
             raise PoseEstimatorInputError("rough: give a rough.ckpt path or 'template'")
         if str(rough) == "template":
@@ -340,12 +351,14 @@ class PoseEstimator:
         if not d.is_dir():
             raise PoseEstimatorInputError(f"checkpoint dir {d} not found")
         det = d / "detect.ckpt"
+        ident = d / "identify.ckpt"
         rough = kwargs.pop("rough", None) or d / "rough.ckpt"
         ref = d / "refine.ckpt"
         if not ref.is_file():
             log.warning("%s not found: the cascade stops at the rough pose (no refiner)", ref)
         return cls.from_checkpoints(
             detector=det if det.is_file() else None,
+            identifier=ident if det.is_file() and ident.is_file() and "identifier" not in kwargs else kwargs.pop("identifier", None),
             rough=rough,
             refiner=ref if ref.is_file() else None,
             objects=objects,

@@ -22,6 +22,14 @@ def _refine_note(path: Path) -> str:
     return " (phase-1 checkpoint: pose head untrained)" if read_checkpoint_info(path).refine_phase == 1 else ""
 
 
+def _identifier(cfg: DictConfig, ckpt: Path | None) -> Path | None:
+    """``checkpoint_dir/identify.ckpt`` (the box classifier) where the detector's boxes are used and it exists."""
+    if ckpt is None or cfg.boxes != "detector" or not cfg.get("identifier", True):
+        return None
+    path = ckpt / "identify.ckpt"
+    return path if path.is_file() else None
+
+
 def _cascade_stages(cfg: DictConfig, est, refine_ckpt: Path) -> str:
     """What the cascade runs, for the log and the table title (a missing refine.ckpt must not pass as a cascade)."""
     parts = ["GT boxes" if cfg.mode == "rough" or cfg.boxes == "gt" else "detector", "rough net"]
@@ -71,6 +79,7 @@ def run(cfg: DictConfig):
                 raise FileNotFoundError(f"mode=template template_refiner=true needs {refine_ckpt} (a trained refiner)")
             est = PoseEstimator.from_checkpoints(
                 detector=(ckpt / "detect.ckpt") if cfg.boxes == "detector" else None,
+                identifier=_identifier(cfg, ckpt),
                 rough="template",
                 refiner=refine_ckpt if learned else None,
                 objects=models,
@@ -80,13 +89,14 @@ def run(cfg: DictConfig):
                 score_threshold=cfg.get("score_threshold"),
                 template=OmegaConf.to_container(cfg.template, resolve=True),
             )
-            stages = ("GT boxes" if cfg.boxes == "gt" else "detector") + " -> training-free: templates -> EdgeAlign -> look-alike turns -> spins -> verification"
+            stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> spins -> verification"
             if learned:
                 stages += f" -> refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)} (kept only where it verifies better)"
         else:
             refine_ckpt = ckpt / "refine.ckpt"
             est = PoseEstimator.from_checkpoints(
                 detector=(ckpt / "detect.ckpt") if cfg.mode == "cascade" and cfg.boxes == "detector" else None,
+                identifier=_identifier(cfg, ckpt) if cfg.mode == "cascade" else None,
                 rough=ckpt / "rough.ckpt",
                 refiner=refine_ckpt if cfg.mode == "cascade" and refine_ckpt.is_file() else None,
                 objects=models,

@@ -20,7 +20,8 @@ from kspecpose.data.scenes import SceneParams, SyntheticScenes, resolve_models
 
 log = logging.getLogger(__name__)
 
-STAGES = {"detect": "detect", "detection": "detect", "rough": "rough", "refine": "refine", "refine_pretrain": "refine"}
+# identify (the box classifier) trains on the detector's batches: images and labelled boxes.
+STAGES = {"detect": "detect", "detection": "detect", "identify": "detect", "rough": "rough", "refine": "refine", "refine_pretrain": "refine"}
 _VAL_SEED_OFFSET = 1_000_003
 _TEST_SEED_OFFSET = 2_000_003
 
@@ -53,7 +54,8 @@ class PoseDataModule(pl.LightningDataModule):
     folder (ours, T-LESS, ITODD). :attr:`models` is ready right after construction.
 
     Args:
-        stage: ``'detect'``, ``'rough'``, ``'refine'`` (``'refine_pretrain'`` = refine).
+        stage: ``'detect'``, ``'rough'``, ``'refine'`` (``'refine_pretrain'`` = refine; ``'identify'``, the box
+            classifier, = detect).
         source: ``'synthetic'`` or ``'bop'``.
         root: BOP dataset folder (``source='bop'``).
         objects: part names or obj_ids (``None`` = all built-in parts / all models of the BOP set); with

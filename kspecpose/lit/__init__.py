@@ -10,6 +10,7 @@ _LAZY = {
     "RefinerModule": "kspecpose.lit.refine_module",
     "IoUGateCallback": "kspecpose.lit.iou_gate",
     "DetectorModule": "kspecpose.lit.detector_module",
+    "IdentityModule": "kspecpose.lit.identity_module",
     "CpuTimeCheckpoints": "kspecpose.lit.cpu_time_checkpoints",
     "BudgetLR": "kspecpose.lit.budget_lr",
     "budget_lr_factor": "kspecpose.lit.budget_lr",

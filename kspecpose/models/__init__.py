@@ -18,6 +18,8 @@ _LAZY = {
     "RefineOutput": "kspecpose.models.refine_net",
     "build_detector": "kspecpose.models.detector",
     "CenterNet": "kspecpose.models.centernet",
+    "PartClassifier": "kspecpose.models.part_classifier",
+    "IdentifiedDetector": "kspecpose.models.part_classifier",
 }
 
 __all__ = sorted(_LAZY)
