@@ -18,6 +18,10 @@ Scored instances are those at least ``--min-visib`` visible (30 %, docs/accuracy
 * for a checkpoint whose boxes carry label probabilities (a CenterNet with ``identity_head``): ``--any-id`` scores it
   as class-agnostic, and ``--identify`` keeps the labels the detector is sure of (``--label-trust``) and verifies the
   others among its best two, as :class:`~kspecpose.pipeline.PoseEstimator` does;
+* with ``--identifier identify.ckpt``: the box classifier's labels replace the detector's
+  (:class:`~kspecpose.models.part_classifier.IdentifiedDetector`; ``--combine product`` multiplies both, and boxes
+  above ``--no-part-threshold`` "no part" probability are dropped); with ``--identify`` too, the unsure ones are
+  verified as above;
 * ``identity_accuracy``: of the detections that hit a scored instance (IoU >= 0.5), the share labelled with its id.
 """
 
@@ -58,10 +62,18 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     from kspecpose.pipeline import PoseEstimator, known_label_probs
 
     module = DetectorModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
-    agnostic = module.class_agnostic or a.any_id
+    detector = module
     labelled = getattr(module.net, "identity_head", False)
+    if a.identifier is not None:
+        from kspecpose.lit import IdentityModule
+        from kspecpose.models.part_classifier import IdentifiedDetector
+
+        classifier = IdentityModule.load_from_checkpoint(str(a.identifier), map_location="cpu").net.eval()
+        detector = IdentifiedDetector(module, classifier, combine=a.combine, no_part_threshold=a.no_part_threshold)
+        labelled = True
+    agnostic = (module.class_agnostic and a.identifier is None) or a.any_id
     template = {"cascade": {"label_trust": a.label_trust, "identify_top": a.identify_top}}
-    est = PoseEstimator(models, rough="template", device="cpu", template=template) if a.identify and (module.class_agnostic or labelled) else None
+    est = PoseEstimator(models, rough="template", device="cpu", template=template) if a.identify and (agnostic or labelled) else None
     metric = MeanAveragePrecision(box_format="xyxy", iou_type="bbox", iou_thresholds=[0.5], backend="pycocotools")
     thr_default = float(module.hparams.score_threshold) if a.score_threshold is None else float(a.score_threshold)
     sweep = [float(x) for x in a.sweep.split(",")] if a.sweep else []
@@ -75,7 +87,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     trust_rows: list[tuple[float, bool, bool]] = []
     for scene in data:
         t0 = time.perf_counter()
-        det = module.detect([scene.image], score_threshold=0.0)[0]
+        det = detector.detect([scene.image], score_threshold=0.0)[0]
         t_det += time.perf_counter() - t0
         vis = scene.visib_fract >= a.min_visib
         seen = scene.visib_fract > 0
@@ -142,6 +154,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         "checkpoint": str(ckpt),
         "class_agnostic": agnostic,
         "ids": ("identified" if not labelled else f"labels, verified below {a.label_trust:g}") if est is not None else ("any id" if agnostic else "detector labels"),
+        "identifier": None if a.identifier is None else f"{a.identifier} (combine {a.combine}, no part above {a.no_part_threshold:g})",
         "instances": n_gt,
         "score_threshold": thr_default,
         f"recall@0.5 (score >= {thr_default:g})": hit_thr / max(n_gt, 1),
@@ -198,6 +211,9 @@ def main() -> None:
     p.add_argument("--label-trust", type=float, default=0.6, help="--identify on a labelling checkpoint: labels at least this sure are kept")
     p.add_argument("--identify-top", type=int, default=2, help="--identify: candidates verified per box (template.cascade.identify_top)")
     p.add_argument("--trust-sweep", default="", help="with --identify --label-trust 1: identity accuracy at each of these label_trust levels")
+    p.add_argument("--identifier", type=Path, default=None, help="an identify.ckpt (stage=identify): its labels replace the detector's")
+    p.add_argument("--combine", default="classifier", choices=["classifier", "product"], help="--identifier: IdentifiedDetector.combine")
+    p.add_argument("--no-part-threshold", type=float, default=1.0, help="--identifier: boxes above this 'no part' probability are dropped")
     p.add_argument("--max-images", type=int, default=None)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path, default=None, help="append one JSON line per checkpoint here")

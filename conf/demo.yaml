@@ -7,10 +7,11 @@ images_per_scene: 4
 num_workers: 2            # generator processes
 checkpoint_dir: checkpoints
 experiment: cpu_quick
-stages: [detect, rough, refine]
+stages: [detect, identify, rough, refine]   # identify: the box classifier that labels the detector's boxes
 # Extra Hydra overrides per stage, e.g. demo.train_overrides.rough=[trainer.max_epochs=2]
 train_overrides:
   detect: []
+  identify: []
   rough: []
   refine: []
 evaluate_images: 16

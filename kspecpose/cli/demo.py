@@ -1,7 +1,8 @@
 """``kspecpose demo``: the main job end to end on the built-in parts, resumable step by step.
 
 1. generate a synthetic specular BOP dataset of the five built-in parts (train and test splits);
-2. train the detector, the rough stage and the refiner (``experiment=cpu_quick``), writing ``checkpoints/<stage>.ckpt``;
+2. train the detector, the box classifier that labels its boxes, the rough stage and the refiner
+   (``experiment=cpu_quick``), writing ``checkpoints/<stage>.ckpt``;
 3. evaluate the cascade on the test split (paper Table I: ADD@0.1d, ADD-S@0.01d, ...);
 4. predict one test image and write an overlay picture.
 """

@@ -19,8 +19,8 @@ from collections.abc import Sequence
 
 import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
-from kornia.geometry.transform import crop_and_resize
 from torch import nn
+from torchvision.ops import roi_align
 
 # Crops are normalised to roughly zero mean, unit spread, as the detector's input (padding is then neutral).
 _MEAN, _STD = 0.45, 0.25
@@ -48,7 +48,8 @@ def square_boxes(boxes: torch.Tensor, pad: float = 1.2) -> torch.Tensor:
 
 
 def box_crops(image: torch.Tensor, boxes: torch.Tensor, size: int, pad: float = 1.2) -> torch.Tensor:
-    """Square crops of the boxes of one image, resized to ``size`` (bilinear; outside the image is black).
+    """Square crops of the boxes of one image, resized to ``size`` (bilinear, 2x2 samples per crop pixel; outside the
+    image is black).
 
     Args:
         image: (3, H, W) float RGB in ``[0, 1]``.
@@ -62,8 +63,8 @@ def box_crops(image: torch.Tensor, boxes: torch.Tensor, size: int, pad: float = 
     Example:
         >>> img = torch.zeros(3, 40, 60); img[:, 10:20, 30:40] = 1.0
         >>> c = box_crops(img, torch.tensor([[29.5, 9.5, 39.5, 19.5]]), size=8, pad=1.0)
-        >>> c.shape, bool(c.min() > 0.9)
-        (torch.Size([1, 3, 8, 8]), True)
+        >>> c.shape, bool(c[..., 1:-1, 1:-1].min() > 0.99), bool(c.min() > 0.8)
+        (torch.Size([1, 3, 8, 8]), True, True)
     """
     KORNIA_CHECK_SHAPE(image, ["3", "H", "W"])
     KORNIA_CHECK_SHAPE(boxes, ["N", "4"])
@@ -71,15 +72,10 @@ def box_crops(image: torch.Tensor, boxes: torch.Tensor, size: int, pad: float = 
     if boxes.shape[0] == 0:
         return image.new_zeros(0, 3, size, size)
     sq = square_boxes(boxes.to(image), pad)
-    # crop_and_resize maps the corner points' pixel centres onto the crop's corner pixel centres: the square's edges
-    # lie half a pixel outside its corner pixels' centres, so the corners move in by half a crop pixel.
-    half_px = 0.5 * (sq[:, 2:3] - sq[:, 0:1]) / size
-    x1, y1, x2, y2 = (sq[:, 0:1] + half_px), (sq[:, 1:2] + half_px), (sq[:, 2:3] - half_px), (sq[:, 3:4] - half_px)
-    corners = torch.stack(
-        [torch.cat([x1, y1], 1), torch.cat([x2, y1], 1), torch.cat([x2, y2], 1), torch.cat([x1, y2], 1)], dim=1
-    )
-    n = boxes.shape[0]
-    return crop_and_resize(image[None].expand(n, -1, -1, -1), corners, (size, size), mode="bilinear", padding_mode="zeros", align_corners=True)
+    # torchvision's roi_align rather than kornia's crop_and_resize: one image and many boxes (a detector's 100) without
+    # a per-box copy of the image, and its 2x2 samples per output pixel average a large box down instead of aliasing.
+    # Its aligned=True boxes are pixel-edge coordinates (pixel u covers [u, u + 1]): ours + 0.5.
+    return roi_align(image[None], [sq + 0.5], output_size=(size, size), spatial_scale=1.0, sampling_ratio=2, aligned=True)
 
 
 class PartClassifier(nn.Module):
