@@ -1,0 +1,66 @@
+"""The box classifier's confusion matrix on the ground-truth boxes of a BOP split (which part it calls each part).
+
+    python scripts/identity_confusion.py runs/det48/ckpt/identify.ckpt --data /work/data/acc --split test
+    python scripts/identity_confusion.py runs/ident12/checkpoints/timed/*.ckpt --data /work/data/acc --split test
+
+Rows are the true part, columns what the classifier calls it ("no part" first); instances at least ``--min-visib``
+visible (30 %, as docs/accuracy.md scores). Several checkpoints give one matrix each, in the order given (a curve
+against training time).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+
+def confusion(ckpt: Path, data: Path, split: str, min_visib: float) -> tuple[list[int], list[str], torch.Tensor]:
+    """(obj_ids, names, (M, M + 1) counts): row i is obj_ids[i], column 0 "no part", column j + 1 obj_ids[j]."""
+    from kspecpose.data.bop import BopDataset
+    from kspecpose.lit import IdentityModule
+
+    net = IdentityModule.load_from_checkpoint(str(ckpt), map_location="cpu").net.eval()
+    ds = BopDataset(data, split)
+    ids = list(net.obj_ids)
+    col = {oid: j + 1 for j, oid in enumerate(ids)}
+    counts = torch.zeros(len(ids), len(ids) + 1, dtype=torch.long)
+    for i in range(len(ds)):
+        scene = ds[i]
+        keep = scene.visib_fract >= min_visib
+        boxes, labels = scene.bbox_visib[keep], scene.obj_ids[keep]
+        if len(boxes) == 0:
+            continue
+        called = net.classify(scene.image, boxes).argmax(1)
+        for truth, c in zip(labels.tolist(), called.tolist()):
+            if truth in col:
+                counts[col[truth] - 1, c] += 1
+    names = [getattr(ds.models.get(oid), "name", str(oid)) for oid in ids]
+    return ids, names, counts
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", nargs="+", type=Path, help="identify.ckpt files (python train.py stage=identify)")
+    p.add_argument("--data", type=Path, required=True, help="BOP dataset root")
+    p.add_argument("--split", default="test")
+    p.add_argument("--min-visib", type=float, default=0.3)
+    p.add_argument("--threads", type=int, default=2)
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    for ckpt in a.checkpoints:
+        ids, names, counts = confusion(ckpt, a.data, a.split, a.min_visib)
+        right = int(sum(counts[i, i + 1] for i in range(len(ids))))
+        total = int(counts.sum())
+        print(f"\n{ckpt}: {right} of {total} right ({100.0 * right / max(total, 1):.1f} %)")
+        print("| truth \\ called | no part | " + " | ".join(names) + " | right |")
+        print("|---" * (len(names) + 3) + "|")
+        for i, name in enumerate(names):
+            row = counts[i].tolist()
+            share = 100.0 * row[i + 1] / max(sum(row), 1)
+            print(f"| {name} ({sum(row)}) | " + " | ".join(str(v) for v in row) + f" | {share:.1f} % |")
+
+
+if __name__ == "__main__":
+    main()
