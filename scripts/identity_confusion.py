@@ -2,6 +2,12 @@
 
     python scripts/identity_confusion.py runs/det48/ckpt/identify.ckpt --data /work/data/acc --split test
     python scripts/identity_confusion.py runs/ident12/checkpoints/timed/*.ckpt --data /work/data/acc --split test
+    python scripts/identity_confusion.py runs/det48/ckpt/identify.ckpt --data /work/data/acc --composite 150 --composite-seed 777 [--sprite-seed 1]
+
+With ``--composite N`` the boxes are those of N composited training-style images (the sprites of the data's parts
+pasted on backgrounds, :class:`~kspecpose.data.composite.CompositeDetectionDataset`) instead of the split's rendered
+scenes: a seed the classifier did not train on, and with ``--sprite-seed`` a sprite bank it never saw (other
+rotations, materials and lights). Composite boxes are kept at ``--min-visib`` of the visible pixels' share too.
 
 Rows are the true part, columns what the classifier calls it ("no part" first); instances at least ``--min-visib``
 visible (30 %, as docs/accuracy.md scores). Several checkpoints give one matrix each, in the order given (a curve
@@ -40,6 +46,34 @@ def confusion(ckpt: Path, data: Path, split: str, min_visib: float) -> tuple[lis
     return ids, names, counts
 
 
+def composite_confusion(
+    ckpt: Path, data: Path, num_images: int, seed: int, sprite_seed: int | None, min_visib: float
+) -> tuple[list[int], list[str], torch.Tensor]:
+    """As :func:`confusion`, on the ground-truth boxes of ``num_images`` composited images."""
+    from kspecpose.data.bop import BopDataset
+    from kspecpose.data.composite import CompositeDetectionDataset
+    from kspecpose.data.sprites import SpriteBank
+    from kspecpose.lit import IdentityModule
+
+    net = IdentityModule.load_from_checkpoint(str(ckpt), map_location="cpu").net.eval()
+    models = BopDataset(data, "test").models
+    ids = list(net.obj_ids)
+    bank = SpriteBank({oid: models[oid] for oid in ids}, {} if sprite_seed is None else {"seed": sprite_seed})
+    ds = CompositeDetectionDataset(bank, num_images, (480, 640), seed=seed, min_visib_fract=min_visib)
+    col = {oid: j + 1 for j, oid in enumerate(ids)}
+    counts = torch.zeros(len(ids), len(ids) + 1, dtype=torch.long)
+    for i in range(len(ds)):
+        b = ds[i]
+        boxes, labels = b.targets[0]["boxes"], b.targets[0]["labels"]
+        if len(boxes) == 0:
+            continue
+        called = net.classify(b.images[0], boxes).argmax(1)
+        for truth, c in zip(labels.tolist(), called.tolist()):
+            counts[col[truth] - 1, c] += 1
+    names = [getattr(models.get(oid), "name", str(oid)) for oid in ids]
+    return ids, names, counts
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoints", nargs="+", type=Path, help="identify.ckpt files (python train.py stage=identify)")
@@ -47,10 +81,16 @@ def main() -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--min-visib", type=float, default=0.3)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--composite", type=int, default=0, help="score N composited images instead of the split")
+    p.add_argument("--composite-seed", type=int, default=777, help="seed of the composited images")
+    p.add_argument("--sprite-seed", type=int, default=None, help="seed of another sprite bank (default: the training one)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     for ckpt in a.checkpoints:
-        ids, names, counts = confusion(ckpt, a.data, a.split, a.min_visib)
+        if a.composite:
+            ids, names, counts = composite_confusion(ckpt, a.data, a.composite, a.composite_seed, a.sprite_seed, a.min_visib)
+        else:
+            ids, names, counts = confusion(ckpt, a.data, a.split, a.min_visib)
         right = int(sum(counts[i, i + 1] for i in range(len(ids))))
         total = int(counts.sum())
         print(f"\n{ckpt}: {right} of {total} right ({100.0 * right / max(total, 1):.1f} %)")
