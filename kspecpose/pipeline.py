@@ -42,6 +42,10 @@ class PoseEstimate:
             label the detector was unsure of, ``cascade.label_trust``), the object that verified second best in
             this box and its verification score (the winner's is the identity's margin over it); ``None`` otherwise
             or with a single candidate.
+        label_prob: where the boxes came with label probabilities (a detector's identity head or the box classifier,
+            ``Detections.label_scores``), their probability of ``obj_id`` among the known objects, whether the
+            label was taken or verified: near 0.5 for two parts the image cannot tell apart (docs/accuracy.md: the
+            pulley pair); ``None`` for given boxes and class-agnostic detectors.
     """
 
     obj_id: int
@@ -55,6 +59,7 @@ class PoseEstimate:
     detection_score: float = 1.0
     runner_up_id: int | None = None
     runner_up_score: float | None = None
+    label_prob: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         """Plain values for JSON output (BOP-style keys, mm)."""
@@ -68,6 +73,8 @@ class PoseEstimate:
         }
         if self.runner_up_id is not None:
             out.update(runner_up_id=int(self.runner_up_id), runner_up_score=float(self.runner_up_score or 0.0))
+        if self.label_prob is not None:
+            out["label_prob"] = float(self.label_prob)
         return out
 
 
@@ -626,6 +633,10 @@ class PoseEstimator:
                 R, t, worse = keep_better(start_ver, after, R_in, t_in, R, t)
                 verified = torch.where(worse, start_ver.score, after.score)
         elapsed = (time.perf_counter() - start) / N
+        label_prob = None
+        if probs is not None:  # columns in sorted(self.objects) order, as known_label_probs made them
+            col = torch.tensor([sorted(self.objects).index(int(i)) for i in ids.tolist()], dtype=torch.long)
+            label_prob = probs.cpu().gather(1, col[:, None])[:, 0]
         bad = ~(torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1))
         if bool(bad.any()):
             raise RuntimeError(f"PoseEstimator: the cascade produced non-finite poses for detections {bad.nonzero().flatten().tolist()}")
@@ -642,6 +653,7 @@ class PoseEstimator:
                 time_s=elapsed,
                 runner_up_id=int(identity.runner_up_ids[i]) if identity is not None and int(identity.runner_up_ids[i]) >= 0 else None,
                 runner_up_score=float(identity.runner_up_scores[i]) if identity is not None and int(identity.runner_up_ids[i]) >= 0 else None,
+                label_prob=None if label_prob is None else float(label_prob[i]),
             )
             for i in range(N)
         ]

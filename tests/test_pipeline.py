@@ -222,6 +222,10 @@ def test_detector_labels_are_trusted_when_sure_and_verified_when_not(tmp_path, m
     out = est.estimate(image, Ki)
     assert [q.obj_id for q in out] == [2, 4]
     assert out[0].runner_up_id is None and out[1].runner_up_id == 2
+    # The labels' probability of the returned id among the known parts, taken (0.95 / 0.98) or verified (0.4 / 0.9).
+    assert abs(out[0].label_prob - 0.95 / 0.98) < 1e-4 and abs(out[1].label_prob - 0.4 / 0.9) < 1e-4
+    assert abs(out[1].to_json()["label_prob"] - 0.4 / 0.9) < 1e-4
+    assert est.estimate(image, Ki, boxes=boxes, obj_ids=[2, 4])[0].label_prob is None  # given boxes: no label probabilities
     # label_trust 0: every label is taken as it is (the unsure box stays wrong, nothing is verified for identity).
     trusting = {**SMALL_TEMPLATES, "cascade": {**SMALL_TEMPLATES["cascade"], "label_trust": 0.0}}
     est0 = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=trusting)
