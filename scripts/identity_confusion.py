@@ -17,61 +17,76 @@ against training time).
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 
 
-def confusion(ckpt: Path, data: Path, split: str, min_visib: float) -> tuple[list[int], list[str], torch.Tensor]:
-    """(obj_ids, names, (M, M + 1) counts): row i is obj_ids[i], column 0 "no part", column j + 1 obj_ids[j]."""
-    from kspecpose.data.bop import BopDataset
+def _classifier(ckpt: Path) -> Any:
     from kspecpose.lit import IdentityModule
 
-    net = IdentityModule.load_from_checkpoint(str(ckpt), map_location="cpu").net.eval()
-    ds = BopDataset(data, split)
+    return IdentityModule.load_from_checkpoint(str(ckpt), map_location="cpu").net.eval()
+
+
+def _counts(net: Any, models: Mapping[int, Any], samples: Iterable[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]) -> tuple[list[int], list[str], torch.Tensor]:
+    """(obj_ids, names, (M, M + 1) counts) of what the classifier ``net`` calls each box of ``samples`` (image, boxes,
+    obj_ids).
+
+    Row i is obj_ids[i], column 0 "no part", column j + 1 obj_ids[j]; boxes of parts the classifier does not know
+    are skipped.
+    """
     ids = list(net.obj_ids)
     col = {oid: j + 1 for j, oid in enumerate(ids)}
     counts = torch.zeros(len(ids), len(ids) + 1, dtype=torch.long)
-    for i in range(len(ds)):
-        scene = ds[i]
-        keep = scene.visib_fract >= min_visib
-        boxes, labels = scene.bbox_visib[keep], scene.obj_ids[keep]
+    for image, boxes, labels in samples:
         if len(boxes) == 0:
             continue
-        called = net.classify(scene.image, boxes).argmax(1)
+        called = net.classify(image, boxes).argmax(1)
         for truth, c in zip(labels.tolist(), called.tolist()):
             if truth in col:
                 counts[col[truth] - 1, c] += 1
-    names = [getattr(ds.models.get(oid), "name", str(oid)) for oid in ids]
+    names = [getattr(models.get(oid), "name", str(oid)) for oid in ids]
     return ids, names, counts
+
+
+def confusion(ckpt: Path, data: Path, split: str, min_visib: float) -> tuple[list[int], list[str], torch.Tensor]:
+    """:func:`_counts` on the ground-truth visible boxes of a BOP split, instances at least ``min_visib`` visible."""
+    from kspecpose.data.bop import BopDataset
+
+    ds = BopDataset(data, split)
+
+    def samples() -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        for i in range(len(ds)):
+            scene = ds[i]
+            keep = scene.visib_fract >= min_visib
+            yield scene.image, scene.bbox_visib[keep], scene.obj_ids[keep]
+
+    return _counts(_classifier(ckpt), ds.models, samples())
 
 
 def composite_confusion(
     ckpt: Path, data: Path, num_images: int, seed: int, sprite_seed: int | None, min_visib: float
 ) -> tuple[list[int], list[str], torch.Tensor]:
-    """As :func:`confusion`, on the ground-truth boxes of ``num_images`` composited images."""
+    """:func:`_counts` on the ground-truth boxes of ``num_images`` composited images of the classifier's parts, at the size
+    of the data's test images."""
     from kspecpose.data.bop import BopDataset
     from kspecpose.data.composite import CompositeDetectionDataset
     from kspecpose.data.sprites import SpriteBank
-    from kspecpose.lit import IdentityModule
 
-    net = IdentityModule.load_from_checkpoint(str(ckpt), map_location="cpu").net.eval()
-    models = BopDataset(data, "test").models
-    ids = list(net.obj_ids)
-    bank = SpriteBank({oid: models[oid] for oid in ids}, {} if sprite_seed is None else {"seed": sprite_seed})
-    ds = CompositeDetectionDataset(bank, num_images, (480, 640), seed=seed, min_visib_fract=min_visib)
-    col = {oid: j + 1 for j, oid in enumerate(ids)}
-    counts = torch.zeros(len(ids), len(ids) + 1, dtype=torch.long)
-    for i in range(len(ds)):
-        b = ds[i]
-        boxes, labels = b.targets[0]["boxes"], b.targets[0]["labels"]
-        if len(boxes) == 0:
-            continue
-        called = net.classify(b.images[0], boxes).argmax(1)
-        for truth, c in zip(labels.tolist(), called.tolist()):
-            counts[col[truth] - 1, c] += 1
-    names = [getattr(models.get(oid), "name", str(oid)) for oid in ids]
-    return ids, names, counts
+    net = _classifier(ckpt)
+    source = BopDataset(data, "test")
+    models = source.models
+    bank = SpriteBank({oid: models[oid] for oid in net.obj_ids}, {} if sprite_seed is None else {"seed": sprite_seed})
+    ds = CompositeDetectionDataset(bank, num_images, tuple(source[0].image.shape[-2:]), seed=seed, min_visib_fract=min_visib)
+
+    def samples() -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        for i in range(len(ds)):
+            b = ds[i]
+            yield b.images[0], b.targets[0]["boxes"], b.targets[0]["labels"]
+
+    return _counts(net, models, samples())
 
 
 def main() -> None:
