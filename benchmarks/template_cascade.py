@@ -74,7 +74,7 @@ def main() -> None:
             for g in keep:  # one object per call: the figure a robot sees per part
                 x = sc.image[None]
                 t0 = time.perf_counter()
-                res = cascade(x, sc.K[None], sc.bbox_visib[g : g + 1], sc.obj_ids[g : g + 1])
+                res = cascade(x, sc.K[None], sc.bbox_visib[g : g + 1], sc.obj_ids[g : g + 1], exact_boxes=True)
                 per_object.append(time.perf_counter() - t0)
                 for name, s in zip(res.stages, res.stage_s):
                     stage_sum[name] += s

@@ -404,13 +404,16 @@ class PoseEstimator:
         return det.boxes[keep].float(), det.scores[keep].float(), labels[keep], None if probs is None else probs[keep]
 
     @torch.no_grad()
-    def identify(self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, candidates: torch.Tensor | None = None) -> Identity:
+    def identify(
+        self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, candidates: torch.Tensor | None = None, exact_boxes: bool = False
+    ) -> Identity:
         """Which known object each box holds: the training-free cascade of every object in every box, in one batch.
 
         Args:
             image: (3, H, W) float in [0, 1]; K: (3, 3); boxes: (N, 4) ``(x1, y1, x2, y2)``, N >= 1.
             candidates: optional (N, C) obj_ids to verify per box (e.g. the detector's best labels), -1 for none;
                 every row needs at least one. ``None``: every known object, screened as below.
+            exact_boxes: the boxes are exact (ground truth); as :meth:`~kspecpose.coarse.TemplateCascade.__call__`.
 
         With ``cascade.identify_top`` = k (default 2) of fewer than the known objects, every object is first
         screened by :meth:`~kspecpose.coarse.TemplateCascade.coarse_scores` and only the best k per box go through
@@ -443,7 +446,8 @@ class PoseEstimator:
             cand = torch.tensor([[lookup.get(int(i), -1) for i in row] for row in candidates.tolist()], dtype=torch.long)
         elif 0 < top < M:
             coarse = self._identifier.coarse_scores(
-                img[None].expand(N * M, -1, -1, -1), Kd[None].expand(N * M, 3, 3), bx.repeat_interleave(M, dim=0), ids.repeat(N)
+                img[None].expand(N * M, -1, -1, -1), Kd[None].expand(N * M, 3, 3), bx.repeat_interleave(M, dim=0), ids.repeat(N),
+                exact_boxes,
             ).reshape(N, M).cpu().float()
             # Ties (look-alike parts that verify alike) keep the lower obj_id first.
             cand = torch.argsort(coarse, dim=1, descending=True, stable=True)[:, :top]
@@ -451,7 +455,7 @@ class PoseEstimator:
         # One cascade row per valid (box, candidate) pair, all in one batch.
         bn, bc = (cand >= 0).nonzero(as_tuple=True)
         L = bn.numel()
-        res = self._identifier(img[None].expand(L, -1, -1, -1), Kd[None].expand(L, 3, 3), bx[bn.to(bx.device)], ids[cand[bn, bc]])
+        res = self._identifier(img[None].expand(L, -1, -1, -1), Kd[None].expand(L, 3, 3), bx[bn.to(bx.device)], ids[cand[bn, bc]], exact_boxes)
         score = torch.full((N, C), -float("inf"))
         score[bn, bc] = res.score.cpu().float()
         raw = torch.zeros(N, C)
@@ -545,6 +549,7 @@ class PoseEstimator:
         boxes: Any | None = None,
         obj_ids: Sequence[int] | torch.Tensor | None = None,
         scores: Sequence[float] | torch.Tensor | None = None,
+        exact_boxes: bool = False,
     ) -> list[PoseEstimate]:
         """Poses of the objects in one image.
 
@@ -554,6 +559,9 @@ class PoseEstimator:
             boxes: optional (N, 4) external boxes ``(x1, y1, x2, y2)`` (from your own detector); then
                 ``obj_ids`` (N,) is required and the detector is skipped.
             obj_ids, scores: the external boxes' object ids and scores.
+            exact_boxes: the external boxes are the parts' exact visible boxes (ground truth, as ``kspecpose evaluate
+                boxes=gt``): the template stage places its templates in them as given. False (the default, and always
+                for the detector's own boxes): it also searches a few % of shift and scale around each box.
 
         Returns:
             one :class:`PoseEstimate` per detection (empty when nothing is detected).
@@ -580,8 +588,10 @@ class PoseEstimator:
                 raise PoseEstimatorInputError("boxes: expected finite (x1, y1, x2, y2) with x2 > x1 and y2 > y1")
             s = torch.ones(b.shape[0]) if scores is None else torch.as_tensor(scores, dtype=torch.float32).reshape(-1)
             probs = None
+            exact = bool(exact_boxes)
         else:
             b, s, ids, probs = self._detections(x)
+            exact = False
         if b.shape[0] == 0:
             return []
         from kspecpose.coarse import TemplateCascade, keep_better
@@ -599,7 +609,7 @@ class PoseEstimator:
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
             start_ver = res.verification
         elif isinstance(self.rough, TemplateCascade):
-            res = self.rough(imgs, Kb, b.to(self.device), ids.to(self.device))
+            res = self.rough(imgs, Kb, b.to(self.device), ids.to(self.device), exact_boxes=exact)
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
             start_ver = res.verification
         else:

@@ -44,7 +44,7 @@ def main() -> None:
             continue
         b, ids = sc.bbox_visib[keep], sc.obj_ids[keep]
         x = sc.image[None].expand(len(keep), -1, -1, -1)
-        res = est.rough(x, sc.K[None].expand(len(keep), 3, 3), b, ids)
+        res = est.rough(x, sc.K[None].expand(len(keep), 3, 3), b, ids, exact_boxes=True)
         for j, g in enumerate(keep):
             m = models[int(ids[j])]
             sR, st = symmetry_transforms(m.symmetries, bop_symmetry_step_deg(0.01))

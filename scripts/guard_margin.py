@@ -72,7 +72,7 @@ def main() -> None:
         b, ids = sc.bbox_visib[keep], sc.obj_ids[keep]
         x = sc.image[None].expand(n, -1, -1, -1)
         K = sc.K[None].expand(n, 3, 3).float()
-        res = est.rough(x, K, b, ids)
+        res = est.rough(x, K, b, ids, exact_boxes=True)
         R0, t0 = res.R.float(), res.t.float()
         R1, t1 = random_moves(R0, t0, args.moves, args.rot_deg, args.xy_mm, args.z_mm, gen)
         # As the guard does: the cascade's own verification of its poses against the moved poses' in the box.

@@ -85,10 +85,10 @@ def main() -> None:
         b, ids = sc.bbox_visib[keep].float(), sc.obj_ids[keep]
         x = sc.image[None].expand(n, -1, -1, -1)
         K = sc.K[None].expand(n, 3, 3).float()
-        res = cascade(x, K, b, ids)
+        res = cascade(x, K, b, ids, exact_boxes=True)
         view = cascade.verifier.view(x, K, b)
         # Where the search lost the truth: the template hypotheses, and the same after the coarse alignment.
-        h_owner, h_R, h_t = cascade._hypotheses(x, K, b, ids, view)
+        h_owner, h_R, h_t = cascade._hypotheses(x, K, b, ids, view, exact_boxes=True)
         c_R, c_t = cascade._align(cascade.coarse, x, K, b, ids, h_R, h_t, h_owner, limit=False)
         R_gt, t_gt = sc.R[keep].float(), sc.t[keep].float()
         owner = torch.arange(n)
@@ -122,7 +122,7 @@ def main() -> None:
             if float(e_tpl) >= 0.3:
                 # How deep in the template ranking the truth's neighbourhood lies: among all matches, and among
                 # the distinct ones the pose NMS would keep.
-                mm = cascade.matcher.match(x[j : j + 1], b[j : j + 1], K[j : j + 1], ids[j : j + 1], k=int(a.rank_depth))
+                mm = cascade.matcher.match(x[j : j + 1], b[j : j + 1], K[j : j + 1], ids[j : j + 1], k=int(a.rank_depth), search=False)
                 e_all = err(mm.R[0], mm.t[0])
                 near = (e_all < 0.3).nonzero().flatten()
                 sel = pose_nms(mm.R[0], mm.scores[0], m.symmetries, float(cascade.settings.nms_deg), 1000)

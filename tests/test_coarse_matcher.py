@@ -100,9 +100,10 @@ def test_ray_correction_for_off_axis_objects(matcher):
     K = torch.tensor([[F / 2, 0.0, 63.5], [0.0, F / 2, 63.5], [0.0, 0.0, 1.0]]).expand(3, 3, 3)  # wide angle
     out = Renderer(H, W).render([model], [model.obj_id] * 3, R, t, K)
     image, box = shade_depth(out.depth, K), tight_boxes(out.mask)
-    fixed = matcher.match(image, box, K, model.obj_id, k=1)
+    # Exact boxes: the ray correction alone, no placement search.
+    fixed = matcher.match(image, box, K, model.obj_id, k=1, search=False)
     plain = TemplateMatcher(matcher.models, SETTINGS, MatchSettings(match_size=64, ray_correction=False), cache_dir=matcher.cache_dir)
-    raw = plain.match(image, box, K, model.obj_id, k=1)
+    raw = plain.match(image, box, K, model.obj_id, k=1, search=False)
     err_fixed = symmetric_rotation_error_deg(fixed.R[:, 0], R, model.symmetries)
     err_raw = symmetric_rotation_error_deg(raw.R[:, 0], R, model.symmetries)
     ray_angle = math.degrees(math.acos(1.0 / math.sqrt(1 + 0.25**2 + 0.2**2)))
@@ -188,6 +189,40 @@ def test_chamfer_prefers_the_true_template(matcher):
     assert float(scores[0, j]) > 0.99 and abs(float(scale[0, j]) - 48.0) < 1e-3
 
 
+def test_placement_search_recovers_boxes_off_centre_and_size(matcher):
+    """A detector's box (off by 8 % of its side, 10 % too large): the search over placements puts the template back."""
+    from kspecpose.geometry import project_points
+
+    housing = builtin("housing")
+    n = 12
+    R = random_rotations(n, torch.Generator().manual_seed(3)).float()
+    image, box, t, _ = clean_scene(housing, R, seed=3)
+    side = (box[:, 2:] - box[:, :2]).amax(1, keepdim=True)
+    c = 0.5 * (box[:, :2] + box[:, 2:]) + 0.08 * side * torch.tensor([1.0, -1.0])
+    half = 0.55 * (box[:, 2:] - box[:, :2])
+    bad = torch.cat([c - half, c + half], 1)
+    searching = TemplateMatcher(matcher.models, SETTINGS, MatchSettings(match_size=64, search_shift=0.08, search_scale=0.1),
+                                cache_dir=matcher.cache_dir)
+    centre = t + R @ torch.as_tensor(housing.center).float()
+
+    def errors(search):
+        res = searching.match(image, bad, camera(n), housing.obj_id, k=1, search=search)
+        c_est = res.t[:, 0] + res.R[:, 0] @ torch.as_tensor(housing.center).float()
+        px = (project_points(c_est[:, None], camera(n)) - project_points(centre[:, None], camera(n))).norm(dim=-1)[:, 0]
+        return float(px.median()), float(((c_est[:, 2] - centre[:, 2]) / centre[:, 2]).abs().median())
+
+    px0, dz0 = errors(False)
+    px1, dz1 = errors(True)
+    # Measured: the centre 6.1 -> 1.2 px, the depth 6.2 -> 3.9 % (the grid's scale steps are 10 %).
+    assert px1 < 0.4 * px0 and dz1 < 0.75 * dz0, (px0, px1, dz0, dz1)
+    assert dz1 < 0.05
+    # search=False is the box as given: the same as a matcher with no placements at all.
+    none = TemplateMatcher(matcher.models, SETTINGS, MatchSettings(match_size=64, search_shift=0.0, search_scale=0.0),
+                           cache_dir=matcher.cache_dir).match(image, box, camera(n), housing.obj_id, k=3)
+    exact = searching.match(image, box, camera(n), housing.obj_id, k=3, search=False)
+    assert torch.equal(none.template, exact.template) and torch.allclose(none.t, exact.t)
+
+
 def test_input_errors(matcher):
     image = torch.zeros(1, 3, 32, 32)
     box = torch.tensor([[4.0, 4.0, 20.0, 20.0]])
@@ -206,6 +241,8 @@ def test_input_errors(matcher):
         TemplateMatcher("housing")
     with pytest.raises(BaseError, match="match_size"):
         MatchSettings(match_size=4)
+    with pytest.raises(BaseError, match="search_shift"):
+        MatchSettings(search_shift=0.7)
 
 
 def test_settings_from_config_dicts(tmp_path):

@@ -77,3 +77,32 @@ def test_crop_gradcheck():
     img = torch.rand(1, 2, 6, 6, dtype=torch.float64, requires_grad=True)
     box = torch.tensor([[0.3, 0.2, 4.1, 4.6]], dtype=torch.float64)
     assert torch.autograd.gradcheck(lambda x: crop_and_resize(x, box, 3), (img,))
+
+
+def test_projected_box_hugs_the_rendered_silhouette():
+    # Convention: the box of the projected vertices is the box of the rendered mask's pixels, within a pixel.
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    from kspecpose.geometry import projected_box
+    from kspecpose.render import Renderer
+    from kspecpose.render.sample_meshes import pulley_model
+
+    m = pulley_model(400)
+    R = axis_angle_to_rotation_matrix(torch.tensor([[0.6, -0.3, 0.2], [-1.2, 0.4, 0.9]]))
+    t = torch.tensor([[8.0, -5.0, 260.0], [-15.0, 10.0, 320.0]])
+    Kb = torch.tensor([[150.0, 0.0, 63.5], [0.0, 150.0, 47.5], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
+    mask = Renderer(96, 128, backend="torch").render([m], [m.obj_id, m.obj_id], R, t, Kb).mask[:, 0]
+    box = projected_box(torch.as_tensor(m.vertices, dtype=torch.float32), R, t, Kb)
+    for i in range(2):
+        ys, xs = mask[i].nonzero(as_tuple=True)
+        ref = torch.tensor([xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5], dtype=torch.float32)
+        assert torch.allclose(box[i], ref, atol=1.0), (box[i], ref)
+
+
+def test_projected_box_rejects_points_behind_the_camera():
+    from kspecpose.geometry import projected_box
+
+    with pytest.raises(Exception, match="in front of the camera"):
+        projected_box(torch.tensor([[0.0, 0.0, 0.0]]), torch.eye(3)[None], torch.tensor([[0.0, 0.0, -5.0]]), K)
+    with pytest.raises(Exception, match=r"\(N, 3\)"):
+        projected_box(torch.zeros(4, 2), torch.eye(3)[None], torch.tensor([[0.0, 0.0, 5.0]]), K)

@@ -152,7 +152,14 @@ def _two_parts_image():
     return parts, out.image, torch.tensor(boxes), Ki
 
 
-SMALL_TEMPLATES = {"templates": {"n_viewpoints": 24, "n_inplane": 12, "template_size": 64}, "cascade": {"crop_sizes": [128]}}
+# The fake detectors below return the exact visible boxes, so no placement search around them: with these tiny
+# templates (24 x 12 bins, 64 px) the search lets the housing explain the shaft's exact box. On boxes a few % off, as a
+# detector's are, the search identifies more parts, not fewer (docs/accuracy.md, detector section, session 13).
+SMALL_TEMPLATES = {
+    "templates": {"n_viewpoints": 24, "n_inplane": 12, "template_size": 64},
+    "cascade": {"crop_sizes": [128]},
+    "match": {"search_shift": 0.0, "search_scale": 0.0},
+}
 
 
 def test_class_agnostic_boxes_are_identified_by_template_verification(tmp_path, monkeypatch):

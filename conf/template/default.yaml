@@ -26,5 +26,8 @@ verify:
   weight_backward: 1.0   # image edges inside the silhouette explained by the model
   weight_silhouette: 1.0
   calibration: [4.34, 0.456]  # score = sigmoid(a (raw - b)): scripts/calibrate_verifier.py on a generated calib split
-match: {}
+match:
+  search_shift: 0.04     # a detector's box: each template also tried 4 % of the box's side off its centre (3 x 3) ...
+  search_scale: 0.08     # ... and at 1 +- 8 % of its size; boxes=gt (exact boxes) places them as given
+                         # (scripts/box_errors.py on the L-bracket: ADD-S@0.1d 62.9 -> 69.0 % from the detector's boxes)
 templates: {}

@@ -285,9 +285,11 @@ class TemplateCascade:
                 top[b], best[b] = s[i], i
         return best
 
-    def _hypotheses(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor, view: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _hypotheses(
+        self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor, view: Any, exact_boxes: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         # Distinct hypotheses per box, best template first: (owner, R, t) with owner the box of each row.
-        m = self.matcher.match(image, box, K, ids, k=int(self.settings.n_templates))
+        m = self.matcher.match(image, box, K, ids, k=int(self.settings.n_templates), search=not exact_boxes)
         scores = m.scores
         if self.settings.verify_templates:
             B = box.shape[0]
@@ -325,8 +327,34 @@ class TemplateCascade:
         R[rows], t[rows] = res.R, res.t
         return R, t
 
+    def answer_boxes(self, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, obj_ids: torch.Tensor, height: int, width: int) -> torch.Tensor:
+        """The tight box of each pose's projected model (all of it, occluded or not), clipped to the image.
+
+        A detector's box is a few pixels too large or small and off-centre; the template's depth comes from the box, so
+        the box of a first answer is a better box for a second search (``CascadeSettings.rebox``).
+
+        Args:
+            R: (B, 3, 3), t: (B, 3) object-to-camera, mm; K: (B, 3, 3); obj_ids: (B,) long; height, width: image size.
+
+        Returns:
+            (B, 4) boxes ``(x1, y1, x2, y2)`` in image pixels.
+        """
+        from kspecpose.geometry import projected_box
+
+        out = torch.empty(R.shape[0], 4, dtype=R.dtype, device=R.device)
+        ids = torch.as_tensor(obj_ids).reshape(-1).cpu()
+        for oid in ids.unique().tolist():
+            rows = (ids == oid).nonzero().flatten().to(R.device)
+            v = torch.as_tensor(self.models[int(oid)].vertices, dtype=R.dtype, device=R.device)
+            out[rows] = projected_box(v, R[rows], t[rows], K[rows].to(R))
+        lo = torch.tensor([-0.5, -0.5, -0.5, -0.5], dtype=R.dtype, device=R.device)
+        hi = torch.tensor([width - 0.5, height - 0.5, width - 0.5, height - 0.5], dtype=R.dtype, device=R.device)
+        return torch.maximum(torch.minimum(out, hi), lo)
+
     @torch.no_grad()
-    def coarse_scores(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> torch.Tensor:
+    def coarse_scores(
+        self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool = False
+    ) -> torch.Tensor:
         """The calibrated verification of each box's best hypothesis after the coarse alignment: a cheap first look.
 
         The template match, the pose NMS and the coarse EdgeAlign with its verification are about a sixth of the
@@ -335,7 +363,7 @@ class TemplateCascade:
         whole cascade only for the best few.
 
         Args:
-            image: (B, 3, H, W); K: (B, 3, 3); box: (B, 4); obj_ids: (B,) long (as :meth:`__call__`).
+            image: (B, 3, H, W); K: (B, 3, 3); box: (B, 4); obj_ids: (B,) long; exact_boxes (as :meth:`__call__`).
 
         Returns:
             (B,) score in [0, 1].
@@ -344,18 +372,23 @@ class TemplateCascade:
         ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         KORNIA_CHECK(ids.numel() == B, f"TemplateCascade.coarse_scores: {ids.numel()} ids for {B} boxes")
         view = self.verifier.view(image, K, box)
-        owner, R, t = self._hypotheses(image, K, box, ids, view)
+        owner, R, t = self._hypotheses(image, K, box, ids, view, exact_boxes)
         R, t = self._align(self.coarse, image, K, box, ids, R, t, owner, limit=False)
         ver = self.verifier(view, owner, ids[owner], R, t)
         return ver.score[self._best(ver, owner, B)]
 
     @torch.no_grad()
-    def __call__(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> CascadeResult:
+    def __call__(
+        self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool = False
+    ) -> CascadeResult:
         """Poses of B objects given their boxes.
 
         Args:
             image: (B, 3, H, W) float RGB in [0, 1] (the same image repeated for several boxes is fine).
             K: (B, 3, 3) intrinsics; box: (B, 4) tight boxes; obj_ids: (B,) long.
+            exact_boxes: the boxes are the parts' exact visible boxes (ground truth): the templates are placed in them
+                as given. False (a detector's boxes, a few % off in centre and size): the template match also tries
+                the placements of ``MatchSettings.search_shift`` / ``search_scale``.
         """
         st = self.settings
         clock = time.perf_counter()
@@ -363,7 +396,7 @@ class TemplateCascade:
         ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         KORNIA_CHECK(ids.numel() == B, f"TemplateCascade: {ids.numel()} ids for {B} boxes")
         view = self.verifier.view(image, K, box)
-        owner, R, t = self._hypotheses(image, K, box, ids, view)
+        owner, R, t = self._hypotheses(image, K, box, ids, view, exact_boxes)
         n_verified = torch.zeros(B, dtype=torch.long)
         stages = ["template"]
         stage_s = [time.perf_counter() - clock]

@@ -44,6 +44,10 @@ class MatchSettings:
             template's.
         ray_correction: tilt each rotation by the ray to the object centre (templates are rendered on
             the optical axis; an object off the axis is seen from a direction rotated by that ray).
+        search_shift: each template is also placed ``search_shift`` of the box's longer side off its centre, in x
+            and y (a 3 x 3 grid), and keeps its best placement: a detector's box is off by about 4 % of its side.
+        search_scale: likewise at ``1 +- search_scale`` of the box's size (3 scales): a detector's box is +-10 % off,
+            and a visible box is smaller than the occluded part's whole silhouette. 0 and 0: the box as given.
     """
 
     match_size: int = 96
@@ -55,8 +59,12 @@ class MatchSettings:
     canny_sigma: float = 1.0
     aspect_weight: float = 0.5
     ray_correction: bool = True
+    search_shift: float = 0.04
+    search_scale: float = 0.08
 
     def __post_init__(self) -> None:
+        KORNIA_CHECK(0.0 <= float(self.search_shift) < 0.5, f"MatchSettings.search_shift must be in [0, 0.5), got {self.search_shift}")
+        KORNIA_CHECK(0.0 <= float(self.search_scale) < 0.5, f"MatchSettings.search_scale must be in [0, 0.5), got {self.search_scale}")
         KORNIA_CHECK(int(self.match_size) >= 16, f"MatchSettings.match_size must be >= 16 px, got {self.match_size}")
         KORNIA_CHECK(float(self.crop_pad) >= 1.0, f"MatchSettings.crop_pad must be >= 1, got {self.crop_pad}")
         KORNIA_CHECK(int(self.n_orientations) >= 1, f"MatchSettings.n_orientations must be >= 1, got {self.n_orientations}")
@@ -164,6 +172,38 @@ def chamfer_scores(
     cost = torch.einsum("btp,tp->bt", d, weight.to(d)) / tau[:, None]
     aspect = torch.log((wh_b[:, 0:1] / wh_b[:, 1:2]) * (wh_t[None, :, 1] / wh_t[None, :, 0])).abs()
     return 1.0 - cost - aspect_weight * aspect, scale
+
+
+def placement_boxes(box: torch.Tensor, shift: float = 0.0, scale: float = 0.0) -> torch.Tensor:
+    """The boxes a template is tried in: the box itself first, then shifted and scaled copies of it.
+
+    Args:
+        box: (B, 4) ``(x1, y1, x2, y2)``.
+        shift: offsets of ``-shift, 0, +shift`` times the box's longer side in x and in y (none at 0).
+        scale: sizes of ``1 - scale, 1, 1 + scale`` times the box's, about its centre (none at 0).
+
+    Returns:
+        (B, P, 4) with ``P = (3 if shift else 1) ** 2 * (3 if scale else 1)``; ``[:, 0]`` is ``box``.
+
+    Example:
+        >>> p = placement_boxes(torch.tensor([[0., 0., 10., 20.]]), 0.1, 0.5)
+        >>> p.shape
+        torch.Size([1, 27, 4])
+        >>> torch.allclose(p[0, [0, 1, -1]], torch.tensor([[0., 0., 10., 20.], [-2.5, -5., 12.5, 25.], [4.5, 7., 9.5, 17.]]))
+        True
+    """
+    offs = [0.0, -float(shift), float(shift)] if shift > 0 else [0.0]
+    scales = [1.0, 1.0 + float(scale), 1.0 - float(scale)] if scale > 0 else [1.0]
+    c = 0.5 * (box[:, :2] + box[:, 2:])
+    half = 0.5 * (box[:, 2:] - box[:, :2])
+    side = (box[:, 2:] - box[:, :2]).amax(dim=1, keepdim=True)
+    out = []
+    for dy in offs:
+        for dx in offs:
+            for f in scales:
+                cc = c + side * torch.tensor([dx, dy], dtype=box.dtype, device=box.device)
+                out.append(torch.cat([cc - f * half, cc + f * half], dim=1))
+    return torch.stack(out, dim=1)
 
 
 def ray_rotation(direction: torch.Tensor) -> torch.Tensor:
@@ -292,7 +332,7 @@ class TemplateMatcher:
             self.templates(i)
 
     # ------------------------------------------------------------------ matching
-    def match(self, image: torch.Tensor, box: torch.Tensor, K: torch.Tensor, obj_id: Any, k: int = 5) -> TemplateMatch:
+    def match(self, image: torch.Tensor, box: torch.Tensor, K: torch.Tensor, obj_id: Any, k: int = 5, search: bool = True) -> TemplateMatch:
         """Match objects given their boxes in full images.
 
         Args:
@@ -302,6 +342,8 @@ class TemplateMatcher:
             K: (B, 3, 3) or (3, 3) intrinsics of the image.
             obj_id: one id for all boxes, or (B,) ids.
             k: number of matches per box (at most the number of templates).
+            search: try each template at the shifted and scaled placements of ``MatchSettings.search_shift`` /
+                ``search_scale`` too (False: the boxes are exact, e.g. ground truth).
 
         Returns:
             :class:`TemplateMatch` with (B, k, ...) fields, or (k, ...) for a single box.
@@ -326,10 +368,12 @@ class TemplateMatcher:
         side = (crop_box[:, 2] - crop_box[:, 0])[:, None] / S
         # Continuous coordinates map as X' = (X - x1) / s - 0.5 (crop_intrinsics' convention).
         box_crop = (box - crop_box[:, [0, 1, 0, 1]]) / side - 0.5
-        res = self.match_crops(crops, box_crop, K_crop, obj_id, k)
+        res = self.match_crops(crops, box_crop, K_crop, obj_id, k, search)
         return res[0] if single else res
 
-    def match_crops(self, crops: torch.Tensor, box: torch.Tensor, K_crop: torch.Tensor, obj_id: Any, k: int = 5) -> TemplateMatch:
+    def match_crops(
+        self, crops: torch.Tensor, box: torch.Tensor, K_crop: torch.Tensor, obj_id: Any, k: int = 5, search: bool = True
+    ) -> TemplateMatch:
         """Match already cut crops (edges by kornia Canny).
 
         Args:
@@ -337,15 +381,18 @@ class TemplateMatcher:
             box: (B, 4) object boxes in crop pixel coordinates.
             K_crop: (B, 3, 3) intrinsics of the crops.
             obj_id: one id or (B,) ids.
+            search: as :meth:`match`.
 
         Returns:
             Batched :class:`TemplateMatch`, (B, k, ...).
         """
         ms = self.match_settings
         edges = image_edges(crops, ms.canny_low, ms.canny_high, ms.canny_sigma)
-        return self.match_edges(edges, box, K_crop, obj_id, k)
+        return self.match_edges(edges, box, K_crop, obj_id, k, search)
 
-    def match_edges(self, edges: torch.Tensor, box: torch.Tensor, K_crop: torch.Tensor, obj_id: Any, k: int = 5) -> TemplateMatch:
+    def match_edges(
+        self, edges: torch.Tensor, box: torch.Tensor, K_crop: torch.Tensor, obj_id: Any, k: int = 5, search: bool = True
+    ) -> TemplateMatch:
         """Match binary edge maps (e.g. from another edge detector, or rendered).
 
         Args:
@@ -353,6 +400,7 @@ class TemplateMatcher:
             box: (B, 4) object boxes in the maps' pixel coordinates.
             K_crop: (B, 3, 3) intrinsics of the maps.
             obj_id: one id or (B,) ids.
+            search: as :meth:`match`.
 
         Returns:
             Batched :class:`TemplateMatch`, (B, k, ...).
@@ -383,15 +431,25 @@ class TemplateMatcher:
         ipr = torch.empty_like(vp)
         tix = torch.empty_like(vp)
         ms = self.match_settings
+        places = placement_boxes(box, float(ms.search_shift), float(ms.search_scale)) if search else box[:, None]  # (B, P, 4)
+        P = places.shape[1]
         for i, rows in groups.items():
             tpl = tpls[i]
             # Crops per gather: a few million template points at a time bounds the temporaries.
-            step = max(1, _POINTS_PER_GATHER // (tpl.num_templates * tpl.points.shape[1]))
+            step = max(1, _POINTS_PER_GATHER // (tpl.num_templates * tpl.points.shape[1] * P))
             for a in range(0, len(rows), step):
                 sel = torch.tensor(rows[a : a + step], device=dev)
-                s_all, scale_all = chamfer_scores(dist[sel], box[sel], tpl, ms.truncate, ms.aspect_weight)
+                n = len(sel)
+                pl = places[sel]  # (n, P, 4)
+                s_all, scale_all = chamfer_scores(
+                    dist[sel].repeat_interleave(P, 0), pl.reshape(-1, 4), tpl, ms.truncate, ms.aspect_weight
+                )
+                # Each template at its best placement.
+                s_all, p_best = s_all.view(n, P, -1).max(dim=1)  # (n, T)
+                scale_all = scale_all.view(n, P, -1).gather(1, p_best[:, None])[:, 0]
                 top_s, top_j = s_all.topk(k, dim=1)
-                R[sel], t[sel] = self._poses(tpl, top_j, scale_all.gather(1, top_j), box[sel], K_crop[sel])
+                top_box = pl.gather(1, p_best.gather(1, top_j)[..., None].expand(n, k, 4))  # (n, k, 4)
+                R[sel], t[sel] = self._poses(tpl, top_j, scale_all.gather(1, top_j), top_box, K_crop[sel])
                 scores[sel], tix[sel] = top_s, top_j
                 vp[sel], ipr[sel] = tpl.vp[top_j], tpl.ipr[top_j]
         return TemplateMatch(R, t, scores, vp, ipr, tix, torch.tensor(ids, dtype=torch.long, device=dev))
@@ -399,9 +457,9 @@ class TemplateMatcher:
     def _poses(
         self, tpl: EdgeTemplates, j: torch.Tensor, scale: torch.Tensor, box: torch.Tensor, K: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(b, k) template indices and their scales in px -> (b, k, 3, 3) R and (b, k, 3) t."""
+        """(b, k) template indices, their scales in px and their (b, k, 4) boxes -> (b, k, 3, 3) R and (b, k, 3) t."""
         b, k = j.shape
-        c = 0.5 * (box[:, :2] + box[:, 2:])[:, None].expand(b, k, 2).reshape(-1, 2)
+        c = (0.5 * (box[..., :2] + box[..., 2:])).reshape(-1, 2)
         s = scale.reshape(-1, 1)
         square = torch.cat([c - 0.5 * s, c + 0.5 * s], dim=1)
         Kk = K[:, None].expand(b, k, 3, 3).reshape(-1, 3, 3)
@@ -414,4 +472,4 @@ class TemplateMatcher:
         return R.view(b, k, 3, 3), t.view(b, k, 3)
 
 
-__all__ = ["MatchSettings", "TemplateMatch", "TemplateMatcher", "chamfer_scores", "ray_rotation"]
+__all__ = ["MatchSettings", "TemplateMatch", "TemplateMatcher", "chamfer_scores", "placement_boxes", "ray_rotation"]

@@ -163,7 +163,7 @@ def evaluate_cascade(
         if boxes == "gt":
             if scene.bbox_visib is None:
                 raise ValueError(f"scene {scene.scene_id} image {scene.im_id}: boxes='gt' needs scene_gt_info.json")
-            ests = estimator.estimate(scene.image, scene.K, boxes=scene.bbox_visib[keep], obj_ids=scene.obj_ids[keep])
+            ests = estimator.estimate(scene.image, scene.K, boxes=scene.bbox_visib[keep], obj_ids=scene.obj_ids[keep], exact_boxes=True)
             matched = {keep[i]: e for i, e in enumerate(ests)}
         else:
             ests = estimator.estimate(scene.image, scene.K)

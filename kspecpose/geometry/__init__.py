@@ -23,6 +23,7 @@ from kspecpose.geometry.crops import (
     crop_and_resize,
     crop_box_from_pose,
     crop_intrinsics,
+    projected_box,
     square_box,
     translation_from_box,
 )
@@ -47,6 +48,7 @@ __all__ = [
     "fibonacci_sphere",
     "pose_delta",
     "project_points",
+    "projected_box",
     "square_box",
     "symmetry_transforms",
     "transform_points",

@@ -97,6 +97,40 @@ def crop_box_from_pose(t: torch.Tensor, K: torch.Tensor, diameter: torch.Tensor 
     return torch.cat([c - 0.5 * side, c + 0.5 * side], dim=1)
 
 
+def projected_box(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Tight box of a model's projection at a pose: the box of its projected points (vertices give the exact one).
+
+    Convention:
+        Continuous pixel coordinates of the package (pixel centres at integers); the box spans the projected
+        points' extremes, half a pixel wider on each side so that a single point covers its pixel.
+
+    Args:
+        points: (N, 3) model points, or (B, N, 3) per sample, mm.
+        R: (B, 3, 3), t: (B, 3) object-to-camera, mm; every point in front of the camera.
+        K: (B, 3, 3) intrinsics.
+
+    Returns:
+        (B, 4) boxes ``(x1, y1, x2, y2)``, not clipped to any image.
+
+    Example:
+        >>> K = torch.tensor([[[500., 0., 320.], [0., 500., 240.], [0., 0., 1.]]])
+        >>> pts = torch.tensor([[-10., -5., 0.], [10., 5., 0.]])
+        >>> box = projected_box(pts, torch.eye(3)[None], torch.tensor([[0., 0., 500.]]), K)
+        >>> torch.allclose(box, torch.tensor([[309.5, 234.5, 330.5, 245.5]]), atol=1e-4)
+        True
+    """
+    from kspecpose.geometry.camera import project_points, transform_points
+
+    KORNIA_CHECK_SHAPE(R, ["B", "3", "3"])
+    KORNIA_CHECK_SHAPE(t, ["B", "3"])
+    KORNIA_CHECK_SHAPE(K, ["B", "3", "3"])
+    KORNIA_CHECK(points.shape[-1] == 3 and points.dim() in (2, 3), f"projected_box: points must be (N, 3) or (B, N, 3), got {tuple(points.shape)}")
+    cam = transform_points(R, t, points.to(R))
+    KORNIA_CHECK(bool((cam[..., 2] > 0).all()), "projected_box: every point must be in front of the camera (z > 0)")
+    uv = project_points(cam, K.to(R))
+    return torch.cat([uv.amin(dim=1) - 0.5, uv.amax(dim=1) + 0.5], dim=1)
+
+
 def crop_intrinsics(K: torch.Tensor, box: torch.Tensor, size: int | tuple[int, int] = 240) -> torch.Tensor:
     """Intrinsics of the image that :func:`crop_and_resize` makes from ``box``.
 

@@ -1,0 +1,152 @@
+"""What a detector's boxes cost the training-free cascade: their size, their centre, or the boxes it misses.
+
+    python scripts/box_errors.py DATA_ROOT CHECKPOINT_DIR [--split test] [--score 0.3] [--variants gt det size centre]
+        [template.GROUP.KEY=VALUE ...]
+
+For every GT instance at least ``--min-visib`` visible, the detector's box of highest IoU with its GT visible box
+(at least ``--iou``, score at least ``--score``) is its *found* box. On the found instances the cascade runs with the
+GT object id from several boxes, so that identity and matching play no part:
+
+- ``gt``: the GT visible box, taken as exact (as ``kspecpose evaluate mode=template boxes=gt``: no placement search);
+- ``det``: the detector's box;
+- ``size``: the GT box's centre with the detector box's width and height (the detector's size error alone);
+- ``centre``: the detector box's centre with the GT box's width and height (its centre error alone);
+- ``rebox``: the detector's box, then the box of the cascade's answer (its projected model, clipped to the
+  image) as the box of a second run (``kspecpose.coarse.TemplateCascade.answer_boxes``); ``rebox_best``: whichever
+  of the two runs verifies better.
+
+It prints the box errors (size ratio, centre offset in box sides) by apparent size, and ADD-S / MSSD recall at
+0.1 d for each variant on the same instances. Every variant but ``gt`` is searched around as a detector's box
+(``MatchSettings.search_shift`` / ``search_scale``; ``template.match.search_shift=0`` turns that off). Nothing is
+tuned by this script.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from torchvision.ops import box_iou
+from tqdm.auto import tqdm
+
+from kspecpose.data.bop import BopDataset
+from kspecpose.geometry import symmetry_transforms
+from kspecpose.metrics import add_s, mssd
+from kspecpose.pipeline import PoseEstimator
+from miss_causes import parse_overrides
+
+SIZES = ((0, 40, "<40"), (40, 80, "40-80"), (80, 160, "80-160"), (160, 1e9, ">160"))
+
+
+def variant_boxes(gt: torch.Tensor, det: torch.Tensor, kind: str) -> torch.Tensor:
+    """(N, 4) boxes of one variant from the GT and the found boxes (both (N, 4) ``x1, y1, x2, y2``)."""
+    if kind in ("gt", "det", "rebox"):
+        return gt if kind == "gt" else det
+    c_gt, c_det = (gt[:, :2] + gt[:, 2:]) / 2, (det[:, :2] + det[:, 2:]) / 2
+    wh_gt, wh_det = gt[:, 2:] - gt[:, :2], det[:, 2:] - det[:, :2]
+    c, wh = (c_gt, wh_det) if kind == "size" else (c_det, wh_gt)
+    return torch.cat([c - wh / 2, c + wh / 2], dim=1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("data_root")
+    ap.add_argument("checkpoint_dir", help="holds detect.ckpt")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--max-images", type=int, default=80)
+    ap.add_argument("--min-visib", type=float, default=0.3)
+    ap.add_argument("--score", type=float, default=0.3, help="detector score threshold")
+    ap.add_argument("--iou", type=float, default=0.5)
+    ap.add_argument("--rows", type=Path, default=None, help="also write every found instance's row here (JSON)")
+    ap.add_argument("--variants", nargs="+", default=["gt", "det", "size", "centre"],
+                    choices=["gt", "det", "size", "centre", "rebox"])
+    ap.add_argument("overrides", nargs="*", help="template.GROUP.KEY=VALUE settings of the cascade")
+    a = ap.parse_args()
+    ds = BopDataset(a.data_root, a.split)
+    models = ds.models
+    est = PoseEstimator.from_checkpoints(detector=Path(a.checkpoint_dir) / "detect.ckpt", rough="template", objects=models,
+                                         score_threshold=a.score, template=parse_overrides(a.overrides))
+    cascade = est.rough
+    points = {i: m.sample_points(500, seed=0) for i, m in models.items()}
+    syms = {i: symmetry_transforms(m.symmetries or {}, 10.0) for i, m in models.items()}
+    n_inst = 0
+    rows: list[dict] = []
+    for idx in tqdm(range(min(len(ds), a.max_images)), desc="box errors"):
+        sc = ds[idx]
+        keep = [g for g in range(sc.num_instances) if int(sc.obj_ids[g]) in models and float(sc.visib_fract[g]) >= a.min_visib]
+        if not keep:
+            continue
+        n_inst += len(keep)
+        det_b, _, _ = est.detect(sc.image)
+        gt_b = sc.bbox_visib[keep].float()
+        if det_b.shape[0] == 0:
+            continue
+        iou = box_iou(gt_b, det_b.float())
+        best, arg = iou.max(dim=1)
+        found = (best >= a.iou).nonzero().flatten()
+        if found.numel() == 0:
+            continue
+        g_idx = torch.tensor(keep)[found]
+        gt_f, det_f = gt_b[found], det_b[arg[found]].float()
+        ids = sc.obj_ids[g_idx]
+        n = found.numel()
+        x = sc.image[None].expand(n, -1, -1, -1)
+        K = sc.K[None].expand(n, 3, 3).float()
+        R_gt, t_gt = sc.R[g_idx].float(), sc.t[g_idx].float()
+        poses = {}
+        for kind in a.variants:
+            if kind == "rebox":
+                first = cascade(x, K, det_f, ids)
+                res = cascade(x, K, cascade.answer_boxes(first.R, first.t, K, ids, x.shape[-2], x.shape[-1]), ids)
+                # Whichever of the two verifies better (each in the view of its own box).
+                better = (res.score >= first.score)[:, None]
+                poses["rebox_best"] = (torch.where(better[:, :, None], res.R, first.R), torch.where(better, res.t, first.t))
+            else:
+                res = cascade(x, K, variant_boxes(gt_f, det_f, kind), ids, exact_boxes=kind == "gt")
+            poses[kind] = (res.R, res.t)
+        for j in range(n):
+            oid = int(ids[j])
+            m = models[oid]
+            wh_gt, wh_det = gt_f[j, 2:] - gt_f[j, :2], det_f[j, 2:] - det_f[j, :2]
+            side = float(wh_gt.max())
+            row = dict(side=side, iou=float(best[found[j]]), size_ratio=float((wh_det.prod() / wh_gt.prod()).sqrt()),
+                       offset=float((((det_f[j, :2] + det_f[j, 2:]) - (gt_f[j, :2] + gt_f[j, 2:])) / 2).norm() / side))
+            sR, st = syms[oid]
+            for kind, (R, t) in poses.items():
+                e_s = add_s(R[j : j + 1], t[j : j + 1], R_gt[j : j + 1], t_gt[j : j + 1], points[oid])
+                e_m = mssd(R[j : j + 1], t[j : j + 1], R_gt[j : j + 1], t_gt[j : j + 1], points[oid], sR, st)
+                row[kind] = (float(e_s) < 0.1 * m.diameter, float(e_m) < 0.1 * m.diameter)
+            rows.append(row)
+    if a.rows is not None:
+        import json
+
+        a.rows.write_text(json.dumps(rows))
+    print(f"\n{n_inst} instances >= {a.min_visib:.0%} visible; {len(rows)} found (IoU >= {a.iou}, score >= {a.score})\n")
+    kinds = list(rows[0].keys() - {"side", "iou", "size_ratio", "offset"}) if rows else []
+    kinds = [k for k in a.variants + ["rebox_best"] if k in kinds]
+    head = " | ".join(f"{k} ADD-S / MSSD" for k in kinds)
+    print(f"| size | found | median size ratio | size ratio 10-90 % | median centre offset (sides) | {head} |")
+    print("|---|---|---|---|---|" + "---|" * len(kinds))
+    groups = defaultdict(list)
+    for r in rows:
+        for lo, hi, name in SIZES:
+            if lo <= r["side"] < hi:
+                groups[name].append(r)
+        groups["all"].append(r)
+    for name in [s[2] for s in SIZES] + ["all"]:
+        g = groups.get(name, [])
+        if not g:
+            continue
+        ratio = torch.tensor([r["size_ratio"] for r in g])
+        q = torch.quantile(ratio, torch.tensor([0.1, 0.5, 0.9])).tolist()
+        cen = float(torch.tensor([r["offset"] for r in g]).median())
+        cells = " | ".join(
+            f"{100.0 * sum(r[k][0] for r in g) / len(g):.1f} / {100.0 * sum(r[k][1] for r in g) / len(g):.1f}" for k in kinds
+        )
+        print(f"| {name} | {len(g)} | {q[1]:.3f} | {q[0]:.3f}-{q[2]:.3f} | {cen:.3f} | {cells} |")
+
+
+if __name__ == "__main__":
+    main()
