@@ -103,6 +103,8 @@ def main() -> None:
                 # Whichever of the two verifies better (each in the view of its own box).
                 better = (res.score >= first.score)[:, None]
                 poses["rebox_best"] = (torch.where(better[:, :, None], res.R, first.R), torch.where(better, res.t, first.t))
+                poses["first"] = (first.R, first.t)
+                scores = (first.score, res.score)
             else:
                 res = cascade(x, K, variant_boxes(gt_f, det_f, kind), ids, exact_boxes=kind == "gt")
             poses[kind] = (res.R, res.t)
@@ -114,6 +116,8 @@ def main() -> None:
             row = dict(side=side, iou=float(best[found[j]]), size_ratio=float((wh_det.prod() / wh_gt.prod()).sqrt()),
                        offset=float((((det_f[j, :2] + det_f[j, 2:]) - (gt_f[j, :2] + gt_f[j, 2:])) / 2).norm() / side))
             sR, st = syms[oid]
+            if "rebox" in poses:
+                row["score_first"], row["score_rebox"] = float(scores[0][j]), float(scores[1][j])
             for kind, (R, t) in poses.items():
                 e_s = add_s(R[j : j + 1], t[j : j + 1], R_gt[j : j + 1], t_gt[j : j + 1], points[oid])
                 e_m = mssd(R[j : j + 1], t[j : j + 1], R_gt[j : j + 1], t_gt[j : j + 1], points[oid], sR, st)
@@ -124,8 +128,8 @@ def main() -> None:
 
         a.rows.write_text(json.dumps(rows))
     print(f"\n{n_inst} instances >= {a.min_visib:.0%} visible; {len(rows)} found (IoU >= {a.iou}, score >= {a.score})\n")
-    kinds = list(rows[0].keys() - {"side", "iou", "size_ratio", "offset"}) if rows else []
-    kinds = [k for k in a.variants + ["rebox_best"] if k in kinds]
+    kinds = list(rows[0].keys() - {"side", "iou", "size_ratio", "offset", "score_first", "score_rebox"}) if rows else []
+    kinds = [k for k in ["first"] + a.variants + ["rebox_best"] if k in kinds]
     head = " | ".join(f"{k} ADD-S / MSSD" for k in kinds)
     print(f"| size | found | median size ratio | size ratio 10-90 % | median centre offset (sides) | {head} |")
     print("|---|---|---|---|---|" + "---|" * len(kinds))
@@ -146,6 +150,14 @@ def main() -> None:
             f"{100.0 * sum(r[k][0] for r in g) / len(g):.1f} / {100.0 * sum(r[k][1] for r in g) / len(g):.1f}" for k in kinds
         )
         print(f"| {name} | {len(g)} | {q[1]:.3f} | {q[0]:.3f}-{q[2]:.3f} | {cen:.3f} | {cells} |")
+    if rows and "score_first" in rows[0]:
+        # The second search only where the first answer's calibrated score is below a cut, kept where it verifies better.
+        print("\n| second search where the first score < | boxes searched twice | ADD-S@0.1d | MSSD@0.1d |\n|---|---|---|---|")
+        for cut in (0.0, 0.5, 0.6, 0.7, 0.8, 0.9, 1.01):
+            pick = [r["score_first"] < cut and r["score_rebox"] >= r["score_first"] for r in rows]
+            twice = sum(r["score_first"] < cut for r in rows)
+            ok = [[(r["rebox"] if p else r["first"])[m] for r, p in zip(rows, pick)] for m in (0, 1)]
+            print(f"| {cut:.2f} | {100.0 * twice / len(rows):.0f} % | {100.0 * sum(ok[0]) / len(rows):.1f} | {100.0 * sum(ok[1]) / len(rows):.1f} |")
 
 
 if __name__ == "__main__":

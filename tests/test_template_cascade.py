@@ -216,11 +216,41 @@ def test_look_alike_turns_of_a_part_with_no_symmetry(tmp_path):
         R2, t2 = cascade._align(cascade.coarse, img, K[None], box, ids, R2, t2, owner, limit=False)
         v = cascade.verifier(cascade.verifier.view(img, K[None], box), owner, ids.expand(2), R2, t2)
         assert float(v.raw[0]) > float(v.raw[1]), f"pose {i}: truth {float(v.raw[0]):.3f}, look-alike {float(v.raw[1]):.3f}"
-        res = cascade(img, K[None], box, ids)
+        res = cascade(img, K[None], box, ids, exact_boxes=True)  # exact boxes: no second search to count below
         assert "turns" in res.stages and res.R_iters.shape[0] == len(res.stages)
     plain = TemplateCascade(models, matcher, CascadeSettings(**{**CASCADE.__dict__, "turn_orders": ()}))
     assert plain.near_turns(model.obj_id) == []
-    res0 = plain(img, K[None], box, ids)
+    res0 = plain(img, K[None], box, ids, exact_boxes=True)
     assert "turns" not in res0.stages
     # The turns are hypotheses verified on top of the others: n_keep of them for this box.
     assert int(res.n_hypotheses[0]) == int(res0.n_hypotheses[0]) + CASCADE.n_keep
+
+
+def test_doubtful_answers_are_searched_again_from_their_own_box(parts):
+    """rebox_below: an answer scored below the cut is searched for again from the box of its projection, and the
+    better-verified answer is kept; exact boxes and a cut of 0 never do."""
+    import dataclasses
+
+    models, cascade = parts
+    model = models[2]
+    R_gt = random_rotations(1, torch.Generator().manual_seed(11)).float()
+    img, box, t_gt = scene(model, R_gt)
+    side = float((box[0, 2:] - box[0, :2]).max())
+    off = box + torch.tensor([[0.12, -0.08, 0.2, -0.02]]) * side  # a detector's box: off-centre and too wide
+    ids = torch.tensor([model.obj_id])
+    always = TemplateCascade(models, cascade.matcher, dataclasses.replace(CASCADE, rebox_below=1.01))
+    never = TemplateCascade(models, cascade.matcher, dataclasses.replace(CASCADE, rebox_below=0.0))
+    once, twice = never(img, K[None], off, ids), always(img, K[None], off, ids)
+    assert int(twice.n_hypotheses[0]) > int(once.n_hypotheses[0])
+    assert float(twice.score[0]) >= float(once.score[0]) - 1e-6
+    assert torch.isfinite(twice.R).all() and torch.isfinite(twice.t).all() and twice.R_iters.shape == once.R_iters.shape
+    assert torch.allclose(twice.verification.score, twice.score)
+    # The answer's box is the part's box: within a few px of the tight box when the pose is right.
+    if float(add_s(twice.R, twice.t, R_gt, t_gt, model.sample_points(300))) < 0.05 * model.diameter:
+        ab = always.answer_boxes(twice.R, twice.t, K[None], ids, H, W)
+        assert float((ab - box).abs().max()) < 0.05 * side
+    exact = always(img, K[None], box, ids, exact_boxes=True)
+    assert int(exact.n_hypotheses[0]) == int(never(img, K[None], box, ids, exact_boxes=True).n_hypotheses[0])
+    # A pose behind the camera has no box of its own: the fallback box is used.
+    fb = always.answer_boxes(torch.eye(3)[None], torch.tensor([[0.0, 0.0, -50.0]]), K[None], ids, H, W, fallback=box)
+    assert torch.equal(fb, box)

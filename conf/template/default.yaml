@@ -17,6 +17,8 @@ cascade:
   fine_guard: false      # true: a fine alignment that does not verify better than its start is undone (no gain measured)
   duel_top: 0            # e.g. 6: each choice re-ranks the best few hypotheses on the edges where they differ (no gain measured)
   identify_top: 2        # PoseEstimator.identify: objects per box given the whole cascade after a coarse screen (0: all)
+  rebox_below: 0.8       # a detector's box: an answer scored below this is searched again from its own box, the better
+                         # kept (0: never; held-out bracket split, scripts/box_errors.py: a third of the boxes, ADD-S 69.8 -> 73.3)
   label_trust: 0.6       # a detector label at least this sure is kept; below, its best identify_top labels are verified
                          # (calib split, benchmarks/detector_curve.py --trust-sweep: 71.1 % right at 0.6-0.9, 65.9 % labels alone)
 verify:

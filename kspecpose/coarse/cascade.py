@@ -18,6 +18,7 @@ look-alike's neighbourhood (``scripts/miss_causes.py``), and no alignment turns 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Mapping
@@ -71,6 +72,11 @@ class CascadeSettings:
         label_trust: a detector label whose probability is at least this is taken as it is; a box below it is
             identified by verifying the detector's best ``identify_top`` labels (1.0: verify every box; 0.0:
             trust every label).
+        rebox_below: with boxes that are not exact (a detector's), an answer whose calibrated score is below this is
+            searched for again from the box of its own projection (:meth:`TemplateCascade.answer_boxes`), and the
+            better-verified of the two answers is kept (0: never). A box a few % off starts the templates off in depth
+            and centre; a first answer near the part gives a better box. Chosen on a held-out L-bracket split
+            (docs/accuracy.md): 0.8 searches about a third of the detector's boxes twice.
     """
 
     n_templates: int = 40
@@ -93,6 +99,7 @@ class CascadeSettings:
     fine_guard: bool = False
     identify_top: int = 2
     label_trust: float = 0.6
+    rebox_below: float = 0.8
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
@@ -100,6 +107,7 @@ class CascadeSettings:
         KORNIA_CHECK(int(self.duel_top) >= 0, f"CascadeSettings.duel_top must be >= 0, got {self.duel_top}")
         KORNIA_CHECK(int(self.identify_top) >= 0, f"CascadeSettings.identify_top must be >= 0, got {self.identify_top}")
         KORNIA_CHECK(0.0 <= float(self.label_trust) <= 1.0, f"CascadeSettings.label_trust must be in [0, 1], got {self.label_trust}")
+        KORNIA_CHECK(float(self.rebox_below) >= 0.0, f"CascadeSettings.rebox_below must be >= 0, got {self.rebox_below}")
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
         KORNIA_CHECK(all(int(s) >= 16 for s in self.crop_sizes) and int(self.coarse_crop) >= 16,
                      f"CascadeSettings: crop sizes must be >= 16 px, got {self.coarse_crop}, {self.crop_sizes}")
@@ -327,29 +335,45 @@ class TemplateCascade:
         R[rows], t[rows] = res.R, res.t
         return R, t
 
-    def answer_boxes(self, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, obj_ids: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    def answer_boxes(
+        self, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, obj_ids: torch.Tensor, height: int, width: int,
+        fallback: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """The tight box of each pose's projected model (all of it, occluded or not), clipped to the image.
 
         A detector's box is a few pixels too large or small and off-centre; the template's depth comes from the box, so
-        the box of a first answer is a better box for a second search (``CascadeSettings.rebox``).
+        the box of a first answer is a better box for a second search (``CascadeSettings.rebox_below``).
 
         Args:
             R: (B, 3, 3), t: (B, 3) object-to-camera, mm; K: (B, 3, 3); obj_ids: (B,) long; height, width: image size.
+            fallback: (B, 4) boxes for the poses that give none (a model point behind the camera, or a projection
+                less than 2 px wide inside the image); ``None``: such a pose is an error.
 
         Returns:
             (B, 4) boxes ``(x1, y1, x2, y2)`` in image pixels.
         """
-        from kspecpose.geometry import projected_box
+        from kspecpose.geometry import projected_box, transform_points
 
         out = torch.empty(R.shape[0], 4, dtype=R.dtype, device=R.device)
+        ok = torch.ones(R.shape[0], dtype=torch.bool, device=R.device)
         ids = torch.as_tensor(obj_ids).reshape(-1).cpu()
         for oid in ids.unique().tolist():
             rows = (ids == oid).nonzero().flatten().to(R.device)
             v = torch.as_tensor(self.models[int(oid)].vertices, dtype=R.dtype, device=R.device)
-            out[rows] = projected_box(v, R[rows], t[rows], K[rows].to(R))
+            front = (transform_points(R[rows], t[rows], v)[..., 2] > 1e-3).all(dim=1)
+            ok[rows] = front
+            out[rows] = fallback[rows].to(R) if fallback is not None else 0.0
+            if bool(front.any()):
+                f = rows[front]
+                out[f] = projected_box(v, R[f], t[f], K[f].to(R))
         lo = torch.tensor([-0.5, -0.5, -0.5, -0.5], dtype=R.dtype, device=R.device)
         hi = torch.tensor([width - 0.5, height - 0.5, width - 0.5, height - 0.5], dtype=R.dtype, device=R.device)
-        return torch.maximum(torch.minimum(out, hi), lo)
+        out = torch.maximum(torch.minimum(out, hi), lo)
+        ok &= ((out[:, 2:] - out[:, :2]) >= 2.0).all(dim=1)
+        KORNIA_CHECK(fallback is not None or bool(ok.all()), "answer_boxes: a pose puts the part behind the camera or outside the image")
+        if fallback is not None:
+            out = torch.where(ok[:, None], out, fallback.to(R))
+        return out
 
     @torch.no_grad()
     def coarse_scores(
@@ -388,8 +412,37 @@ class TemplateCascade:
             K: (B, 3, 3) intrinsics; box: (B, 4) tight boxes; obj_ids: (B,) long.
             exact_boxes: the boxes are the parts' exact visible boxes (ground truth): the templates are placed in them
                 as given. False (a detector's boxes, a few % off in centre and size): the template match also tries
-                the placements of ``MatchSettings.search_shift`` / ``search_scale``.
+                the placements of ``MatchSettings.search_shift`` / ``search_scale``, and an answer scored below
+                ``CascadeSettings.rebox_below`` is searched for again from its own box (:meth:`answer_boxes`), the
+                better-verified of the two kept.
         """
+        res = self._run(image, K, box, obj_ids, exact_boxes)
+        cut = float(self.settings.rebox_below)
+        if exact_boxes or cut <= 0:
+            return res
+        rows = (res.score < cut).nonzero().flatten()
+        if rows.numel() == 0:
+            return res
+        r = rows.to(box.device)
+        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
+        boxes2 = self.answer_boxes(res.R[rows], res.t[rows], K[r], ids[rows.cpu()], image.shape[-2], image.shape[-1], fallback=box[r])
+        again = self._run(image[r], K[r], boxes2.to(box), ids[rows.cpu()], False)
+        better = again.score >= res.score[rows]
+        take = rows[better]
+        if take.numel() == 0:
+            res.n_hypotheses[rows.cpu()] += again.n_hypotheses
+            return res
+        sel = better.nonzero().flatten()
+        res.R[take], res.t[take] = again.R[sel], again.t[sel]
+        for f in dataclasses.fields(Verification):
+            getattr(res.verification, f.name)[take] = getattr(again.verification, f.name)[sel]
+        res.score = res.verification.score
+        res.R_iters[:, take], res.t_iters[:, take] = again.R_iters[:, sel], again.t_iters[:, sel]
+        res.n_hypotheses[rows.cpu()] += again.n_hypotheses
+        res.stage_s = [a + b for a, b in zip(res.stage_s, again.stage_s)]
+        return res
+
+    def _run(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool) -> CascadeResult:
         st = self.settings
         clock = time.perf_counter()
         B = box.shape[0]
