@@ -455,7 +455,9 @@ class PoseEstimator:
         # One cascade row per valid (box, candidate) pair, all in one batch.
         bn, bc = (cand >= 0).nonzero(as_tuple=True)
         L = bn.numel()
-        res = self._identifier(img[None].expand(L, -1, -1, -1), Kd[None].expand(L, 3, 3), bx[bn.to(bx.device)], ids[cand[bn, bc]], exact_boxes)
+        # The parts are compared on the box as given; the winner's second look is the caller's (estimate).
+        res = self._identifier(img[None].expand(L, -1, -1, -1), Kd[None].expand(L, 3, 3), bx[bn.to(bx.device)], ids[cand[bn, bc]],
+                               exact_boxes, second_look=False)
         score = torch.full((N, C), -float("inf"))
         score[bn, bc] = res.score.cpu().float()
         raw = torch.zeros(N, C)
@@ -604,8 +606,8 @@ class PoseEstimator:
         if identity is not None:
             ids = identity.obj_ids
         if identity is not None and identity.result is not None and isinstance(self.rough, TemplateCascade):
-            # The identity already ran this cascade for the winning object: its pose is the answer.
-            res = identity.result
+            # The identity already ran this cascade for the winning object: its pose, given its second look, is the answer.
+            res = self.rough.second_look(identity.result, imgs, Kb, b.to(self.device), ids.to(self.device))
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
             start_ver = res.verification
         elif isinstance(self.rough, TemplateCascade):

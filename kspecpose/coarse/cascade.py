@@ -403,7 +403,8 @@ class TemplateCascade:
 
     @torch.no_grad()
     def __call__(
-        self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool = False
+        self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool = False,
+        second_look: bool = True,
     ) -> CascadeResult:
         """Poses of B objects given their boxes.
 
@@ -412,33 +413,41 @@ class TemplateCascade:
             K: (B, 3, 3) intrinsics; box: (B, 4) tight boxes; obj_ids: (B,) long.
             exact_boxes: the boxes are the parts' exact visible boxes (ground truth): the templates are placed in them
                 as given. False (a detector's boxes, a few % off in centre and size): the template match also tries
-                the placements of ``MatchSettings.search_shift`` / ``search_scale``, and an answer scored below
-                ``CascadeSettings.rebox_below`` is searched for again from its own box (:meth:`answer_boxes`), the
-                better-verified of the two kept.
+                the placements of ``MatchSettings.search_shift`` / ``search_scale``, and :meth:`second_look` follows.
+            second_look: False leaves :meth:`second_look` out (the identity compares parts on the box as given: a
+                second search from each candidate's own box would let a wrong part fit the box to itself).
         """
         res = self._run(image, K, box, obj_ids, exact_boxes)
+        return res if exact_boxes or not second_look else self.second_look(res, image, K, box, obj_ids)
+
+    @torch.no_grad()
+    def second_look(self, res: CascadeResult, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> CascadeResult:
+        """Answers scored below ``CascadeSettings.rebox_below``, searched for again from their own box.
+
+        A box a few % off starts the templates off in depth and centre; a first answer near the part gives a better box
+        (:meth:`answer_boxes`, the box of its projection). Each doubtful answer is run through the cascade again from that
+        box, and the better-verified of the two answers is kept. ``res`` is updated in place and returned.
+
+        Args:
+            res: the cascade's result for these B boxes; image, K, box, obj_ids: as :meth:`__call__`.
+        """
         cut = float(self.settings.rebox_below)
-        if exact_boxes or cut <= 0:
-            return res
         rows = (res.score < cut).nonzero().flatten()
-        if rows.numel() == 0:
+        if cut <= 0 or rows.numel() == 0:
             return res
         r = rows.to(box.device)
-        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
-        boxes2 = self.answer_boxes(res.R[rows], res.t[rows], K[r], ids[rows.cpu()], image.shape[-2], image.shape[-1], fallback=box[r])
-        again = self._run(image[r], K[r], boxes2.to(box), ids[rows.cpu()], False)
+        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()[rows.cpu()]
+        boxes2 = self.answer_boxes(res.R[rows], res.t[rows], K[r], ids, image.shape[-2], image.shape[-1], fallback=box[r])
+        again = self._run(image[r], K[r], boxes2.to(box), ids, False)
         better = again.score >= res.score[rows]
-        take = rows[better]
-        if take.numel() == 0:
-            res.n_hypotheses[rows.cpu()] += again.n_hypotheses
-            return res
-        sel = better.nonzero().flatten()
+        take, sel = rows[better], better.nonzero().flatten()
         res.R[take], res.t[take] = again.R[sel], again.t[sel]
         for f in dataclasses.fields(Verification):
             getattr(res.verification, f.name)[take] = getattr(again.verification, f.name)[sel]
         res.score = res.verification.score
         res.R_iters[:, take], res.t_iters[:, take] = again.R_iters[:, sel], again.t_iters[:, sel]
-        res.n_hypotheses[rows.cpu()] += again.n_hypotheses
+        if res.n_hypotheses is not None:
+            res.n_hypotheses[rows.cpu()] += again.n_hypotheses
         res.stage_s = [a + b for a, b in zip(res.stage_s, again.stage_s)]
         return res
 
