@@ -65,6 +65,29 @@ def test_decoding_inverts_the_targets_at_any_input_scale():
     assert float(out["scores"][0]) > 0.99 and int(out["labels"][0]) == 1
 
 
+def test_test_scales_merge_each_scales_detections_by_the_nms():
+    from torchvision.ops import batched_nms
+
+    torch.manual_seed(0)
+    net = CenterNet(num_classes=3, min_size=48, max_size=64, width=16, identity_head=True, score_thresh=0.0).eval()
+    image = torch.rand(3, 48, 64)
+    net.test_scales = (1.0, 1.5)
+    merged = net([image])[0]
+    singles = []
+    for f in (1.0, 1.5):
+        net.test_scales = (f,)
+        singles.append(net([image])[0])
+    union = {k: torch.cat([d[k] for d in singles]) for k in singles[0]}
+    order = batched_nms(union["boxes"], union["scores"], torch.zeros_like(union["labels"]), net.nms_thresh)[: net.detections_per_img]
+    assert sorted(merged) == ["boxes", "label_scores", "labels", "scores"]
+    torch.testing.assert_close(merged["boxes"], union["boxes"][order])
+    torch.testing.assert_close(merged["label_scores"], union["label_scores"][order])
+    # Boxes are in the input image's pixels whatever the scale.
+    assert float(merged["boxes"][:, 0::2].max()) <= 64 and float(merged["boxes"][:, 1::2].max()) <= 48
+    with pytest.raises(Exception, match="test_scales"):
+        CenterNet(test_scales=())
+
+
 def test_training_needs_targets_with_valid_labels():
     net = CenterNet(num_classes=2, min_size=48, max_size=64).train()
     with pytest.raises(Exception, match="one target dict per image"):

@@ -13,6 +13,8 @@ model:
     min_size: 240
     max_size: 320
     identity_head: true
+    test_scales: [1.0, 1.5]  # inference also at 1.5x the training resolution, boxes merged: the small parts
+                             # (docs/accuracy.md, detector section, session 13); [1.0]: one scale, about 1/3 of the time
     num_classes: null   # the data's largest obj_id + 1 (train() fills it in)
   class_agnostic: false
   scheduler: null

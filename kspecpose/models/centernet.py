@@ -146,6 +146,10 @@ class CenterNet(nn.Module):
         identity_head: one shared heat map and a per-cell identity classifier (see the module docstring); the
             detections then also carry ``label_scores`` (N, num_classes - 1), the softmax over labels ``1..``.
         identity_weight: weight of the identity cross-entropy.
+        test_scales: at inference the image is also run at these multiples of ``min_size`` / ``max_size``, and the
+            boxes of all scales are merged by the NMS: the default's 1.5 finds the small parts that the training
+            resolution misses (docs/accuracy.md, detector section, session 13: recall of 40-80 px parts 74.5 -> 88.3 %
+            on the L-bracket), at about 3x the time of one scale. ``(1.0,)``: the training resolution only.
 
     Example:
         >>> net = CenterNet(num_classes=2, min_size=48, max_size=64).eval()
@@ -171,6 +175,7 @@ class CenterNet(nn.Module):
         offset_weight: float = 1.0,
         identity_head: bool = False,
         identity_weight: float = 1.0,
+        test_scales: Sequence[float] = (1.0, 1.5),
     ) -> None:
         super().__init__()
         KORNIA_CHECK(int(num_classes) >= 2, f"CenterNet: num_classes must be >= 2 (background + classes), got {num_classes}")
@@ -182,6 +187,9 @@ class CenterNet(nn.Module):
         self.score_thresh, self.nms_thresh, self.detections_per_img = float(score_thresh), float(nms_thresh), int(detections_per_img)
         self.size_weight, self.offset_weight = float(size_weight), float(offset_weight)
         self.identity_head, self.identity_weight = bool(identity_head), float(identity_weight)
+        self.test_scales = tuple(float(f) for f in test_scales)
+        KORNIA_CHECK(len(self.test_scales) >= 1 and all(f > 0 for f in self.test_scales),
+                     f"CenterNet: test_scales must be positive factors, got {test_scales}")
         c2, c3, c4, c5 = width, 2 * width, 4 * width, 6 * width
         self.stem = nn.Sequential(_conv_bn_relu(3, width // 2, 2), _conv_bn_relu(width // 2, c2, 2), BasicBlock(c2, c2))
         self.layer3, self.layer4, self.layer5 = _stage(c2, c3), _stage(c3, c4), _stage(c4, c5)
@@ -207,17 +215,17 @@ class CenterNet(nn.Module):
         nn.init.zeros_(self.box_head[-1].bias)
 
     # ------------------------------------------------------------------ input
-    def _scale(self, h: int, w: int) -> float:
-        s = self.min_size / min(h, w)
-        return min(s, self.max_size / max(h, w))
+    def _scale(self, h: int, w: int, factor: float = 1.0) -> float:
+        s = factor * self.min_size / min(h, w)
+        return min(s, factor * self.max_size / max(h, w))
 
-    def _batch(self, images: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[float], list[tuple[int, int]]]:
+    def _batch(self, images: Sequence[torch.Tensor], factor: float = 1.0) -> tuple[torch.Tensor, list[float], list[tuple[int, int]]]:
         KORNIA_CHECK(len(images) > 0, "CenterNet: expected at least one image")
         scaled, scales, sizes = [], [], []
         for i, im in enumerate(images):
             KORNIA_CHECK(im.ndim == 3 and im.shape[0] == 3, f"CenterNet: images[{i}]: expected (3, H, W), got {tuple(im.shape)}")
             h, w = int(im.shape[1]), int(im.shape[2])
-            s = self._scale(h, w)
+            s = self._scale(h, w, factor)
             if abs(s - 1.0) > 1e-6:
                 im = F.interpolate(im[None], scale_factor=s, mode="bilinear", align_corners=False, antialias=s < 1, recompute_scale_factor=True)[0]
             scaled.append((im - _MEAN) / _STD)
@@ -249,12 +257,33 @@ class CenterNet(nn.Module):
         return self.heat_head(p), self.box_head(p), None if self.id_head is None else self.id_head(p)
 
     def forward(self, images: Sequence[torch.Tensor], targets: Sequence[dict[str, torch.Tensor]] | None = None):  # noqa: ANN201
-        batch, scales, sizes = self._batch(list(images))
+        if not self.training and len(self.test_scales) > 1:
+            return self._multiscale(list(images))
+        batch, scales, sizes = self._batch(list(images), self.test_scales[0] if not self.training else 1.0)
         logits, box, ident = self.features(batch)
         if self.training:
             KORNIA_CHECK(targets is not None and len(targets) == len(images), "CenterNet: training needs one target dict per image")
             return self._losses(logits, box, ident, targets, scales)
         return self._decode(logits, box, ident, scales, sizes)
+
+    @torch.no_grad()
+    def _multiscale(self, images: list[torch.Tensor]) -> list[dict[str, torch.Tensor]]:
+        # Every test scale's detections of an image, merged by the same NMS as one scale's peaks.
+        from torchvision.ops import batched_nms
+
+        per_scale = []
+        for f in self.test_scales:
+            batch, scales, sizes = self._batch(images, f)
+            per_scale.append(self._decode(*self.features(batch), scales, sizes))
+        out = []
+        for b in range(len(images)):
+            det = {k: torch.cat([d[b][k] for d in per_scale]) for k in per_scale[0][b]}
+            if det["boxes"].shape[0] > 1:
+                groups = torch.zeros_like(det["labels"]) if self.identity_head else det["labels"]
+                order = batched_nms(det["boxes"], det["scores"], groups, self.nms_thresh)[: self.detections_per_img]
+                det = {k: v[order] for k, v in det.items()}
+            out.append(det)
+        return out
 
     def _losses(
         self, logits: torch.Tensor, box: torch.Tensor, ident: torch.Tensor | None, targets: Sequence[dict[str, torch.Tensor]], scales: list[float]
