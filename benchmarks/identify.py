@@ -57,7 +57,7 @@ def main() -> None:
         if keep.numel() == 0:
             continue
         t0 = time.perf_counter()
-        ident = est.identify(sc.image, sc.K, sc.bbox_visib[keep].float())
+        ident = est.identify(sc.image, sc.K, sc.bbox_visib[keep].float(), exact_boxes=True)  # GT boxes: exact
         seconds += time.perf_counter() - t0
         boxes += keep.numel()
         for k, g in enumerate(keep.tolist()):

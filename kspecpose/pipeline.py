@@ -523,19 +523,22 @@ class PoseEstimator:
         return Identity(obj_ids=out_ids, scores=scores, runner_up_ids=runner_ids, runner_up_scores=runner_scores, result=None)
 
     @torch.no_grad()
-    def rough_poses(self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rough poses (N, 3, 3), (N, 3) for N boxes in one image."""
+    def rough_poses(
+        self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rough poses (N, 3, 3), (N, 3) for N boxes in one image (``exact_boxes`` as :meth:`estimate`)."""
         N = boxes.shape[0]
         Kb = K[None].expand(N, 3, 3).to(self.device)
         from kspecpose.coarse import TemplateCascade
 
         if isinstance(self.rough, TemplateCascade):
-            res = self.rough(image[None].expand(N, -1, -1, -1).to(self.device), Kb, boxes.to(self.device), obj_ids.to(self.device))
+            res = self.rough(image[None].expand(N, -1, -1, -1).to(self.device), Kb, boxes.to(self.device), obj_ids.to(self.device),
+                             exact_boxes=exact_boxes)
             return res.R, res.t
         if not isinstance(self.rough, torch.nn.Module):
             # A TemplateMatcher: the best template per box.
             imgs = image[None].expand(N, -1, -1, -1).to(self.device)
-            res = self.rough.match(imgs, boxes.to(self.device), Kb, obj_ids.to(self.device), k=1)
+            res = self.rough.match(imgs, boxes.to(self.device), Kb, obj_ids.to(self.device), k=1, search=not exact_boxes)
             return res.R[:, 0], res.t[:, 0]
         hp = self.rough.hparams
         crop_box = square_box(boxes.to(self.device), float(hp.crop_pad))
@@ -607,7 +610,7 @@ class PoseEstimator:
             ids = identity.obj_ids
         if identity is not None and identity.result is not None and isinstance(self.rough, TemplateCascade):
             # The identity already ran this cascade for the winning object: its pose, given its second look, is the answer.
-            res = self.rough.second_look(identity.result, imgs, Kb, b.to(self.device), ids.to(self.device))
+            res = identity.result if exact else self.rough.second_look(identity.result, imgs, Kb, b.to(self.device), ids.to(self.device))
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
             start_ver = res.verification
         elif isinstance(self.rough, TemplateCascade):
@@ -615,7 +618,7 @@ class PoseEstimator:
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
             start_ver = res.verification
         else:
-            R, t = self.rough_poses(x, Km, b, ids)
+            R, t = self.rough_poses(x, Km, b, ids, exact)
             R_iters, t_iters = R[None], t[None]
         refining = self.refiner is not None or self.edge_refiner is not None
         view = self.verifier.view(imgs, Kb, b.to(self.device)) if refining or start_ver is None else None

@@ -17,7 +17,8 @@ GT object id from several boxes, so that identity and matching play no part:
 
 It prints the box errors (size ratio, centre offset in box sides) by apparent size, and ADD-S / MSSD recall at
 0.1 d for each variant on the same instances. Every variant but ``gt`` is searched around as a detector's box
-(``MatchSettings.search_shift`` / ``search_scale``; ``template.match.search_shift=0`` turns that off). Nothing is
+(``MatchSettings.search_shift`` / ``search_scale``; ``template.match.search_shift=0`` turns that off); none has the
+cascade's own second look (``rebox`` is that second search, made here). Nothing is
 tuned by this script.
 """
 
@@ -98,15 +99,17 @@ def main() -> None:
         poses = {}
         for kind in a.variants:
             if kind == "rebox":
-                first = cascade(x, K, det_f, ids)
-                res = cascade(x, K, cascade.answer_boxes(first.R, first.t, K, ids, x.shape[-2], x.shape[-1]), ids)
-                # Whichever of the two verifies better (each in the view of its own box).
+                first = cascade(x, K, det_f, ids, second_look=False)
+                boxes2 = cascade.answer_boxes(first.R, first.t, K, ids, x.shape[-2], x.shape[-1], fallback=det_f)
+                res = cascade(x, K, boxes2, ids, second_look=False)
+                # Whichever of the two verifies better (each in the view of its own box: the library's second look,
+                # TemplateCascade.second_look, verifies both in the given box's view instead).
                 better = (res.score >= first.score)[:, None]
                 poses["rebox_best"] = (torch.where(better[:, :, None], res.R, first.R), torch.where(better, res.t, first.t))
                 poses["first"] = (first.R, first.t)
                 scores = (first.score, res.score)
             else:
-                res = cascade(x, K, variant_boxes(gt_f, det_f, kind), ids, exact_boxes=kind == "gt")
+                res = cascade(x, K, variant_boxes(gt_f, det_f, kind), ids, exact_boxes=kind == "gt", second_look=False)
             poses[kind] = (res.R, res.t)
         for j in range(n):
             oid = int(ids[j])

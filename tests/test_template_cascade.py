@@ -254,3 +254,28 @@ def test_doubtful_answers_are_searched_again_from_their_own_box(parts):
     # A pose behind the camera has no box of its own: the fallback box is used.
     fb = always.answer_boxes(torch.eye(3)[None], torch.tensor([[0.0, 0.0, -50.0]]), K[None], ids, H, W, fallback=box)
     assert torch.equal(fb, box)
+
+
+def test_second_look_of_a_box_whose_part_skips_a_stage(parts):
+    """Only the pulley's box is searched again: its part has no look-alike turns, so the second run has fewer stages
+    than the first (the housing's 'turns'); each stage still gets a pose, and the answer is verified in its own box."""
+    import dataclasses
+
+    models, cascade = parts
+    R = random_rotations(2, torch.Generator().manual_seed(13)).float()
+    (img_h, box_h, _), (img_p, box_p, _) = scene(models[2], R[:1]), scene(models[5], R[1:])
+    img, box, ids = torch.cat([img_h, img_p]), torch.cat([box_h, box_p]), torch.tensor([2, 5])
+    KK = K[None].expand(2, 3, 3)
+    res = cascade(img, KK, box, ids, second_look=False)
+    assert "turns" in res.stages
+    res.score[0] = 1.0  # the housing's answer is sure; the pulley's is not
+    res.score[1] = 0.0
+    res.verification.score[:] = res.score
+    R_before = res.R.clone()
+    looked = TemplateCascade(models, cascade.matcher, dataclasses.replace(CASCADE, rebox_below=0.5)).second_look(res, img, KK, box, ids)
+    assert torch.equal(looked.R[0], R_before[0])
+    assert looked.R_iters.shape[0] == len(looked.stages) and torch.isfinite(looked.R_iters).all()
+    if not torch.equal(looked.R[1], R_before[1]):  # taken: its score is the verification in the given box's view
+        view = cascade.verifier.view(img[1:], KK[1:], box[1:])
+        again = cascade.verifier(view, torch.arange(1), ids[1:], looked.R[1:], looked.t[1:])
+        assert abs(float(again.score[0]) - float(looked.score[1])) < 1e-4

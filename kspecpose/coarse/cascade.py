@@ -18,7 +18,6 @@ look-alike's neighbourhood (``scripts/miss_causes.py``), and no alignment turns 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Mapping
@@ -339,41 +338,10 @@ class TemplateCascade:
         self, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, obj_ids: torch.Tensor, height: int, width: int,
         fallback: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The tight box of each pose's projected model (all of it, occluded or not), clipped to the image.
+        """:func:`kspecpose.coarse.second_look.answer_boxes` of this cascade's models: (B, 4) boxes of the poses."""
+        from kspecpose.coarse.second_look import answer_boxes
 
-        A detector's box is a few pixels too large or small and off-centre; the template's depth comes from the box, so
-        the box of a first answer is a better box for a second search (``CascadeSettings.rebox_below``).
-
-        Args:
-            R: (B, 3, 3), t: (B, 3) object-to-camera, mm; K: (B, 3, 3); obj_ids: (B,) long; height, width: image size.
-            fallback: (B, 4) boxes for the poses that give none (a model point behind the camera, or a projection
-                less than 2 px wide inside the image); ``None``: such a pose is an error.
-
-        Returns:
-            (B, 4) boxes ``(x1, y1, x2, y2)`` in image pixels.
-        """
-        from kspecpose.geometry import projected_box, transform_points
-
-        out = torch.empty(R.shape[0], 4, dtype=R.dtype, device=R.device)
-        ok = torch.ones(R.shape[0], dtype=torch.bool, device=R.device)
-        ids = torch.as_tensor(obj_ids).reshape(-1).cpu()
-        for oid in ids.unique().tolist():
-            rows = (ids == oid).nonzero().flatten().to(R.device)
-            v = torch.as_tensor(self.models[int(oid)].vertices, dtype=R.dtype, device=R.device)
-            front = (transform_points(R[rows], t[rows], v)[..., 2] > 1e-3).all(dim=1)
-            ok[rows] = front
-            out[rows] = fallback[rows].to(R) if fallback is not None else 0.0
-            if bool(front.any()):
-                f = rows[front]
-                out[f] = projected_box(v, R[f], t[f], K[f].to(R))
-        lo = torch.tensor([-0.5, -0.5, -0.5, -0.5], dtype=R.dtype, device=R.device)
-        hi = torch.tensor([width - 0.5, height - 0.5, width - 0.5, height - 0.5], dtype=R.dtype, device=R.device)
-        out = torch.maximum(torch.minimum(out, hi), lo)
-        ok &= ((out[:, 2:] - out[:, :2]) >= 2.0).all(dim=1)
-        KORNIA_CHECK(fallback is not None or bool(ok.all()), "answer_boxes: a pose puts the part behind the camera or outside the image")
-        if fallback is not None:
-            out = torch.where(ok[:, None], out, fallback.to(R))
-        return out
+        return answer_boxes(self.models, R, t, K, obj_ids, height, width, fallback)
 
     @torch.no_grad()
     def coarse_scores(
@@ -420,36 +388,12 @@ class TemplateCascade:
         res = self._run(image, K, box, obj_ids, exact_boxes)
         return res if exact_boxes or not second_look else self.second_look(res, image, K, box, obj_ids)
 
-    @torch.no_grad()
     def second_look(self, res: CascadeResult, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> CascadeResult:
-        """Answers scored below ``CascadeSettings.rebox_below``, searched for again from their own box.
+        """Answers scored below ``CascadeSettings.rebox_below``, searched for again from the box of their projection, the
+        better-verified kept (:func:`kspecpose.coarse.second_look.second_look`; ``res`` is updated and returned)."""
+        from kspecpose.coarse.second_look import second_look
 
-        A box a few % off starts the templates off in depth and centre; a first answer near the part gives a better box
-        (:meth:`answer_boxes`, the box of its projection). Each doubtful answer is run through the cascade again from that
-        box, and the better-verified of the two answers is kept. ``res`` is updated in place and returned.
-
-        Args:
-            res: the cascade's result for these B boxes; image, K, box, obj_ids: as :meth:`__call__`.
-        """
-        cut = float(self.settings.rebox_below)
-        rows = (res.score < cut).nonzero().flatten()
-        if cut <= 0 or rows.numel() == 0:
-            return res
-        r = rows.to(box.device)
-        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()[rows.cpu()]
-        boxes2 = self.answer_boxes(res.R[rows], res.t[rows], K[r], ids, image.shape[-2], image.shape[-1], fallback=box[r])
-        again = self._run(image[r], K[r], boxes2.to(box), ids, False)
-        better = again.score >= res.score[rows]
-        take, sel = rows[better], better.nonzero().flatten()
-        res.R[take], res.t[take] = again.R[sel], again.t[sel]
-        for f in dataclasses.fields(Verification):
-            getattr(res.verification, f.name)[take] = getattr(again.verification, f.name)[sel]
-        res.score = res.verification.score
-        res.R_iters[:, take], res.t_iters[:, take] = again.R_iters[:, sel], again.t_iters[:, sel]
-        if res.n_hypotheses is not None:
-            res.n_hypotheses[rows.cpu()] += again.n_hypotheses
-        res.stage_s = [a + b for a, b in zip(res.stage_s, again.stage_s)]
-        return res
+        return second_look(self, res, image, K, box, obj_ids)
 
     def _run(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool) -> CascadeResult:
         st = self.settings

@@ -435,7 +435,8 @@ class TemplateMatcher:
         P = places.shape[1]
         for i, rows in groups.items():
             tpl = tpls[i]
-            # Crops per gather: a few million template points at a time bounds the temporaries.
+            # Crops per gather: a few million template points (times the placements) at a time bound the temporaries;
+            # one crop of the default grid with its 27 placements is about 7 M points, the least a gather takes.
             step = max(1, _POINTS_PER_GATHER // (tpl.num_templates * tpl.points.shape[1] * P))
             for a in range(0, len(rows), step):
                 sel = torch.tensor(rows[a : a + step], device=dev)

@@ -1,0 +1,112 @@
+"""The training-free cascade's second look: a doubtful answer from a detector's box, searched for again from its own box.
+
+A detector's box is a few % off in centre and size, and the template stage places its templates in the box, so an
+answer near the part gives a better box (the box of its projection) than the one it came from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+
+from kspecpose.coarse.verify import Verification
+
+
+def answer_boxes(
+    models: Mapping[int, Any], R: torch.Tensor, t: torch.Tensor, K: torch.Tensor, obj_ids: torch.Tensor, height: int, width: int,
+    fallback: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The tight box of each pose's projected model (all of it, occluded or not), clipped to the image.
+
+    A detector's box is a few pixels too large or small and off-centre; the template's depth comes from the box, so
+    the box of a first answer is a better box for a second search (``CascadeSettings.rebox_below``).
+
+    Args:
+        models: ``obj_id -> ObjectModel`` (its vertices give the box).
+        R: (B, 3, 3), t: (B, 3) object-to-camera, mm; K: (B, 3, 3); obj_ids: (B,) long; height, width: image size.
+        fallback: (B, 4) boxes for the poses that give none (a model point behind the camera, or a projection
+            less than 2 px wide inside the image); ``None``: such a pose is an error.
+
+    Returns:
+        (B, 4) boxes ``(x1, y1, x2, y2)`` in image pixels.
+    """
+    from kspecpose.geometry import projected_box, transform_points
+
+    KORNIA_CHECK_SHAPE(R, ["B", "3", "3"])
+    KORNIA_CHECK_SHAPE(t, ["B", "3"])
+    KORNIA_CHECK_SHAPE(K, ["B", "3", "3"])
+    KORNIA_CHECK(t.shape[0] == R.shape[0] == K.shape[0], f"answer_boxes: R, t and K batch sizes differ ({R.shape[0]}, {t.shape[0]}, {K.shape[0]})")
+    if fallback is not None:
+        KORNIA_CHECK_SHAPE(fallback, ["B", "4"])
+        KORNIA_CHECK(fallback.shape[0] == R.shape[0], f"answer_boxes: {fallback.shape[0]} fallback boxes for {R.shape[0]} poses")
+    out = torch.empty(R.shape[0], 4, dtype=R.dtype, device=R.device)
+    ok = torch.ones(R.shape[0], dtype=torch.bool, device=R.device)
+    ids = torch.as_tensor(obj_ids).reshape(-1).cpu()
+    for oid in ids.unique().tolist():
+        rows = (ids == oid).nonzero().flatten().to(R.device)
+        v = torch.as_tensor(models[int(oid)].vertices, dtype=R.dtype, device=R.device)
+        front = (transform_points(R[rows], t[rows], v)[..., 2] > 1e-3).all(dim=1)
+        ok[rows] = front
+        out[rows] = fallback.to(R)[rows] if fallback is not None else 0.0
+        if bool(front.any()):
+            f = rows[front]
+            out[f] = projected_box(v, R[f], t[f], K[f].to(R))
+    lo = torch.tensor([-0.5, -0.5, -0.5, -0.5], dtype=R.dtype, device=R.device)
+    hi = torch.tensor([width - 0.5, height - 0.5, width - 0.5, height - 0.5], dtype=R.dtype, device=R.device)
+    out = torch.maximum(torch.minimum(out, hi), lo)
+    ok &= ((out[:, 2:] - out[:, :2]) >= 2.0).all(dim=1)
+    KORNIA_CHECK(fallback is not None or bool(ok.all()), "answer_boxes: a pose puts the part behind the camera or outside the image")
+    if fallback is not None:
+        out = torch.where(ok[:, None], out, fallback.to(R))
+    return out
+
+
+
+@torch.no_grad()
+def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> Any:
+    """Answers scored below ``CascadeSettings.rebox_below``, searched for again from their own box.
+
+    A box a few % off starts the templates off in depth and centre; a first answer near the part gives a better box
+    (:func:`answer_boxes`, the box of its projection). Each doubtful answer is run through the cascade again from that
+    box, and the better-verified of the two answers is kept. ``res`` is updated in place and returned.
+
+    Args:
+        cascade: the :class:`~kspecpose.coarse.TemplateCascade` that made ``res``.
+        res: the cascade's result for these B boxes; image, K, box, obj_ids: as ``TemplateCascade.__call__``.
+    """
+    cut = float(cascade.settings.rebox_below)
+    rows = (res.score < cut).nonzero().flatten()
+    if cut <= 0 or rows.numel() == 0:
+        return res
+    r = rows.to(box.device)
+    ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()[rows.cpu()]
+    boxes2 = answer_boxes(cascade.models, res.R[rows], res.t[rows], K[r], ids, image.shape[-2], image.shape[-1], fallback=box[r])
+    again = cascade._run(image[r], K[r], boxes2.to(box), ids, False)
+    # Both answers verified in the view of the given box: the second run's own scores are of another crop.
+    ver2 = cascade.verifier(cascade.verifier.view(image[r], K[r], box[r]), torch.arange(len(rows)), ids, again.R, again.t)
+    better = (ver2.score >= res.score[rows]).cpu()
+    take, sel = rows[better.to(rows.device)], better.nonzero().flatten()
+    res.R[take], res.t[take] = again.R[sel], again.t[sel]
+    for f in dataclasses.fields(Verification):
+        getattr(res.verification, f.name)[take] = getattr(ver2, f.name)[sel]
+    res.score = res.verification.score
+    # A subset of the boxes can skip a stage (no part of it has turns or spins): each of the first run's stages
+    # takes the second run's pose of that stage, or of the last one before it.
+    step, idx = 0, []
+    for name in res.stages:
+        step = again.stages.index(name) if name in again.stages else step
+        idx.append(step)
+    res.R_iters[:, take], res.t_iters[:, take] = again.R_iters[idx][:, sel], again.t_iters[idx][:, sel]
+    for j, name in enumerate(again.stages):
+        res.stage_s[res.stages.index(name)] += again.stage_s[j]
+    if res.n_hypotheses is not None:
+        res.n_hypotheses[rows.cpu()] += again.n_hypotheses
+    return res
+
+
+
+__all__ = ["answer_boxes", "second_look"]
