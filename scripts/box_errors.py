@@ -43,7 +43,7 @@ SIZES = ((0, 40, "<40"), (40, 80, "40-80"), (80, 160, "80-160"), (160, 1e9, ">16
 
 def variant_boxes(gt: torch.Tensor, det: torch.Tensor, kind: str) -> torch.Tensor:
     """(N, 4) boxes of one variant from the GT and the found boxes (both (N, 4) ``x1, y1, x2, y2``)."""
-    if kind in ("gt", "det", "rebox"):
+    if kind in ("gt", "det"):
         return gt if kind == "gt" else det
     c_gt, c_det = (gt[:, :2] + gt[:, 2:]) / 2, (det[:, :2] + det[:, 2:]) / 2
     wh_gt, wh_det = gt[:, 2:] - gt[:, :2], det[:, 2:] - det[:, :2]

@@ -43,7 +43,8 @@ def answer_boxes(
     if fallback is not None:
         KORNIA_CHECK_SHAPE(fallback, ["B", "4"])
         KORNIA_CHECK(fallback.shape[0] == R.shape[0], f"answer_boxes: {fallback.shape[0]} fallback boxes for {R.shape[0]} poses")
-    out = torch.empty(R.shape[0], 4, dtype=R.dtype, device=R.device)
+    # Poses with no box of their own keep zeros here and take the fallback (or fail) below.
+    out = torch.zeros(R.shape[0], 4, dtype=R.dtype, device=R.device)
     ok = torch.ones(R.shape[0], dtype=torch.bool, device=R.device)
     ids = torch.as_tensor(obj_ids).reshape(-1).cpu()
     for oid in ids.unique().tolist():
@@ -51,7 +52,6 @@ def answer_boxes(
         v = torch.as_tensor(models[int(oid)].vertices, dtype=R.dtype, device=R.device)
         front = (transform_points(R[rows], t[rows], v)[..., 2] > 1e-3).all(dim=1)
         ok[rows] = front
-        out[rows] = fallback.to(R)[rows] if fallback is not None else 0.0
         if bool(front.any()):
             f = rows[front]
             out[f] = projected_box(v, R[f], t[f], K[f].to(R))
@@ -63,7 +63,6 @@ def answer_boxes(
     if fallback is not None:
         out = torch.where(ok[:, None], out, fallback.to(R))
     return out
-
 
 
 @torch.no_grad()
@@ -106,7 +105,6 @@ def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, bo
     if res.n_hypotheses is not None:
         res.n_hypotheses[rows.cpu()] += again.n_hypotheses
     return res
-
 
 
 __all__ = ["answer_boxes", "second_look"]
