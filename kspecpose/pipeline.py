@@ -627,7 +627,10 @@ class PoseEstimator:
             start_ver = self.verifier(view, torch.arange(N), ids, R, t)
         R_in, t_in = R, t
         if self.refiner is not None:
-            res = self.refiner(imgs, Kb, ids.to(R.device), R, t)
+            if getattr(self.refiner, "crop_box", "pose") == "observed":  # trained on crops that take in the part's box
+                res = self.refiner(imgs, Kb, ids.to(R.device), R, t, boxes=b.to(R.device).float())
+            else:
+                res = self.refiner(imgs, Kb, ids.to(R.device), R, t)
             R, t = res.R, res.t
             # The refiner's step 0 is the pose it was given, the last of the coarse stage's steps.
             R_iters = torch.cat([R_iters, res.R_iters[1:].to(R_iters)])

@@ -17,11 +17,13 @@ from pathlib import Path
 import torch
 
 
-def crops(data_root: str, split: str, models, n: int, crop_size: int, crop_pad: float, seed: int, backend: str):
+def crops(data_root: str, split: str, models, n: int, crop_size: int, crop_pad: float, seed: int, backend: str, crop_box: str = "pose"):
     """The first ``n`` refiner crops of the split from the paper's noise, as one RefineBatch."""
     from kspecpose.data import BopDataset, RefineBatch, RefinePoseDataset
 
-    ds = RefinePoseDataset(BopDataset(data_root, split), models, crop_size=crop_size, crop_pad=crop_pad, seed=seed, render_backend=backend)
+    ds = RefinePoseDataset(
+        BopDataset(data_root, split), models, crop_size=crop_size, crop_pad=crop_pad, seed=seed, render_backend=backend, crop_box=crop_box
+    )
     return RefineBatch.collate([ds[i] for i in range(min(n, len(ds)))])
 
 
@@ -36,6 +38,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--picture", type=Path, help="PNG of the first --rows crops of --objects")
     ap.add_argument("--rows", type=int, default=8)
     ap.add_argument("--objects", nargs="*", default=None, help="part names for the picture (default: all)")
+    ap.add_argument("--crop_box", choices=["pose", "observed"], help="default: as the checkpoint was trained")
     a = ap.parse_args(argv)
 
     from kspecpose.data import BopDataset
@@ -46,7 +49,8 @@ def main(argv: list[str] | None = None) -> None:
     models = BopDataset(a.data_root, a.split).models
     module = RefinerModule.load_from_checkpoint(a.checkpoint, map_location="cpu", objects=models)
     hp = module.hparams
-    b = crops(a.data_root, a.split, models, a.crops, int(hp.crop_size), float(hp.crop_pad), a.seed, a.render_backend)
+    crop_box = a.crop_box or str(hp.get("crop_box", "pose"))
+    b = crops(a.data_root, a.split, models, a.crops, int(hp.crop_size), float(hp.crop_pad), a.seed, a.render_backend, crop_box)
     net = module.net.eval()
     if not net.use_mask:
         raise SystemExit(f"{a.checkpoint}: the refiner has no mask head")

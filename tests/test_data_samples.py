@@ -157,6 +157,28 @@ def test_refine_samples(source, models):
         assert gt.mask[i, 0][v2, u2].float().mean() > 0.9
 
 
+def test_refine_samples_with_observed_crops(source, models):
+    # Far starts put the part (partly) outside a crop around the start; an observed crop takes in its visible box.
+    far = dict(rot_sigma=0.3, xy_sigma=40.0, z_sigma=20.0)
+    pose = RefinePoseDataset(source, models, crop_size=S, **far)
+    seen = RefinePoseDataset(source, models, crop_size=S, crop_box="observed", box_shift=0.0, box_scale=0.0, **far)
+
+    def area(b):  # visible-mask area in the full image's pixels
+        return float(b.mask_visib.sum()) * float((b.box[0, 2] - b.box[0, 0]) / S) ** 2
+
+    lost = 0.0
+    for i in range(4):
+        a, b = pose[i], seen[i]
+        torch.testing.assert_close(a.t_init, b.t_init)  # the same start: only the crop differs
+        own = crop_box_from_pose(b.t_init, b.K, b.diameter, pad=1.0)
+        assert (b.box[:, :2] <= own[:, :2] + 1e-3).all() and (b.box[:, 2:] >= own[:, 2:] - 1e-3).all()
+        assert area(b) > 0 and area(b) >= 0.9 * area(a), i
+        lost += area(b) - area(a)
+    assert lost > 0  # some start's own crop cut its part
+    with pytest.raises(Exception, match="crop_box"):
+        RefinePoseDataset(source, models, crop_size=S, crop_box="detector")
+
+
 def test_detection_samples(source, models):
     ds = DetectionDataset(source, models)
     b = DetectionBatch.collate([ds[0], ds[1]])

@@ -106,3 +106,29 @@ def test_projected_box_rejects_points_behind_the_camera():
         projected_box(torch.tensor([[0.0, 0.0, 0.0]]), torch.eye(3)[None], torch.tensor([[0.0, 0.0, -5.0]]), K)
     with pytest.raises(Exception, match=r"\(N, 3\)"):
         projected_box(torch.zeros(4, 2), torch.eye(3)[None], torch.tensor([[0.0, 0.0, 5.0]]), K)
+
+
+def test_refine_crop_box_takes_in_the_observed_box():
+    from kspecpose.geometry import refine_crop_box
+
+    t = torch.tensor([[0.0, 0.0, 500.0], [20.0, -10.0, 400.0]])
+    Kb = K.expand(2, 3, 3)
+    # No observed box, or one inside the pose's diameter box: the crop is the pose's own.
+    pose = crop_box_from_pose(t, Kb, 30.0, pad=1.5)
+    torch.testing.assert_close(refine_crop_box(t, Kb, 30.0, 1.5), pose)
+    inner = crop_box_from_pose(t, Kb, 20.0, pad=1.0)
+    torch.testing.assert_close(refine_crop_box(t, Kb, 30.0, 1.5, observed=inner), pose)
+    # An observed box beside the pose: the crop is square and holds both, with the padding around their union.
+    c = project_points(t[:, None], Kb)[:, 0]
+    far = torch.cat([c + torch.tensor([40.0, 5.0]), c + torch.tensor([70.0, 25.0])], dim=1)
+    box = refine_crop_box(t, Kb, 30.0, 1.5, observed=far)
+    side = box[:, 2:] - box[:, :2]
+    torch.testing.assert_close(side[:, 0], side[:, 1])
+    unpadded = square_box(box, 1 / 1.5)
+    assert (unpadded[:, :2] <= far[:, :2] + 1e-3).all() and (unpadded[:, 2:] >= far[:, 2:] - 1e-3).all()
+    own = crop_box_from_pose(t, Kb, 30.0, pad=1.0)
+    assert (unpadded[:, :2] <= own[:, :2] + 1e-3).all() and (unpadded[:, 2:] >= own[:, 2:] - 1e-3).all()
+    with pytest.raises(Exception, match="observed"):
+        refine_crop_box(t, Kb, 30.0, 1.5, observed=far[:1])
+    with pytest.raises(Exception, match="x2 > x1"):
+        refine_crop_box(t, Kb, 30.0, 1.5, observed=far[:, [2, 3, 0, 1]])

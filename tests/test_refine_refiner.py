@@ -169,3 +169,23 @@ def test_zero_iterations_return_the_start(models):
     res = refiner(torch.rand(2, 3, 96, 96), K_FULL, 2, R0, t0)
     assert res.n_iter == 0 and res.boxes is None
     torch.testing.assert_close(res.R, R0)
+
+
+def test_observed_crops_take_in_the_detection_box(models):
+    R, t, R0, t0 = _scene(models, 6)
+    ids = torch.tensor([2, 2])
+    image = full_images(models, ids, R, t)
+    net = RefineNet(width=0.125).eval()
+    c = torch.einsum("bij,bj->bi", K_FULL.expand(2, 3, 3), t)
+    c = c[:, :2] / c[:, 2:]
+    boxes = torch.cat([c - 12.0, c + 12.0], dim=1)
+    seen = Refiner(net, models, n_iter=2, crop_size=S, crop_box="observed")(image, K_FULL, ids, R0, t0, boxes=boxes)
+    for box in seen.boxes:
+        assert (box[:, :2] <= boxes[:, :2]).all() and (box[:, 2:] >= boxes[:, 2:]).all()
+    # A 'pose' refiner ignores boxes: it crops as it was trained, around the pose alone.
+    plain = Refiner(net, models, n_iter=2, crop_size=S)
+    torch.testing.assert_close(plain(image, K_FULL, ids, R0, t0, boxes=boxes).boxes, plain(image, K_FULL, ids, R0, t0).boxes)
+    with pytest.raises(Exception, match="crop_box"):
+        Refiner(net, models, crop_box="union")
+    with pytest.raises(Exception, match="boxes for"):
+        Refiner(net, models, n_iter=1, crop_size=S, crop_box="observed")(image, K_FULL, ids, R0, t0, boxes=boxes[:1])

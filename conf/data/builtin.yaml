@@ -41,6 +41,10 @@ n_viewpoints: 64
 n_inplane: 60
 rough_crop_pad: 1.2
 refine_crop_pad: 1.5
+# The refiner's crop: pose (refine_crop_pad times the projected diameter around the start alone) or observed (grown to
+# take in the part's visible box, jittered like a detector's in training and the detector's box at test, as DeepIM's
+# zoom does), so that a start far off still has its part in the crop.
+refine_crop_box: pose
 jitter_shift: 0.1
 jitter_scale: 0.15
 render_backend: gl

@@ -35,6 +35,7 @@ add_threshold: 0.1        # ADD success at 10 % of the diameter (paper)
 add_s_threshold: 0.01     # ADD-S success at 1 % of the diameter (paper)
 scheduler_interval: epoch
 scheduler_monitor: null
-init_checkpoint: null
+init_checkpoint: null     # e.g. runs/refine_pretrain/checkpoints/last.ckpt: start from pre-trained weights
 crop_size: ${data.crop_size}       # for make_refiner (inference on full images)
-crop_pad: ${data.refine_crop_pad}     # e.g. runs/refine_pretrain/checkpoints/last.ckpt: start from pre-trained weights
+crop_pad: ${data.refine_crop_pad}
+crop_box: ${data.refine_crop_box}   # pose | observed: how make_refiner crops (as the data did)

@@ -86,6 +86,8 @@ class PoseDataModule(pl.LightningDataModule):
         augment_params: keyword arguments of :class:`~kspecpose.data.augment.PhotometricAugment`.
         n_viewpoints, n_inplane: rough-stage bins.
         rough_crop_pad, refine_crop_pad: crop paddings; jitter_shift, jitter_scale: rough box jitter.
+        refine_crop_box: the refiner's crop, ``'pose'`` (around the start alone) or ``'observed'`` (grown to take in
+            the part's jittered visible box; :class:`~kspecpose.data.RefinePoseDataset`).
         init_mixture: weights of the refiner's training starts (``paper``, ``measured``, ``small`` and the
             ``small_*`` sigmas of :class:`~kspecpose.data.init_poses.InitMixture`); ``None`` = the paper's noise
             alone. Validation and test always use the paper's noise, so their figures stay comparable.
@@ -142,6 +144,7 @@ class PoseDataModule(pl.LightningDataModule):
         n_inplane: int = 60,
         rough_crop_pad: float = 1.2,
         refine_crop_pad: float = 1.5,
+        refine_crop_box: str = "pose",
         jitter_shift: float = 0.1,
         jitter_scale: float = 0.15,
         init_mixture: Mapping[str, float] | None = None,
@@ -183,6 +186,7 @@ class PoseDataModule(pl.LightningDataModule):
         self.augment_params = dict(augment_params or {})
         self.bins = (int(n_viewpoints), int(n_inplane))
         self.rough_crop_pad, self.refine_crop_pad = float(rough_crop_pad), float(refine_crop_pad)
+        self.refine_crop_box = str(refine_crop_box)
         self.jitter = (float(jitter_shift), float(jitter_scale))
         self.init_mixture = InitMixture(**dict(init_mixture)) if init_mixture else None
         self.init_errors = load_init_errors(init_errors) if init_errors else None
@@ -247,6 +251,7 @@ class PoseDataModule(pl.LightningDataModule):
             self.models,
             crop_size=self.crop_size,
             crop_pad=self.refine_crop_pad,
+            crop_box=self.refine_crop_box,
             min_visib_fract=self.min_visib_fract,
             augment=aug,
             seed=seed,

@@ -25,14 +25,16 @@ from torch.utils.data import Dataset
 from kspecpose.data.bop import SceneImage
 from kspecpose.data.init_poses import INIT_KINDS, InitMixture, PoseErrorSamples
 from kspecpose.geometry import (
+    CROP_BOXES,
     ViewpointBins,
     canonical_pose,
     crop_and_resize,
-    crop_box_from_pose,
     crop_intrinsics,
     project_points,
+    refine_crop_box,
     square_box,
 )
+
 
 T = TypeVar("T")
 
@@ -107,7 +109,7 @@ class RefineBatch(_BatchOps):
     """Refinement batch; the crop is taken around the *initial* pose. B = batch size, S = crop size.
 
     Attributes:
-        image: (B, 3, S, S) RGB crop around ``crop_box_from_pose(t_init, K, diameter, pad)``.
+        image: (B, 3, S, S) RGB crop, box ``refine_crop_box(t_init, K, diameter, pad[, observed])``.
         K_crop: (B, 3, 3); box: (B, 4); K: (B, 3, 3).
         R_init, t_init: (B, 3, 3), (B, 3) noisy initial pose (mm).
         R, t: ground truth.
@@ -211,21 +213,32 @@ def perturb_pose(
 
 
 def jitter_box(box: torch.Tensor, rng: np.random.Generator, shift: float = 0.1, scale: float = 0.15) -> torch.Tensor:
-    """Move a square box's centre by up to ``shift * side`` and scale its side by ``1 +- scale`` (uniform).
+    """Move a box's centre by up to ``shift`` times its longer side and scale it by ``1 +- scale`` (uniform).
+
+    The aspect ratio is kept, so a square box stays square.
 
     Args:
-        box: (B, 4) square boxes.
+        box: (B, 4) boxes.
 
     Returns:
-        (B, 4) square boxes.
+        (B, 4) boxes.
     """
     b = box.shape[0]
     c = 0.5 * (box[:, :2] + box[:, 2:])
-    side = (box[:, 2:] - box[:, :2]).amax(dim=1, keepdim=True)
+    wh = box[:, 2:] - box[:, :2]
+    side = wh.amax(dim=1, keepdim=True)
     dc = torch.from_numpy(rng.uniform(-shift, shift, size=(b, 2))).to(box) * side
-    s = side * torch.from_numpy(rng.uniform(1.0 - scale, 1.0 + scale, size=(b, 1))).to(box)
+    s = wh * torch.from_numpy(rng.uniform(1.0 - scale, 1.0 + scale, size=(b, 1))).to(box)
     c = c + dc
     return torch.cat([c - 0.5 * s, c + 0.5 * s], dim=1)
+
+
+def mask_box(mask: torch.Tensor) -> torch.Tensor | None:
+    """The ``(1, 4)`` box hugging a ``(H, W)`` mask's pixels (pixel centres at integers), or ``None`` for an empty mask."""
+    ys, xs = torch.nonzero(mask, as_tuple=True)
+    if xs.numel() == 0:
+        return None
+    return torch.tensor([[xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5]], dtype=torch.float32)
 
 
 def _index_instances(source: Dataset, min_visib_fract: float, obj_ids: set[int]) -> list[tuple[int, int]] | None:
@@ -435,7 +448,7 @@ class RefinePoseDataset(_StageDataset):
     """Crops around a noisy initial pose, with edges and mask rendered there and flow to the GT pose.
 
     The initial pose follows :func:`perturb_pose` (the paper's ablation protocol by
-    default); the crop is ``crop_box_from_pose(t_init, K, diameter, crop_pad)``; the
+    default); the crop is ``refine_crop_box(t_init, K, diameter, crop_pad)`` (see ``crop_box``); the
     :class:`~kspecpose.render.Renderer` draws the object at the initial and GT poses
     in the crop (``K_crop``, ``S x S``); flow is
     :func:`~kspecpose.render.optical_flow` from the initial render to the GT pose,
@@ -457,6 +470,9 @@ class RefinePoseDataset(_StageDataset):
         init_mixture: where each start comes from (:class:`~kspecpose.data.init_poses.InitMixture`);
             ``None`` is the paper's noise alone (the sigmas above).
         init_errors: the measured errors that ``init_mixture.measured`` draws from.
+        crop_box: ``'pose'``: the crop is ``crop_box_from_pose(t_init, ...)`` alone; ``'observed'``:
+            :func:`~kspecpose.geometry.refine_crop_box` with the visible mask's box jittered like a detector's
+            (``box_shift``, ``box_scale``, as :func:`jitter_box`), so the part is in its crop however far the start is.
     """
 
     def __init__(
@@ -478,8 +494,12 @@ class RefinePoseDataset(_StageDataset):
         sharp_angle_deg: float = 40.0,
         init_mixture: InitMixture | None = None,
         init_errors: PoseErrorSamples | None = None,
+        crop_box: str = "pose",
+        box_shift: float = 0.05,
+        box_scale: float = 0.1,
     ) -> None:
         KORNIA_CHECK(crop_size >= 8, f"crop_size must be >= 8, got {crop_size}")
+        KORNIA_CHECK(crop_box in CROP_BOXES, f"RefinePoseDataset: crop_box must be one of {CROP_BOXES}, got {crop_box!r}")
         KORNIA_CHECK(
             init_mixture is None or init_mixture.measured == 0 or init_errors is not None,
             "RefinePoseDataset: init_mixture.measured > 0 needs init_errors (measured PoseErrorSamples)",
@@ -489,6 +509,8 @@ class RefinePoseDataset(_StageDataset):
         super().__init__(source, models, min_visib_fract, seed, augment)
         self.crop_size = int(crop_size)
         self.crop_pad = float(crop_pad)
+        self.crop_box = crop_box
+        self.box_jitter = (float(box_shift), float(box_scale))
         self.noise = {
             "rot_sigma": float(rot_sigma),
             "xy_sigma": float(xy_sigma),
@@ -559,7 +581,13 @@ class RefinePoseDataset(_StageDataset):
         K = scene.K[None].float()
         R, t = scene.R[g : g + 1].float(), scene.t[g : g + 1].float()
         R0, t0 = self._initial_pose(R, t, rng)
-        box = crop_box_from_pose(t0, K, float(model.diameter), pad=self.crop_pad)
+        observed = None
+        if self.crop_box == "observed":
+            seen = mask_box(mask_visib)
+            # Drawn even for an empty mask, so that one sample's draws never depend on another's pixels.
+            jitter = np.random.default_rng(int(rng.integers(2**63)))
+            observed = None if seen is None else jitter_box(seen, jitter, *self.box_jitter)
+        box = refine_crop_box(t0, K, float(model.diameter), pad=self.crop_pad, observed=observed)
         K_crop = crop_intrinsics(K, box, self.crop_size)
         image = self._augment(crop_and_resize(scene.image[None].float(), box, self.crop_size), index)
         mvis = crop_and_resize(mask_visib[None, None].float(), box, self.crop_size)
@@ -593,6 +621,7 @@ __all__ = [
     "RoughBatch",
     "RoughPoseDataset",
     "jitter_box",
+    "mask_box",
     "perturb_pose",
     "sample_rng",
 ]

@@ -273,7 +273,12 @@ def evaluate_noisy_init(
         B = len(keep)
         start = time.perf_counter()
         images, K, ids = scene.image[None].expand(B, -1, -1, -1), scene.K[None].expand(B, 3, 3), scene.obj_ids[keep]
-        res = refine(images, K, ids, R0, t0)
+        if getattr(refine, "crop_box", "pose") == "observed":
+            # Such a refiner was trained on crops that take in the part's box: here the GT visible box stands in
+            # for the detector's, as the paper crops by the detection.
+            res = refine(images, K, ids, R0, t0, boxes=scene.bbox_visib[keep].float())
+        else:
+            res = refine(images, K, ids, R0, t0)
         R_iters, t_iters = res.R_iters, res.t_iters
         if verifier is not None:
             R_iters, t_iters = _guarded(verifier, images, K, scene.bbox_visib[keep], ids, R_iters, t_iters)

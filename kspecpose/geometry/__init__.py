@@ -18,12 +18,14 @@ Convention (used everywhere in kspecpose, written down once here):
 
 from kspecpose.geometry.camera import project_points, transform_points
 from kspecpose.geometry.crops import (
+    CROP_BOXES,
     bop_bbox_to_box,
     box_to_bop_bbox,
     crop_and_resize,
     crop_box_from_pose,
     crop_intrinsics,
     projected_box,
+    refine_crop_box,
     square_box,
     translation_from_box,
 )
@@ -36,6 +38,7 @@ from kspecpose.geometry.symmetry import (
 from kspecpose.geometry.viewpoints import ViewpointBins, fibonacci_sphere
 
 __all__ = [
+    "CROP_BOXES",
     "ViewpointBins",
     "apply_pose_delta",
     "bop_bbox_to_box",
@@ -49,6 +52,7 @@ __all__ = [
     "pose_delta",
     "project_points",
     "projected_box",
+    "refine_crop_box",
     "square_box",
     "symmetry_transforms",
     "transform_points",

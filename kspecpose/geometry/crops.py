@@ -97,6 +97,57 @@ def crop_box_from_pose(t: torch.Tensor, K: torch.Tensor, diameter: torch.Tensor 
     return torch.cat([c - 0.5 * side, c + 0.5 * side], dim=1)
 
 
+CROP_BOXES = ("pose", "observed")
+"""The refiner's crop kinds: around the pose alone, or grown to take in an observed box (:func:`refine_crop_box`)."""
+
+
+def refine_crop_box(
+    t: torch.Tensor,
+    K: torch.Tensor,
+    diameter: torch.Tensor | float,
+    pad: float = 1.5,
+    observed: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The refiner's crop: the pose's diameter box grown to take in where the part was seen (DeepIM's zoom).
+
+    Without ``observed`` it is :func:`crop_box_from_pose` (``pad`` times the projected diameter around the projected
+    centre). With it, the square box of ``pad`` times the longer side of the union of the pose's diameter box
+    (``pad = 1``) and the observed box, centred on that union: the part is in its crop however far the pose is off,
+    and where the observed box lies inside the pose's diameter box the crop is the same as without it.
+
+    Convention:
+        Boxes ``(x1, y1, x2, y2)`` in continuous pixels of the image ``K`` describes; ``observed`` is where the part
+        is seen (a detector's box, or the GT visible box in training).
+
+    Args:
+        t: (B, 3) object-to-camera translation of the current pose, mm.
+        K: (B, 3, 3) intrinsics.
+        diameter: scalar or (B,) model diameters, mm.
+        pad: padding factor.
+        observed: optional (B, 4) boxes of the part in the image.
+
+    Returns:
+        (B, 4) square boxes.
+
+    Example:
+        >>> K = torch.tensor([[[500., 0., 320.], [0., 500., 240.], [0., 0., 1.]]])
+        >>> t = torch.tensor([[0., 0., 500.]])
+        >>> torch.allclose(refine_crop_box(t, K, 100.0, 1.5), crop_box_from_pose(t, K, 100.0, 1.5))
+        True
+        >>> box = refine_crop_box(t, K, 100.0, 1.0, observed=torch.tensor([[330., 230., 410., 250.]]))
+        >>> torch.allclose(box, torch.tensor([[270., 170., 410., 310.]]), atol=1e-4)
+        True
+    """
+    pose_box = crop_box_from_pose(t, K, diameter, pad=1.0 if observed is not None else pad)
+    if observed is None:
+        return pose_box
+    check_boxes(observed, "refine_crop_box: observed")
+    KORNIA_CHECK(observed.shape[0] == t.shape[0], f"refine_crop_box: {observed.shape[0]} observed boxes for {t.shape[0]} poses")
+    obs = observed.to(pose_box)
+    union = torch.cat([torch.minimum(pose_box[:, :2], obs[:, :2]), torch.maximum(pose_box[:, 2:], obs[:, 2:])], dim=1)
+    return square_box(union, pad)
+
+
 def projected_box(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Tight box of a model's projection at a pose: the box of its projected points (vertices give the exact one).
 

@@ -23,6 +23,7 @@ from kornia.core.check import KORNIA_CHECK
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
+from kspecpose.geometry import CROP_BOXES
 from kspecpose.lit.batch_fields import batch_field
 from kspecpose.lit.checkpoint_objects import object_set_or_none, save_object_set, verify_object_set
 from kspecpose.lit.object_tensors import ObjectTensors, as_object_models, symmetric_rotation_error_deg
@@ -130,8 +131,9 @@ class RefinerModule(pl.LightningModule):
         scheduler_interval: ``'epoch'`` or ``'step'``; scheduler_monitor: metric for ``ReduceLROnPlateau``.
         net_config: the net's constructor arguments (filled in from ``net``, saved in checkpoints).
         init_checkpoint: a checkpoint (e.g. ``refine_pretrain``'s) whose ``net.*`` weights start this run.
-        crop_size, crop_pad: the crops the data were made with (side ``S`` and the box padding around the
-            projected diameter), for :meth:`make_refiner`; training and validation take ``S`` from the batches.
+        crop_size, crop_pad, crop_box: the crops the data were made with (side ``S``, the box padding around the
+            projected diameter, and ``'pose'`` or ``'observed'``: :func:`~kspecpose.geometry.refine_crop_box`), for
+            :meth:`make_refiner`; training and validation take their crops from the batches.
 
     Metrics (``{split}`` is ``val`` or ``test``; ``it{k}`` is after ``k`` iterations, ``it0`` the initial pose):
         ``{split}/add_0.1d``, ``{split}/add_s_0.01d``, ``{split}/rot_err_deg``, ``{split}/trans_err_mm`` after the
@@ -180,8 +182,10 @@ class RefinerModule(pl.LightningModule):
         init_checkpoint: str | None = None,
         crop_size: int = 240,
         crop_pad: float = 1.5,
+        crop_box: str = "pose",
     ) -> None:
         super().__init__()
+        KORNIA_CHECK(crop_box in CROP_BOXES, f"RefinerModule: crop_box must be one of {CROP_BOXES}, got {crop_box!r}")
         KORNIA_CHECK(int(phase) in (1, 2), f"RefinerModule: phase must be 1 or 2, got {phase}")
         KORNIA_CHECK(int(n_iter_train) >= 1 and int(n_iter_test) >= 1, "RefinerModule: n_iter_train and n_iter_test must be >= 1")
         KORNIA_CHECK(scheduler_interval in ("epoch", "step"), f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
@@ -285,6 +289,7 @@ class RefinerModule(pl.LightningModule):
                 n_iter=hp.n_iter_test,
                 crop_size=crop_size,
                 pad=float(hp.crop_pad),
+                crop_box=str(hp.get("crop_box", "pose")),
                 render_backend=hp.render_backend,
                 edge_width=hp.edge_width,
                 sharp_angle_deg=hp.sharp_angle_deg,
@@ -322,6 +327,7 @@ class RefinerModule(pl.LightningModule):
             n_iter=hp.n_iter_test if n_iter is None else int(n_iter),
             crop_size=int(hp.crop_size if crop_size is None else crop_size),
             pad=float(hp.crop_pad),
+            crop_box=str(hp.get("crop_box", "pose")),
             renderer=renderer,
             render_backend=render_backend or hp.render_backend,
             edge_width=hp.edge_width,

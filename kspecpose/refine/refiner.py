@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
-from kspecpose.geometry import crop_and_resize, crop_box_from_pose, crop_intrinsics
+from kspecpose.geometry import CROP_BOXES, crop_and_resize, crop_intrinsics, refine_crop_box
 from kspecpose.geometry.camera import check_intrinsics, check_pose
 
 
@@ -156,10 +156,12 @@ class Refiner:
             image, given in full-image refinement), run once on the last crop; its pose is
             appended as one more entry of ``R_iters`` / ``t_iters``.
         keep_outputs: keep each iteration's :class:`~kspecpose.models.RefineOutput`.
+        crop_box: ``'pose'`` (the crop around the current pose alone) or ``'observed'`` (grown to take in the box
+            the part was seen in, where :meth:`__call__` is given ``boxes``): as the net's training data were cut.
 
     Convention:
         Poses are object-to-camera, mm; ``K`` is the full image's intrinsics. The crops and their
-        ``K_crop`` follow :func:`~kspecpose.geometry.crop_box_from_pose`,
+        ``K_crop`` follow :func:`~kspecpose.geometry.refine_crop_box`,
         :func:`~kspecpose.geometry.crop_and_resize` and :func:`~kspecpose.geometry.crop_intrinsics`.
 
     Example:
@@ -187,8 +189,10 @@ class Refiner:
         sharp_angle_deg: float = 40.0,
         post: Any | None = None,
         keep_outputs: bool = False,
+        crop_box: str = "pose",
     ) -> None:
         KORNIA_CHECK(int(n_iter) >= 0, f"Refiner: n_iter must be >= 0, got {n_iter}")
+        KORNIA_CHECK(crop_box in CROP_BOXES, f"Refiner: crop_box must be one of {CROP_BOXES}, got {crop_box!r}")
         KORNIA_CHECK(int(crop_size) >= 8, f"Refiner: crop_size must be >= 8, got {crop_size}")
         KORNIA_CHECK(float(pad) > 0, f"Refiner: pad must be > 0, got {pad}")
         self.net = net
@@ -199,6 +203,7 @@ class Refiner:
         self.renderer = LazyRenderer(self.crop_size, self.crop_size, render_backend, edge_width, sharp_angle_deg, renderer)
         self.post = post
         self.keep_outputs = bool(keep_outputs)
+        self.crop_box = crop_box
 
     def render(self, obj_ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K_crop: torch.Tensor):
         """Render edges, mask and depth at ``(R, t)`` in the crop camera ``K_crop`` (S x S)."""
@@ -286,6 +291,7 @@ class Refiner:
         R: torch.Tensor,
         t: torch.Tensor,
         n_iter: int | None = None,
+        boxes: torch.Tensor | None = None,
     ) -> RefinerResult:
         """Refine poses in full images, re-cropping around the current pose every iteration.
 
@@ -295,6 +301,8 @@ class Refiner:
             obj_ids: (B,) object ids (or one id for all).
             R: (B, 3, 3), t: (B, 3) initial poses, mm.
             n_iter: iterations (default ``self.n_iter``).
+            boxes: optional (B, 4) boxes the parts were detected in; with ``crop_box='observed'`` every crop takes
+                them in (a ``'pose'`` refiner crops around the pose alone and ignores them).
 
         Returns:
             :class:`RefinerResult` with the crop box of each iteration.
@@ -307,21 +315,26 @@ class Refiner:
         image, K, R, t = image.float(), K.float(), R.float(), t.float()
         diam = model_diameters(self.models, ids, t)
         n = self.n_iter if n_iter is None else int(n_iter)
-        Rs, ts, boxes, outs = [R], [t], [], []
+        observed = None
+        if boxes is not None:
+            KORNIA_CHECK_SHAPE(boxes, ["B", "4"])
+            KORNIA_CHECK(boxes.shape[0] == B, f"Refiner: {boxes.shape[0]} boxes for {B} poses")
+            observed = boxes.to(t) if self.crop_box == "observed" else None
+        Rs, ts, crop_boxes, outs = [R], [t], [], []
         crop = K_crop = None
         for _ in range(n):
-            box = crop_box_from_pose(t, K, diam, self.pad)
+            box = refine_crop_box(t, K, diam, self.pad, observed)
             crop = crop_and_resize(image, box, self.crop_size)
             K_crop = crop_intrinsics(K, box, self.crop_size)
             r = self.render(ids, R, t, K_crop)
             out, R, t = self.step(crop, K_crop, R, t, r.edges, r.mask)
             Rs.append(R)
             ts.append(t)
-            boxes.append(box)
+            crop_boxes.append(box)
             if self.keep_outputs:
                 outs.append(out)
         if self.post is not None:
-            box = crop_box_from_pose(t, K, diam, self.pad)
+            box = refine_crop_box(t, K, diam, self.pad, observed)
             crop = crop_and_resize(image, box, self.crop_size)
             K_crop = crop_intrinsics(K, box, self.crop_size)
             valid = crop_and_resize(torch.ones_like(image[:, :1]), box, self.crop_size)
@@ -335,5 +348,5 @@ class Refiner:
             R_iters=torch.stack(Rs),
             t_iters=torch.stack(ts),
             outputs=outs,
-            boxes=torch.stack(boxes) if boxes else None,
+            boxes=torch.stack(crop_boxes) if crop_boxes else None,
         )
