@@ -120,3 +120,24 @@ def test_continuous_symmetry_step_is_bop_toolkits():
     K = torch.tensor([[500.0, 0.0, 48.0], [0.0, 500.0, 36.0], [0.0, 0.0, 1.0]])
     e = instance_errors(cyl, Rz[None, None], t[None], torch.eye(3)[None], t, K, points=cyl.sample_points(300))
     assert float(e.mssd[0, 0]) <= 0.01 * cyl.diameter
+
+
+def test_noisy_init_gives_an_observed_crop_refiner_the_visible_boxes(split):
+    """A refiner trained on crops that take in the part's box gets the GT visible boxes, as a detection stands in."""
+    from kspecpose.refine import RefinerResult
+
+    ds = BopDataset(split, "train")
+    seen = []
+
+    class Observed:
+        crop_box = "observed"
+
+        def __call__(self, image, K, ids, R, t, boxes=None):
+            seen.append(boxes)
+            return RefinerResult(R=R, t=t, R_iters=R[None], t_iters=t[None])
+
+    evaluate_noisy_init(Observed(), ds, ds.models, max_images=1, num_points=50, progress=False)
+    scene = ds[0]
+    keep = [g for g in range(scene.num_instances) if float(scene.visib_fract[g]) >= 0.3]
+    assert len(seen) == 1 and seen[0] is not None
+    torch.testing.assert_close(seen[0], scene.bbox_visib[keep].float())

@@ -78,6 +78,27 @@ def test_external_boxes_replace_the_detector(estimator):
         estimator.estimate(_image(), K, boxes=boxes, obj_ids=[2, 9])
 
 
+def test_observed_crop_refiner_gets_the_boxes(models, estimator):
+    # A refiner trained on crops that take in the part's box is given the boxes the poses were found in.
+    seen = Refiner(RefineNet(width=0.125, pose_hidden=32).eval(), models, n_iter=1, crop_size=64, crop_box="observed")
+    calls = []
+    inner = seen.__call__
+
+    class Spy:
+        crop_box = "observed"
+        n_iter = 1
+
+        def __call__(self, *args, boxes=None, **kw):
+            calls.append(boxes)
+            return inner(*args, boxes=boxes, **kw)
+
+    boxes = torch.tensor([[30.0, 20.0, 90.0, 80.0]])
+    est = PoseEstimator(models, rough=estimator.rough, refiner=Spy(), device="cpu")
+    out = est.estimate(_image(), K, boxes=boxes, obj_ids=[2])
+    assert len(out) == 1 and len(calls) == 1
+    torch.testing.assert_close(calls[0], boxes)
+
+
 def test_no_detection_gives_empty_list(models, estimator):
     empty = FixedDetector(torch.zeros(0, 4), torch.zeros(0), torch.zeros(0, dtype=torch.long))
     est = PoseEstimator(models, detector=empty, rough=estimator.rough, refiner=estimator.refiner, device="cpu")

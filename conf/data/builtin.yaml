@@ -41,10 +41,11 @@ n_viewpoints: 64
 n_inplane: 60
 rough_crop_pad: 1.2
 refine_crop_pad: 1.5
-# The refiner's crop: pose (refine_crop_pad times the projected diameter around the start alone) or observed (grown to
-# take in the part's visible box, jittered like a detector's in training and the detector's box at test, as DeepIM's
-# zoom does), so that a start far off still has its part in the crop.
-refine_crop_box: pose
+# The refiner's crop: observed (refine_crop_pad times the union of the start's diameter box and the part's visible box,
+# jittered like a detector's in training, the detector's box at test: the paper crops by the detection, DeepIM zooms on
+# the rendered and observed object) or pose (around the start alone, as until 2026-12-20). Observed crops lifted the
+# mask IoU on the test crops from 0.74 to 0.82 at cpu_quick sizes (docs/accuracy.md, "Session 14").
+refine_crop_box: observed
 jitter_shift: 0.1
 jitter_scale: 0.15
 render_backend: gl
