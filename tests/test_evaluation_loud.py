@@ -141,3 +141,19 @@ def test_noisy_init_gives_an_observed_crop_refiner_the_visible_boxes(split):
     keep = [g for g in range(scene.num_instances) if float(scene.visib_fract[g]) >= 0.3]
     assert len(seen) == 1 and seen[0] is not None
     torch.testing.assert_close(seen[0], scene.bbox_visib[keep].float())
+
+
+def test_observed_boxes_of_an_invisible_instance_fall_back_to_the_start(split):
+    """BOP writes an invisible instance's visible box as -1s: its crop is then the start's own, not an error."""
+    from kspecpose.evaluation.runner import _observed_boxes
+    from kspecpose.geometry import crop_box_from_pose
+
+    ds = BopDataset(split, "train")
+    scene = ds[0]
+    keep = list(range(scene.num_instances))
+    scene.bbox_visib = scene.bbox_visib.clone()
+    scene.bbox_visib[0] = torch.tensor([-1.5, -1.5, -1.5, -1.5])  # degenerate, as for an invisible instance
+    boxes = _observed_boxes(scene, keep, scene.t[keep].float(), ds.models)
+    d0 = float(ds.models[int(scene.obj_ids[0])].diameter)
+    torch.testing.assert_close(boxes[0:1], crop_box_from_pose(scene.t[:1].float(), scene.K[None].float(), d0, pad=1.0))
+    torch.testing.assert_close(boxes[1:], scene.bbox_visib[1:].float())

@@ -212,6 +212,20 @@ def _box_side(scene: Any, g: int) -> torch.Tensor:
     return (b[2:] - b[:2]).amax().reshape(1)
 
 
+def _observed_boxes(scene: Any, keep: list[int], t0: torch.Tensor, models: Mapping[int, Any]) -> torch.Tensor:
+    """The GT visible boxes of the scored instances; an instance with no visible pixel (BOP writes its box as -1s)
+    has no observed box, so it gets its start's own diameter box, and its crop is the start's."""
+    from kspecpose.geometry import crop_box_from_pose
+
+    boxes = scene.bbox_visib[keep].float().clone()
+    bad = ~((boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1]) & torch.isfinite(boxes).all(dim=1))
+    if bool(bad.any()):
+        diam = torch.tensor([float(models[int(scene.obj_ids[g])].diameter) for g in keep])
+        own = crop_box_from_pose(t0.float(), scene.K[None].float().expand(len(keep), 3, 3), diam, pad=1.0)
+        boxes[bad] = own[bad]
+    return boxes
+
+
 def evaluate_noisy_init(
     refine: Callable[..., Any],
     dataset: Any,
@@ -276,7 +290,7 @@ def evaluate_noisy_init(
         if getattr(refine, "crop_box", "pose") == "observed":
             # Such a refiner was trained on crops that take in the part's box: here the GT visible box stands in
             # for the detector's, as the paper crops by the detection.
-            res = refine(images, K, ids, R0, t0, boxes=scene.bbox_visib[keep].float())
+            res = refine(images, K, ids, R0, t0, boxes=_observed_boxes(scene, keep, t0, models))
         else:
             res = refine(images, K, ids, R0, t0)
         R_iters, t_iters = res.R_iters, res.t_iters
