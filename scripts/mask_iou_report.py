@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> None:
     models = BopDataset(a.data_root, a.split).models
     module = RefinerModule.load_from_checkpoint(a.checkpoint, map_location="cpu", objects=models)
     hp = module.hparams
-    crop_box = a.crop_box or str(hp.get("crop_box", "pose"))
+    crop_box = a.crop_box or hp.crop_box
     b = crops(a.data_root, a.split, models, a.crops, int(hp.crop_size), float(hp.crop_pad), a.seed, a.render_backend, crop_box)
     net = module.net.eval()
     if not net.use_mask:

@@ -38,8 +38,9 @@ def mask_iou_on_split(module, masked, models, n: int, crop_size: int, crop_pad: 
     from kspecpose.losses import mask_iou
     from kspecpose.models.refine_net import RefineNet
 
-    crop_box = str(module.hparams.get("crop_box", "pose"))
-    ds = RefinePoseDataset(masked, models, crop_size=crop_size, crop_pad=crop_pad, seed=12345, render_backend=render_backend, crop_box=crop_box)
+    ds = RefinePoseDataset(
+        masked, models, crop_size=crop_size, crop_pad=crop_pad, seed=12345, render_backend=render_backend, crop_box=module.hparams.crop_box
+    )
     ious = []
     module.net.eval()
     with torch.no_grad():

@@ -22,11 +22,12 @@ from kornia.core.check import KORNIA_CHECK
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch.utils.data import Dataset
 
-from kspecpose.data.bop import SceneImage
+from kspecpose.data.bop import SceneImage, mask_bbox_xywh
 from kspecpose.data.init_poses import INIT_KINDS, InitMixture, PoseErrorSamples
 from kspecpose.geometry import (
     CROP_BOXES,
     ViewpointBins,
+    bop_bbox_to_box,
     canonical_pose,
     crop_and_resize,
     crop_intrinsics,
@@ -34,7 +35,6 @@ from kspecpose.geometry import (
     refine_crop_box,
     square_box,
 )
-
 
 T = TypeVar("T")
 
@@ -231,14 +231,6 @@ def jitter_box(box: torch.Tensor, rng: np.random.Generator, shift: float = 0.1, 
     s = wh * torch.from_numpy(rng.uniform(1.0 - scale, 1.0 + scale, size=(b, 1))).to(box)
     c = c + dc
     return torch.cat([c - 0.5 * s, c + 0.5 * s], dim=1)
-
-
-def mask_box(mask: torch.Tensor) -> torch.Tensor | None:
-    """The ``(1, 4)`` box hugging a ``(H, W)`` mask's pixels (pixel centres at integers), or ``None`` for an empty mask."""
-    ys, xs = torch.nonzero(mask, as_tuple=True)
-    if xs.numel() == 0:
-        return None
-    return torch.tensor([[xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5]], dtype=torch.float32)
 
 
 def _index_instances(source: Dataset, min_visib_fract: float, obj_ids: set[int]) -> list[tuple[int, int]] | None:
@@ -583,10 +575,11 @@ class RefinePoseDataset(_StageDataset):
         R0, t0 = self._initial_pose(R, t, rng)
         observed = None
         if self.crop_box == "observed":
-            seen = mask_box(mask_visib)
+            seen = mask_bbox_xywh(mask_visib.numpy())
             # Drawn even for an empty mask, so that one sample's draws never depend on another's pixels.
             jitter = np.random.default_rng(int(rng.integers(2**63)))
-            observed = None if seen is None else jitter_box(seen, jitter, *self.box_jitter)
+            if seen[2] >= 0:  # [-1] * 4 for an empty mask: no observed box, the crop is the start's
+                observed = jitter_box(bop_bbox_to_box(torch.tensor([seen], dtype=torch.float32)), jitter, *self.box_jitter)
         box = refine_crop_box(t0, K, float(model.diameter), pad=self.crop_pad, observed=observed)
         K_crop = crop_intrinsics(K, box, self.crop_size)
         image = self._augment(crop_and_resize(scene.image[None].float(), box, self.crop_size), index)
@@ -621,7 +614,6 @@ __all__ = [
     "RoughBatch",
     "RoughPoseDataset",
     "jitter_box",
-    "mask_box",
     "perturb_pose",
     "sample_rng",
 ]
