@@ -85,13 +85,15 @@ def test_ablation_switches(models, batch):
         no_mask.set_phase(1)
 
 
-@pytest.mark.parametrize("loss", ["cosine", "l1"])
-def test_pose_head_learns_eight_crops(models, loss):
+@pytest.mark.parametrize(("loss", "n_iter_train"), [("cosine", 1), ("l1", 1), ("l1", 2)])
+def test_pose_head_learns_eight_crops(models, loss, n_iter_train):
     # Evidence that the pose branch learns at all: phase 2 alone on eight fixed crops must remove most of the
     # start's error after one iteration, measured in eval mode (the running BatchNorm statistics, as at test time).
+    # Two unrolled iterations are what stage=refine trains with; on batch statistics they fitted the crops in
+    # training mode and not in eval mode (docs/accuracy.md, "Batch statistics").
     torch.manual_seed(0)
     crops = make_refine_batch(models, 2, 8, seed=3)
-    module = RefinerModule(RefineNet(width=0.125, pose_hidden=64), objects=models, loss={"name": loss}, n_iter_train=1)
+    module = RefinerModule(RefineNet(width=0.125, pose_hidden=64), objects=models, loss={"name": loss}, n_iter_train=n_iter_train)
     module.set_phase(2)
     opt = torch.optim.Adam(module.net.parameters(), lr=1e-3)
 
@@ -113,6 +115,41 @@ def test_pose_head_learns_eight_crops(models, loss):
     _, t1, _, r1 = errors()
     assert t1 < 0.4 * t0, (t0, t1)
     assert r1 < 0.5 * r0, (r0, r1)
+
+
+def _batch_norms(module: RefinerModule) -> list[torch.nn.BatchNorm2d]:
+    return [m for m in module.net.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+
+
+def test_phase2_trains_on_phase1_batch_norm_statistics(models, batch):
+    module = _module(models, n_iter_train=2)
+    bns = _batch_norms(module)
+    assert bns and module.hparams.freeze_bn_in_phase2
+    module.train()
+    assert all(m.training for m in bns) and not module.batch_norm_frozen
+    module.compute_loss(batch)
+    after_phase1 = [m.running_mean.clone() for m in bns]
+    assert any(float(v.abs().max()) > 0 for v in after_phase1)  # phase 1 updates the statistics
+    module.set_phase(2)  # the gate's switch, mid-training
+    assert module.batch_norm_frozen and not any(m.training for m in bns) and module.net.fc_rot.training
+    res, _ = module.compute_loss(batch)
+    res.total.backward()
+    assert all(torch.equal(m.running_mean, v) for m, v in zip(bns, after_phase1))
+    assert bns[0].weight.grad is not None  # the affine parameters still train
+    module.eval()
+    module.train()  # what Lightning does after each validation
+    assert not any(m.training for m in bns) and module.net.fc_rot.training
+    # Training and test now normalise alike: the same batch gives the same first-iteration pose in both modes.
+    _, outs_train = module.compute_loss(batch)
+    module.eval()
+    res_eval, _ = module.refine_batch(batch, n_iter=1)
+    R_train, _ = outs_train[0].apply(batch.R_init, batch.t_init, batch.K_crop)
+    assert torch.allclose(R_train, res_eval.R_iters[1], atol=1e-5)
+
+    on_batches = _module(models, freeze_bn_in_phase2=False)
+    on_batches.set_phase(2)
+    on_batches.train()
+    assert all(m.training for m in _batch_norms(on_batches)) and not on_batches.batch_norm_frozen
 
 
 def test_needs_objects(batch):

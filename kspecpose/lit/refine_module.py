@@ -134,6 +134,12 @@ class RefinerModule(pl.LightningModule):
         crop_size, crop_pad, crop_box: the crops the data were made with (side ``S``, the box padding around the
             projected diameter, and ``'pose'`` or ``'observed'``: :func:`~kspecpose.geometry.refine_crop_box`), for
             :meth:`make_refiner`; training and validation take their crops from the batches.
+        freeze_bn_in_phase2: in phase 2 the net's batch-norm layers normalise with their running statistics (from
+            phase 1) in training too, and leave them unchanged. Phase 2 unrolls ``n_iter_train`` iterations whose
+            inputs differ in kind (a start far off, then one nearly aligned); on batch statistics each iteration is
+            normalised by its own batch, and the running statistics, a blend of both, then fit neither at test time.
+            Measured (docs/accuracy.md, "Batch statistics"): a net fitted to 16 crops to 1.5 deg and 2.7 mm on batch
+            statistics scored 5.8 deg and 32 mm on the same crops in eval mode. Frozen, training and test agree.
 
     Metrics (``{split}`` is ``val`` or ``test``; ``it{k}`` is after ``k`` iterations, ``it0`` the initial pose):
         ``{split}/add_0.1d``, ``{split}/add_s_0.01d``, ``{split}/rot_err_deg``, ``{split}/trans_err_mm`` after the
@@ -183,6 +189,7 @@ class RefinerModule(pl.LightningModule):
         crop_size: int = 240,
         crop_pad: float = 1.5,
         crop_box: str = "pose",
+        freeze_bn_in_phase2: bool = True,
     ) -> None:
         super().__init__()
         KORNIA_CHECK(crop_box in CROP_BOXES, f"RefinerModule: crop_box must be one of {CROP_BOXES}, got {crop_box!r}")
@@ -248,6 +255,21 @@ class RefinerModule(pl.LightningModule):
         if int(phase) == 1:
             KORNIA_CHECK(self.net.use_mask, "RefinerModule.set_phase(1): phase 1 needs the mask head")
         self.phase_state.fill_(int(phase))
+        self.train(self.training)
+
+    @property
+    def batch_norm_frozen(self) -> bool:
+        """Whether the net's batch-norm layers use (and keep) their running statistics in training now."""
+        return bool(self.hparams.get("freeze_bn_in_phase2", False)) and self.phase == 2
+
+    def train(self, mode: bool = True) -> RefinerModule:
+        # Lightning calls train() at every switch from validation back to training, so the frozen layers stay frozen.
+        super().train(mode)
+        if mode and self.batch_norm_frozen:
+            for m in self.net.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+        return self
 
     @property
     def pose_loss_name(self) -> str:
