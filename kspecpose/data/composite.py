@@ -29,8 +29,10 @@ import torch.nn.functional as F
 from kornia.core.check import KORNIA_CHECK
 from torch.utils.data import Dataset
 
+from kspecpose.data.bop import mask_bbox_xywh
 from kspecpose.data.samples import DetectionBatch, sample_rng
 from kspecpose.data.sprites import SpriteBank
+from kspecpose.geometry import bop_bbox_to_box
 
 AGNOSTIC_LABEL = 1  # the one foreground class ("part") of a class-agnostic detector
 
@@ -305,8 +307,7 @@ class CompositeDetectionDataset(Dataset):
             n_vis = int(vis.sum())
             if n_vis == 0 or n_vis / q.full_px < max(float(self.min_visib_fract), 1e-6):
                 continue
-            ys, xs = torch.nonzero(vis, as_tuple=True)
-            boxes.append([q.x0 + float(xs.min()) - 0.5, q.y0 + float(ys.min()) - 0.5, q.x0 + float(xs.max()) + 0.5, q.y0 + float(ys.max()) + 0.5])
+            boxes.append(bop_bbox_to_box(torch.tensor(mask_bbox_xywh(vis.numpy(), offset=(q.x0, q.y0)), dtype=torch.float32)).tolist())
             labels.append(AGNOSTIC_LABEL if self.class_agnostic else q.label)
         target = {"boxes": torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4), "labels": torch.tensor(labels, dtype=torch.long)}
         return DetectionBatch(images=[img], targets=[target])
