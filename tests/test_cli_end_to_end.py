@@ -292,6 +292,30 @@ def test_mask_iou_report_script(trained, tmp_path):
     assert "mean IoU" in r.stdout and "| the start's own IoU |" in r.stdout and pic.stat().st_size > 0
 
 
+def test_refine_overfit_plot_and_error_breakdown_scripts(trained, tmp_path):
+    data, ckpt, _ = trained
+    repo = Path(__file__).resolve().parents[1]
+    curve = tmp_path / "overfit.csv"
+    r = subprocess.run([sys.executable, "scripts/refine_overfit.py", "--data_root", str(data), "--split", "test", "--init",
+                        str(ckpt / "refine.ckpt"), "--n_train", "2", "--n_held", "2", "--batch", "2", "--steps", "2", "--every", "1",
+                        "--bn_batch_stats", "--out", str(curve)], capture_output=True, text=True, cwd=repo)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = _rows(curve)
+    assert [int(x["step"]) for x in rows] == [0, 1, 2]
+    # Step 0 is the untrained pose head: one iteration leaves every start where it was.
+    assert abs(float(rows[0]["train_rot1"]) - float(rows[0]["train_rot0"])) < 1e-3
+    assert all(float(x["held_trans1"]) >= 0.0 for x in rows)
+    pic = tmp_path / "overfit.png"
+    r = subprocess.run([sys.executable, "scripts/plot_overfit.py", "--out", str(pic), f"a={curve}"], capture_output=True, text=True, cwd=repo)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert pic.stat().st_size > 0
+    r = subprocess.run([sys.executable, "scripts/refine_error_breakdown.py", str(ckpt / "refine.ckpt"), "--data_root", str(data),
+                        "--split", "test", "--crops", "4", "--n_iter", "1"], capture_output=True, text=True, cwd=repo)
+    assert r.returncode == 0, r.stderr[-2000:]
+    table = [line for line in r.stdout.splitlines() if line.startswith("| 0 |") or line.startswith("| 1 |")]
+    assert len(table) == 2
+
+
 def test_plot_mask_iou_reads_a_run(tmp_path):
     """scripts/plot_mask_iou.py: IoU from the CSV log, minutes from the timed checkpoints' save times."""
     import os
