@@ -90,7 +90,7 @@ def test_pose_head_learns_eight_crops(models, loss, n_iter_train):
     # Evidence that the pose branch learns at all: phase 2 alone on eight fixed crops must remove most of the
     # start's error after one iteration, measured in eval mode (the running BatchNorm statistics, as at test time).
     # Two unrolled iterations are what stage=refine trains with; on batch statistics they fitted the crops in
-    # training mode and not in eval mode (docs/accuracy.md, "Batch statistics").
+    # training mode and not in eval mode (docs/accuracy.md, convergence study, "Session 15").
     torch.manual_seed(0)
     crops = make_refine_batch(models, 2, 8, seed=3)
     module = RefinerModule(RefineNet(width=0.125, pose_hidden=64), objects=models, loss={"name": loss}, n_iter_train=n_iter_train)

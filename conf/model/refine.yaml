@@ -40,5 +40,5 @@ crop_size: ${data.crop_size}       # for make_refiner (inference on full images)
 crop_pad: ${data.refine_crop_pad}
 crop_box: ${data.refine_crop_box}   # pose | observed: how make_refiner crops (as the data did)
 # Phase 2 normalises with phase 1's running batch-norm statistics in training too: its unrolled iterations' inputs
-# differ in kind, and batch statistics made training and test disagree (docs/accuracy.md, "Batch statistics").
+# differ in kind, and batch statistics made training and test disagree (docs/accuracy.md, convergence study, "Session 15").
 freeze_bn_in_phase2: true

@@ -138,8 +138,9 @@ class RefinerModule(pl.LightningModule):
             phase 1) in training too, and leave them unchanged. Phase 2 unrolls ``n_iter_train`` iterations whose
             inputs differ in kind (a start far off, then one nearly aligned); on batch statistics each iteration is
             normalised by its own batch, and the running statistics, a blend of both, then fit neither at test time.
-            Measured (docs/accuracy.md, "Batch statistics"): a net fitted to 16 crops to 1.5 deg and 2.7 mm on batch
-            statistics scored 5.8 deg and 32 mm on the same crops in eval mode. Frozen, training and test agree.
+            Measured (docs/accuracy.md, convergence study, "Session 15"): a net fitted to 16 crops to 1.5 deg and
+            2.7 mm on batch statistics scored 5.8 deg and 32 mm on the same crops in eval mode. Frozen, training and
+            test agree.
 
     Metrics (``{split}`` is ``val`` or ``test``; ``it{k}`` is after ``k`` iterations, ``it0`` the initial pose):
         ``{split}/add_0.1d``, ``{split}/add_s_0.01d``, ``{split}/rot_err_deg``, ``{split}/trans_err_mm`` after the
