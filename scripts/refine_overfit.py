@@ -41,15 +41,15 @@ def fixed_crops(data_root: str, split: str, models, n: int, offset: int, crop_si
 
 
 def errors(module, batch) -> dict[str, float]:
-    """Mean errors before and after one refiner iteration, and the share under ADD@0.1d."""
+    """Mean errors before and after one refiner iteration, and the share under ADD (the module's threshold, 0.1 d)."""
     res, _ = module.refine_batch(batch, n_iter=1)
     e0 = module.pose_errors(res.R_iters[0], res.t_iters[0], batch)
     e1 = module.pose_errors(res.R_iters[1], res.t_iters[1], batch)
-    d = batch.diameter.reshape(-1)
+    d = float(module.hparams.add_threshold) * batch.diameter.reshape(-1)
     return {
         "rot0": float(e0["rot_err_deg"].mean()), "rot1": float(e1["rot_err_deg"].mean()),
         "trans0": float(e0["trans_err_mm"].mean()), "trans1": float(e1["trans_err_mm"].mean()),
-        "add0": float((e0["add"] < 0.1 * d).float().mean()), "add1": float((e1["add"] < 0.1 * d).float().mean()),
+        "add0": float((e0["add"] < d).float().mean()), "add1": float((e1["add"] < d).float().mean()),
     }
 
 

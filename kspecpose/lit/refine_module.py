@@ -261,7 +261,7 @@ class RefinerModule(pl.LightningModule):
     @property
     def batch_norm_frozen(self) -> bool:
         """Whether the net's batch-norm layers use (and keep) their running statistics in training now."""
-        return bool(self.hparams.get("freeze_bn_in_phase2", False)) and self.phase == 2
+        return bool(self.hparams.freeze_bn_in_phase2) and self.phase == 2
 
     def train(self, mode: bool = True) -> RefinerModule:
         # Lightning calls train() at every switch from validation back to training, so the frozen layers stay frozen.
