@@ -14,6 +14,7 @@ import torch
 from kornia.core.check import KORNIA_CHECK
 
 from kspecpose.geometry import crop_and_resize, square_box
+from kspecpose.refine.refiner import refine_in_boxes
 
 log = logging.getLogger(__name__)
 
@@ -627,10 +628,7 @@ class PoseEstimator:
             start_ver = self.verifier(view, torch.arange(N), ids, R, t)
         R_in, t_in = R, t
         if self.refiner is not None:
-            if getattr(self.refiner, "crop_box", "pose") == "observed":  # trained on crops that take in the part's box
-                res = self.refiner(imgs, Kb, ids.to(R.device), R, t, boxes=b.to(R.device).float())
-            else:
-                res = self.refiner(imgs, Kb, ids.to(R.device), R, t)
+            res = refine_in_boxes(self.refiner, imgs, Kb, ids.to(R.device), R, t, b)
             R, t = res.R, res.t
             # The refiner's step 0 is the pose it was given, the last of the coarse stage's steps.
             R_iters = torch.cat([R_iters, res.R_iters[1:].to(R_iters)])

@@ -17,16 +17,6 @@ from pathlib import Path
 import torch
 
 
-def crops(data_root: str, split: str, models, n: int, crop_size: int, crop_pad: float, seed: int, backend: str, crop_box: str = "pose"):
-    """The first ``n`` refiner crops of the split from the paper's noise, as one RefineBatch."""
-    from kspecpose.data import BopDataset, RefineBatch, RefinePoseDataset
-
-    ds = RefinePoseDataset(
-        BopDataset(data_root, split), models, crop_size=crop_size, crop_pad=crop_pad, seed=seed, render_backend=backend, crop_box=crop_box
-    )
-    return RefineBatch.collate([ds[i] for i in range(min(n, len(ds)))])
-
-
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoint")
@@ -41,7 +31,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--crop_box", choices=["pose", "observed"], help="default: as the checkpoint was trained")
     a = ap.parse_args(argv)
 
-    from kspecpose.data import BopDataset
+    from refine_crops import checkpoint_crops
+
+    from kspecpose.data import BopDataset, RefineBatch
     from kspecpose.lit import RefinerModule
     from kspecpose.losses import mask_iou
     from kspecpose.models.refine_net import RefineNet
@@ -49,8 +41,8 @@ def main(argv: list[str] | None = None) -> None:
     models = BopDataset(a.data_root, a.split).models
     module = RefinerModule.load_from_checkpoint(a.checkpoint, map_location="cpu", objects=models)
     hp = module.hparams
-    crop_box = a.crop_box or hp.crop_box
-    b = crops(a.data_root, a.split, models, a.crops, int(hp.crop_size), float(hp.crop_pad), a.seed, a.render_backend, crop_box)
+    ds = checkpoint_crops(hp, a.data_root, a.split, models, seed=a.seed, render_backend=a.render_backend, crop_box=a.crop_box)
+    b = RefineBatch.collate([ds[i] for i in range(min(a.crops, len(ds)))])
     net = module.net.eval()
     if not net.use_mask:
         raise SystemExit(f"{a.checkpoint}: the refiner has no mask head")

@@ -5,9 +5,11 @@ Evaluates each checkpoint a timed training run saved (``python train.py stage=re
 
 - the paper's noisy-init protocol (GT + 0.3 rad, 10 mm, 80 mm noise; Table III's setting), and
 - the training-free path's poses (a ``kspecpose evaluate mode=template boxes=gt`` run's results_bop19.csv),
-  reporting before / after the refiner and after the verification guard;
+  or any other stage's (``--starts_name rough`` with a ``mode=rough`` run's results), reporting before / after
+  the refiner and after the verification guard;
 
-and the mask IoU of the segmentation head on the split's crops (paper noise). Writes
+and the mask IoU of the segmentation head on the split's crops (paper noise). ``--post edge_align`` runs
+EdgeAlignRefiner after the learned iterations (as ``mode=refine+edge_align`` and ``edge_align=true`` do). Writes
 ``convergence.csv`` (one row per checkpoint, start and object) and ``convergence.png``.
 
     python scripts/refine_convergence.py --run_dir runs/refine --data_root D --split test \\
@@ -32,15 +34,15 @@ def _minutes(run_dir: Path, ckpt: Path) -> float:
     return (ckpt.stat().st_mtime - min(p.stat().st_mtime for p in configs)) / 60.0
 
 
-def mask_iou_on_split(module, masked, models, n: int, crop_size: int, crop_pad: float, render_backend: str) -> float:
-    """Mean IoU of the mask head on ``n`` crops of the split (a BopDataset with masks), started from the paper's noise."""
-    from kspecpose.data import RefineBatch, RefinePoseDataset
+def mask_iou_on_split(module, data_root: str, split: str, models, n: int, render_backend: str) -> float:
+    """Mean IoU of the mask head on ``n`` crops of the split, started from the paper's noise."""
+    from refine_crops import checkpoint_crops
+
+    from kspecpose.data import RefineBatch
     from kspecpose.losses import mask_iou
     from kspecpose.models.refine_net import RefineNet
 
-    ds = RefinePoseDataset(
-        masked, models, crop_size=crop_size, crop_pad=crop_pad, seed=12345, render_backend=render_backend, crop_box=module.hparams.crop_box
-    )
+    ds = checkpoint_crops(module.hparams, data_root, split, models, seed=12345, render_backend=render_backend)
     ious = []
     module.net.eval()
     with torch.no_grad():
@@ -59,6 +61,7 @@ def main(argv: list[str] | None = None) -> None:
     from kspecpose.evaluation.runner import NoiseProtocol, evaluate_noisy_init
     from kspecpose.evaluation.starts import starts_from_results
     from kspecpose.lit import RefinerModule
+    from kspecpose.refine import EdgeAlignRefiner
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run_dir", required=True, help="the training run's output dir (holds .hydra/ and checkpoints/timed/)")
@@ -70,6 +73,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--max_images", type=int, default=None)
     ap.add_argument("--mask_crops", type=int, default=160)
     ap.add_argument("--render_backend", default="torch")
+    ap.add_argument("--starts_name", default="template", help="what --template_results holds, for the table (e.g. rough)")
+    ap.add_argument("--post", choices=["none", "edge_align"], default="none", help="a training-free step after the refiner")
     a = ap.parse_args(argv)
 
     run_dir = Path(a.run_dir)
@@ -77,7 +82,6 @@ def main(argv: list[str] | None = None) -> None:
     if not ckpts:
         raise SystemExit(f"{run_dir}/checkpoints/timed: no checkpoints (train with +callbacks=timed)")
     dataset = BopDataset(a.data_root, a.split)
-    masked = BopDataset(a.data_root, a.split, load_masks=True)
     models = dataset.models
     names = {k: m.name for k, m in models.items()}
     kw = dict(max_images=a.max_images, min_visib_fract=0.3, progress=False)
@@ -87,9 +91,9 @@ def main(argv: list[str] | None = None) -> None:
     for ckpt in sorted(ckpts, key=lambda p: p.stat().st_mtime):
         module = RefinerModule.load_from_checkpoint(str(ckpt), map_location="cpu", objects=models)
         minutes = _minutes(run_dir, ckpt)
-        refine = module.make_refiner(render_backend=a.render_backend) if module.phase == 2 else None
-        hp = module.hparams
-        iou = mask_iou_on_split(module, masked, models, a.mask_crops, int(hp.crop_size), float(hp.crop_pad), a.render_backend)
+        post = EdgeAlignRefiner(models) if a.post == "edge_align" else None
+        refine = module.make_refiner(render_backend=a.render_backend, post=post) if module.phase == 2 else None
+        iou = mask_iou_on_split(module, a.data_root, a.split, models, a.mask_crops, a.render_backend)
         base = {"checkpoint": ckpt.name, "minutes": round(minutes, 1), "phase": module.phase, "mask_iou": round(iou, 3)}
         print(f"{ckpt.name}: {minutes:.1f} min, phase {module.phase}, mask IoU {iou:.3f}", flush=True)
         if refine is None:
@@ -97,11 +101,12 @@ def main(argv: list[str] | None = None) -> None:
             continue
         runs = [("noisy_init", evaluate_noisy_init(refine, dataset, models, noise=NoiseProtocol(), **kw))]
         if template is not None:
-            runs.append(("template", evaluate_noisy_init(refine, dataset, models, starts=template[0], verifier=template[1], **kw)))
+            runs.append((a.starts_name, evaluate_noisy_init(refine, dataset, models, starts=template[0], verifier=template[1], **kw)))
         for start, tables in runs:
-            steps = {"before": 0, "after": refine.n_iter}
-            if start == "template":
-                steps["guarded"] = refine.n_iter + 1
+            last = refine.n_iter + (post is not None)  # the post-step's pose is one more step
+            steps = {"before": 0, "after": last}
+            if start != "noisy_init":
+                steps["guarded"] = last + 1
             for label, step in steps.items():
                 rep = build_report({k: e.at_step(step) for k, e in tables.items()}, names)
                 for r in rep.rows:

@@ -26,16 +26,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--render_backend", default="gl", help="as the training data were rendered (data.render_backend)")
     a = ap.parse_args(argv)
 
-    from kspecpose.data import BopDataset, RefineBatch, RefinePoseDataset
+    from refine_crops import checkpoint_crops
+
+    from kspecpose.data import BopDataset, RefineBatch
     from kspecpose.lit import RefinerModule
 
     models = BopDataset(a.data_root, a.split).models
     module = RefinerModule.load_from_checkpoint(a.checkpoint, map_location="cpu", objects=models).eval()
     hp = module.hparams
-    ds = RefinePoseDataset(
-        BopDataset(a.data_root, a.split, load_masks=True), models, crop_size=int(hp.crop_size), crop_pad=float(hp.crop_pad),
-        seed=a.seed, render_backend=a.render_backend, crop_box=hp.crop_box,
-    )
+    ds = checkpoint_crops(hp, a.data_root, a.split, models, seed=a.seed, render_backend=a.render_backend)
     batch = RefineBatch.collate([ds[i] for i in range(min(a.crops, len(ds)))])
     res, _ = module.refine_batch(batch, n_iter=a.n_iter)
     diam = batch.diameter.reshape(-1)

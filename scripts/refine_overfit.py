@@ -26,15 +26,13 @@ import numpy as np
 import torch
 
 
-def fixed_crops(data_root: str, split: str, models, n: int, offset: int, crop_size: int, crop_pad: float, crop_box: str,
-                seed: int, rot_sigma: float, xy_sigma: float, z_sigma: float, backend: str):
+def fixed_crops(hp, data_root: str, split: str, models, n: int, offset: int, seed: int, rot_sigma: float, xy_sigma: float,
+                z_sigma: float, backend: str):
     """``n`` refiner crops (one start each) from the split's samples ``offset ...``, as a list of RefineBatch."""
-    from kspecpose.data import BopDataset, RefinePoseDataset
+    from refine_crops import checkpoint_crops
 
-    ds = RefinePoseDataset(
-        BopDataset(data_root, split, load_masks=True), models, crop_size=crop_size, crop_pad=crop_pad, seed=seed,
-        render_backend=backend, crop_box=crop_box, rot_sigma=rot_sigma, xy_sigma=xy_sigma, z_sigma=z_sigma,
-    )
+    ds = checkpoint_crops(hp, data_root, split, models, seed=seed, render_backend=backend, rot_sigma=rot_sigma,
+                          xy_sigma=xy_sigma, z_sigma=z_sigma)
     if offset + n > len(ds):
         raise SystemExit(f"{data_root}/{split}: {len(ds)} instances, asked for {offset} + {n}")
     return [ds[i] for i in range(offset, offset + n)]
@@ -100,11 +98,11 @@ def main(argv: list[str] | None = None) -> None:
     if a.module_backend:
         module.hparams.render_backend = a.module_backend
     hp = module.hparams
-    size, pad = int(hp.crop_size), float(hp.crop_pad)
+    size = int(hp.crop_size)
     noise = (a.rot_sigma, a.xy_sigma, a.z_sigma)
     t0 = time.time()
-    train = fixed_crops(a.data_root, a.split, models, a.n_train, 0, size, pad, hp.crop_box, a.seed, *noise, a.render_backend)
-    held = fixed_crops(a.data_root, a.split, models, a.n_held, a.n_train, size, pad, hp.crop_box, a.seed + 1, *noise, a.render_backend)
+    train = fixed_crops(hp, a.data_root, a.split, models, a.n_train, 0, a.seed, *noise, a.render_backend)
+    held = fixed_crops(hp, a.data_root, a.split, models, a.n_held, a.n_train, a.seed + 1, *noise, a.render_backend)
     train_all, held_all = RefineBatch.collate(train), RefineBatch.collate(held)
     print(f"{a.n_train} training and {a.n_held} held-out crops of {a.split} at {size} px in {time.time() - t0:.0f} s", flush=True)
 

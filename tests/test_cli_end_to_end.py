@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from kspecpose.cli.main import main as kspecpose_main
@@ -274,12 +275,19 @@ def test_refiner_after_the_template_path_and_from_its_poses(trained, tmp_path, m
 def test_refine_convergence_script_reads_a_checkpoint(trained, tmp_path):
     data, ckpt, root = trained
     out = tmp_path / "conv"
+    # The suite's refiner may still be in phase 1; a copy in phase 2 (the same weights) is scored from the noisy init.
+    state = torch.load(ckpt / "refine.ckpt", map_location="cpu", weights_only=False)
+    state["state_dict"]["phase_state"] = torch.tensor(2)
+    torch.save(state, tmp_path / "refine_phase2.ckpt")
     r = subprocess.run([sys.executable, "scripts/refine_convergence.py", "--run_dir", str(root / "runs" / "refine"), "--checkpoints",
-                        str(ckpt / "refine.ckpt"), "--data_root", str(data), "--split", "test", "--out", str(out), "--mask_crops", "4"],
+                        str(tmp_path / "refine_phase2.ckpt"), "--data_root", str(data), "--split", "test", "--out", str(out), "--mask_crops", "4",
+                        "--post", "edge_align"],
                        capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 0, r.stderr[-2000:]
     rows = _rows(out / "convergence.csv")
     assert rows and 0.0 <= float(rows[0]["mask_iou"]) <= 1.0
+    # With the post-step, "after" is the pose after EdgeAlign, scored like every other step.
+    assert {r["step"] for r in rows if r["start"] == "noisy_init"} == {"before", "after"}
 
 
 def test_mask_iou_report_script(trained, tmp_path):

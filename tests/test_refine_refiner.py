@@ -171,14 +171,18 @@ def test_zero_iterations_return_the_start(models):
     torch.testing.assert_close(res.R, R0)
 
 
-def test_observed_crops_take_in_the_detection_box(models):
-    R, t, R0, t0 = _scene(models, 6)
+def _boxed_scene(models, seed: int):
+    # Two housings and a 24-px box around each one's projected centre.
+    R, t, R0, t0 = _scene(models, seed)
     ids = torch.tensor([2, 2])
-    image = full_images(models, ids, R, t)
-    net = RefineNet(width=0.125).eval()
     c = torch.einsum("bij,bj->bi", K_FULL.expand(2, 3, 3), t)
     c = c[:, :2] / c[:, 2:]
-    boxes = torch.cat([c - 12.0, c + 12.0], dim=1)
+    return full_images(models, ids, R, t), ids, R0, t0, torch.cat([c - 12.0, c + 12.0], dim=1)
+
+
+def test_observed_crops_take_in_the_detection_box(models):
+    image, ids, R0, t0, boxes = _boxed_scene(models, 6)
+    net = RefineNet(width=0.125).eval()
     seen = Refiner(net, models, n_iter=2, crop_size=S, crop_box="observed")(image, K_FULL, ids, R0, t0, boxes=boxes)
     for box in seen.boxes:
         assert (box[:, :2] <= boxes[:, :2]).all() and (box[:, 2:] >= boxes[:, 2:]).all()
@@ -189,3 +193,21 @@ def test_observed_crops_take_in_the_detection_box(models):
         Refiner(net, models, crop_box="union")
     with pytest.raises(Exception, match="boxes for"):
         Refiner(net, models, n_iter=1, crop_size=S, crop_box="observed")(image, K_FULL, ids, R0, t0, boxes=boxes[:1])
+
+
+def test_refine_in_boxes_passes_boxes_only_to_refiners_that_crop_by_them(models):
+    from kspecpose.refine import refine_in_boxes
+
+    image, ids, R0, t0, boxes = _boxed_scene(models, 7)
+    net = RefineNet(width=0.125).eval()
+    observed = Refiner(net, models, n_iter=1, crop_size=S, crop_box="observed")
+    torch.testing.assert_close(
+        refine_in_boxes(observed, image, K_FULL.expand(2, 3, 3), ids, R0, t0, boxes).boxes,
+        observed(image, K_FULL, ids, R0, t0, boxes=boxes).boxes,
+    )
+    # A plain callable (no boxes keyword) is called as before, so users' refiners keep working.
+    calls = []
+    refine_in_boxes(lambda *a: calls.append(len(a)), image, K_FULL, ids, R0, t0, boxes)
+    assert calls == [5]
+    with pytest.raises(Exception, match="no boxes were given"):
+        refine_in_boxes(observed, image, K_FULL, ids, R0, t0, None)

@@ -12,6 +12,7 @@ import torch
 from tqdm.auto import tqdm
 
 from kspecpose.evaluation.errors import InstanceErrors, ObjectErrorTables, group_by_object, instance_errors
+from kspecpose.refine.refiner import refine_in_boxes
 
 
 @dataclass
@@ -287,12 +288,9 @@ def evaluate_noisy_init(
         B = len(keep)
         start = time.perf_counter()
         images, K, ids = scene.image[None].expand(B, -1, -1, -1), scene.K[None].expand(B, 3, 3), scene.obj_ids[keep]
-        if getattr(refine, "crop_box", "pose") == "observed":
-            # Such a refiner was trained on crops that take in the part's box: here the GT visible box stands in
-            # for the detector's, as the paper crops by the detection.
-            res = refine(images, K, ids, R0, t0, boxes=_observed_boxes(scene, keep, t0, models))
-        else:
-            res = refine(images, K, ids, R0, t0)
+        # The GT visible box stands in for the detector's, as the paper crops by the detection.
+        boxes = _observed_boxes(scene, keep, t0, models) if scene.bbox_visib is not None else None
+        res = refine_in_boxes(refine, images, K, ids, R0, t0, boxes)
         R_iters, t_iters = res.R_iters, res.t_iters
         if verifier is not None:
             R_iters, t_iters = _guarded(verifier, images, K, scene.bbox_visib[keep], ids, R_iters, t_iters)

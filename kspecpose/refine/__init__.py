@@ -9,6 +9,7 @@ _LAZY = {
     "Refiner": "kspecpose.refine.refiner",
     "RefinerResult": "kspecpose.refine.refiner",
     "EdgeAlignRefiner": "kspecpose.refine.edge_align",
+    "refine_in_boxes": "kspecpose.refine.refiner",
 }
 
 __all__ = sorted(_LAZY)

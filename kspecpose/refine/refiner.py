@@ -89,6 +89,36 @@ def model_diameters(models: Mapping[int, Any], obj_ids: torch.Tensor, like: torc
     return torch.tensor([float(models[int(i)].diameter) for i in obj_ids.tolist()], dtype=like.dtype, device=like.device)
 
 
+def refine_in_boxes(
+    refine: Callable[..., Any],
+    image: torch.Tensor,
+    K: torch.Tensor,
+    obj_ids: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    boxes: torch.Tensor | None,
+) -> Any:
+    """Call a refiner with the boxes the parts were found in, where it crops by them.
+
+    A :class:`Refiner` trained with ``crop_box='observed'`` must see the detection box at test time as its
+    training crops did; any other refiner (``EdgeAlignRefiner``, a user's callable) is called without it, so a
+    callable of the plain ``(image, K, obj_ids, R, t)`` form keeps working.
+
+    Args:
+        refine: a refiner, called as ``refine(image, K, obj_ids, R, t[, boxes=])``.
+        image: (B, 3, H, W); K: (B, 3, 3); obj_ids: (B,); R: (B, 3, 3); t: (B, 3), mm.
+        boxes: (B, 4) ``x1, y1, x2, y2`` boxes, px (the detector's, or the GT visible box standing in for it);
+            ``None`` where there are none, which only a refiner that crops by the pose accepts.
+
+    Returns:
+        Whatever ``refine`` returns (a :class:`RefinerResult` for the library's refiners).
+    """
+    if getattr(refine, "crop_box", "pose") == "observed":
+        KORNIA_CHECK(boxes is not None, "refine_in_boxes: this refiner crops by the observed box (crop_box='observed'), and no boxes were given")
+        return refine(image, K, obj_ids, R, t, boxes=boxes.to(t.device).float())
+    return refine(image, K, obj_ids, R, t)
+
+
 class LazyRenderer:
     """Creates a :class:`kspecpose.render.Renderer` on first use (no GL context at construction).
 
