@@ -352,3 +352,20 @@ def test_plot_mask_iou_reads_a_run(tmp_path):
     assert rate == pytest.approx(50 / 60, abs=0.006)
     assert [p[0] for p in points] == [99, 199]
     assert points[0][1:] == pytest.approx((2.98, 0.4), abs=0.051) and points[1][1:] == pytest.approx((4.98, 0.6), abs=0.051)
+
+
+def test_plot_mask_iou_losses_panel(tmp_path):
+    """--losses: the training mask loss as a running mean, beside the validation's."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("plot_mask_iou", Path(__file__).resolve().parents[1] / "scripts" / "plot_mask_iou.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    run = tmp_path / "run"
+    (run / "csv" / "version_0").mkdir(parents=True)
+    rows = "epoch,step,train/loss_mask,val/loss_mask\n0,1,1.0,\n0,2,0.5,\n0,3,0.0,\n0,3,,0.7\n"
+    (run / "csv" / "version_0" / "metrics.csv").write_text(rows)
+    train, val = mod.mask_losses(run, window=2)
+    assert [s for s, _ in train] == [1, 2, 3]
+    assert [v for _, v in train] == pytest.approx([1.0, 0.75, 0.25])
+    assert val == [(3, pytest.approx(0.7))]
