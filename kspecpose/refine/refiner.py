@@ -112,6 +112,15 @@ def refine_in_boxes(
 
     Returns:
         Whatever ``refine`` returns (a :class:`RefinerResult` for the library's refiners).
+
+    Example:
+        >>> def plain(image, K, obj_ids, R, t):  # a refiner that knows no boxes
+        ...     return t + 1.0
+        >>> box = torch.tensor([[10.0, 10.0, 50.0, 40.0]])
+        >>> out = refine_in_boxes(plain, torch.zeros(1, 3, 64, 64), torch.eye(3)[None], torch.tensor([1]), torch.eye(3)[None],
+        ...                       torch.zeros(1, 3), box)
+        >>> torch.allclose(out, torch.ones(1, 3))
+        True
     """
     if getattr(refine, "crop_box", "pose") == "observed":
         KORNIA_CHECK(boxes is not None, "refine_in_boxes: this refiner crops by the observed box (crop_box='observed'), and no boxes were given")
