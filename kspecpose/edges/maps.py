@@ -9,6 +9,7 @@ reflected environment, so only the line's direction carries information, not its
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -22,6 +23,38 @@ from kornia.filters import canny, gaussian_blur2d, spatial_gradient
 
 def _kernel(sigma: float) -> int:
     return 2 * max(1, int(math.ceil(2.5 * sigma))) + 1
+
+
+# Up to this side a blur runs as two matrix products; above it, kornia's convolution is the cheaper of the two.
+_BANDED_MAX_SIDE = 512
+
+
+@functools.lru_cache(maxsize=64)
+def _blur_matrix(n: int, sigma: float, ksize: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    # (n, n) banded matrix of kornia's 1-D Gaussian (window ksize), with replicate borders folded into the edge columns.
+    r = ksize // 2
+    k = torch.exp(-(torch.arange(-r, r + 1, dtype=torch.float64) ** 2) / (2.0 * sigma**2))
+    k = k / k.sum()
+    rows = torch.arange(n).repeat_interleave(ksize)
+    cols = (torch.arange(n)[:, None] + torch.arange(-r, r + 1)[None]).clamp(0, n - 1).reshape(-1)
+    M = torch.zeros(n, n, dtype=torch.float64).index_put_((rows, cols), k.repeat(n), accumulate=True)
+    return M.to(dtype=dtype, device=device)
+
+
+def _gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
+    """kornia's ``gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="replicate")`` with ``k = _kernel(sigma)``.
+
+    On crops the separable blur is computed as ``M_H x M_W^T`` with banded matrices: the same sums (to float
+    rounding, about 1e-7), about 8x faster on a CPU than kornia's per-channel convolutions, which were a quarter of
+    the training-free cascade's time (BENCHMARKS.md, session 16).
+    """
+    ksize = _kernel(sigma)
+    H, W = x.shape[-2:]
+    if max(H, W) > _BANDED_MAX_SIDE:
+        return gaussian_blur2d(x, (ksize, ksize), (sigma, sigma), border_type="replicate")
+    MH = _blur_matrix(H, float(sigma), ksize, x.dtype, x.device)
+    MW = MH if W == H else _blur_matrix(W, float(sigma), ksize, x.dtype, x.device)
+    return MH @ (x @ MW.T)
 
 
 def edge_orientation(edges: torch.Tensor, sigma: float = 1.0, rho: float = 1.5) -> torch.Tensor:
@@ -48,12 +81,12 @@ def edge_orientation(edges: torch.Tensor, sigma: float = 1.0, rho: float = 1.5) 
     KORNIA_CHECK_SHAPE(edges, ["B", "1", "H", "W"])
     x = edges.float()
     if sigma > 0:
-        x = gaussian_blur2d(x, (_kernel(sigma), _kernel(sigma)), (sigma, sigma), border_type="replicate")
+        x = _gaussian_blur(x, sigma)
     g = spatial_gradient(x, mode="sobel", order=1)  # (B, 1, 2, H, W): d/du, d/dv
     gu, gv = g[:, :, 0], g[:, :, 1]
     J = torch.cat([gu * gu, gu * gv, gv * gv], dim=1)
     if rho > 0:
-        J = gaussian_blur2d(J, (_kernel(rho), _kernel(rho)), (rho, rho), border_type="replicate")
+        J = _gaussian_blur(J, rho)
     theta = 0.5 * torch.atan2(2.0 * J[:, 1:2], J[:, 0:1] - J[:, 2:3])
     return torch.remainder(theta, math.pi)
 

@@ -1,0 +1,39 @@
+"""kspecpose.edges.maps: the blur behind edge_orientation against kornia's, and orientation conventions."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from kornia.filters import gaussian_blur2d
+
+from kspecpose.edges import edge_orientation
+from kspecpose.edges.maps import _BANDED_MAX_SIDE, _gaussian_blur, _kernel
+
+
+@pytest.mark.parametrize("shape", [(3, 1, 37, 53), (2, 3, 40, 40), (1, 2, 1, 5), (1, 1, 7, 3)])
+@pytest.mark.parametrize("sigma", [1.0, 1.5])
+def test_banded_blur_is_kornias_replicate_gaussian(shape, sigma):
+    x = torch.rand(*shape, generator=torch.Generator().manual_seed(0))
+    k = _kernel(sigma)
+    torch.testing.assert_close(_gaussian_blur(x, sigma), gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="replicate"),
+                               atol=1e-6, rtol=1e-5)
+
+
+def test_large_images_fall_back_to_kornia():
+    x = torch.rand(1, 1, 8, _BANDED_MAX_SIDE + 1)
+    torch.testing.assert_close(_gaussian_blur(x, 1.0), gaussian_blur2d(x, (7, 7), (1.0, 1.0), border_type="replicate"))
+
+
+def test_banded_blur_gradcheck():
+    x = torch.rand(1, 2, 9, 11, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: _gaussian_blur(v, 1.5), (x,))
+
+
+def test_orientation_of_a_diagonal_line():
+    e = torch.zeros(1, 1, 21, 21)
+    idx = torch.arange(21)
+    e[0, 0, idx, idx] = 1.0  # the line v = u: its normal is at -45 deg, i.e. 135 deg modulo 180
+    theta = edge_orientation(e)[0, 0, 10, 10]
+    assert math.cos(2 * (float(theta) - 0.75 * math.pi)) == pytest.approx(1.0, abs=1e-3)
