@@ -38,10 +38,11 @@ def main(argv: list[str] | None = None) -> None:
     from kspecpose.losses import mask_iou
     from kspecpose.models.refine_net import RefineNet
 
-    models = BopDataset(a.data_root, a.split).models
+    masked = BopDataset(a.data_root, a.split, load_masks=True)
+    models = masked.models
     module = RefinerModule.load_from_checkpoint(a.checkpoint, map_location="cpu", objects=models)
     hp = module.hparams
-    ds = checkpoint_crops(hp, a.data_root, a.split, models, seed=a.seed, render_backend=a.render_backend, crop_box=a.crop_box)
+    ds = checkpoint_crops(hp, masked, seed=a.seed, render_backend=a.render_backend, crop_box=a.crop_box)
     b = RefineBatch.collate([ds[i] for i in range(min(a.crops, len(ds)))])
     net = module.net.eval()
     if not net.use_mask:

@@ -34,15 +34,15 @@ def _minutes(run_dir: Path, ckpt: Path) -> float:
     return (ckpt.stat().st_mtime - min(p.stat().st_mtime for p in configs)) / 60.0
 
 
-def mask_iou_on_split(module, data_root: str, split: str, models, n: int, render_backend: str) -> float:
-    """Mean IoU of the mask head on ``n`` crops of the split, started from the paper's noise."""
+def mask_iou_on_split(module, masked, n: int, render_backend: str) -> float:
+    """Mean IoU of the mask head on ``n`` crops of the split (a BopDataset with masks), started from the paper's noise."""
     from refine_crops import checkpoint_crops
 
     from kspecpose.data import RefineBatch
     from kspecpose.losses import mask_iou
     from kspecpose.models.refine_net import RefineNet
 
-    ds = checkpoint_crops(module.hparams, data_root, split, models, seed=12345, render_backend=render_backend)
+    ds = checkpoint_crops(module.hparams, masked, seed=12345, render_backend=render_backend)
     ious = []
     module.net.eval()
     with torch.no_grad():
@@ -82,6 +82,7 @@ def main(argv: list[str] | None = None) -> None:
     if not ckpts:
         raise SystemExit(f"{run_dir}/checkpoints/timed: no checkpoints (train with +callbacks=timed)")
     dataset = BopDataset(a.data_root, a.split)
+    masked = BopDataset(a.data_root, a.split, load_masks=True)
     models = dataset.models
     names = {k: m.name for k, m in models.items()}
     kw = dict(max_images=a.max_images, min_visib_fract=0.3, progress=False)
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
         minutes = _minutes(run_dir, ckpt)
         post = EdgeAlignRefiner(models) if a.post == "edge_align" else None
         refine = module.make_refiner(render_backend=a.render_backend, post=post) if module.phase == 2 else None
-        iou = mask_iou_on_split(module, a.data_root, a.split, models, a.mask_crops, a.render_backend)
+        iou = mask_iou_on_split(module, masked, a.mask_crops, a.render_backend)
         base = {"checkpoint": ckpt.name, "minutes": round(minutes, 1), "phase": module.phase, "mask_iou": round(iou, 3)}
         print(f"{ckpt.name}: {minutes:.1f} min, phase {module.phase}, mask IoU {iou:.3f}", flush=True)
         if refine is None:

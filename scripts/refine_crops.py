@@ -11,23 +11,23 @@ from __future__ import annotations
 from typing import Any
 
 
-def checkpoint_crops(hparams: Any, data_root: str, split: str, models: Any, *, seed: int, render_backend: str,
-                     crop_box: str | None = None, **noise: float) -> Any:
-    """A ``RefinePoseDataset`` of the split's instances, cut as the checkpoint with ``hparams`` was trained.
+def checkpoint_crops(hparams: Any, source: Any, *, seed: int, render_backend: str, crop_box: str | None = None,
+                     **noise: float) -> Any:
+    """A ``RefinePoseDataset`` of a split's instances, cut as the checkpoint with ``hparams`` was trained.
 
     Args:
         hparams: a ``RefinerModule``'s hparams (``crop_size``, ``crop_pad``, ``crop_box``).
-        data_root, split: a BOP split with visible masks.
-        models: the split's models (``BopDataset(...).models``).
+        source: the split, ``BopDataset(data_root, split, load_masks=True)`` (read once by the caller, however many
+            checkpoints it scores); its ``models`` are the crops' models.
         seed: the seed of the starts (the same seed gives the same starts for every checkpoint).
         render_backend: ``"gl"`` or ``"torch"``, as the training data were rendered.
         crop_box: overrides the checkpoint's crop box (``"pose"`` or ``"observed"``).
         noise: ``rot_sigma``, ``xy_sigma``, ``z_sigma`` (default: the paper's 0.3 rad, 10 mm, 80 mm).
     """
-    from kspecpose.data import BopDataset, RefinePoseDataset
+    from kspecpose.data import RefinePoseDataset
 
     return RefinePoseDataset(
-        BopDataset(data_root, split, load_masks=True), models, crop_size=int(hparams.crop_size),
+        source, source.models, crop_size=int(hparams.crop_size),
         crop_pad=float(hparams.crop_pad), seed=seed, render_backend=render_backend,
         crop_box=crop_box or hparams.crop_box, **noise,
     )

@@ -31,10 +31,11 @@ def main(argv: list[str] | None = None) -> None:
     from kspecpose.data import BopDataset, RefineBatch
     from kspecpose.lit import RefinerModule
 
-    models = BopDataset(a.data_root, a.split).models
+    masked = BopDataset(a.data_root, a.split, load_masks=True)
+    models = masked.models
     module = RefinerModule.load_from_checkpoint(a.checkpoint, map_location="cpu", objects=models).eval()
     hp = module.hparams
-    ds = checkpoint_crops(hp, a.data_root, a.split, models, seed=a.seed, render_backend=a.render_backend)
+    ds = checkpoint_crops(hp, masked, seed=a.seed, render_backend=a.render_backend)
     batch = RefineBatch.collate([ds[i] for i in range(min(a.crops, len(ds)))])
     res, _ = module.refine_batch(batch, n_iter=a.n_iter)
     diam = batch.diameter.reshape(-1)

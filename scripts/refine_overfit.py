@@ -26,15 +26,15 @@ import numpy as np
 import torch
 
 
-def fixed_crops(hp, data_root: str, split: str, models, n: int, offset: int, seed: int, rot_sigma: float, xy_sigma: float,
-                z_sigma: float, backend: str):
+def fixed_crops(hp, masked, n: int, offset: int, seed: int, rot_sigma: float, xy_sigma: float, z_sigma: float,
+                backend: str):
     """``n`` refiner crops (one start each) from the split's samples ``offset ...``, as a list of RefineBatch."""
     from refine_crops import checkpoint_crops
 
-    ds = checkpoint_crops(hp, data_root, split, models, seed=seed, render_backend=backend, rot_sigma=rot_sigma,
-                          xy_sigma=xy_sigma, z_sigma=z_sigma)
+    ds = checkpoint_crops(hp, masked, seed=seed, render_backend=backend, rot_sigma=rot_sigma, xy_sigma=xy_sigma,
+                          z_sigma=z_sigma)
     if offset + n > len(ds):
-        raise SystemExit(f"{data_root}/{split}: {len(ds)} instances, asked for {offset} + {n}")
+        raise SystemExit(f"{masked.split_dir}: {len(ds)} instances, asked for {offset} + {n}")
     return [ds[i] for i in range(offset, offset + n)]
 
 
@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> None:
     from kspecpose.models import RefineNet
 
     torch.manual_seed(a.seed)
-    models = BopDataset(a.data_root, a.split).models
+    masked = BopDataset(a.data_root, a.split, load_masks=True)
+    models = masked.models
     loss = {"name": a.loss, "symmetric": bool(a.symmetric), "n_points": 500}
     if a.init:
         module = RefinerModule.load_from_checkpoint(a.init, map_location="cpu", objects=models, loss=loss, n_iter_train=a.n_iter_train,
@@ -101,8 +102,8 @@ def main(argv: list[str] | None = None) -> None:
     size = int(hp.crop_size)
     noise = (a.rot_sigma, a.xy_sigma, a.z_sigma)
     t0 = time.time()
-    train = fixed_crops(hp, a.data_root, a.split, models, a.n_train, 0, a.seed, *noise, a.render_backend)
-    held = fixed_crops(hp, a.data_root, a.split, models, a.n_held, a.n_train, a.seed + 1, *noise, a.render_backend)
+    train = fixed_crops(hp, masked, a.n_train, 0, a.seed, *noise, a.render_backend)
+    held = fixed_crops(hp, masked, a.n_held, a.n_train, a.seed + 1, *noise, a.render_backend)
     train_all, held_all = RefineBatch.collate(train), RefineBatch.collate(held)
     print(f"{a.n_train} training and {a.n_held} held-out crops of {a.split} at {size} px in {time.time() - t0:.0f} s", flush=True)
 
