@@ -13,7 +13,7 @@ __version__ = "0.1.0"
 
 _LAZY = {
     "PoseEstimator": "kspecpose.pipeline",
-    "PoseEstimate": "kspecpose.pipeline",
+    "PoseEstimate": "kspecpose.estimates",
     "ObjectModel": "kspecpose.objects",
 }
 

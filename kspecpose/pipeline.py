@@ -5,184 +5,28 @@ from __future__ import annotations
 import inspect
 import logging
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from kornia.core.check import KORNIA_CHECK
 
+from kspecpose.estimates import Identity, PoseEstimate, known_label_probs
+from kspecpose.estimator_inputs import PoseEstimatorInputError, image_to_tensor, intrinsics_to_tensor
 from kspecpose.geometry import crop_and_resize, square_box
 from kspecpose.refine.refiner import refine_in_boxes
 
+__all__ = [
+    "Identity",
+    "PoseEstimate",
+    "PoseEstimator",
+    "PoseEstimatorInputError",
+    "image_to_tensor",
+    "intrinsics_to_tensor",
+    "known_label_probs",
+]
+
 log = logging.getLogger(__name__)
-
-
-class PoseEstimatorInputError(ValueError):
-    """An image or camera matrix the cascade cannot use; the message says which and what was expected."""
-
-
-@dataclass
-class PoseEstimate:
-    """One object's pose in one image.
-
-    Attributes:
-        obj_id: BOP object id.
-        R: (3, 3) object-to-camera rotation; t: (3,) translation in mm (BOP ``cam_R_m2c`` / ``cam_t_m2c``).
-        score: verification score in [0, 1] of the final pose (:class:`~kspecpose.coarse.PoseVerifier`: image
-            edges explained by the model and the model by the image, calibrated as an estimate of the
-            probability that the pose is right up to the part's look-alike rotations, ADD-S < 10 % of the
-            diameter); reject poses below a threshold before grasping (docs/accuracy.md: its reliability).
-        detection_score: the detector's score (1.0 for given boxes, unless scores were given).
-        box: (4,) the detection box ``(x1, y1, x2, y2)`` in image pixels (pixel centres at integers).
-        R_iters: (N + 1, 3, 3) rotation after each stage step: index 0 the rough pose, then one per
-            refiner iteration (and the edge-alignment post-step, if any); t_iters: (N + 1, 3) likewise.
-        time_s: wall time of the cascade for this image, divided among its detections.
-        runner_up_id, runner_up_score: where the identity was verified (a class-agnostic detector's boxes, or a
-            label the detector was unsure of, ``cascade.label_trust``), the object that verified second best in
-            this box and its verification score (the winner's is the identity's margin over it); ``None`` otherwise
-            or with a single candidate.
-        label_prob: where the boxes came with label probabilities (a detector's identity head or the box classifier,
-            ``Detections.label_scores``), their probability of ``obj_id`` among the known objects, whether the
-            label was taken or verified: near 0.5 for two parts the image cannot tell apart (docs/accuracy.md: the
-            pulley pair); ``None`` for given boxes and class-agnostic detectors.
-    """
-
-    obj_id: int
-    R: torch.Tensor
-    t: torch.Tensor
-    score: float
-    box: torch.Tensor
-    R_iters: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3, 3))
-    t_iters: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3))
-    time_s: float = 0.0
-    detection_score: float = 1.0
-    runner_up_id: int | None = None
-    runner_up_score: float | None = None
-    label_prob: float | None = None
-
-    def to_json(self) -> dict[str, Any]:
-        """Plain values for JSON output (BOP-style keys, mm)."""
-        out = {
-            "obj_id": int(self.obj_id),
-            "score": float(self.score),
-            "detection_score": float(self.detection_score),
-            "cam_R_m2c": [float(v) for v in self.R.reshape(-1).tolist()],
-            "cam_t_m2c": [float(v) for v in self.t.reshape(-1).tolist()],
-            "box_xyxy": [float(v) for v in self.box.reshape(-1).tolist()],
-        }
-        if self.runner_up_id is not None:
-            out.update(runner_up_id=int(self.runner_up_id), runner_up_score=float(self.runner_up_score or 0.0))
-        if self.label_prob is not None:
-            out["label_prob"] = float(self.label_prob)
-        return out
-
-
-@dataclass
-class Identity:
-    """Which object each of N class-agnostic boxes holds, by template verification.
-
-    Attributes:
-        obj_ids: (N,) long, the object whose verified pose scored best; scores: (N,) its verification score (1.0 for
-            a detector label that was trusted without verification, where ``result`` is ``None``).
-        runner_up_ids: (N,) long, the second best (-1 with one known object); runner_up_scores: (N,) (0 then).
-        result: the :class:`~kspecpose.coarse.CascadeResult` of the winners (poses, verification, per-stage poses);
-            ``None`` where only the detector's unsure boxes were verified (a learned rough stage then poses them).
-    """
-
-    obj_ids: torch.Tensor
-    scores: torch.Tensor
-    runner_up_ids: torch.Tensor
-    runner_up_scores: torch.Tensor
-    result: Any
-
-
-def known_label_probs(label_scores: torch.Tensor, obj_ids: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A detector's label probabilities restricted to the known objects, renormalised over them.
-
-    Args:
-        label_scores: (N, C) probabilities, column ``k`` for obj_id ``k + 1`` (``Detections.label_scores``).
-        obj_ids: the M known obj_ids, sorted; an id without a column gets probability 0.
-
-    Returns:
-        probs: (N, M) over ``obj_ids``; labels: (N,) the most probable known obj_id; has_known: (N,) bool, the box
-        gives some known object a probability above 0 (otherwise its row of ``probs`` is 0).
-
-    Example:
-        >>> probs, labels, ok = known_label_probs(torch.tensor([[0.2, 0.6, 0.2]]), [1, 3])
-        >>> labels.tolist(), [round(v, 2) for v in probs[0].tolist()], ok.tolist()
-        ([1], [0.5, 0.5], [True])
-    """
-    N, C = label_scores.shape
-    probs = label_scores.new_zeros(N, len(obj_ids), dtype=torch.float32)
-    for j, i in enumerate(obj_ids):
-        if 1 <= int(i) <= C:
-            probs[:, j] = label_scores[:, int(i) - 1].float()
-    mass = probs.sum(1, keepdim=True)
-    labels = torch.as_tensor(list(obj_ids), dtype=torch.long, device=probs.device)[probs.argmax(1)]
-    return probs / mass.clamp(min=1e-12), labels, mass[:, 0] > 0
-
-
-def image_to_tensor(image: Any, name: str = "image") -> torch.Tensor:
-    """A user image as (3, H, W) float32 in [0, 1].
-
-    Accepts an ``H x W x 3`` uint8 array (numpy or torch) or a ``(3, H, W)`` tensor (uint8, or float in [0, 1]).
-
-    Raises:
-        PoseEstimatorInputError: wrong shape, dtype or value range, non-finite values, or an all-black image.
-    """
-    if isinstance(image, np.ndarray):
-        if image.ndim != 3 or image.shape[2] != 3:
-            raise PoseEstimatorInputError(f"{name}: expected an H x W x 3 array, got shape {image.shape}")
-        if image.dtype != np.uint8:
-            raise PoseEstimatorInputError(f"{name}: expected dtype uint8 for an H x W x 3 array, got {image.dtype}")
-        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
-    elif torch.is_tensor(image):
-        if image.dim() == 3 and image.shape[0] == 3:
-            x = image
-        elif image.dim() == 3 and image.shape[2] == 3 and image.dtype == torch.uint8:
-            x = image.permute(2, 0, 1)
-        else:
-            raise PoseEstimatorInputError(f"{name}: expected a (3, H, W) tensor or an H x W x 3 uint8 tensor, got shape {tuple(image.shape)}")
-        if x.dtype == torch.uint8:
-            x = x.float() / 255.0
-        elif x.is_floating_point():
-            x = x.float()
-            if not bool(torch.isfinite(x).all()):
-                raise PoseEstimatorInputError(f"{name}: has NaN or infinite values")
-            if float(x.min()) < -1e-3 or float(x.max()) > 1.0 + 1e-3:
-                raise PoseEstimatorInputError(f"{name}: float images must be in [0, 1], got [{float(x.min()):.3g}, {float(x.max()):.3g}]")
-        else:
-            raise PoseEstimatorInputError(f"{name}: expected uint8 or float dtype, got {x.dtype}")
-    else:
-        raise PoseEstimatorInputError(f"{name}: expected a numpy array or torch tensor, got {type(image).__name__}")
-    if x.shape[-1] < 16 or x.shape[-2] < 16:
-        raise PoseEstimatorInputError(f"{name}: image too small ({x.shape[-2]}x{x.shape[-1]}); expected at least 16x16")
-    if float(x.max()) <= 1.0 / 255.0:
-        raise PoseEstimatorInputError(f"{name}: the image is all black")
-    return x.contiguous()
-
-
-def intrinsics_to_tensor(K: Any, height: int | None = None, width: int | None = None) -> torch.Tensor:
-    """A user camera matrix as a validated (3, 3) float32 tensor (``fx, fy > 0``, finite, last row ``0 0 1``)."""
-    try:
-        k = torch.as_tensor(np.asarray(K, dtype=np.float64) if not torch.is_tensor(K) else K, dtype=torch.float32)
-    except (TypeError, ValueError) as exc:
-        raise PoseEstimatorInputError(f"K: expected a 3x3 matrix, could not convert ({exc})") from exc
-    if k.shape != (3, 3):
-        raise PoseEstimatorInputError(f"K: expected shape (3, 3), got {tuple(k.shape)}")
-    if not bool(torch.isfinite(k).all()):
-        raise PoseEstimatorInputError("K: has NaN or infinite values")
-    if k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise PoseEstimatorInputError(f"K: focal lengths must be > 0, got fx={float(k[0, 0])}, fy={float(k[1, 1])}")
-    if not torch.allclose(k[2], torch.tensor([0.0, 0.0, 1.0]), atol=1e-6):
-        raise PoseEstimatorInputError(f"K: the last row must be [0, 0, 1], got {k[2].tolist()}")
-    if height is not None and width is not None:
-        cx, cy = float(k[0, 2]), float(k[1, 2])
-        if not (-width <= cx <= 2 * width and -height <= cy <= 2 * height):
-            raise PoseEstimatorInputError(f"K: principal point ({cx:.1f}, {cy:.1f}) is far outside the {width}x{height} image")
-    return k
 
 
 def _resolve_objects(objects: Any) -> dict[int, Any] | None:
