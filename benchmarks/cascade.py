@@ -42,7 +42,7 @@ def plus(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, float]:
 
 
 def scene():
-    from kspecpose.data.scenes import SyntheticScenes
+    from kspecpose.data.scene_render import SyntheticScenes
     from kspecpose.objects import builtin_models
 
     models = builtin_models()

@@ -1,7 +1,8 @@
 """Data: BOP format I/O, the synthetic scene generator, per-stage samples and the Lightning data module.
 
 - :mod:`~kspecpose.data.bop`: validated BOP JSON/image I/O and :class:`BopDataset` (any BOP split).
-- :mod:`~kspecpose.data.scenes`: synthetic table-top scenes and the on-the-fly :class:`SyntheticScenes` source.
+- :mod:`~kspecpose.data.scenes`: synthetic table-top scenes; :mod:`~kspecpose.data.scene_render`: their rendering
+  and the on-the-fly :class:`SyntheticScenes` source.
 - :mod:`~kspecpose.data.generate`: :func:`generate_dataset`, writing scenes in the BOP format (resumable).
 - :mod:`~kspecpose.data.samples`: :class:`RoughBatch`, :class:`RefineBatch`, :class:`DetectionBatch` and their datasets.
 - :mod:`~kspecpose.data.init_poses`: :class:`InitMixture` and :class:`PoseErrorSamples`, the refiner's training starts.
@@ -28,7 +29,8 @@ from kspecpose.data.samples import (
     RoughPoseDataset,
     perturb_pose,
 )
-from kspecpose.data.scenes import SceneParams, SceneRenderer, SyntheticScenes, resolve_models
+from kspecpose.data.scene_render import SceneRenderer, SyntheticScenes
+from kspecpose.data.scenes import SceneParams, resolve_models
 from kspecpose.data.sprites import SpriteBank, SpriteSettings
 
 __all__ = [

@@ -1,6 +1,6 @@
 """``CompositeDetectionDataset``: detection training images made by pasting pre-rendered sprites onto backgrounds.
 
-A full scene render (:class:`~kspecpose.data.scenes.SyntheticScenes`) costs about 0.3 s of CPU per 640x480
+A full scene render (:class:`~kspecpose.data.scene_render.SyntheticScenes`) costs about 0.3 s of CPU per 640x480
 image; pasting sprites from a :class:`~kspecpose.data.sprites.SpriteBank` costs a few tens of milliseconds, so the
 detector sees many more, and more varied, images (scales, clutter, occlusion, truncation) for the same CPU.
 

@@ -16,7 +16,8 @@ from kspecpose.data.bop import BopDataset, find_models_dir, load_bop_models, res
 from kspecpose.data.init_poses import InitMixture, load_init_errors
 from kspecpose.data.precomputed import PrecomputedSamples
 from kspecpose.data.samples import DetectionBatch, DetectionDataset, RefineBatch, RefinePoseDataset, RoughBatch, RoughPoseDataset
-from kspecpose.data.scenes import SceneParams, SyntheticScenes, resolve_models
+from kspecpose.data.scene_render import SyntheticScenes
+from kspecpose.data.scenes import SceneParams, resolve_models
 
 log = logging.getLogger(__name__)
 

@@ -30,7 +30,8 @@ from kspecpose.data.bop import (
     write_image,
     write_mask,
 )
-from kspecpose.data.scenes import SceneParams, SceneRenderer, resolve_models, scene_rng
+from kspecpose.data.scene_render import SceneRenderer
+from kspecpose.data.scenes import SceneParams, resolve_models, scene_rng
 
 log = logging.getLogger(__name__)
 

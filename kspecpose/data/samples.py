@@ -2,7 +2,7 @@
 
 Every stage dataset wraps a *source*: any ``Dataset`` of :class:`~kspecpose.data.bop.SceneImage`
 (a :class:`~kspecpose.data.bop.BopDataset` on disk, or
-:class:`~kspecpose.data.scenes.SyntheticScenes` rendered on the fly). A sample is a batch of one;
+:class:`~kspecpose.data.scene_render.SyntheticScenes` rendered on the fly). A sample is a batch of one;
 ``Batch.collate`` concatenates samples and is the DataLoader's ``collate_fn``.
 
 Convention:
