@@ -4,7 +4,8 @@
 - :mod:`~kspecpose.data.scenes`: synthetic table-top scenes; :mod:`~kspecpose.data.scene_render`: their rendering
   and the on-the-fly :class:`SyntheticScenes` source.
 - :mod:`~kspecpose.data.generate`: :func:`generate_dataset`, writing scenes in the BOP format (resumable).
-- :mod:`~kspecpose.data.samples`: :class:`RoughBatch`, :class:`RefineBatch`, :class:`DetectionBatch` and their datasets.
+- :mod:`~kspecpose.data.batches`: :class:`RoughBatch`, :class:`RefineBatch`, :class:`DetectionBatch`;
+  :mod:`~kspecpose.data.samples`: their datasets.
 - :mod:`~kspecpose.data.init_poses`: :class:`InitMixture` and :class:`PoseErrorSamples`, the refiner's training starts.
 - :mod:`~kspecpose.data.augment`: photometric augmentation through kornia.
 - :mod:`~kspecpose.data.precomputed`: :class:`PrecomputedSamples`, a stage's training samples computed once.
