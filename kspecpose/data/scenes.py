@@ -453,3 +453,12 @@ def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None) -> d
     if not out:
         raise ValueError("objects: the list is empty")
     return out
+
+
+def __getattr__(name: str) -> Any:
+    # The renderers moved to kspecpose.data.scene_render (which imports this module); the old path keeps working.
+    if name in ("SceneRenderer", "SyntheticScenes"):
+        from kspecpose.data import scene_render
+
+        return getattr(scene_render, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
