@@ -102,19 +102,80 @@ def predict_split(estimator: Any, dataset: Any, *, max_images: int | None = None
     return out
 
 
-def match_estimates(estimates: list[Any], obj_ids: torch.Tensor, t_gt: torch.Tensor) -> dict[int, Any]:
-    """Assign estimates to GT instances: per object, in score order, to the nearest unmatched GT centre.
+# bop_toolkit's targets: the instances at least 10 % visible say how many estimates of an object an image may have.
+TARGET_VISIB_FRACT = 0.1
+
+
+def match_estimates(
+    estimates: list[Any],
+    obj_ids: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    points: Mapping[int, torch.Tensor],
+    diameters: Mapping[int, float],
+    *,
+    visib_fract: torch.Tensor | None = None,
+    count_visib_fract: float = TARGET_VISIB_FRACT,
+    gate: float = 0.5,
+) -> dict[int, Any]:
+    """Assign estimates to GT instances as bop_toolkit's ``match_poses`` does, one matching for every metric.
+
+    Per object: only the ``n`` best-scored estimates count, ``n`` being the image's instances of that object at
+    least ``count_visib_fract`` visible (BOP19's targets: 10 %; all of them without visible fractions); in score order, each goes to the
+    unmatched instance of that object it is closest to by ADD-S, and only where that error is below ``gate``
+    diameters. Otherwise the estimate is a false positive and takes no instance, so a false positive cannot push a
+    right estimate onto another instance. bop_toolkit matches per metric and threshold (an estimate takes an
+    instance only where it is right for it); one gate at half the diameter, the largest threshold of BOP19's MSSD
+    and above every 0.1 d threshold (ADD-S <= ADD, ADD-S <= MSSD), keeps every match those would make at the
+    thresholds the tables report.
+
+    Args:
+        estimates: objects with ``obj_id``, ``score``, ``R (3, 3)``, ``t (3,)`` mm (e.g. ``PoseEstimate``).
+        obj_ids: (G,) the image's GT object ids; R_gt: (G, 3, 3); t_gt: (G, 3) mm.
+        points: ``obj_id -> (N, 3)`` model points, mm; diameters: ``obj_id -> diameter``, mm.
+        visib_fract: (G,) visible fractions, for the number of estimates counted per object.
+        count_visib_fract: instances at least this visible count towards that number (lower it to score less
+            visible instances, as :func:`evaluate_cascade` does for ``min_visib_fract`` below 0.1).
+        gate: the largest ADD-S, in diameters, at which an estimate still takes an instance.
 
     Returns:
         ``{gt_index: estimate}`` for the matched instances.
+
+    Example:
+        >>> from types import SimpleNamespace as E
+        >>> pts = {1: torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])}
+        >>> gt_t = torch.tensor([[0.0, 0.0, 500.0], [40.0, 0.0, 500.0]])
+        >>> right = E(obj_id=1, score=0.5, R=torch.eye(3), t=torch.tensor([40.0, 0.0, 500.0]))
+        >>> stray = E(obj_id=1, score=0.9, R=torch.eye(3), t=torch.tensor([20.0, 90.0, 500.0]))  # on no part
+        >>> m = match_estimates([stray, right], torch.tensor([1, 1]), torch.eye(3).expand(2, 3, 3), gt_t, pts, {1: 30.0})
+        >>> sorted(m), m[1] is right
+        ([1], True)
     """
+    from kspecpose.metrics.pose_errors import add_s
+
     out: dict[int, Any] = {}
-    for est in sorted(estimates, key=lambda e: -e.score):
-        cands = [g for g in range(len(obj_ids)) if int(obj_ids[g]) == est.obj_id and g not in out]
-        if not cands:
+    for obj in sorted({int(e.obj_id) for e in estimates}):
+        gts = [g for g in range(len(obj_ids)) if int(obj_ids[g]) == obj]
+        if not gts or obj not in points:
             continue
-        d = torch.stack([(t_gt[g] - est.t).norm() for g in cands])
-        out[cands[int(d.argmin())]] = est
+        counted = [g for g in gts if visib_fract is None or float(visib_fract[g]) >= count_visib_fract]
+        ests = sorted((e for e in estimates if int(e.obj_id) == obj), key=lambda e: -float(e.score))[: max(len(counted), 1)]
+        R_e = torch.stack([e.R.reshape(3, 3).float() for e in ests])
+        t_e = torch.stack([e.t.reshape(3).float() for e in ests])
+        E_n, G_n = len(ests), len(gts)
+        err = add_s(
+            R_e.repeat_interleave(G_n, 0), t_e.repeat_interleave(G_n, 0),
+            R_gt[gts].float().repeat(E_n, 1, 1), t_gt[gts].float().repeat(E_n, 1), points[obj].float(),
+        ).reshape(E_n, G_n) / float(diameters[obj])
+        taken: set[int] = set()
+        for i, e in enumerate(ests):
+            free = [j for j in range(G_n) if j not in taken]
+            if not free:
+                break
+            j = min(free, key=lambda j: float(err[i, j]))
+            if float(err[i, j]) < gate:
+                taken.add(j)
+                out[gts[j]] = e
     return out
 
 
@@ -134,8 +195,9 @@ def evaluate_cascade(
     Args:
         estimator: a :class:`~kspecpose.pipeline.PoseEstimator`.
         dataset: a :class:`~kspecpose.data.bop.BopDataset` (items are ``SceneImage``).
-        boxes: ``'detector'`` (the cascade's own) or ``'gt'`` (GT visible boxes, to isolate the pose stages;
-            then only images with a GT instance to score are run).
+        boxes: ``'detector'`` (the cascade's own; its estimates are matched to the GT instances by
+            :func:`match_estimates`, as bop_toolkit matches them) or ``'gt'`` (GT visible boxes, to isolate the pose
+            stages; each estimate is its box's instance; then only images with a GT instance to score are run).
         min_visib_fract: GT instances less visible than this are not scored (their estimates are still kept
             in :attr:`CascadeEvaluation.images`).
 
@@ -168,7 +230,10 @@ def evaluate_cascade(
             matched = {keep[i]: e for i, e in enumerate(ests)}
         else:
             ests = estimator.estimate(scene.image, scene.K)
-            matched = match_estimates(ests, scene.obj_ids, scene.t)
+            matched = match_estimates(
+                ests, scene.obj_ids, scene.R, scene.t, points, {i: float(m.diameter) for i, m in models.items()},
+                visib_fract=scene.visib_fract, count_visib_fract=min(min_visib_fract, TARGET_VISIB_FRACT),
+            )
         images.append(ImageEstimates(scene.scene_id, scene.im_id, ests, time.perf_counter() - start))
         steps = max((e.R_iters.shape[0] for e in ests), default=1)
         for g in keep:
