@@ -1,7 +1,8 @@
 # `kspecpose evaluate [overrides]`: score the cascade (or one stage) on a BOP split.
 # mode: cascade (detect -> rough -> refine [-> edge_align]), rough (GT boxes, no refiner),
 #       template (the training-free cascade, conf/template/; boxes=gt or boxes=detector, no pose training),
-#       refine / edge_align / refine+edge_align (the paper's noisy-init protocol, §V-C).
+#       refine / edge_align / refine+edge_align (the paper's noisy-init protocol, §V-C),
+#       results (score a BOP19 results file, any method's, with these tables: results=PATH).
 defaults:
   - template: default
   - _self_
@@ -14,6 +15,7 @@ checkpoint_dir: checkpoints
 boxes: detector          # cascade and template: detector | gt
 score_threshold: null    # boxes=detector: detections below it are dropped (null: the detector checkpoint's own)
 identifier: true         # boxes=detector: label the boxes with checkpoint_dir/identify.ckpt (stage=identify) when it exists
+results: null           # mode=results: a BOP19 results CSV to score (matched to the GT as bop_toolkit matches)
 predict_only: false      # cascade only: write results_bop19.csv without scoring (splits without scene_gt.json)
 n_iter: null             # refiner iterations (null: the checkpoint's setting)
 edge_align: false        # cascade only: run EdgeAlignRefiner after the refiner

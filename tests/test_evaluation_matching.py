@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import csv
 from types import SimpleNamespace
 
+import pytest
 import torch
 
-from kspecpose.evaluation.runner import match_estimates
+from kspecpose.cli.main import main as kspecpose_main
+from kspecpose.data.bop import BopDataset
+from kspecpose.data.generate import generate_dataset
+from kspecpose.evaluation.runner import evaluate_cascade, match_estimates
 
 PTS = {1: torch.tensor([[10.0, 0.0, 0.0], [0.0, 10.0, 0.0], [0.0, 0.0, 10.0], [-10.0, -5.0, 3.0]]), 2: torch.zeros(1, 3)}
 DIAM = {1: 30.0, 2: 30.0}
@@ -56,3 +61,67 @@ def test_instances_are_matched_per_object_and_the_counted_ones_follow_visibility
     assert match_estimates([other, e0, e1], ids, R, t, PTS, DIAM, visib_fract=visib) == {0: e0, 2: other}
     m = match_estimates([other, e0, e1], ids, R, t, PTS, DIAM, visib_fract=visib, count_visib_fract=0.0)
     assert m == {0: e0, 1: e1, 2: other}
+
+
+# ------------------------------------------------------------------ kspecpose evaluate mode=results
+@pytest.fixture(scope="module")
+def split(tmp_path_factory):
+    root = tmp_path_factory.mktemp("replay")
+    generate_dataset(root, ["nut"], num_scenes=1, images_per_scene=2, params={"width": 96, "height": 72, "num_objects": [2, 2]}, progress=False)
+    return root
+
+
+def _write_results(path, ds, junk_score=None):
+    lines = ["scene_id,im_id,obj_id,score,R,t,time"]
+    for i in range(len(ds)):
+        s = ds[i]
+        rows = [(int(o), R, t, 0.8) for o, R, t in zip(s.obj_ids, s.R, s.t)]
+        if junk_score is not None:  # an estimate 3 m behind the first part: on nothing
+            rows.insert(0, (int(s.obj_ids[0]), s.R[0], s.t[0] + torch.tensor([0.0, 0.0, 3000.0]), junk_score))
+        for o, R, t, sc in rows:
+            lines.append(f"{s.scene_id},{s.im_id},{o},{sc},{' '.join(str(float(v)) for v in R.reshape(-1))},{' '.join(str(float(v)) for v in t)},0.5")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _score(split, tmp_path, junk_score):
+    ds = BopDataset(split, "train")
+    res = tmp_path / f"other_method_{junk_score}.csv"
+    _write_results(res, ds, junk_score)
+    out = tmp_path / f"eval_{junk_score}"
+    rc = kspecpose_main(["evaluate", "mode=results", f"results={res}", f"data_root={split}", "split=train", "min_visib_fract=0",
+                         "num_points=100", f"output_dir={out}"])
+    assert rc == 0
+    with open(out / "table.csv") as f:
+        nut = next(r for r in csv.DictReader(f) if r["object"] == "nut")
+    assert int(nut["instances"]) == sum(ds[i].num_instances for i in range(len(ds))) == 4
+    with open(out / "results_bop19.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 3 * len(ds) and all(abs(float(r["time"]) - 0.5) < 1e-6 for r in rows)  # the file's image time
+    return nut
+
+
+def test_mode_results_scores_a_results_file_like_a_live_run(split, tmp_path):
+    # Every instance has its exact pose; a stray estimate scored below them is not among the top 2 of its image.
+    nut = _score(split, tmp_path, junk_score=0.1)
+    assert float(nut["ADD@0.1d"]) == pytest.approx(100.0) and float(nut["MSSD@0.1d"]) == pytest.approx(100.0)
+    # Scored above them it is (BOP19 counts an image's n best-scored estimates of an object): it takes no instance,
+    # and the right estimate it displaced is not counted, so each image loses one of its two.
+    nut = _score(split, tmp_path, junk_score=0.99)
+    assert float(nut["ADD@0.1d"]) == pytest.approx(50.0)
+
+
+def test_mode_results_refuses_a_missing_or_malformed_file(split, tmp_path, capsys):
+    assert kspecpose_main(["evaluate", "mode=results", f"data_root={split}", "split=train", f"output_dir={tmp_path}"]) == 2
+    assert "results=PATH" in capsys.readouterr().err
+    bad = tmp_path / "bad.csv"
+    bad.write_text("scene_id,im_id,obj_id,score,R,t,time\n0,0,3,0.9,1 0 0,0 0 500,1\n")
+    assert kspecpose_main(["evaluate", "mode=results", f"results={bad}", f"data_root={split}", "split=train", f"output_dir={tmp_path}"]) == 2
+    assert f"{bad}:2" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="boxes='detector'"):
+        ds = BopDataset(split, "train")
+        evaluate_cascade(_Replay(), ds, ds.models, boxes="gt")
+
+
+class _Replay:
+    def estimate_scene(self, scene):
+        return []

@@ -10,7 +10,7 @@ from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger(__name__)
 
-MODES = ("cascade", "rough", "template", "refine", "edge_align", "refine+edge_align")
+MODES = ("cascade", "rough", "template", "refine", "edge_align", "refine+edge_align", "results")
 # Modes that run the estimator on whole images, so they can write results without ground truth.
 PREDICT_MODES = ("cascade", "template")
 
@@ -67,7 +67,19 @@ def run(cfg: DictConfig):
     names = {k: getattr(m, "name", f"obj_{k:06d}") for k, m in models.items()}
     kw = dict(max_images=cfg.max_images, min_visib_fract=float(cfg.min_visib_fract), num_points=int(cfg.num_points))
     stages = ""
-    if cfg.mode in ("cascade", "rough", "template"):
+    if cfg.mode == "results":
+        from kspecpose.evaluation.replay import ResultsReplay
+
+        if not cfg.get("results"):
+            raise ValueError("mode=results: set results=PATH, a BOP19 results CSV (scene_id,im_id,obj_id,score,R,t,time)")
+        replay = ResultsReplay(cfg.results)
+        stages = f"results file {cfg.results}"
+        log.info("kspecpose evaluate: scoring %s", cfg.results)
+        tables = evaluate_cascade(replay, dataset, models, boxes="detector", **kw)
+        if replay.unused_images():
+            log.warning("%s: %d images are not in %s/%s (or beyond max_images) and were not scored",
+                        cfg.results, len(replay.unused_images()), cfg.data_root, cfg.split)
+    elif cfg.mode in ("cascade", "rough", "template"):
         if cfg.mode == "template":
             if cfg.boxes not in ("gt", "detector"):
                 raise ValueError(f"boxes: expected gt or detector, got {cfg.boxes!r}")

@@ -193,7 +193,8 @@ def evaluate_cascade(
     """Run ``estimator.estimate`` on every image and score each GT instance.
 
     Args:
-        estimator: a :class:`~kspecpose.pipeline.PoseEstimator`.
+        estimator: a :class:`~kspecpose.pipeline.PoseEstimator`, or a
+            :class:`~kspecpose.evaluation.replay.ResultsReplay` (a results file's estimates, ``boxes='detector'``).
         dataset: a :class:`~kspecpose.data.bop.BopDataset` (items are ``SceneImage``).
         boxes: ``'detector'`` (the cascade's own; its estimates are matched to the GT instances by
             :func:`match_estimates`, as bop_toolkit matches them) or ``'gt'`` (GT visible boxes, to isolate the pose
@@ -217,6 +218,10 @@ def evaluate_cascade(
     images: list[ImageEstimates] = []
     n = len(dataset) if max_images is None else min(len(dataset), int(max_images))
     points = {i: m.sample_points(num_points, seed=0) for i, m in models.items()}
+    # A replayed results file (ResultsReplay) gives each image's estimates by its ids, and the file's time.
+    replay = hasattr(estimator, "estimate_scene")
+    if replay and boxes == "gt":
+        raise ValueError("evaluate_cascade: a replayed results file has its own boxes; use boxes='detector'")
     for idx in tqdm(range(n), desc="evaluate", disable=not progress):
         scene = dataset[idx]
         keep = [g for g in range(scene.num_instances) if int(scene.obj_ids[g]) in models and _usable(scene, g, min_visib_fract)]
@@ -229,12 +234,15 @@ def evaluate_cascade(
             ests = estimator.estimate(scene.image, scene.K, boxes=scene.bbox_visib[keep], obj_ids=scene.obj_ids[keep], exact_boxes=True)
             matched = {keep[i]: e for i, e in enumerate(ests)}
         else:
-            ests = estimator.estimate(scene.image, scene.K)
+            ests = estimator.estimate_scene(scene) if replay else estimator.estimate(scene.image, scene.K)
             matched = match_estimates(
                 ests, scene.obj_ids, scene.R, scene.t, points, {i: float(m.diameter) for i, m in models.items()},
                 visib_fract=scene.visib_fract, count_visib_fract=min(min_visib_fract, TARGET_VISIB_FRACT),
             )
-        images.append(ImageEstimates(scene.scene_id, scene.im_id, ests, time.perf_counter() - start))
+        elapsed = time.perf_counter() - start
+        if replay:
+            elapsed = sum(e.time_s for e in ests) if ests and all(e.time_s >= 0 for e in ests) else -1.0
+        images.append(ImageEstimates(scene.scene_id, scene.im_id, ests, elapsed))
         steps = max((e.R_iters.shape[0] for e in ests), default=1)
         for g in keep:
             obj_id = int(scene.obj_ids[g])

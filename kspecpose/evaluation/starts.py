@@ -24,12 +24,14 @@ class ResultPose:
 
     Attributes:
         obj_id: object id; score: the estimate's score; R: (3, 3); t: (3,) mm (object-to-camera).
+        time_s: the row's ``time`` (BOP19: the method's time for the whole image, s; -1 where unknown or absent).
     """
 
     obj_id: int
     score: float
     R: torch.Tensor
     t: torch.Tensor
+    time_s: float = -1.0
 
 
 def read_bop19_csv(path: str | Path) -> dict[tuple[int, int], list[ResultPose]]:
@@ -47,7 +49,8 @@ def read_bop19_csv(path: str | Path) -> dict[tuple[int, int], list[ResultPose]]:
             try:
                 R = torch.tensor([float(v) for v in row["R"].split()]).reshape(3, 3)
                 t = torch.tensor([float(v) for v in row["t"].split()]).reshape(3)
-                out[(int(row["scene_id"]), int(row["im_id"]))].append(ResultPose(int(row["obj_id"]), float(row["score"]), R, t))
+                time_s = float(row["time"]) if row.get("time") not in (None, "") else -1.0
+                out[(int(row["scene_id"]), int(row["im_id"]))].append(ResultPose(int(row["obj_id"]), float(row["score"]), R, t, time_s))
             except (KeyError, ValueError, RuntimeError, AttributeError) as e:
                 raise ValueError(f"{path}:{line}: expected scene_id, im_id, obj_id, score, 9 numbers of R and 3 of t ({e})") from e
     return dict(out)
