@@ -125,3 +125,20 @@ def test_mode_results_refuses_a_missing_or_malformed_file(split, tmp_path, capsy
 class _Replay:
     def estimate_scene(self, scene):
         return []
+
+
+def test_pose_under_any_id_script_counts_a_right_pose_under_the_wrong_id(split, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ds = BopDataset(split, "train")
+    res = tmp_path / "wrong_id.csv"
+    _write_results(res, ds)
+    text = res.read_text().replace(",3,0.8,", ",1,0.8,", 1)  # the first instance named as another part
+    res.write_text(text)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "pose_under_any_id.py"
+    out = subprocess.run([sys.executable, str(script), str(split), str(res), "--split", "train", "--min-visib", "0", "--points", "100"],
+                         capture_output=True, text=True, check=True).stdout
+    row = next(line for line in out.splitlines() if line.startswith("| nut"))
+    assert [c.strip() for c in row.split("|")[2:5]] == ["4", "75.0", "100.0"]
