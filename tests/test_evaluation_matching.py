@@ -142,3 +142,22 @@ def test_pose_under_any_id_script_counts_a_right_pose_under_the_wrong_id(split, 
                          capture_output=True, text=True, check=True).stdout
     row = next(line for line in out.splitlines() if line.startswith("| nut"))
     assert [c.strip() for c in row.split("|")[2:5]] == ["4", "75.0", "100.0"]
+
+
+def test_score_reliability_script_counts_false_positives_as_wrong(split, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ds = BopDataset(split, "train")
+    res = tmp_path / "with_junk.csv"
+    _write_results(res, ds, junk_score=0.1)  # 4 exact poses at 0.8, and one estimate on nothing per image at 0.1
+    script = Path(__file__).resolve().parents[1] / "scripts" / "score_reliability.py"
+    out = subprocess.run([sys.executable, str(script), str(split), str(res), "--split", "train", "--cuts", "0.05,0.5", "--points", "100"],
+                         capture_output=True, text=True, check=True).stdout
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]] for line in out.splitlines() if line.startswith("| 0.")}
+    n = sum(1 for i in range(len(ds)) for g in range(ds[i].num_instances) if float(ds[i].visib_fract[g]) >= 0.1)
+    # Every instance gets its exact pose (4), and each image one stray (2); an image counts its n best-scored estimates,
+    # n = its instances at least 10 % visible, so the n instances are recovered and nothing else is right.
+    assert rows["0.05"][0] == str(3 * len(ds)) and rows["0.05"][1] == f"{100 * n / (3 * len(ds)):.1f} %" and rows["0.05"][2] == "100.0 %"
+    assert rows["0.50"][:3] == [str(2 * len(ds)), f"{100 * n / (2 * len(ds)):.1f} %", "100.0 %"]
