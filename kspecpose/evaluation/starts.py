@@ -62,6 +62,9 @@ def match_to_instances(
     """Assign estimates to GT instances: in score order, each to the unmatched instance of its object nearest in
     translation, if nearer than ``max_te_rel`` times that instance's depth.
 
+    This is the starts' rule, not the evaluation's (:func:`~kspecpose.evaluation.runner.match_estimates`, bop_toolkit's):
+    a start far off in rotation is still a start for the refiner to be measured from, so only the translation gates.
+
     Args:
         estimates: one image's rows. obj_ids: (G,) the image's GT ids; t_gt: (G, 3) mm.
 
