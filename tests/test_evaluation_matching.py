@@ -161,3 +161,22 @@ def test_score_reliability_script_counts_false_positives_as_wrong(split, tmp_pat
     # n = its instances at least 10 % visible, so the n instances are recovered and nothing else is right.
     assert rows["0.05"][0] == str(3 * len(ds)) and rows["0.05"][1] == f"{100 * n / (3 * len(ds)):.1f} %" and rows["0.05"][2] == "100.0 %"
     assert rows["0.50"][:3] == [str(2 * len(ds)), f"{100 * n / (2 * len(ds)):.1f} %", "100.0 %"]
+
+
+def test_unmatched_instances_script_says_why(split, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ds = BopDataset(split, "train")
+    res = tmp_path / "junk_first.csv"
+    _write_results(res, ds, junk_score=0.99)  # the stray outranks the right poses: each image loses one to the top-n rule
+    script = Path(__file__).resolve().parents[1] / "scripts" / "unmatched_instances.py"
+    out = subprocess.run([sys.executable, str(script), str(split), str(res), "--split", "train", "--min-visib", "0", "--points", "100",
+                          "--compare", str(res)], capture_output=True, text=True, check=True).stdout
+    counts = {line.split("|")[1].strip(): int(line.split("|")[2]) for line in out.splitlines() if line.startswith("| outside") or line.startswith("| no ")}
+    # Each image counts its n best-scored estimates (n: instances at least 10 % visible); the stray takes one slot and
+    # no instance, so n - 1 right poses are matched per image and every other instance is outside, posed right.
+    n = sum(1 for i in range(len(ds)) for g in range(ds[i].num_instances) if float(ds[i].visib_fract[g]) >= 0.1)
+    total = sum(ds[i].num_instances for i in range(len(ds)))
+    assert counts == {"outside the n best-scored, right at 0.1 d": total - (n - len(ds))}
