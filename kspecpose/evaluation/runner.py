@@ -121,9 +121,9 @@ def match_estimates(
     """Assign estimates to GT instances as bop_toolkit's ``match_poses`` does, one matching for every metric.
 
     Per object: only the ``n`` best-scored estimates count, ``n`` being the image's instances of that object at
-    least ``count_visib_fract`` visible (BOP19's targets: 10 %; all of them without visible fractions); in score order, each goes to the
-    unmatched instance of that object it is closest to by ADD-S, and only where that error is below ``gate``
-    diameters. Otherwise the estimate is a false positive and takes no instance, so a false positive cannot push a
+    least ``count_visib_fract`` visible (BOP19's targets: 10 %; all of them without visible fractions). In score
+    order, each goes to the unmatched instance of that object it is closest to by ADD-S, and only where that error is
+    below ``gate`` diameters. Otherwise the estimate is a false positive and takes no instance, so a false positive cannot push a
     right estimate onto another instance. bop_toolkit matches per metric and threshold (an estimate takes an
     instance only where it is right for it); one gate at half the diameter, the largest threshold of BOP19's MSSD
     and above every 0.1 d threshold (ADD-S <= ADD, ADD-S <= MSSD), keeps every match those would make at the
