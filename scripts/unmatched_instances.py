@@ -60,7 +60,7 @@ def main() -> None:
             if g in matched[0]:
                 continue
             own = [e for e in ests[0] if e.obj_id == o]
-            near = sorted(((err(e, s, g), e) for e in own if err(e, s, g) < 0.5), key=lambda x: x[0])
+            near = sorted((x for x in ((err(e, s, g), e) for e in own) if x[0] < 0.5), key=lambda x: x[0])
             if not near:
                 close = any(float((e.t - s.t[g]).norm()) < 2 * dia[o] for e in own)
                 why["no estimate within 0.5 d" + (" (one within 2 d)" if close else "")] += 1

@@ -76,9 +76,10 @@ def run(cfg: DictConfig):
         stages = f"results file {cfg.results}"
         log.info("kspecpose evaluate: scoring %s", cfg.results)
         tables = evaluate_cascade(replay, dataset, models, boxes="detector", **kw)
-        if replay.unused_images():
+        unused = replay.unused_images()
+        if unused:
             log.warning("%s: %d images are not in %s/%s (or beyond max_images) and were not scored",
-                        cfg.results, len(replay.unused_images()), cfg.data_root, cfg.split)
+                        cfg.results, len(unused), cfg.data_root, cfg.split)
     elif cfg.mode in ("cascade", "rough", "template"):
         if cfg.mode == "template":
             if cfg.boxes not in ("gt", "detector"):

@@ -218,6 +218,7 @@ def evaluate_cascade(
     images: list[ImageEstimates] = []
     n = len(dataset) if max_images is None else min(len(dataset), int(max_images))
     points = {i: m.sample_points(num_points, seed=0) for i, m in models.items()}
+    diameters = {i: float(m.diameter) for i, m in models.items()}
     # A replayed results file (ResultsReplay) gives each image's estimates by its ids, and the file's time.
     replay = hasattr(estimator, "estimate_scene")
     if replay and boxes == "gt":
@@ -236,7 +237,7 @@ def evaluate_cascade(
         else:
             ests = estimator.estimate_scene(scene) if replay else estimator.estimate(scene.image, scene.K)
             matched = match_estimates(
-                ests, scene.obj_ids, scene.R, scene.t, points, {i: float(m.diameter) for i, m in models.items()},
+                ests, scene.obj_ids, scene.R, scene.t, points, diameters,
                 visib_fract=scene.visib_fract, count_visib_fract=min(min_visib_fract, TARGET_VISIB_FRACT),
             )
         elapsed = time.perf_counter() - start
