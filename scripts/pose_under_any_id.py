@@ -15,10 +15,7 @@ from __future__ import annotations
 import argparse
 from collections import Counter, defaultdict
 
-from kspecpose.data.bop import BopDataset
-from kspecpose.evaluation import ResultsReplay, match_estimates
-from kspecpose.evaluation.runner import TARGET_VISIB_FRACT
-from kspecpose.metrics import add_s
+from results_common import adds_in_diameters, match_scene, open_split
 
 
 def main() -> None:
@@ -30,23 +27,17 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=1000)
     args = ap.parse_args()
 
-    ds = BopDataset(args.data_root, args.split)
-    replay = ResultsReplay(args.results)
-    points = {i: m.sample_points(args.points, seed=0) for i, m in ds.models.items()}
-    diameters = {i: float(m.diameter) for i, m in ds.models.items()}
+    ds, (replay,), points, diameters = open_split(args.data_root, args.split, [args.results], args.points)
     total, right, any_id = Counter(), Counter(), Counter()
     taken_as: dict[int, Counter] = defaultdict(Counter)
 
     def passes(e, s, g) -> bool:
-        o = int(s.obj_ids[g])
-        return float(add_s(e.R[None], e.t[None], s.R[g : g + 1], s.t[g : g + 1], points[o])) < 0.1 * diameters[o]
+        return adds_in_diameters(e, s, g, points, diameters) < 0.1
 
     for i in range(len(ds)):
         s = ds[i]
         ests = replay.estimate_scene(s)
-        matched = match_estimates(
-            ests, s.obj_ids, s.R, s.t, points, diameters, visib_fract=s.visib_fract, count_visib_fract=min(args.min_visib, TARGET_VISIB_FRACT)
-        )
+        matched = match_scene(ests, s, points, diameters, args.min_visib)
         for g in range(s.num_instances):
             o = int(s.obj_ids[g])
             if o not in points or float(s.visib_fract[g]) < args.min_visib:

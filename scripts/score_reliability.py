@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import argparse
 
-from kspecpose.data.bop import BopDataset
-from kspecpose.evaluation import ResultsReplay, match_estimates
+from results_common import adds_in_diameters, match_scene, open_split
+
+from kspecpose.evaluation.runner import TARGET_VISIB_FRACT
 from kspecpose.geometry import bop_symmetry_step_deg, symmetry_transforms
-from kspecpose.metrics import add_s, mssd
+from kspecpose.metrics import mssd
 
 
 def main() -> None:
@@ -30,19 +31,16 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=500)
     args = ap.parse_args()
 
-    ds = BopDataset(args.data_root, args.split)
-    replay = ResultsReplay(args.results)
+    ds, (replay,), points, diameters = open_split(args.data_root, args.split, [args.results], args.points)
     models = ds.models
-    points = {i: m.sample_points(args.points, seed=0) for i, m in models.items()}
-    diameters = {i: float(m.diameter) for i, m in models.items()}
     syms = {i: symmetry_transforms(m.symmetries, bop_symmetry_step_deg(0.01)) for i, m in models.items()}
     rows: list[tuple[float, bool, bool]] = []  # (score, right by ADD-S, right by MSSD)
     n_gt = 0
     for i in range(len(ds)):
         s = ds[i]
         ests = [e for e in replay.estimate_scene(s) if e.obj_id in models]
-        matched = match_estimates(ests, s.obj_ids, s.R, s.t, points, diameters, visib_fract=s.visib_fract)
-        n_gt += sum(1 for g in range(s.num_instances) if int(s.obj_ids[g]) in models and float(s.visib_fract[g]) >= 0.1)
+        matched = match_scene(ests, s, points, diameters, TARGET_VISIB_FRACT)
+        n_gt += sum(1 for g in range(s.num_instances) if int(s.obj_ids[g]) in models and float(s.visib_fract[g]) >= TARGET_VISIB_FRACT)
         of = {id(e): g for g, e in matched.items()}
         for e in ests:
             g = of.get(id(e))
@@ -50,7 +48,7 @@ def main() -> None:
                 rows.append((float(e.score), False, False))
                 continue
             o, d = int(s.obj_ids[g]), diameters[int(s.obj_ids[g])]
-            ok_s = float(add_s(e.R[None], e.t[None], s.R[g : g + 1], s.t[g : g + 1], points[o])) < 0.1 * d
+            ok_s = adds_in_diameters(e, s, g, points, diameters) < 0.1
             sR, st = syms[o]
             ok_m = float(mssd(e.R[None], e.t[None], s.R[g : g + 1].float(), s.t[g : g + 1].float(), points[o], sR, st)) < 0.1 * d
             rows.append((float(e.score), ok_s, ok_m))

@@ -21,9 +21,9 @@ from __future__ import annotations
 import argparse
 from collections import Counter
 
-from kspecpose.data.bop import BopDataset
-from kspecpose.evaluation import ResultsReplay, match_estimates
-from kspecpose.metrics import add_s
+from results_common import adds_in_diameters, match_scene, open_split
+
+from kspecpose.evaluation.runner import TARGET_VISIB_FRACT
 
 
 def main() -> None:
@@ -36,20 +36,16 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=500)
     args = ap.parse_args()
 
-    ds = BopDataset(args.data_root, args.split)
-    runs = [ResultsReplay(args.results)] + ([ResultsReplay(args.compare)] if args.compare else [])
-    pts = {i: m.sample_points(args.points, seed=0) for i, m in ds.models.items()}
-    dia = {i: float(m.diameter) for i, m in ds.models.items()}
+    ds, runs, pts, dia = open_split(args.data_root, args.split, [args.results] + ([args.compare] if args.compare else []), args.points)
     why, paired = Counter(), Counter()
 
     def err(e, s, g) -> float:
-        o = int(s.obj_ids[g])
-        return float(add_s(e.R[None], e.t[None], s.R[g : g + 1], s.t[g : g + 1], pts[o])) / dia[o]
+        return adds_in_diameters(e, s, g, pts, dia)
 
     for i in range(len(ds)):
         s = ds[i]
         ests = [r.estimate_scene(s) for r in runs]
-        matched = [match_estimates(E, s.obj_ids, s.R, s.t, pts, dia, visib_fract=s.visib_fract) for E in ests]
+        matched = [match_scene(E, s, pts, dia, TARGET_VISIB_FRACT) for E in ests]
         for g in range(s.num_instances):
             o = int(s.obj_ids[g])
             if o not in pts or float(s.visib_fract[g]) < args.min_visib:
@@ -65,7 +61,7 @@ def main() -> None:
                 close = any(float((e.t - s.t[g]).norm()) < 2 * dia[o] for e in own)
                 why["no estimate within 0.5 d" + (" (one within 2 d)" if close else "")] += 1
                 continue
-            n = sum(1 for h in range(s.num_instances) if int(s.obj_ids[h]) == o and float(s.visib_fract[h]) >= 0.1)
+            n = sum(1 for h in range(s.num_instances) if int(s.obj_ids[h]) == o and float(s.visib_fract[h]) >= TARGET_VISIB_FRACT)
             # Its place in the score order match_estimates uses (stable, so ties keep the file's order).
             rank = [id(e) for e in sorted(own, key=lambda e: -float(e.score))].index(id(near[0][1]))
             where = "outside the n best-scored" if rank >= n else "given to another instance"
