@@ -21,9 +21,7 @@ from __future__ import annotations
 import argparse
 from collections import Counter
 
-from results_common import adds_in_diameters, match_scene, open_split
-
-from kspecpose.evaluation.runner import TARGET_VISIB_FRACT
+from results_common import adds_in_diameters, count_visib_fract, match_scene, open_split
 
 
 def main() -> None:
@@ -45,7 +43,7 @@ def main() -> None:
     for i in range(len(ds)):
         s = ds[i]
         ests = [r.estimate_scene(s) for r in runs]
-        matched = [match_scene(E, s, pts, dia, TARGET_VISIB_FRACT) for E in ests]
+        matched = [match_scene(E, s, pts, dia, args.min_visib) for E in ests]
         for g in range(s.num_instances):
             o = int(s.obj_ids[g])
             if o not in pts or float(s.visib_fract[g]) < args.min_visib:
@@ -61,7 +59,7 @@ def main() -> None:
                 close = any(float((e.t - s.t[g]).norm()) < 2 * dia[o] for e in own)
                 why["no estimate within 0.5 d" + (" (one within 2 d)" if close else "")] += 1
                 continue
-            n = sum(1 for h in range(s.num_instances) if int(s.obj_ids[h]) == o and float(s.visib_fract[h]) >= TARGET_VISIB_FRACT)
+            n = sum(1 for h in range(s.num_instances) if int(s.obj_ids[h]) == o and float(s.visib_fract[h]) >= count_visib_fract(args.min_visib))
             # Its place in the score order match_estimates uses (stable, so ties keep the file's order).
             rank = [id(e) for e in sorted(own, key=lambda e: -float(e.score))].index(id(near[0][1]))
             where = "outside the n best-scored" if rank >= n else "given to another instance"

@@ -175,8 +175,7 @@ def test_unmatched_instances_script_says_why(split, tmp_path):
     out = subprocess.run([sys.executable, str(script), str(split), str(res), "--split", "train", "--min-visib", "0", "--points", "100",
                           "--compare", str(res)], capture_output=True, text=True, check=True).stdout
     counts = {line.split("|")[1].strip(): int(line.split("|")[2]) for line in out.splitlines() if line.startswith("| outside") or line.startswith("| no ")}
-    # Each image counts its n best-scored estimates (n: instances at least 10 % visible); the stray takes one slot and
-    # no instance, so n - 1 right poses are matched per image and every other instance is outside, posed right.
-    n = sum(1 for i in range(len(ds)) for g in range(ds[i].num_instances) if float(ds[i].visib_fract[g]) >= 0.1)
-    total = sum(ds[i].num_instances for i in range(len(ds)))
-    assert counts == {"outside the n best-scored, right at 0.1 d": total - (n - len(ds))}
+    # Each image counts its n best-scored estimates (with --min-visib 0, as kspecpose evaluate min_visib_fract=0: n is
+    # every instance of the image); the stray takes one slot and no instance, so exactly one right pose per image is
+    # left outside.
+    assert counts == {"outside the n best-scored, right at 0.1 d": len(ds)}
