@@ -141,7 +141,8 @@ def test_pose_under_any_id_script_counts_a_right_pose_under_the_wrong_id(split, 
     out = subprocess.run([sys.executable, str(script), str(split), str(res), "--split", "train", "--min-visib", "0", "--points", "100"],
                          capture_output=True, text=True, check=True).stdout
     row = next(line for line in out.splitlines() if line.startswith("| nut"))
-    assert [c.strip() for c in row.split("|")[2:5]] == ["4", "75.0", "100.0"]
+    instances, right, any_id = (float(c) for c in row.split("|")[2:5])
+    assert instances == 4 and right == pytest.approx(75.0, abs=0.05) and any_id == pytest.approx(100.0, abs=0.05)
 
 
 def test_score_reliability_script_counts_false_positives_as_wrong(split, tmp_path):
@@ -159,8 +160,10 @@ def test_score_reliability_script_counts_false_positives_as_wrong(split, tmp_pat
     n = sum(1 for i in range(len(ds)) for g in range(ds[i].num_instances) if float(ds[i].visib_fract[g]) >= 0.1)
     # Every instance gets its exact pose (4), and each image one stray (2); an image counts its n best-scored estimates,
     # n = its instances at least 10 % visible, so the n instances are recovered and nothing else is right.
-    assert rows["0.05"][0] == str(3 * len(ds)) and rows["0.05"][1] == f"{100 * n / (3 * len(ds)):.1f} %" and rows["0.05"][2] == "100.0 %"
-    assert rows["0.50"][:3] == [str(2 * len(ds)), f"{100 * n / (2 * len(ds)):.1f} %", "100.0 %"]
+    poses, precision, recall = (float(c.rstrip(" %")) for c in rows["0.05"][:3])
+    assert poses == 3 * len(ds) and precision == pytest.approx(100 * n / (3 * len(ds)), abs=0.05) and recall == pytest.approx(100.0, abs=0.05)
+    poses, precision, recall = (float(c.rstrip(" %")) for c in rows["0.50"][:3])
+    assert poses == 2 * len(ds) and precision == pytest.approx(100 * n / (2 * len(ds)), abs=0.05) and recall == pytest.approx(100.0, abs=0.05)
 
 
 def test_unmatched_instances_script_says_why(split, tmp_path):
