@@ -72,7 +72,7 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
         detector = IdentifiedDetector(module, classifier, combine=a.combine, no_part_threshold=a.no_part_threshold)
         labelled = True
     agnostic = (module.class_agnostic and a.identifier is None) or a.any_id
-    template = {"cascade": {"label_trust": a.label_trust, "identify_top": a.identify_top}}
+    template = {"cascade": {"label_trust": a.label_trust, "identify_top": a.identify_top, "reidentify_below": a.reidentify_below}}
     est = PoseEstimator(models, rough="template", device="cpu", template=template) if a.identify and (agnostic or labelled) else None
     metric = MeanAveragePrecision(box_format="xyxy", iou_type="bbox", iou_thresholds=[0.5], backend="pycocotools")
     thr_default = float(module.hparams.score_threshold) if a.score_threshold is None else float(a.score_threshold)
@@ -153,7 +153,8 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     out = {
         "checkpoint": str(ckpt),
         "class_agnostic": agnostic,
-        "ids": ("identified" if not labelled else f"labels, verified below {a.label_trust:g}") if est is not None else ("any id" if agnostic else "detector labels"),
+        "ids": ("identified" if not labelled else f"labels, verified below {a.label_trust:g}, others tried below {a.reidentify_below:g}")
+        if est is not None else ("any id" if agnostic else "detector labels"),
         "identifier": None if a.identifier is None else f"{a.identifier} (combine {a.combine}, no part above {a.no_part_threshold:g})",
         "instances": n_gt,
         "score_threshold": thr_default,
@@ -210,6 +211,9 @@ def main() -> None:
     p.add_argument("--any-id", action="store_true", help="score a labelling checkpoint as class-agnostic (every id right)")
     p.add_argument("--label-trust", type=float, default=0.6, help="--identify on a labelling checkpoint: labels at least this sure are kept")
     p.add_argument("--identify-top", type=int, default=2, help="--identify: candidates verified per box (template.cascade.identify_top)")
+    p.add_argument("--reidentify-below", type=float, default=0.0,
+                   help="--identify on a labelling checkpoint: a box whose answer verifies below this is also tried as the other parts "
+                        "(template.cascade.reidentify_below)")
     p.add_argument("--trust-sweep", default="", help="with --identify --label-trust 1: identity accuracy at each of these label_trust levels")
     p.add_argument("--identifier", type=Path, default=None, help="an identify.ckpt (stage=identify): its labels replace the detector's")
     p.add_argument("--combine", default="classifier", choices=["classifier", "product"], help="--identifier: IdentifiedDetector.combine")

@@ -260,9 +260,10 @@ class PoseEstimator:
                 every row needs at least one. ``None``: every known object, screened as below.
             exact_boxes: the boxes are exact (ground truth); as :meth:`~kspecpose.coarse.TemplateCascade.__call__`.
 
-        With ``cascade.identify_top`` = k (default 2) of fewer than the known objects, every object is first
-        screened by :meth:`~kspecpose.coarse.TemplateCascade.coarse_scores` and only the best k per box go through
-        the whole cascade (about 2x faster for five objects; accuracy in docs/accuracy.md).
+        With ``cascade.identify_top`` = k (default 2) of fewer than the candidates (every known object, or the given
+        ones), every candidate is first screened by :meth:`~kspecpose.coarse.TemplateCascade.coarse_scores` and only
+        the best k per box go through the whole cascade (about 2x faster for five objects; accuracy in
+        docs/accuracy.md).
 
         Returns:
             :class:`Identity`: per box the object whose verified pose scores best (``CascadeResult.score``), the
@@ -289,13 +290,17 @@ class PoseEstimator:
             KORNIA_CHECK(bool((candidates >= 0).any(1).all()), "identify: every box needs at least one candidate (-1 = none)")
             lookup = {int(i): j for j, i in enumerate(ids.tolist())}
             cand = torch.tensor([[lookup.get(int(i), -1) for i in row] for row in candidates.tolist()], dtype=torch.long)
-        elif 0 < top < M:
-            coarse = self._identifier.coarse_scores(
-                img[None].expand(N * M, -1, -1, -1), Kd[None].expand(N * M, 3, 3), bx.repeat_interleave(M, dim=0), ids.repeat(N),
+        if 0 < top < cand.shape[1] and bool(((cand >= 0).sum(1) > top).any()):
+            # The cheap coarse stage screens each box's candidates to the best `top`; ties (look-alike parts that verify
+            # alike) keep the earlier candidate (the lower obj_id, or the detector's more likely label).
+            sn, sc = (cand >= 0).nonzero(as_tuple=True)
+            coarse = torch.full(cand.shape, -float("inf"))
+            coarse[sn, sc] = self._identifier.coarse_scores(
+                img[None].expand(sn.numel(), -1, -1, -1), Kd[None].expand(sn.numel(), 3, 3), bx[sn.to(bx.device)], ids[cand[sn, sc]],
                 exact_boxes,
-            ).reshape(N, M).cpu().float()
-            # Ties (look-alike parts that verify alike) keep the lower obj_id first.
-            cand = torch.argsort(coarse, dim=1, descending=True, stable=True)[:, :top]
+            ).cpu().float()
+            order = torch.argsort(coarse, dim=1, descending=True, stable=True)[:, :top]
+            cand = torch.where(torch.isfinite(coarse.gather(1, order)), cand.gather(1, order), torch.full_like(order, -1))
         C = cand.shape[1]
         # One cascade row per valid (box, candidate) pair, all in one batch.
         bn, bc = (cand >= 0).nonzero(as_tuple=True)
@@ -347,14 +352,17 @@ class PoseEstimator:
         # identify_top 0 means every known object, as for a class-agnostic box.
         top_p, top_j = probs.cpu().topk(probs.shape[1] if k <= 0 else min(k, probs.shape[1]), dim=1)
         unsure = top_p[:, 0] < float(settings.label_trust)
-        if not bool(unsure.any()):
+        template_path = isinstance(self.rough, TemplateCascade)
+        # The template path with reidentify_below goes through the identity even when every label is sure: a sure
+        # label whose answer verifies poorly is then tried as the other parts.
+        if not bool(unsure.any()) and not (template_path and float(settings.reidentify_below) > 0):
             return None
         order = torch.tensor(sorted(self.objects), dtype=torch.long)
         cand = torch.where(top_p > 0, order[top_j], torch.full_like(top_j, -1))
         cand[~unsure, 1:] = -1
         cand[:, 0] = ids.cpu()
-        if isinstance(self.rough, TemplateCascade):
-            return self.identify(x, K, b, candidates=cand)
+        if template_path:
+            return self._reidentify_doubtful(x, K, b, self.identify(x, K, b, candidates=cand), cand, float(settings.reidentify_below))
         sub = unsure.nonzero().flatten()
         part = self.identify(x, K, b[sub.to(b.device)], candidates=cand[sub])
         out_ids = ids.cpu().clone()
@@ -366,6 +374,24 @@ class PoseEstimator:
         scores = torch.ones(out_ids.shape[0])
         scores[sub] = part.scores
         return Identity(obj_ids=out_ids, scores=scores, runner_up_ids=runner_ids, runner_up_scores=runner_scores, result=None)
+
+    def _reidentify_doubtful(self, x: torch.Tensor, K: torch.Tensor, b: torch.Tensor, identity: Identity, tried: torch.Tensor, cut: float) -> Identity:
+        """Boxes whose answer verifies below ``cut`` tried as the known objects they were not tried as, the better kept
+        (:mod:`kspecpose.reidentify`)."""
+        from kspecpose.reidentify import merge_identity, untried_candidates
+
+        if cut <= 0 or identity.result is None:
+            return identity
+        rows = (identity.scores < cut).nonzero().flatten()
+        if rows.numel() == 0:
+            return identity
+        others = untried_candidates(tried[rows], sorted(self.objects))
+        has = (others >= 0).any(1)
+        rows, others = rows[has], others[has]
+        if rows.numel() == 0:
+            return identity
+        again = self.identify(x, K, b[rows.to(b.device)], candidates=others)
+        return merge_identity(identity, rows, again)
 
     @torch.no_grad()
     def rough_poses(

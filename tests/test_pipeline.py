@@ -1,5 +1,6 @@
 """PoseEstimator end to end on a rendered crop, with tiny in-memory stages, and its input validation."""
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -238,12 +239,17 @@ class LabellingDetector(FixedDetector):
         self.out = _LabelledDet(boxes, scores, label_scores.argmax(1) + 1, label_scores)
 
 
-def test_detector_labels_are_trusted_when_sure_and_verified_when_not(tmp_path, monkeypatch):
+def _labelled_scene(tmp_path, monkeypatch, probs):
+    """The two-part image (obj_ids 2 and 4, in this order) and a detector of its exact boxes with these label probabilities."""
     monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path))
-    parts, image, boxes, Ki = _two_parts_image()  # obj_ids 2 and 4, in this order
+    parts, image, boxes, Ki = _two_parts_image()
+    return parts, image, boxes, Ki, LabellingDetector(boxes, torch.tensor([0.9, 0.8]), probs)
+
+
+def test_detector_labels_are_trusted_when_sure_and_verified_when_not(tmp_path, monkeypatch):
     # Box 0: sure, and right. Box 1 (truly 4): the detector leans to 2, unsure; a column for obj_id 5, not known.
     probs = torch.tensor([[0.0, 0.95, 0.0, 0.03, 0.02], [0.0, 0.5, 0.0, 0.4, 0.1]])
-    det = LabellingDetector(boxes, torch.tensor([0.9, 0.8]), probs)
+    parts, image, boxes, Ki, det = _labelled_scene(tmp_path, monkeypatch, probs)
     est = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=SMALL_TEMPLATES)
     b, s, ids, p = est._detections(image)
     assert ids.tolist() == [2, 2] and torch.allclose(p.sum(1), torch.ones(2)) and p.shape == (2, 2)
@@ -265,6 +271,51 @@ def test_detector_labels_are_trusted_when_sure_and_verified_when_not(tmp_path, m
     real = learned.identify
     monkeypatch.setattr(learned, "identify", lambda *a, **k: calls.append(a[2].shape[0]) or real(*a, **k))
     assert [q.obj_id for q in learned.estimate(image, Ki)] == [2, 4] and calls == [1]
+
+
+def test_a_sure_wrong_label_that_verifies_poorly_is_tried_as_the_other_parts(tmp_path, monkeypatch):
+    # The detector is sure of both labels, and wrong on box 1 (truly the shaft, 4): called the housing.
+    probs = torch.tensor([[0.0, 0.95, 0.0, 0.05, 0.0], [0.0, 0.9, 0.0, 0.1, 0.0]])
+    parts, image, boxes, Ki, det = _labelled_scene(tmp_path, monkeypatch, probs)
+    off = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=SMALL_TEMPLATES)
+    first = off.estimate(image, Ki)
+    assert [q.obj_id for q in first] == [2, 2]  # reidentify_below 0 (the default): the labels are kept
+    cut = max(q.score for q in first) + 1e-3  # every answer counts as doubtful
+    retry = {**SMALL_TEMPLATES, "cascade": {**SMALL_TEMPLATES["cascade"], "reidentify_below": min(cut, 1.0)}}
+    on = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=retry)
+    out = on.estimate(image, Ki)
+    assert [q.obj_id for q in out] == [2, 4]
+    assert out[1].runner_up_id == 2 and out[1].score > out[1].runner_up_score
+    assert out[0].runner_up_id == 4 and out[0].score >= out[0].runner_up_score  # tried as the shaft, kept
+    with pytest.raises(Exception, match="reidentify_below"):
+        PoseEstimator(parts, detector=det, rough="template", device="cpu",
+                      template={**SMALL_TEMPLATES, "cascade": {"reidentify_below": 1.5}}).estimate(image, Ki)
+
+
+def test_merge_identity_keeps_the_better_answer_and_the_loser_as_runner_up():
+    from kspecpose.coarse.cascade import CascadeResult
+    from kspecpose.coarse.verify import Verification
+    from kspecpose.estimates import Identity
+    from kspecpose.reidentify import merge_identity
+
+    def result(n, base, scores):
+        ver = Verification(*(torch.as_tensor(scores, dtype=torch.float32).clone() for _ in dataclasses.fields(Verification)))
+        R = torch.eye(3).expand(n, 3, 3).clone() * base
+        t = torch.full((n, 3), float(base))
+        return CascadeResult(R=R, t=t, score=ver.score, verification=ver, R_iters=R[None].repeat(2, 1, 1, 1), t_iters=t[None].repeat(2, 1, 1),
+                             stages=["template", "edge_align@96"], stage_s=[0.1, 0.2], n_hypotheses=torch.full((n,), 6))
+
+    old = Identity(torch.tensor([1, 2, 3]), torch.tensor([0.9, 0.3, 0.2]), torch.tensor([-1, 5, -1]), torch.tensor([0.0, 0.25, 0.0]),
+                   result(3, 1.0, [0.9, 0.3, 0.2]))
+    new = Identity(torch.tensor([4, 5]), torch.tensor([0.7, 0.1]), torch.tensor([-1, -1]), torch.tensor([0.0, 0.0]), result(2, 2.0, [0.7, 0.1]))
+    m = merge_identity(old, torch.tensor([1, 2]), new)
+    assert m.obj_ids.tolist() == [1, 4, 3]
+    assert torch.allclose(m.scores, torch.tensor([0.9, 0.7, 0.2]))
+    assert m.runner_up_ids.tolist() == [-1, 2, 5] and torch.allclose(m.runner_up_scores, torch.tensor([0.0, 0.3, 0.1]))
+    assert torch.allclose(m.result.t[:, 0], torch.tensor([1.0, 2.0, 1.0])) and torch.allclose(m.result.score, m.scores)
+    assert torch.allclose(m.result.t_iters[:, 1, 0], torch.tensor([2.0, 2.0]))
+    assert m.result.n_hypotheses.tolist() == [6, 12, 12] and m.result.stage_s == pytest.approx([0.2, 0.4])
+    assert old.obj_ids.tolist() == [1, 2, 3] and torch.allclose(old.result.t[:, 0], torch.ones(3))  # not modified
 
 
 def test_identify_refuses_bad_candidates(tmp_path, monkeypatch):

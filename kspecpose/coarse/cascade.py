@@ -76,6 +76,10 @@ class CascadeSettings:
             better-verified of the two answers is kept (0: never). A box a few % off starts the templates off in depth
             and centre; a first answer near the part gives a better box. Chosen on a held-out L-bracket split
             (docs/accuracy.md): 0.8 searches about a third of the detector's boxes twice.
+        reidentify_below: with a detector's labels, a box whose answer under the label(s) it was verified as scores
+            below this is also run as the other known objects (the best ``identify_top`` by the coarse stage), and
+            the better-verified answer is kept (:mod:`kspecpose.reidentify`; 0: never). A detector sure of a wrong
+            label otherwise poses the part as another part.
     """
 
     n_templates: int = 40
@@ -99,6 +103,7 @@ class CascadeSettings:
     identify_top: int = 2
     label_trust: float = 0.6
     rebox_below: float = 0.8
+    reidentify_below: float = 0.0
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
@@ -107,6 +112,8 @@ class CascadeSettings:
         KORNIA_CHECK(int(self.identify_top) >= 0, f"CascadeSettings.identify_top must be >= 0, got {self.identify_top}")
         KORNIA_CHECK(0.0 <= float(self.label_trust) <= 1.0, f"CascadeSettings.label_trust must be in [0, 1], got {self.label_trust}")
         KORNIA_CHECK(float(self.rebox_below) >= 0.0, f"CascadeSettings.rebox_below must be >= 0, got {self.rebox_below}")
+        KORNIA_CHECK(0.0 <= float(self.reidentify_below) <= 1.0,
+                     f"CascadeSettings.reidentify_below must be in [0, 1], got {self.reidentify_below}")
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
         KORNIA_CHECK(all(int(s) >= 16 for s in self.crop_sizes) and int(self.coarse_crop) >= 16,
                      f"CascadeSettings: crop sizes must be >= 16 px, got {self.coarse_crop}, {self.crop_sizes}")

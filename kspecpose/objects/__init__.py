@@ -7,7 +7,8 @@ Also the paper's five built-in parts (:func:`builtin`) and automatic symmetry de
 from kspecpose.objects.builtin import BUILTIN_NAMES, builtin, builtin_models
 from kspecpose.objects.model import ObjectModel, ObjectModelError, check_mm_size
 from kspecpose.objects.object_set import ObjectRecord, ObjectSetMismatchError, check_object_set, mesh_hash, models_from_records
-from kspecpose.objects.symmetry_detection import NearSymmetry, detect_symmetries, near_symmetries, symmetry_error
+from kspecpose.objects.near_symmetry import NearSymmetry, near_symmetries
+from kspecpose.objects.symmetry_detection import detect_symmetries, symmetry_error
 
 __all__ = [
     "BUILTIN_NAMES",
