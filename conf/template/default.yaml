@@ -21,6 +21,8 @@ cascade:
                          # kept (0: never; held-out bracket split, scripts/box_errors.py: a third of the boxes, ADD-S 69.8 -> 73.3)
   label_trust: 0.6       # a detector label at least this sure is kept; below, its best identify_top labels are verified
                          # (calib split, benchmarks/detector_curve.py --trust-sweep: 71.1 % right at 0.6-0.9, 65.9 % labels alone)
+  reidentify_below: 0.0  # a detector's box whose answer under its label(s) verifies below this is also run as the
+                         # other parts (the best identify_top by the coarse stage), the better kept (0: never; docs/accuracy.md)
 verify:
   crop_size: 160         # verification crop, px: small features are several px wide
   tolerance: 1.5         # px of the crop

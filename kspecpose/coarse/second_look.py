@@ -101,7 +101,10 @@ def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, bo
         idx.append(step)
     res.R_iters[:, take], res.t_iters[:, take] = again.R_iters[idx][:, sel], again.t_iters[idx][:, sel]
     for j, name in enumerate(again.stages):
-        res.stage_s[res.stages.index(name)] += again.stage_s[j]
+        # A stage the first run did not have (its boxes' parts had no look-alike turns; a second identity look can
+        # add one that has) is timed with the stage before it.
+        k = res.stages.index(name) if name in res.stages else max(0, len([s for s in again.stages[:j] if s in res.stages]) - 1)
+        res.stage_s[k] += again.stage_s[j]
     if res.n_hypotheses is not None:
         res.n_hypotheses[rows.cpu()] += again.n_hypotheses
     return res
