@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
+from kspecpose.coarse.second_look import add_stage_times, stage_steps
 from kspecpose.coarse.verify import Verification
 from kspecpose.estimates import Identity
 
@@ -82,17 +83,12 @@ def merge_identity(old: Identity, rows: torch.Tensor, new: Identity) -> Identity
         fields[f.name] = v
     ver = Verification(**fields)
     # Each of the old result's stages takes the new run's pose of that stage, or of the last one before it (a part
-    # without look-alike turns skips that stage).
-    step, idx = 0, []
-    for name in res.stages:
-        step = again.stages.index(name) if name in again.stages else step
-        idx.append(step)
+    # without look-alike turns skips that stage), as the second look merges its run.
+    idx = stage_steps(res.stages, again.stages)
     R_iters, t_iters = res.R_iters.clone(), res.t_iters.clone()
     R_iters[:, take], t_iters[:, take] = again.R_iters[idx][:, sel].to(R_iters), again.t_iters[idx][:, sel].to(t_iters)
     stage_s = list(res.stage_s)
-    for j, name in enumerate(again.stages):
-        if name in res.stages and j < len(again.stage_s):
-            stage_s[res.stages.index(name)] += again.stage_s[j]
+    add_stage_times(res.stages, stage_s, again.stages, again.stage_s)
     n_hyp = None
     if res.n_hypotheses is not None:
         n_hyp = res.n_hypotheses.clone()

@@ -65,6 +65,39 @@ def answer_boxes(
     return out
 
 
+def stage_steps(stages: list[str], other: list[str]) -> list[int]:
+    """For each of ``stages``, the index in ``other`` of the same stage, or of the last one before it that ``other``
+    has (0 if none): where a second cascade run over some of the boxes, which can skip a stage (no part of those
+    boxes has look-alike turns), gives each of the first run's per-stage poses.
+
+    Example:
+        >>> stage_steps(["template", "turns", "edge_align@160"], ["template", "edge_align@160"])
+        [0, 0, 1]
+    """
+    step, idx = 0, []
+    for name in stages:
+        step = other.index(name) if name in other else step
+        idx.append(step)
+    return idx
+
+
+def add_stage_times(stages: list[str], stage_s: list[float], other: list[str], other_s: list[float]) -> None:
+    """Adds a second run's stage times ``other_s`` to ``stage_s`` (in place), each to the same stage; a stage that
+    ``stages`` lacks (a second run over other parts can have look-alike turns the first had not) goes to the last one
+    before it.
+
+    Example:
+        >>> s = [1.0, 2.0]
+        >>> add_stage_times(["template", "edge_align@160"], s, ["template", "turns", "edge_align@160"], [0.5, 0.25, 1.0])
+        >>> s
+        [1.75, 3.0]
+    """
+    k = 0
+    for name, sec in zip(other, other_s):
+        k = stages.index(name) if name in stages else k
+        stage_s[k] += sec
+
+
 @torch.no_grad()
 def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> Any:
     """Answers scored below ``CascadeSettings.rebox_below``, searched for again from their own box.
@@ -95,19 +128,12 @@ def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, bo
     res.score = res.verification.score
     # A subset of the boxes can skip a stage (no part of it has turns or spins): each of the first run's stages
     # takes the second run's pose of that stage, or of the last one before it.
-    step, idx = 0, []
-    for name in res.stages:
-        step = again.stages.index(name) if name in again.stages else step
-        idx.append(step)
+    idx = stage_steps(res.stages, again.stages)
     res.R_iters[:, take], res.t_iters[:, take] = again.R_iters[idx][:, sel], again.t_iters[idx][:, sel]
-    for j, name in enumerate(again.stages):
-        # A stage the first run did not have (its boxes' parts had no look-alike turns; a second identity look can
-        # add one that has) is timed with the stage before it.
-        k = res.stages.index(name) if name in res.stages else max(0, len([s for s in again.stages[:j] if s in res.stages]) - 1)
-        res.stage_s[k] += again.stage_s[j]
+    add_stage_times(res.stages, res.stage_s, again.stages, again.stage_s)
     if res.n_hypotheses is not None:
         res.n_hypotheses[rows.cpu()] += again.n_hypotheses
     return res
 
 
-__all__ = ["answer_boxes", "second_look"]
+__all__ = ["add_stage_times", "answer_boxes", "second_look", "stage_steps"]
