@@ -59,7 +59,10 @@ class PoseEstimator:
             (:meth:`identify`); the rough stage then takes that id (the ``'template'`` path reuses the winner's pose).
         template: settings of the ``'template'`` cascade: ``{"cascade": CascadeSettings fields,
             "verify": VerifySettings fields, "match": MatchSettings fields, "templates": TemplateSettings
-            fields}`` (any subset; the defaults are the measured-best ones, ``conf/template/default.yaml``).
+            fields}`` (any subset; the defaults are the measured-best ones, ``conf/template/default.yaml``). The
+            ``"verify"`` settings score every path's poses, a learned rough stage's too: e.g.
+            ``{"verify": {"working_range": (150, 700)}}`` voids a pose whose depth lies outside the camera's
+            working distance (``PoseEstimate.score`` 0), and the template path then tries that box as the other parts.
         guard: keep the pose before the refiner(s) where the verification does not score the refined one higher (a
             refiner then never returns a pose that explains the image worse than its start, and a tie keeps the start);
             False returns the refined pose.
@@ -103,7 +106,8 @@ class PoseEstimator:
             from kspecpose.refine import EdgeAlignRefiner
 
             edge_refiner = EdgeAlignRefiner(self.objects)
-        self.verifier = rough.verifier if isinstance(rough, TemplateCascade) else PoseVerifier(self.objects)
+        # One verification for every path: the template group's settings (a working range too) score a learned pose.
+        self.verifier = rough.verifier if isinstance(rough, TemplateCascade) else PoseVerifier(self.objects, dict(template or {}).get("verify"))
         self.rough = rough.to(self.device).eval() if isinstance(rough, torch.nn.Module) else rough
         self.refiner = refiner
         if refiner is not None and isinstance(getattr(refiner, "net", None), torch.nn.Module):
@@ -144,7 +148,7 @@ class PoseEstimator:
             score_threshold: detections below it are dropped; ``None``: the detector checkpoint's own
                 (``model.score_threshold`` of its training config, chosen per recipe on a calibration split), 0.5
                 without a detector.
-            template: settings of the training-free cascade when ``rough='template'`` (see :class:`PoseEstimator`).
+            template: settings of the training-free cascade, and the verification of every path (see :class:`PoseEstimator`).
             identifier: an ``identify.ckpt`` (``python train.py stage=identify``): the box classifier that labels the
                 detector's boxes (:class:`~kspecpose.models.part_classifier.IdentifiedDetector`) in place of the
                 detector's own labels.
@@ -353,16 +357,19 @@ class PoseEstimator:
         top_p, top_j = probs.cpu().topk(probs.shape[1] if k <= 0 else min(k, probs.shape[1]), dim=1)
         unsure = top_p[:, 0] < float(settings.label_trust)
         template_path = isinstance(self.rough, TemplateCascade)
+        # A working range voids an answer placed outside it (a sure nut label on a box the detector got wrong gives
+        # a nut's pose nowhere near the table): such a box is tried as the other parts too.
+        ranged = template_path and self.rough.verifier.settings.working_range is not None
         # The template path with reidentify_below goes through the identity even when every label is sure: a sure
         # label whose answer verifies poorly is then tried as the other parts.
-        if not bool(unsure.any()) and not (template_path and float(settings.reidentify_below) > 0):
+        if not bool(unsure.any()) and not (template_path and (float(settings.reidentify_below) > 0 or ranged)):
             return None
         order = torch.tensor(sorted(self.objects), dtype=torch.long)
         cand = torch.where(top_p > 0, order[top_j], torch.full_like(top_j, -1))
         cand[~unsure, 1:] = -1
         cand[:, 0] = ids.cpu()
         if template_path:
-            return self._reidentify_doubtful(x, K, b, self.identify(x, K, b, candidates=cand), cand, float(settings.reidentify_below))
+            return self._reidentify_doubtful(x, K, b, self.identify(x, K, b, candidates=cand), cand, float(settings.reidentify_below), ranged)
         sub = unsure.nonzero().flatten()
         part = self.identify(x, K, b[sub.to(b.device)], candidates=cand[sub])
         out_ids = ids.cpu().clone()
@@ -375,14 +382,20 @@ class PoseEstimator:
         scores[sub] = part.scores
         return Identity(obj_ids=out_ids, scores=scores, runner_up_ids=runner_ids, runner_up_scores=runner_scores, result=None)
 
-    def _reidentify_doubtful(self, x: torch.Tensor, K: torch.Tensor, b: torch.Tensor, identity: Identity, tried: torch.Tensor, cut: float) -> Identity:
-        """Boxes whose answer verifies below ``cut`` tried as the known objects they were not tried as, the better kept
-        (:mod:`kspecpose.reidentify`)."""
+    def _reidentify_doubtful(
+        self, x: torch.Tensor, K: torch.Tensor, b: torch.Tensor, identity: Identity, tried: torch.Tensor, cut: float, void_too: bool = False
+    ) -> Identity:
+        """Boxes whose answer verifies below ``cut`` (and with ``void_too`` those that verify 0: no pose of their
+        candidates inside the working range explains them) tried as the known objects they were not tried as, the
+        better kept (:mod:`kspecpose.reidentify`)."""
         from kspecpose.reidentify import merge_identity, untried_candidates
 
-        if cut <= 0 or identity.result is None:
+        if (cut <= 0 and not void_too) or identity.result is None:
             return identity
-        rows = (identity.scores < cut).nonzero().flatten()
+        doubtful = identity.scores < cut
+        if void_too:
+            doubtful = doubtful | (identity.scores <= 0)
+        rows = doubtful.nonzero().flatten()
         if rows.numel() == 0:
             return identity
         others = untried_candidates(tried[rows], sorted(self.objects))

@@ -15,11 +15,12 @@ GT object id from several boxes, so that identity and matching play no part:
   image) as the box of a second run (``kspecpose.coarse.TemplateCascade.answer_boxes``); ``rebox_best``: whichever
   of the two runs verifies better.
 
-It prints the box errors (size ratio, centre offset in box sides) by apparent size, and ADD-S / MSSD recall at
+It prints the box errors by part (each side's ratio to the GT box's: the longer side of a thin part sets its depth)
+and by apparent size (size ratio, centre offset in box sides), and ADD-S / MSSD recall at
 0.1 d for each variant on the same instances. Every variant but ``gt`` is searched around as a detector's box
 (``MatchSettings.search_shift`` / ``search_scale``; ``template.match.search_shift=0`` turns that off); none has the
 cascade's own second look (``rebox`` is that second search, made here). Nothing is
-tuned by this script.
+tuned by this script. ``--boxes-only`` prints the box errors alone (the detector only: a minute for 80 images).
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ def main() -> None:
     ap.add_argument("--rows", type=Path, default=None, help="also write every found instance's row here (JSON)")
     ap.add_argument("--variants", nargs="+", default=["gt", "det", "size", "centre"],
                     choices=["gt", "det", "size", "centre", "rebox"])
+    ap.add_argument("--boxes-only", action="store_true", help="the box errors only (no cascade runs)")
     ap.add_argument("overrides", nargs="*", help="template.GROUP.KEY=VALUE settings of the cascade")
     a = ap.parse_args()
     ds = BopDataset(a.data_root, a.split)
@@ -97,7 +99,7 @@ def main() -> None:
         K = sc.K[None].expand(n, 3, 3).float()
         R_gt, t_gt = sc.R[g_idx].float(), sc.t[g_idx].float()
         poses = {}
-        for kind in a.variants:
+        for kind in [] if a.boxes_only else a.variants:
             if kind == "rebox":
                 first = cascade(x, K, det_f, ids, second_look=False)
                 boxes2 = cascade.answer_boxes(first.R, first.t, K, ids, x.shape[-2], x.shape[-1], fallback=det_f)
@@ -116,7 +118,10 @@ def main() -> None:
             m = models[oid]
             wh_gt, wh_det = gt_f[j, 2:] - gt_f[j, :2], det_f[j, 2:] - det_f[j, :2]
             side = float(wh_gt.max())
+            long_side = int(wh_gt.argmax())
             row = dict(side=side, iou=float(best[found[j]]), size_ratio=float((wh_det.prod() / wh_gt.prod()).sqrt()),
+                       obj_id=oid, long_ratio=float(wh_det[long_side] / wh_gt[long_side]),
+                       short_ratio=float(wh_det[1 - long_side] / wh_gt[1 - long_side]),
                        offset=float((((det_f[j, :2] + det_f[j, 2:]) - (gt_f[j, :2] + gt_f[j, 2:])) / 2).norm() / side))
             sR, st = syms[oid]
             if "rebox" in poses:
@@ -131,10 +136,21 @@ def main() -> None:
 
         a.rows.write_text(json.dumps(rows))
     print(f"\n{n_inst} instances >= {a.min_visib:.0%} visible; {len(rows)} found (IoU >= {a.iou}, score >= {a.score})\n")
-    kinds = list(rows[0].keys() - {"side", "iou", "size_ratio", "offset", "score_first", "score_rebox"}) if rows else []
+    def q3(v: list[float]) -> str:
+        q = torch.quantile(torch.tensor(v), torch.tensor([0.1, 0.5, 0.9])).tolist()
+        return f"{q[1]:.3f} ({q[0]:.3f}-{q[2]:.3f})"
+
+    print("| part | found | longer side ratio, median (10-90 %) | shorter side ratio | IoU |\n|---|---|---|---|---|")
+    for oid in sorted({r["obj_id"] for r in rows}):
+        g = [r for r in rows if r["obj_id"] == oid]
+        name = getattr(models[oid], "name", str(oid))
+        print(f"| {name} | {len(g)} | {q3([r['long_ratio'] for r in g])} | {q3([r['short_ratio'] for r in g])} | {q3([r['iou'] for r in g])} |")
+    print()
+    box_keys = {"side", "iou", "size_ratio", "offset", "score_first", "score_rebox", "obj_id", "long_ratio", "short_ratio"}
+    kinds = list(rows[0].keys() - box_keys) if rows else []
     kinds = [k for k in ["first"] + a.variants + ["rebox_best"] if k in kinds]
-    head = " | ".join(f"{k} ADD-S / MSSD" for k in kinds)
-    print(f"| size | found | median size ratio | size ratio 10-90 % | median centre offset (sides) | {head} |")
+    head = "".join(f" {k} ADD-S / MSSD |" for k in kinds)
+    print(f"| size | found | median size ratio | size ratio 10-90 % | median centre offset (sides) |{head}")
     print("|---|---|---|---|---|" + "---|" * len(kinds))
     groups = defaultdict(list)
     for r in rows:
@@ -149,10 +165,10 @@ def main() -> None:
         ratio = torch.tensor([r["size_ratio"] for r in g])
         q = torch.quantile(ratio, torch.tensor([0.1, 0.5, 0.9])).tolist()
         cen = float(torch.tensor([r["offset"] for r in g]).median())
-        cells = " | ".join(
-            f"{100.0 * sum(r[k][0] for r in g) / len(g):.1f} / {100.0 * sum(r[k][1] for r in g) / len(g):.1f}" for k in kinds
+        cells = "".join(
+            f" {100.0 * sum(r[k][0] for r in g) / len(g):.1f} / {100.0 * sum(r[k][1] for r in g) / len(g):.1f} |" for k in kinds
         )
-        print(f"| {name} | {len(g)} | {q[1]:.3f} | {q[0]:.3f}-{q[2]:.3f} | {cen:.3f} | {cells} |")
+        print(f"| {name} | {len(g)} | {q[1]:.3f} | {q[0]:.3f}-{q[2]:.3f} | {cen:.3f} |{cells}")
     if rows and "score_first" in rows[0]:
         # The second search only where the first answer's calibrated score is below a cut, kept where it verifies better.
         print("\n| second search where the first score < | boxes searched twice | ADD-S@0.1d | MSSD@0.1d |\n|---|---|---|---|")

@@ -99,6 +99,8 @@ def test_predict_cli_writes_json_and_overlay(trained, tmp_path):
         (["BAD", "--K", "600,600,64,48"], "cannot read the image"),
         (["GOOD", "--K", "600,600"], "expected 4 or 9 numbers"),
         (["GOOD", "--K", "0,600,64,48"], "focal lengths"),
+        (["GOOD", "--K", "600,600,64,48", "--working-range", "700,100"], "--working-range: expected ZMIN,ZMAX"),
+        (["GOOD", "--K", "600,600,64,48", "--working-range", "near,far"], "--working-range: expected ZMIN,ZMAX"),
     ],
 )
 def test_predict_cli_bad_input_is_one_line(args, message, tmp_path, trained):

@@ -163,3 +163,35 @@ def test_parallel_workers_match_serial(tmp_path):
             assert filecmp.cmp(tmp_path / "serial" / "train" / f"{s:06d}" / f, tmp_path / "par" / "train" / f"{s:06d}" / f, shallow=False), f
     assert (tmp_path / "par" / MANIFEST).is_file()
     assert read_mask(tmp_path / "par" / "train" / "000000" / "mask" / "000000_000000.png").shape == (48, 64)
+
+
+def test_working_range_of_a_generated_split(tiny, tmp_path):
+    from omegaconf import OmegaConf
+
+    from kspecpose.cli.evaluate import _template_settings
+    from kspecpose.data import generated_working_range
+    from kspecpose.data.scenes import SceneParams
+
+    root, split = tiny, "train"
+    lo, hi = SceneParams().distance_range
+    got = generated_working_range(root, split)
+    assert got is not None and abs(got[0] - lo / 1.5) < 1e-6 and abs(got[1] - hi * 1.5) < 1e-6
+    # The split's parts all lie inside it (the rule is wide enough for what the generator places).
+    ds = BopDataset(root, split)
+    z = torch.cat([ds[i].t[:, 2] for i in range(len(ds))])
+    assert bool(((z > got[0]) & (z < got[1])).all()), z.tolist()
+    assert generated_working_range(root, "no_such_split") is None and generated_working_range(tmp_path, split) is None
+    with pytest.raises(ValueError, match="margin"):
+        generated_working_range(root, split, margin=1.0)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / MANIFEST).write_text('{"test": {"scene_params": {"distance_range": [600, 200]}}}')
+    with pytest.raises(ValueError, match=r"kspecpose_generate.json.*distance_range"):
+        generated_working_range(bad, "test")
+    # kspecpose evaluate resolves "auto" from the split it scores, and leaves a stated range as it is.
+    cfg = OmegaConf.create({"data_root": str(root), "split": split, "template": {"verify": {"working_range": "auto"}}})
+    assert _template_settings(cfg)["verify"]["working_range"] == pytest.approx(list(got))
+    cfg.split = "no_such_split"
+    assert _template_settings(cfg)["verify"]["working_range"] is None
+    cfg.template.verify.working_range = [100.0, 700.0]
+    assert _template_settings(cfg)["verify"]["working_range"] == [100.0, 700.0]

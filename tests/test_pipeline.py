@@ -1,6 +1,7 @@
 """PoseEstimator end to end on a rendered crop, with tiny in-memory stages, and its input validation."""
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -290,6 +291,33 @@ def test_a_sure_wrong_label_that_verifies_poorly_is_tried_as_the_other_parts(tmp
     with pytest.raises(Exception, match="reidentify_below"):
         PoseEstimator(parts, detector=det, rough="template", device="cpu",
                       template={**SMALL_TEMPLATES, "cascade": {"reidentify_below": 1.5}}).estimate(image, Ki)
+
+
+def test_a_sure_wrong_label_placed_outside_the_working_range_is_tried_as_the_other_parts(tmp_path, monkeypatch):
+    from kspecpose.objects import builtin
+
+    # The housing's box (truly at 330 mm) called the nut, sure: a 12-mm nut fills a 54-mm housing's box only a few
+    # times closer to the camera. The shaft's box is called right.
+    probs = torch.tensor([[0.0, 0.02, 0.95, 0.03, 0.0], [0.0, 0.05, 0.05, 0.9, 0.0]])
+    parts, image, boxes, Ki, det = _labelled_scene(tmp_path, monkeypatch, probs)
+    parts = {**parts, 3: builtin("nut")}
+    first = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=SMALL_TEMPLATES).estimate(image, Ki)
+    assert [q.obj_id for q in first] == [3, 4]
+    # Wide: both parts' true depths (330, 380 mm) inside, and the tiny templates' own depth errors (the shaft's answer
+    # lies some 50 % too far); only a part several times too near or too far is outside.
+    lo, hi = 150.0, 1000.0
+    z_wrong = float(first[0].t[2])
+    assert not lo <= z_wrong <= hi, f"precondition: the nut's answer in the housing's box lies at {z_wrong:.0f} mm"
+    ranged = {**SMALL_TEMPLATES, "verify": {"working_range": [lo, hi]}}
+    out = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=ranged).estimate(image, Ki)
+    # reidentify_below is 0: the range alone sends the voided answer through the other parts.
+    assert [q.obj_id for q in out] == [2, 4]
+    assert all(lo <= float(q.t[2]) <= hi and q.score > 0 for q in out)
+    assert out[0].runner_up_id == 3 and out[0].runner_up_score == 0.0
+    # A range that holds neither part: every answer verifies 0, none is returned as sure.
+    nowhere = {**SMALL_TEMPLATES, "verify": {"working_range": [1000.0, 2000.0]}}
+    void = PoseEstimator(parts, detector=det, rough="template", device="cpu", template=nowhere).estimate(image, Ki)
+    assert len(void) == 2 and all(q.score == 0.0 and math.isfinite(float(q.t[2])) for q in void)
 
 
 def test_merge_identity_keeps_the_better_answer_and_the_loser_as_runner_up():

@@ -1,5 +1,6 @@
 """The training-free cascade recovers known poses, verifies them, and fails loudly or scores low on bad input."""
 
+import dataclasses
 import math
 
 import pytest
@@ -74,6 +75,33 @@ def test_verification_prefers_the_true_pose_to_its_near_symmetric_twin(parts):
     v = ver(view, torch.zeros(4, dtype=torch.long), torch.full((4,), model.obj_id), Rs[0], ts[0])
     assert int(v.raw.argmax()) == 0
     assert float(v.score[0]) > 0.5
+
+
+def test_a_pose_outside_the_working_range_verifies_zero(parts):
+    models, cascade = parts
+    model = next(m for m in models.values() if m.name == "housing")
+    R_gt = random_rotations(1, torch.Generator().manual_seed(3)).float()
+    img, box, t_gt = scene(model, R_gt)
+    z = float(t_gt[0, 2])
+    inside = PoseVerifier(models, dataclasses.replace(cascade.verifier.settings, working_range=[0.5 * z, 2.0 * z]))
+    outside = PoseVerifier(models, dataclasses.replace(cascade.verifier.settings, working_range=(0.2 * z, 0.9 * z)))
+    assert inside.settings.working_range == (0.5 * z, 2.0 * z)  # a config list becomes the frozen tuple
+    args = (torch.zeros(1, dtype=torch.long), torch.tensor([model.obj_id]), R_gt, t_gt)
+    plain = PoseVerifier(models, dataclasses.replace(cascade.verifier.settings, working_range=None))
+    base = plain(plain.view(img, K[None], box), *args)
+    got_in = inside(inside.view(img, K[None], box), *args)
+    got_out = outside(outside.view(img, K[None], box), *args)
+    assert float(base.score[0]) > 0.5
+    torch.testing.assert_close(got_in.raw, base.raw, atol=1e-5, rtol=0.0)
+    assert float(got_out.raw[0]) == 0.0 and float(got_out.score[0]) == 0.0
+    # The terms are kept as measured: only the verdict knows the range.
+    torch.testing.assert_close(got_out.forward, base.forward, atol=1e-5, rtol=0.0)
+
+
+@pytest.mark.parametrize("bad", [(300.0,), (500.0, 200.0), (0.0, 100.0), (float("nan"), 100.0), ("near", "far")])
+def test_working_range_is_checked(bad):
+    with pytest.raises(Exception, match="working_range"):
+        VerifySettings(working_range=bad)
 
 
 def test_near_symmetries_of_builtins():

@@ -30,6 +30,10 @@ verify:
   weight_backward: 1.0   # image edges inside the silhouette explained by the model
   weight_silhouette: 1.0
   calibration: [4.34, 0.456]  # score = sigmoid(a (raw - b)): scripts/calibrate_verifier.py on a generated calib split
+  working_range: auto    # [z_min, z_max] mm: the depths at which your camera sees the parts; a pose outside verifies 0,
+                         # and a detector's box answered outside it is tried as the other parts. auto (kspecpose
+                         # evaluate): a split written by kspecpose generate, its camera distances / and x 1.5; another
+                         # dataset, none. null: none (docs/accuracy.md, detector section, session 19)
 match:
   search_shift: 0.04     # a detector's box: each template also tried 4 % of the box's side off its centre (3 x 3) ...
   search_scale: 0.08     # ... and at 1 +- 8 % of its size; boxes=gt (exact boxes) places them as given

@@ -43,6 +43,27 @@ def _cascade_stages(cfg: DictConfig, est, refine_ckpt: Path) -> str:
     return " -> ".join(parts)
 
 
+def _template_settings(cfg: DictConfig) -> dict:
+    """``cfg.template`` as the estimator's dict, with ``verify.working_range: auto`` resolved from the split's
+    ``kspecpose_generate.json`` (:func:`~kspecpose.data.generated_working_range`; no range for a dataset not
+    generated here)."""
+    from kspecpose.data import generated_working_range
+
+    tpl = OmegaConf.to_container(cfg.template, resolve=True)
+    verify = dict(tpl.get("verify") or {})
+    if verify.get("working_range") == "auto":
+        wr = generated_working_range(cfg.data_root, cfg.split)
+        verify["working_range"] = None if wr is None else list(wr)
+        if wr is None:
+            log.info("template.verify.working_range=auto: %s/%s was not written by kspecpose generate, so no working range "
+                     "(set template.verify.working_range=[z_min,z_max] in mm)", cfg.data_root, cfg.split)
+        else:
+            log.info("template.verify.working_range=auto: poses verify only at %.0f-%.0f mm (the split's camera distances "
+                     "/ and x 1.5)", *wr)
+        tpl["verify"] = verify
+    return tpl
+
+
 def run(cfg: DictConfig):
     """Run one evaluation as configured (``conf/evaluate.yaml``); returns the :class:`EvaluationReport`."""
     import torch
@@ -100,7 +121,7 @@ def run(cfg: DictConfig):
                 render_backend=cfg.render_backend,
                 device=cfg.device,
                 score_threshold=cfg.get("score_threshold"),
-                template=OmegaConf.to_container(cfg.template, resolve=True),
+                template=_template_settings(cfg),
             )
             stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> spins -> verification"
             if learned:

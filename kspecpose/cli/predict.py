@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--obj-id", type=int, default=None, help="object id of --box")
     ap.add_argument("--n-iter", type=int, default=None, help="refiner iterations")
     ap.add_argument("--edge-align", action="store_true", help="run the edge-alignment refiner after the cascade")
+    ap.add_argument("--working-range", default=None, metavar="ZMIN,ZMAX",
+                    help="depths in mm at which the camera sees the parts: a pose outside scores 0, and a detector's box "
+                         "answered outside it is tried as the other parts (default: no range)")
     ap.add_argument("--score-threshold", type=float, default=None, help="default: the detector checkpoint's own (model.score_threshold)")
     ap.add_argument("--device", default=None)
     return ap
@@ -113,6 +116,15 @@ def _run(args: argparse.Namespace) -> int:
         obj_ids = [args.obj_id]
     elif not det.is_file():
         raise PredictError(f"{det} not found: train the detector (python train.py stage=detect checkpoint_dir={ckpt}) or pass --box/--obj-id")
+    template = None
+    if args.working_range:
+        try:
+            wr = [float(v) for v in args.working_range.split(",")]
+        except ValueError as exc:
+            raise PredictError(f"--working-range: expected ZMIN,ZMAX in mm, got {args.working_range!r}") from exc
+        if len(wr) != 2 or not 0 < wr[0] < wr[1]:
+            raise PredictError(f"--working-range: expected ZMIN,ZMAX in mm with 0 < ZMIN < ZMAX, got {args.working_range!r}")
+        template = {"verify": {"working_range": wr}}
     rough = "template" if args.rough == "template" else ckpt / "rough.ckpt"
     refine = ckpt / "refine.ckpt"
     if args.rough != "template" and not refine.is_file():
@@ -128,6 +140,7 @@ def _run(args: argparse.Namespace) -> int:
         edge_align=args.edge_align or args.rough == "template",
         device=args.device,
         score_threshold=args.score_threshold,
+        template=template,
     )
     poses = est.estimate(image, K, boxes=boxes, obj_ids=obj_ids)
     print(json.dumps({"image": str(args.image), "poses": [p.to_json() for p in poses]}, indent=2))

@@ -23,6 +23,7 @@ reliability for both ADD-S and MSSD.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -62,6 +63,13 @@ class VerifySettings:
         canny_low, canny_high, canny_sigma: kornia Canny settings of the image edges.
         calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``; the default was fitted by
             ``python scripts/calibrate_verifier.py DATA --split calib`` on 106 poses of a generated split (seed 2000).
+        working_range: ``(z_min, z_max)`` in mm, the depths at which the camera can see the parts (the working
+            distance of the cell), or ``None``. A pose whose depth lies outside verifies 0 (``raw`` and ``score``):
+            the box of a small part far away is filled as well by a larger part farther still, and nothing in the
+            crop tells the two apart (docs/accuracy.md, "A working range").
+
+    Convention:
+        ``working_range`` bounds ``t[:, 2]``, the depth of the model's origin in the camera frame (OpenCV, mm).
     """
 
     crop_size: int = 160
@@ -76,6 +84,7 @@ class VerifySettings:
     canny_high: float = 0.2
     canny_sigma: float = 1.0
     calibration: tuple[float, float] = (4.34, 0.456)
+    working_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.crop_size) >= 16, f"VerifySettings.crop_size must be >= 16 px, got {self.crop_size}")
@@ -84,6 +93,13 @@ class VerifySettings:
         w = (self.weight_forward, self.weight_backward, self.weight_silhouette)
         KORNIA_CHECK(min(w) >= 0 and sum(w) > 0, f"VerifySettings: weights must be >= 0 and not all 0, got {w}")
         KORNIA_CHECK(len(self.calibration) == 2, f"VerifySettings.calibration must be (a, b), got {self.calibration}")
+        if self.working_range is not None:
+            r = tuple(self.working_range)
+            KORNIA_CHECK(
+                len(r) == 2 and all(isinstance(z, (int, float)) and math.isfinite(z) for z in r) and 0 < r[0] < r[1],
+                f"VerifySettings.working_range must be (z_min, z_max) in mm with 0 < z_min < z_max, or None; got {self.working_range}",
+            )
+            object.__setattr__(self, "working_range", (float(r[0]), float(r[1])))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "VerifySettings":
@@ -320,8 +336,12 @@ class PoseVerifier:
         wf, wb, ws = float(st.weight_forward), float(st.weight_backward), float(st.weight_silhouette)
         eps = 1e-6
         log_raw = (wf * forward.clamp_min(eps).log() + wb * backward.clamp_min(eps).log() + ws * silhouette.clamp_min(eps).log()) / (wf + wb + ws)
-        raw = torch.where(finite, log_raw.exp(), empty)
-        score = torch.where(finite, calibrated(raw, st.calibration), empty)
+        # The terms stay as measured; only the verdict knows the working range.
+        ok = finite
+        if st.working_range is not None:
+            ok = finite & (t[:, 2] >= st.working_range[0]) & (t[:, 2] <= st.working_range[1])
+        raw = torch.where(ok, log_raw.exp(), empty)
+        score = torch.where(ok, calibrated(raw, st.calibration), empty)
         return Verification(score, raw, forward * finite, backward * finite, silhouette * finite)
 
 

@@ -3,7 +3,8 @@
 - :mod:`~kspecpose.data.bop`: validated BOP JSON/image I/O and :class:`BopDataset` (any BOP split).
 - :mod:`~kspecpose.data.scenes`: synthetic table-top scenes; :mod:`~kspecpose.data.scene_render`: their rendering
   and the on-the-fly :class:`SyntheticScenes` source.
-- :mod:`~kspecpose.data.generate`: :func:`generate_dataset`, writing scenes in the BOP format (resumable).
+- :mod:`~kspecpose.data.generate`: :func:`generate_dataset`, writing scenes in the BOP format (resumable), and
+  :func:`generated_working_range`, the depths a generated split's camera sees its parts at.
 - :mod:`~kspecpose.data.batches`: :class:`RoughBatch`, :class:`RefineBatch`, :class:`DetectionBatch`;
   :mod:`~kspecpose.data.samples`: their datasets.
 - :mod:`~kspecpose.data.init_poses`: :class:`InitMixture` and :class:`PoseErrorSamples`, the refiner's training starts.
@@ -18,7 +19,7 @@ from kspecpose.data.augment import PhotometricAugment, seeded_torch_rng
 from kspecpose.data.bop import BopDataset, BopFormatError, SceneImage, load_bop_models
 from kspecpose.data.composite import CompositeDetectionDataset, CompositeParams
 from kspecpose.data.datamodules import PoseDataModule
-from kspecpose.data.generate import GenerateResult, generate_dataset
+from kspecpose.data.generate import GenerateResult, generate_dataset, generated_working_range
 from kspecpose.data.init_poses import InitMixture, PoseErrorSamples
 from kspecpose.data.precomputed import PrecomputedSamples
 from kspecpose.data.samples import (
@@ -58,6 +59,7 @@ __all__ = [
     "SpriteSettings",
     "SyntheticScenes",
     "generate_dataset",
+    "generated_working_range",
     "load_bop_models",
     "perturb_pose",
     "resolve_models",

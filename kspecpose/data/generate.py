@@ -149,6 +149,45 @@ def _check_manifest(root: Path, manifest: dict[str, Any]) -> None:
     atomic_write_text(path, json.dumps(runs, indent=2, sort_keys=True))
 
 
+def generated_working_range(root: str | Path, split: str, margin: float = 1.5) -> tuple[float, float] | None:
+    """The depths (mm) at which the camera of a generated split sees its parts, from its ``kspecpose_generate.json``.
+
+    The scenes were rendered from ``scene.distance_range`` (camera to look-at point); the parts lie around that point
+    on a tilted table, some lifted, so their depths spread past it. The range is that distance range divided and
+    multiplied by ``margin``: wide enough for every part the generator places (the built-in test and calib splits,
+    200-600 mm: parts at 167-614 mm), narrow enough to void a part several times too far or too near (a larger part
+    placed in a small part's box). This is the camera's setup, as a user states a cell's working distance, not the
+    ground truth of any image.
+
+    Args:
+        root: a dataset folder written by ``kspecpose generate``; split: one of its splits.
+        margin: > 1.
+
+    Returns:
+        ``(z_min, z_max)`` for :class:`~kspecpose.coarse.VerifySettings`, or ``None`` when the folder has no manifest
+        or the manifest has no such split (a dataset not generated here: state the range yourself).
+
+    Example:
+        >>> generated_working_range("/nonexistent", "test") is None
+        True
+    """
+    if not float(margin) > 1.0:
+        raise ValueError(f"generated_working_range: margin must be > 1, got {margin}")
+    path = Path(root) / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        run = json.loads(path.read_text()).get(split)
+    except (json.JSONDecodeError, AttributeError) as e:
+        raise ValueError(f"{path}: not a kspecpose generate manifest ({e})") from e
+    if run is None:
+        return None
+    dr = (run.get("scene_params") or {}).get("distance_range")
+    if not (isinstance(dr, (list, tuple)) and len(dr) == 2 and 0 < float(dr[0]) <= float(dr[1])):
+        raise ValueError(f"{path}: split {split!r} has no valid scene_params.distance_range (expected [min, max] mm, got {dr!r})")
+    return float(dr[0]) / float(margin), float(dr[1]) * float(margin)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
