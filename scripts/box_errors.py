@@ -1,7 +1,7 @@
 """What a detector's boxes cost the training-free cascade: their size, their centre, or the boxes it misses.
 
     python scripts/box_errors.py DATA_ROOT CHECKPOINT_DIR [--split test] [--score 0.3] [--variants gt det size centre]
-        [template.GROUP.KEY=VALUE ...]
+        [--object NAME] [--boxes-only] [template.GROUP.KEY=VALUE ...]
 
 For every GT instance at least ``--min-visib`` visible, the detector's box of highest IoU with its GT visible box
 (at least ``--iou``, score at least ``--score``) is its *found* box. On the found instances the cascade runs with the
@@ -33,7 +33,7 @@ import torch
 from torchvision.ops import box_iou
 from tqdm.auto import tqdm
 
-from kspecpose.data.bop import BopDataset
+from kspecpose.data.bop import BopDataset, resolve_obj_ids
 from kspecpose.geometry import symmetry_transforms
 from kspecpose.metrics import add_s, mssd
 from kspecpose.pipeline import PoseEstimator
@@ -65,10 +65,12 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["gt", "det", "size", "centre"],
                     choices=["gt", "det", "size", "centre", "rebox"])
     ap.add_argument("--boxes-only", action="store_true", help="the box errors only (no cascade runs)")
+    ap.add_argument("--object", default=None, help="only the instances of this obj_id or name")
     ap.add_argument("overrides", nargs="*", help="template.GROUP.KEY=VALUE settings of the cascade")
     a = ap.parse_args()
     ds = BopDataset(a.data_root, a.split)
     models = ds.models
+    only = resolve_obj_ids([a.object], ds.root / "models")[0] if a.object else None
     est = PoseEstimator.from_checkpoints(detector=Path(a.checkpoint_dir) / "detect.ckpt", rough="template", objects=models,
                                          score_threshold=a.score, template=parse_overrides(a.overrides))
     cascade = est.rough
@@ -78,7 +80,8 @@ def main() -> None:
     rows: list[dict] = []
     for idx in tqdm(range(min(len(ds), a.max_images)), desc="box errors"):
         sc = ds[idx]
-        keep = [g for g in range(sc.num_instances) if int(sc.obj_ids[g]) in models and float(sc.visib_fract[g]) >= a.min_visib]
+        keep = [g for g in range(sc.num_instances) if int(sc.obj_ids[g]) in models and float(sc.visib_fract[g]) >= a.min_visib
+                and (only is None or int(sc.obj_ids[g]) == only)]
         if not keep:
             continue
         n_inst += len(keep)
