@@ -149,9 +149,8 @@ def main() -> None:
         name = getattr(models[oid], "name", str(oid))
         print(f"| {name} | {len(g)} | {q3([r['long_ratio'] for r in g])} | {q3([r['short_ratio'] for r in g])} | {q3([r['iou'] for r in g])} |")
     print()
-    box_keys = {"side", "iou", "size_ratio", "offset", "score_first", "score_rebox", "obj_id", "long_ratio", "short_ratio"}
-    kinds = list(rows[0].keys() - box_keys) if rows else []
-    kinds = [k for k in ["first"] + a.variants + ["rebox_best"] if k in kinds]
+    # The pose columns are the variants run (with "rebox": its first run and the better of the two too).
+    kinds = [k for k in ["first"] + a.variants + ["rebox_best"] if rows and k in rows[0]]
     head = "".join(f" {k} ADD-S / MSSD |" for k in kinds)
     print(f"| size | found | median size ratio | size ratio 10-90 % | median centre offset (sides) |{head}")
     print("|---|---|---|---|---|" + "---|" * len(kinds))

@@ -118,13 +118,16 @@ def _run(args: argparse.Namespace) -> int:
         raise PredictError(f"{det} not found: train the detector (python train.py stage=detect checkpoint_dir={ckpt}) or pass --box/--obj-id")
     template = None
     if args.working_range:
+        from kornia.core.exceptions import BaseError
+
+        from kspecpose.coarse import VerifySettings
+
+        # VerifySettings owns the rule (two finite depths, 0 < ZMIN < ZMAX); the CLI only words its refusal.
         try:
-            wr = [float(v) for v in args.working_range.split(",")]
-        except ValueError as exc:
-            raise PredictError(f"--working-range: expected ZMIN,ZMAX in mm, got {args.working_range!r}") from exc
-        if len(wr) != 2 or not 0 < wr[0] < wr[1]:
-            raise PredictError(f"--working-range: expected ZMIN,ZMAX in mm with 0 < ZMIN < ZMAX, got {args.working_range!r}")
-        template = {"verify": {"working_range": wr}}
+            wr = VerifySettings(working_range=[float(v) for v in args.working_range.split(",")]).working_range
+        except (ValueError, BaseError) as exc:
+            raise PredictError(f"--working-range: expected ZMIN,ZMAX in mm with 0 < ZMIN < ZMAX, got {args.working_range!r}") from exc
+        template = {"verify": {"working_range": list(wr)}}
     rough = "template" if args.rough == "template" else ckpt / "rough.ckpt"
     refine = ckpt / "refine.ckpt"
     if args.rough != "template" and not refine.is_file():
