@@ -62,6 +62,10 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
     from kspecpose.pipeline import PoseEstimator, known_label_probs
 
     module = DetectorModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
+    if a.inference:
+        import yaml
+
+        module.net.set_inference(**{k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.inference)})
     detector = module
     labelled = getattr(module.net, "identity_head", False)
     if a.identifier is not None:
@@ -219,6 +223,8 @@ def main() -> None:
     p.add_argument("--combine", default="classifier", choices=["classifier", "product"], help="--identifier: IdentifiedDetector.combine")
     p.add_argument("--no-part-threshold", type=float, default=1.0, help="--identifier: boxes above this 'no part' probability are dropped")
     p.add_argument("--max-images", type=int, default=None)
+    p.add_argument("--inference", action="append", default=[], metavar="KEY=VALUE",
+                   help="a CenterNet.set_inference setting, e.g. box_voting=false or test_scales=[1,1.5,2] (repeat for more)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", type=Path, default=None, help="append one JSON line per checkpoint here")
     p.add_argument("--label", default="", help="the candidate's name, written into the JSON lines")

@@ -14,6 +14,8 @@ objects: null            # null: every object of the dataset's models folder
 checkpoint_dir: checkpoints
 boxes: detector          # cascade and template: detector | gt
 score_threshold: null    # boxes=detector: detections below it are dropped (null: the detector checkpoint's own)
+detector_inference: {}   # boxes=detector, a CenterNet: how it runs, in place of the checkpoint's (CenterNet.set_inference:
+                         # test_scales, box_voting, vote_iou, test_flip, nms_thresh), e.g. {box_voting: false}
 identifier: true         # boxes=detector: label the boxes with checkpoint_dir/identify.ckpt (stage=identify) when it exists
 results: null           # mode=results: a BOP19 results CSV to score (matched to the GT as bop_toolkit matches)
 predict_only: false      # cascade only: write results_bop19.csv without scoring (splits without scene_gt.json)

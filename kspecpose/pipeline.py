@@ -134,6 +134,7 @@ class PoseEstimator:
         score_threshold: float | None = None,
         template: Mapping[str, Any] | None = None,
         identifier: str | Path | None = None,
+        detector_inference: Mapping[str, Any] | None = None,
     ) -> "PoseEstimator":
         """Build the cascade from stage checkpoints written by ``python train.py stage=S checkpoint_dir=DIR``.
 
@@ -152,6 +153,9 @@ class PoseEstimator:
             identifier: an ``identify.ckpt`` (``python train.py stage=identify``): the box classifier that labels the
                 detector's boxes (:class:`~kspecpose.models.part_classifier.IdentifiedDetector`) in place of the
                 detector's own labels.
+            detector_inference: how a CenterNet detector runs at test time
+                (:meth:`~kspecpose.models.centernet.CenterNet.set_inference`: ``test_scales``, ``box_voting``,
+                ``vote_iou``, ``test_flip``, ``nms_thresh``), in place of its checkpoint's settings.
 
         Raises:
             ObjectSetMismatchError: ``objects`` holds an object a checkpoint was not trained on, or one with a
@@ -167,6 +171,10 @@ class PoseEstimator:
             from kspecpose.lit import DetectorModule
 
             det = DetectorModule.load_from_checkpoint(_existing(detector, "detector"), map_location=map_location, objects=models)
+            if detector_inference:
+                KORNIA_CHECK(hasattr(det.net, "set_inference"),
+                             f"from_checkpoints: detector_inference is for a CenterNet detector; {detector} holds a {type(det.net).__name__}")
+                det.net.set_inference(**dict(detector_inference))
         if score_threshold is None:
             score_threshold = float(det.hparams.score_threshold) if det is not None else 0.5
         if identifier is not None:

@@ -66,6 +66,10 @@ def main() -> None:
                     choices=["gt", "det", "size", "centre", "rebox"])
     ap.add_argument("--boxes-only", action="store_true", help="the box errors only (no cascade runs)")
     ap.add_argument("--object", default=None, help="only the instances of this obj_id or name")
+    ap.add_argument("--test-scales", default=None, help="comma-separated CenterNet test scales instead of the checkpoint's")
+    ap.add_argument("--voting", choices=["on", "off"], default=None, help="CenterNet box voting (default: the code's)")
+    ap.add_argument("--vote-iou", type=float, default=None)
+    ap.add_argument("--flip", action="store_true", help="CenterNet: also the mirrored image at each scale")
     ap.add_argument("overrides", nargs="*", help="template.GROUP.KEY=VALUE settings of the cascade")
     a = ap.parse_args()
     ds = BopDataset(a.data_root, a.split)
@@ -74,6 +78,17 @@ def main() -> None:
     est = PoseEstimator.from_checkpoints(detector=Path(a.checkpoint_dir) / "detect.ckpt", rough="template", objects=models,
                                          score_threshold=a.score, template=parse_overrides(a.overrides))
     cascade = est.rough
+    inference: dict = {}
+    if a.test_scales is not None:
+        inference["test_scales"] = [float(f) for f in a.test_scales.split(",")]
+    if a.voting is not None:
+        inference["box_voting"] = a.voting == "on"
+    if a.vote_iou is not None:
+        inference["vote_iou"] = a.vote_iou
+    if a.flip:
+        inference["test_flip"] = True
+    if inference:
+        est.detector.net.set_inference(**inference)
     points = {i: m.sample_points(500, seed=0) for i, m in models.items()}
     syms = {i: symmetry_transforms(m.symmetries or {}, 10.0) for i, m in models.items()}
     n_inst = 0
@@ -85,7 +100,7 @@ def main() -> None:
         if not keep:
             continue
         n_inst += len(keep)
-        det_b, _, _ = est.detect(sc.image)
+        det_b, _, det_ids = est.detect(sc.image)
         gt_b = sc.bbox_visib[keep].float()
         if det_b.shape[0] == 0:
             continue
@@ -96,6 +111,7 @@ def main() -> None:
             continue
         g_idx = torch.tensor(keep)[found]
         gt_f, det_f = gt_b[found], det_b[arg[found]].float()
+        det_label = det_ids[arg[found]]
         ids = sc.obj_ids[g_idx]
         n = found.numel()
         x = sc.image[None].expand(n, -1, -1, -1)
@@ -125,7 +141,8 @@ def main() -> None:
             row = dict(side=side, iou=float(best[found[j]]), size_ratio=float((wh_det.prod() / wh_gt.prod()).sqrt()),
                        obj_id=oid, long_ratio=float(wh_det[long_side] / wh_gt[long_side]),
                        short_ratio=float(wh_det[1 - long_side] / wh_gt[1 - long_side]),
-                       offset=float((((det_f[j, :2] + det_f[j, 2:]) - (gt_f[j, :2] + gt_f[j, 2:])) / 2).norm() / side))
+                       offset=float((((det_f[j, :2] + det_f[j, 2:]) - (gt_f[j, :2] + gt_f[j, 2:])) / 2).norm() / side),
+                       label_right=int(det_label[j]) == oid)
             sR, st = syms[oid]
             if "rebox" in poses:
                 row["score_first"], row["score_rebox"] = float(scores[0][j]), float(scores[1][j])
@@ -143,11 +160,15 @@ def main() -> None:
         q = torch.quantile(torch.tensor(v), torch.tensor([0.1, 0.5, 0.9])).tolist()
         return f"{q[1]:.3f} ({q[0]:.3f}-{q[2]:.3f})"
 
-    print("| part | found | longer side ratio, median (10-90 %) | shorter side ratio | IoU |\n|---|---|---|---|---|")
+    print("| part | found | longer side ratio, median (10-90 %) | mean abs log longer ratio | shorter side ratio | IoU | label right |")
+    print("|---|---|---|---|---|---|---|")
     for oid in sorted({r["obj_id"] for r in rows}):
         g = [r for r in rows if r["obj_id"] == oid]
         name = getattr(models[oid], "name", str(oid))
-        print(f"| {name} | {len(g)} | {q3([r['long_ratio'] for r in g])} | {q3([r['short_ratio'] for r in g])} | {q3([r['iou'] for r in g])} |")
+        spread = float(torch.tensor([r["long_ratio"] for r in g]).log().abs().mean())
+        right = 100.0 * sum(r["label_right"] for r in g) / len(g)
+        print(f"| {name} | {len(g)} | {q3([r['long_ratio'] for r in g])} | {spread:.3f} | {q3([r['short_ratio'] for r in g])} "
+              f"| {q3([r['iou'] for r in g])} | {right:.1f} % |")
     print()
     # The pose columns are the variants run (with "rebox": its first run and the better of the two too).
     kinds = [k for k in ["first"] + a.variants + ["rebox_best"] if rows and k in rows[0]]

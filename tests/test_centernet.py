@@ -46,6 +46,7 @@ def test_builds_through_build_detector_and_speaks_torchvision(arch):
     assert len(out) == 2
     for o, (h, w) in zip(out, [(48, 64), (40, 50)]):
         assert set(o) == {"boxes", "scores", "labels"} and o["boxes"].shape[1] == 4
+        assert bool(torch.isfinite(o["boxes"]).all())  # the voted boxes of an untrained net too (degenerate boxes)
         assert bool((o["boxes"][:, 0::2] <= w).all() and (o["boxes"][:, 1::2] <= h).all() and (o["boxes"] >= 0).all())
         assert bool(((o["labels"] >= 1) & (o["labels"] <= 2)).all())
 
@@ -71,7 +72,7 @@ def test_test_scales_merge_each_scales_detections_by_the_nms():
     torch.manual_seed(0)
     net = CenterNet(num_classes=3, min_size=48, max_size=64, width=16, identity_head=True, score_thresh=0.0).eval()
     image = torch.rand(3, 48, 64)
-    net.test_scales = (1.0, 1.5)
+    net.test_scales, net.box_voting = (1.0, 1.5), False
     merged = net([image])[0]
     singles = []
     for f in (1.0, 1.5):
@@ -86,6 +87,59 @@ def test_test_scales_merge_each_scales_detections_by_the_nms():
     assert float(merged["boxes"][:, 0::2].max()) <= 64 and float(merged["boxes"][:, 1::2].max()) <= 48
     with pytest.raises(Exception, match="test_scales"):
         CenterNet(test_scales=())
+
+
+def _fixed_decodes(net, per_call):
+    # net._decode returns per_call[i] on its i-th call (one call per test scale, and per mirror), whatever the image.
+    calls = iter(per_call)
+    net.features = lambda batch: (None, None, None)
+    net._decode = lambda *args: [next(calls)]
+
+
+def test_box_voting_averages_the_boxes_and_labels_that_the_kept_box_suppressed():
+    net = CenterNet(num_classes=3, min_size=48, max_size=64, width=16, identity_head=True, test_scales=(1.0, 1.5)).eval()
+    assert net.box_voting  # the default
+    a, b, c = [10.0, 10.0, 30.0, 30.0], [11.0, 10.0, 31.0, 31.0], [40.0, 5.0, 60.0, 25.0]  # IoU(a, b) ~ 0.86; c apart
+    probs = [[0.8, 0.2], [0.4, 0.6], [0.1, 0.9]]
+
+    def dets(rows):
+        return {"boxes": torch.tensor([rows[i][0] for i in range(len(rows))]),
+                "scores": torch.tensor([rows[i][1] for i in range(len(rows))]),
+                "labels": torch.tensor([int(torch.tensor(rows[i][2]).argmax()) + 1 for i in range(len(rows))]),
+                "label_scores": torch.tensor([rows[i][2] for i in range(len(rows))])}
+
+    _fixed_decodes(net, [dets([(a, 0.9, probs[0])]), dets([(b, 0.3, probs[1]), (c, 0.5, probs[2])])])
+    out = net([torch.rand(3, 48, 64)])[0]
+    assert out["boxes"].shape == (2, 4)
+    w = torch.tensor([0.9, 0.3]) / 1.2
+    torch.testing.assert_close(out["boxes"][0], w @ torch.tensor([a, b]))
+    torch.testing.assert_close(out["label_scores"][0], w @ torch.tensor(probs[:2]))
+    torch.testing.assert_close(out["boxes"][1], torch.tensor(c))  # nothing overlaps it: as it was
+    assert out["scores"].tolist() == pytest.approx([0.9, 0.5]) and out["labels"].tolist() == [1, 2]
+    # Off, the kept boxes are the NMS's own.
+    net.box_voting = False
+    _fixed_decodes(net, [dets([(a, 0.9, probs[0])]), dets([(b, 0.3, probs[1]), (c, 0.5, probs[2])])])
+    torch.testing.assert_close(net([torch.rand(3, 48, 64)])[0]["boxes"], torch.tensor([a, c]))
+    with pytest.raises(Exception, match="vote_iou"):
+        CenterNet(vote_iou=0.0)
+
+
+def test_test_flip_mirrors_the_mirrored_images_boxes_back():
+    torch.manual_seed(0)
+    net = CenterNet(num_classes=2, min_size=48, max_size=64, width=16, score_thresh=0.0, test_scales=(1.0,)).eval()
+    image = torch.rand(3, 48, 64)
+    plain = net([image])[0]
+    mirrored = net([image.flip(-1)])[0]
+    net.test_flip, net.box_voting = True, False
+    both = net([image])[0]
+    from torchvision.ops import batched_nms
+
+    back = mirrored["boxes"][:, [2, 1, 0, 3]] * torch.tensor([-1.0, 1.0, -1.0, 1.0]) + torch.tensor([64.0, 0.0, 64.0, 0.0])
+    boxes, scores = torch.cat([plain["boxes"], back]), torch.cat([plain["scores"], mirrored["scores"]])
+    labels = torch.cat([plain["labels"], mirrored["labels"]])
+    order = batched_nms(boxes, scores, labels, net.nms_thresh)[: net.detections_per_img]
+    torch.testing.assert_close(both["boxes"], boxes[order])
+    assert bool((both["boxes"][:, 2] >= both["boxes"][:, 0]).all())
 
 
 def test_training_needs_targets_with_valid_labels():
@@ -162,3 +216,15 @@ def test_identity_head_reloads_through_build_detector(tmp_path):
     other = build_detector("centernet_s4", num_classes=9, min_size=48, max_size=64, identity_head=True, weights=path)
     assert other.id_head[-1].out_channels == 8
     torch.testing.assert_close(other.heat_head[-1].weight, net.heat_head[-1].weight)
+
+
+def test_set_inference_changes_the_test_time_settings_and_refuses_unknown_ones():
+    net = CenterNet(num_classes=2, min_size=48, max_size=64, width=16)
+    assert net.set_inference(test_scales=[1, 2], box_voting=False, vote_iou=0.7, test_flip=True, nms_thresh=0.4) is net
+    assert (net.test_scales, net.box_voting, net.vote_iou, net.test_flip, net.nms_thresh) == ((1.0, 2.0), False, 0.7, True, 0.4)
+    with pytest.raises(Exception, match="unknown setting 'width'"):
+        net.set_inference(width=8)
+    with pytest.raises(Exception, match="test_scales"):
+        net.set_inference(test_scales=[])
+    with pytest.raises(Exception, match="vote_iou"):
+        net.set_inference(vote_iou=1.5)

@@ -236,3 +236,28 @@ def test_optimizer_sees_only_trainable_parameters(tmp_path, net):
     opt = DetectorModule(frozen).configure_optimizers()
     n_opt = sum(p.numel() for g in opt.param_groups for p in g["params"])
     assert n_opt == sum(p.numel() for p in frozen.parameters() if p.requires_grad) < sum(p.numel() for p in frozen.parameters())
+
+
+def test_from_checkpoints_sets_a_centernets_test_time_settings_and_refuses_them_for_others(tmp_path):
+    import pytorch_lightning as pl
+
+    from kspecpose.objects import builtin_models
+    from kspecpose.pipeline import PoseEstimator
+
+    def save(net, name):
+        path = tmp_path / name
+        trainer = pl.Trainer(logger=False, enable_checkpointing=False, accelerator="cpu", enable_progress_bar=False, enable_model_summary=False)
+        trainer.strategy.connect(DetectorModule(net, objects=builtin_models(["nut"])))
+        trainer.save_checkpoint(path)
+        return path
+
+    centre = save(build_detector("centernet_s4", num_classes=6, width=16, **TINY), "centernet.ckpt")
+    est = PoseEstimator.from_checkpoints(detector=centre, rough="template", objects=["nut"],
+                                         detector_inference={"box_voting": False, "test_scales": [1.0, 2.0]})
+    assert est.detector.net.box_voting is False and est.detector.net.test_scales == (1.0, 2.0)
+    assert PoseEstimator.from_checkpoints(detector=centre, rough="template", objects=["nut"]).detector.net.box_voting
+    with pytest.raises(Exception, match="unknown setting 'stride'"):
+        PoseEstimator.from_checkpoints(detector=centre, rough="template", objects=["nut"], detector_inference={"stride": 8})
+    mobile = save(build_detector(MOBILE, num_classes=6, **TINY), "mobile.ckpt")
+    with pytest.raises(Exception, match="detector_inference is for a CenterNet"):
+        PoseEstimator.from_checkpoints(detector=mobile, rough="template", objects=["nut"], detector_inference={"box_voting": False})

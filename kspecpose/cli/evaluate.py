@@ -22,6 +22,15 @@ def _refine_note(path: Path) -> str:
     return " (phase-1 checkpoint: pose head untrained)" if read_checkpoint_info(path).refine_phase == 1 else ""
 
 
+def _detector_inference(cfg: DictConfig) -> dict | None:
+    """``detector_inference`` of the config as a plain dict (None when empty)."""
+    d = cfg.get("detector_inference")
+    if d is None:
+        return None
+    d = OmegaConf.to_container(d, resolve=True) if OmegaConf.is_config(d) else dict(d)
+    return d or None
+
+
 def _identifier(cfg: DictConfig, ckpt: Path | None) -> Path | None:
     """``checkpoint_dir/identify.ckpt`` (the box classifier) where the detector's boxes are used and it exists."""
     if ckpt is None or cfg.boxes != "detector" or not cfg.get("identifier", True):
@@ -121,6 +130,7 @@ def run(cfg: DictConfig):
                 render_backend=cfg.render_backend,
                 device=cfg.device,
                 score_threshold=cfg.get("score_threshold"),
+                detector_inference=_detector_inference(cfg),
                 template=_template_settings(cfg),
             )
             stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> spins -> verification"
@@ -139,6 +149,7 @@ def run(cfg: DictConfig):
                 render_backend=cfg.render_backend,
                 device=cfg.device,
                 score_threshold=cfg.get("score_threshold"),
+                detector_inference=_detector_inference(cfg),
             )
             stages = _cascade_stages(cfg, est, refine_ckpt)
         log.info("kspecpose evaluate: %s", stages)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -150,6 +151,13 @@ class CenterNet(nn.Module):
             boxes of all scales are merged by the NMS: the default's 1.5 finds the small parts that the training
             resolution misses (docs/accuracy.md, detector section, session 13: recall of 40-80 px parts 74.5 -> 88.3 %
             on the L-bracket), at about 3x the time of one scale. ``(1.0,)``: the training resolution only.
+        box_voting: with several test scales (or ``test_flip``), each box kept by the merging NMS becomes the
+            score-weighted mean of the boxes it overlaps by at least ``vote_iou`` (box voting, Gidaris and Komodakis,
+            2015), and so do its ``label_scores``: every scale's reading of the part's size and identity counts,
+            not only the highest peak's. False: the kept box as it is.
+        vote_iou: IoU of a box with a kept box at which it votes.
+        test_flip: at inference each test scale also runs on the mirrored image, its boxes mirrored back and merged
+            with the others (2x the time).
 
     Example:
         >>> net = CenterNet(num_classes=2, min_size=48, max_size=64).eval()
@@ -176,6 +184,9 @@ class CenterNet(nn.Module):
         identity_head: bool = False,
         identity_weight: float = 1.0,
         test_scales: Sequence[float] = (1.0, 1.5),
+        box_voting: bool = True,
+        vote_iou: float = 0.6,
+        test_flip: bool = False,
     ) -> None:
         super().__init__()
         KORNIA_CHECK(int(num_classes) >= 2, f"CenterNet: num_classes must be >= 2 (background + classes), got {num_classes}")
@@ -190,6 +201,8 @@ class CenterNet(nn.Module):
         self.test_scales = tuple(float(f) for f in test_scales)
         KORNIA_CHECK(len(self.test_scales) >= 1 and all(f > 0 for f in self.test_scales),
                      f"CenterNet: test_scales must be positive factors, got {test_scales}")
+        KORNIA_CHECK(0.0 < float(vote_iou) <= 1.0, f"CenterNet: vote_iou must be in (0, 1], got {vote_iou}")
+        self.box_voting, self.vote_iou, self.test_flip = bool(box_voting), float(vote_iou), bool(test_flip)
         c2, c3, c4, c5 = width, 2 * width, 4 * width, 6 * width
         self.stem = nn.Sequential(_conv_bn_relu(3, width // 2, 2), _conv_bn_relu(width // 2, c2, 2), BasicBlock(c2, c2))
         self.layer3, self.layer4, self.layer5 = _stage(c2, c3), _stage(c3, c4), _stage(c4, c5)
@@ -213,6 +226,32 @@ class CenterNet(nn.Module):
         nn.init.constant_(self.heat_head[-1].bias, -math.log((1 - 0.1) / 0.1))
         nn.init.normal_(self.box_head[-1].weight, std=1e-3)
         nn.init.zeros_(self.box_head[-1].bias)
+
+    INFERENCE_SETTINGS = ("test_scales", "box_voting", "vote_iou", "test_flip", "nms_thresh")
+
+    def set_inference(self, **settings: Any) -> "CenterNet":
+        """Change how a trained net detects (``INFERENCE_SETTINGS``: the weights do not depend on them); returns self.
+
+        Example:
+            >>> CenterNet(min_size=48, max_size=64).set_inference(test_scales=[1.0], test_flip=True).test_scales
+            (1.0,)
+        """
+        for key, value in settings.items():
+            KORNIA_CHECK(key in self.INFERENCE_SETTINGS, f"CenterNet.set_inference: unknown setting {key!r}; expected one of {self.INFERENCE_SETTINGS}")
+        if "test_scales" in settings:
+            scales = tuple(float(f) for f in settings["test_scales"])
+            KORNIA_CHECK(len(scales) >= 1 and all(f > 0 for f in scales), f"CenterNet: test_scales must be positive factors, got {scales}")
+            self.test_scales = scales
+        if "vote_iou" in settings:
+            KORNIA_CHECK(0.0 < float(settings["vote_iou"]) <= 1.0, f"CenterNet: vote_iou must be in (0, 1], got {settings['vote_iou']}")
+            self.vote_iou = float(settings["vote_iou"])
+        if "nms_thresh" in settings:
+            KORNIA_CHECK(0.0 < float(settings["nms_thresh"]) <= 1.0, f"CenterNet: nms_thresh must be in (0, 1], got {settings['nms_thresh']}")
+            self.nms_thresh = float(settings["nms_thresh"])
+        for key in ("box_voting", "test_flip"):
+            if key in settings:
+                setattr(self, key, bool(settings[key]))
+        return self
 
     # ------------------------------------------------------------------ input
     def _scale(self, h: int, w: int, factor: float = 1.0) -> float:
@@ -257,7 +296,7 @@ class CenterNet(nn.Module):
         return self.heat_head(p), self.box_head(p), None if self.id_head is None else self.id_head(p)
 
     def forward(self, images: Sequence[torch.Tensor], targets: Sequence[dict[str, torch.Tensor]] | None = None):  # noqa: ANN201
-        if not self.training and len(self.test_scales) > 1:
+        if not self.training and (len(self.test_scales) > 1 or self.test_flip):
             return self._multiscale(list(images))
         batch, scales, sizes = self._batch(list(images), self.test_scales[0] if not self.training else 1.0)
         logits, box, ident = self.features(batch)
@@ -268,20 +307,41 @@ class CenterNet(nn.Module):
 
     @torch.no_grad()
     def _multiscale(self, images: list[torch.Tensor]) -> list[dict[str, torch.Tensor]]:
-        # Every test scale's detections of an image, merged by the same NMS as one scale's peaks.
-        from torchvision.ops import batched_nms
+        # Every test scale's (and mirror's) detections of an image, merged by the same NMS as one scale's peaks,
+        # the kept boxes voted on by the boxes they suppressed.
+        from torchvision.ops import batched_nms, box_iou
 
         per_scale = []
         for f in self.test_scales:
             batch, scales, sizes = self._batch(images, f)
             per_scale.append(self._decode(*self.features(batch), scales, sizes))
+            if self.test_flip:
+                batch, scales, sizes = self._batch([im.flip(-1) for im in images], f)
+                mirrored = self._decode(*self.features(batch), scales, sizes)
+                for d, (_, W) in zip(mirrored, sizes):
+                    d["boxes"] = torch.stack([W - d["boxes"][:, 2], d["boxes"][:, 1], W - d["boxes"][:, 0], d["boxes"][:, 3]], 1)
+                per_scale.append(mirrored)
         out = []
         for b in range(len(images)):
             det = {k: torch.cat([d[b][k] for d in per_scale]) for k in per_scale[0][b]}
             if det["boxes"].shape[0] > 1:
                 groups = torch.zeros_like(det["labels"]) if self.identity_head else det["labels"]
                 order = batched_nms(det["boxes"], det["scores"], groups, self.nms_thresh)[: self.detections_per_img]
-                det = {k: v[order] for k, v in det.items()}
+                kept = {k: v[order] for k, v in det.items()}
+                if self.box_voting:
+                    # (kept, all) weights: the score of every box of the same group that overlaps the kept one enough.
+                    votes = (box_iou(kept["boxes"], det["boxes"]) >= self.vote_iou) & (groups[order][:, None] == groups[None])
+                    # The kept box votes for itself even where its IoU is undefined (a box clipped to no area).
+                    votes[torch.arange(len(order)), order] = True
+                    w = votes.float() * det["scores"].clamp_min(1e-6)[None]
+                    w = w / w.sum(1, keepdim=True)
+                    H, W = images[b].shape[-2:]
+                    voted = w @ det["boxes"]  # a mean of boxes inside the image, up to rounding
+                    kept["boxes"] = torch.stack([voted[:, 0].clamp(0, W), voted[:, 1].clamp(0, H), voted[:, 2].clamp(0, W), voted[:, 3].clamp(0, H)], 1)
+                    if "label_scores" in kept:
+                        kept["label_scores"] = w @ det["label_scores"]
+                        kept["labels"] = (kept["label_scores"].argmax(1) + 1).long()
+                det = kept
             out.append(det)
         return out
 
