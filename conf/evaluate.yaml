@@ -14,8 +14,12 @@ objects: null            # null: every object of the dataset's models folder
 checkpoint_dir: checkpoints
 boxes: detector          # cascade and template: detector | gt
 score_threshold: null    # boxes=detector: detections below it are dropped (null: the detector checkpoint's own)
-detector_inference: {}   # boxes=detector, a CenterNet: how it runs, in place of the checkpoint's (CenterNet.set_inference:
-                         # test_scales, box_voting, vote_iou, test_flip, nms_thresh), e.g. {box_voting: false}
+detector_inference:      # boxes=detector, a CenterNet: how it runs (CenterNet.set_inference); null: the checkpoint's own
+  test_scales: null      # e.g. [1.0, 1.5, 2.0]
+  box_voting: null       # true: each kept box is the score-weighted mean of the boxes it suppressed across the scales
+  vote_iou: null
+  test_flip: null        # true: each scale also on the mirrored image (2x the time)
+  nms_thresh: null
 identifier: true         # boxes=detector: label the boxes with checkpoint_dir/identify.ckpt (stage=identify) when it exists
 results: null           # mode=results: a BOP19 results CSV to score (matched to the GT as bop_toolkit matches)
 predict_only: false      # cascade only: write results_bop19.csv without scoring (splits without scene_gt.json)

@@ -261,3 +261,12 @@ def test_from_checkpoints_sets_a_centernets_test_time_settings_and_refuses_them_
     mobile = save(build_detector(MOBILE, num_classes=6, **TINY), "mobile.ckpt")
     with pytest.raises(Exception, match="detector_inference is for a CenterNet"):
         PoseEstimator.from_checkpoints(detector=mobile, rough="template", objects=["nut"], detector_inference={"box_voting": False})
+
+
+def test_evaluate_passes_only_the_detector_settings_that_are_set():
+    from kspecpose.cli.evaluate import _detector_inference
+    from kspecpose.training import compose_config
+
+    assert _detector_inference(compose_config([], config_name="evaluate")) is None  # the checkpoint's own
+    cfg = compose_config(["detector_inference.box_voting=false", "detector_inference.test_scales=[1,2]"], config_name="evaluate")
+    assert _detector_inference(cfg) == {"box_voting": False, "test_scales": [1, 2]}

@@ -13,8 +13,9 @@ model:
     min_size: 240
     max_size: 320
     identity_head: true
-    test_scales: [1.0, 1.5]  # inference also at 1.5x the training resolution, boxes merged: the small parts
-                             # (docs/accuracy.md, detector section, session 13); [1.0]: one scale, about 1/3 of the time
+    test_scales: [1.0, 1.5, 2.0]  # inference also at 1.5x and 2x the training resolution, boxes merged by voting: the
+                             # small parts (docs/accuracy.md, detector section, sessions 13 and 20: recall 90.5 -> 95.1 %
+                             # on a held-out split, about 2x the time of [1.0, 1.5]); [1.0]: one scale, the fastest
     num_classes: null   # the data's largest obj_id + 1 (train() fills it in)
   class_agnostic: false
   scheduler: null

@@ -23,11 +23,12 @@ def _refine_note(path: Path) -> str:
 
 
 def _detector_inference(cfg: DictConfig) -> dict | None:
-    """``detector_inference`` of the config as a plain dict (None when empty)."""
+    """The settings of ``detector_inference`` that are set (not null), as a plain dict; None when none is."""
     d = cfg.get("detector_inference")
     if d is None:
         return None
     d = OmegaConf.to_container(d, resolve=True) if OmegaConf.is_config(d) else dict(d)
+    d = {k: v for k, v in d.items() if v is not None}
     return d or None
 
 
@@ -153,6 +154,10 @@ def run(cfg: DictConfig):
             )
             stages = _cascade_stages(cfg, est, refine_ckpt)
         log.info("kspecpose evaluate: %s", stages)
+        net = getattr(getattr(est, "detector", None), "net", None)
+        if net is not None and hasattr(net, "set_inference"):
+            log.info("kspecpose evaluate: detector at test scales %s, box voting %s, mirrored pass %s",
+                     list(net.test_scales), net.box_voting, net.test_flip)
         if predict_only:
             images = predict_split(est, dataset, max_images=cfg.max_images)
             write_bop19_csv(Path(cfg.output_dir) / "results_bop19.csv", images)

@@ -148,9 +148,10 @@ class CenterNet(nn.Module):
             detections then also carry ``label_scores`` (N, num_classes - 1), the softmax over labels ``1..``.
         identity_weight: weight of the identity cross-entropy.
         test_scales: at inference the image is also run at these multiples of ``min_size`` / ``max_size``, and the
-            boxes of all scales are merged by the NMS: the default's 1.5 finds the small parts that the training
-            resolution misses (docs/accuracy.md, detector section, session 13: recall of 40-80 px parts 74.5 -> 88.3 %
-            on the L-bracket), at about 3x the time of one scale. ``(1.0,)``: the training resolution only.
+            boxes of all scales are merged by the NMS: the larger scales find the small parts that the training
+            resolution misses (docs/accuracy.md, detector section: session 13, 1.5, recall of 40-80 px parts 74.5 ->
+            88.3 % on the L-bracket; session 20, 2.0, the nut's recall 77 -> 92 % on a held-out split), at about 7x
+            the time of one scale. ``(1.0,)``: the training resolution only.
         box_voting: with several test scales (or ``test_flip``), each box kept by the merging NMS becomes the
             score-weighted mean of the boxes it overlaps by at least ``vote_iou`` (box voting, Gidaris and Komodakis,
             2015), and so do its ``label_scores``: every scale's reading of the part's size and identity counts,
@@ -183,7 +184,7 @@ class CenterNet(nn.Module):
         offset_weight: float = 1.0,
         identity_head: bool = False,
         identity_weight: float = 1.0,
-        test_scales: Sequence[float] = (1.0, 1.5),
+        test_scales: Sequence[float] = (1.0, 1.5, 2.0),
         box_voting: bool = True,
         vote_iou: float = 0.6,
         test_flip: bool = False,
