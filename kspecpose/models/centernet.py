@@ -199,11 +199,8 @@ class CenterNet(nn.Module):
         self.score_thresh, self.nms_thresh, self.detections_per_img = float(score_thresh), float(nms_thresh), int(detections_per_img)
         self.size_weight, self.offset_weight = float(size_weight), float(offset_weight)
         self.identity_head, self.identity_weight = bool(identity_head), float(identity_weight)
-        self.test_scales = tuple(float(f) for f in test_scales)
-        KORNIA_CHECK(len(self.test_scales) >= 1 and all(f > 0 for f in self.test_scales),
-                     f"CenterNet: test_scales must be positive factors, got {test_scales}")
-        KORNIA_CHECK(0.0 < float(vote_iou) <= 1.0, f"CenterNet: vote_iou must be in (0, 1], got {vote_iou}")
-        self.box_voting, self.vote_iou, self.test_flip = bool(box_voting), float(vote_iou), bool(test_flip)
+        # One home for the test-time settings' checks: the constructor's and a trained net's changes.
+        self.set_inference(test_scales=test_scales, box_voting=box_voting, vote_iou=vote_iou, test_flip=test_flip)
         c2, c3, c4, c5 = width, 2 * width, 4 * width, 6 * width
         self.stem = nn.Sequential(_conv_bn_relu(3, width // 2, 2), _conv_bn_relu(width // 2, c2, 2), BasicBlock(c2, c2))
         self.layer3, self.layer4, self.layer5 = _stage(c2, c3), _stage(c3, c4), _stage(c4, c5)
@@ -338,7 +335,9 @@ class CenterNet(nn.Module):
                     w = w / w.sum(1, keepdim=True)
                     H, W = images[b].shape[-2:]
                     voted = w @ det["boxes"]  # a mean of boxes inside the image, up to rounding
-                    kept["boxes"] = torch.stack([voted[:, 0].clamp(0, W), voted[:, 1].clamp(0, H), voted[:, 2].clamp(0, W), voted[:, 3].clamp(0, H)], 1)
+                    voted[:, 0::2] = voted[:, 0::2].clamp(0, W)
+                    voted[:, 1::2] = voted[:, 1::2].clamp(0, H)
+                    kept["boxes"] = voted
                     if "label_scores" in kept:
                         kept["label_scores"] = w @ det["label_scores"]
                         kept["labels"] = (kept["label_scores"].argmax(1) + 1).long()
