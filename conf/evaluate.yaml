@@ -20,6 +20,7 @@ detector_inference:      # boxes=detector, a CenterNet: how it runs (CenterNet.s
   vote_iou: null
   test_flip: null        # true: each scale also on the mirrored image (2x the time)
   nms_thresh: null
+hidden_below: 0.15        # drop a pose less than this share of whose silhouette lies in front of the image's other poses (0: keep all)
 identifier: true         # boxes=detector: label the boxes with checkpoint_dir/identify.ckpt (stage=identify) when it exists
 results: null           # mode=results: a BOP19 results CSV to score (matched to the GT as bop_toolkit matches)
 predict_only: false      # cascade only: write results_bop19.csv without scoring (splits without scene_gt.json)

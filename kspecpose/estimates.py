@@ -33,6 +33,9 @@ class PoseEstimate:
             ``Detections.label_scores``), their probability of ``obj_id`` among the known objects, whether the
             label was taken or verified: near 0.5 for two parts the image cannot tell apart (docs/accuracy.md: the
             pulley pair); ``None`` for given boxes and class-agnostic detectors.
+        visible_fraction: the share of this pose's silhouette in front of the image's other poses
+            (:mod:`kspecpose.occlusion`; 1.0 alone in the image); poses below the estimator's ``hidden_below`` are
+            not returned. ``None`` where the check is off.
     """
 
     obj_id: int
@@ -47,6 +50,7 @@ class PoseEstimate:
     runner_up_id: int | None = None
     runner_up_score: float | None = None
     label_prob: float | None = None
+    visible_fraction: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         """Plain values for JSON output (BOP-style keys, mm)."""
@@ -62,6 +66,8 @@ class PoseEstimate:
             out.update(runner_up_id=int(self.runner_up_id), runner_up_score=float(self.runner_up_score or 0.0))
         if self.label_prob is not None:
             out["label_prob"] = float(self.label_prob)
+        if self.visible_fraction is not None:
+            out["visible_fraction"] = float(self.visible_fraction)
         return out
 
 

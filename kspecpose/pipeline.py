@@ -69,6 +69,9 @@ class PoseEstimator:
         refiner: a :class:`~kspecpose.refine.Refiner` (its net already loaded), or ``None`` to stop at the rough pose.
         edge_refiner: an :class:`~kspecpose.refine.EdgeAlignRefiner` run after the refiner (or alone).
         score_threshold: detections below it are dropped.
+        hidden_below: a pose less than this share of whose silhouette lies in front of the image's other poses is
+            dropped (:class:`~kspecpose.occlusion.OcclusionCheck`: a box found twice, whole and in pieces, gives a
+            piece posed behind the whole); 0 keeps every pose. ``PoseEstimate.visible_fraction`` reports the share.
         device: where the nets run (default: CUDA when available, else CPU).
 
     Convention:
@@ -86,6 +89,7 @@ class PoseEstimator:
         device: str | torch.device | None = None,
         template: Mapping[str, Any] | None = None,
         guard: bool = True,
+        hidden_below: float = 0.15,
     ) -> None:
         KORNIA_CHECK(len(objects) > 0, "PoseEstimator: no objects given")
         KORNIA_CHECK(rough is not None, "PoseEstimator: a rough stage (RoughPoseModule or 'template') is required")
@@ -115,6 +119,9 @@ class PoseEstimator:
         self.edge_refiner = edge_refiner
         self.score_threshold = float(score_threshold)
         self.guard = bool(guard)
+        from kspecpose.occlusion import OcclusionCheck
+
+        self.occlusion = OcclusionCheck(hidden_below) if float(hidden_below) > 0 else None
         self.class_agnostic = bool(getattr(detector, "class_agnostic", False))
         self._template = template
         self._identifier: Any = rough if isinstance(rough, TemplateCascade) else None
@@ -135,6 +142,7 @@ class PoseEstimator:
         template: Mapping[str, Any] | None = None,
         identifier: str | Path | None = None,
         detector_inference: Mapping[str, Any] | None = None,
+        hidden_below: float = 0.15,
     ) -> "PoseEstimator":
         """Build the cascade from stage checkpoints written by ``python train.py stage=S checkpoint_dir=DIR``.
 
@@ -156,6 +164,7 @@ class PoseEstimator:
             detector_inference: how a CenterNet detector runs at test time
                 (:meth:`~kspecpose.models.centernet.CenterNet.set_inference`: ``test_scales``, ``box_voting``,
                 ``vote_iou``, ``test_flip``, ``nms_thresh``), in place of its checkpoint's settings.
+            hidden_below: poses hidden behind the image's other poses are dropped (see :class:`PoseEstimator`).
 
         Raises:
             ObjectSetMismatchError: ``objects`` holds an object a checkpoint was not trained on, or one with a
@@ -205,7 +214,7 @@ class PoseEstimator:
             edge = EdgeAlignRefiner(models)
         return cls(
             models, detector=det, rough=rough_stage, refiner=ref, edge_refiner=edge, device=device,
-            score_threshold=score_threshold, template=template,
+            score_threshold=score_threshold, template=template, hidden_below=hidden_below,
         )
 
     @classmethod
@@ -547,7 +556,7 @@ class PoseEstimator:
         bad = ~(torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1))
         if bool(bad.any()):
             raise RuntimeError(f"PoseEstimator: the cascade produced non-finite poses for detections {bad.nonzero().flatten().tolist()}")
-        return [
+        estimates = [
             PoseEstimate(
                 obj_id=int(ids[i]),
                 R=R[i].cpu(),
@@ -564,6 +573,19 @@ class PoseEstimator:
             )
             for i in range(N)
         ]
+        return self._drop_hidden(estimates, ids, R, t, Km, tuple(x.shape[-2:]))
+
+    def _drop_hidden(self, estimates: list[PoseEstimate], ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor,
+                     image_size: tuple[int, int]) -> list[PoseEstimate]:
+        """The estimates that the image's other estimates do not hide, with their visible shares."""
+        if self.occlusion is None:
+            return estimates
+        hidden, vis = self.occlusion(self.objects, ids.cpu(), R.cpu(), t.cpu(), K.cpu(), image_size)
+        for e, v in zip(estimates, vis.tolist()):
+            e.visible_fraction = float(v)
+        if bool(hidden.any()):
+            log.debug("PoseEstimator: %d of %d poses hidden behind the image's others, dropped", int(hidden.sum()), len(estimates))
+        return [e for e, h in zip(estimates, hidden.tolist()) if not h]
 
 
 def _select_result(res: Any, rows: torch.Tensor) -> Any:

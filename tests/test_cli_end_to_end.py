@@ -101,6 +101,7 @@ def test_predict_cli_writes_json_and_overlay(trained, tmp_path):
         (["GOOD", "--K", "0,600,64,48"], "focal lengths"),
         (["GOOD", "--K", "600,600,64,48", "--working-range", "700,100"], "--working-range: expected ZMIN,ZMAX"),
         (["GOOD", "--K", "600,600,64,48", "--working-range", "near,far"], "--working-range: expected ZMIN,ZMAX"),
+        (["GOOD", "--K", "600,600,64,48", "--hidden-below", "1.5"], "--hidden-below: expected a share in [0, 1]"),
     ],
 )
 def test_predict_cli_bad_input_is_one_line(args, message, tmp_path, trained):

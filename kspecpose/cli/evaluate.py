@@ -132,6 +132,7 @@ def run(cfg: DictConfig):
                 device=cfg.device,
                 score_threshold=cfg.get("score_threshold"),
                 detector_inference=_detector_inference(cfg),
+                hidden_below=float(cfg.get("hidden_below", 0.15)),
                 template=_template_settings(cfg),
             )
             stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> spins -> verification"
@@ -151,6 +152,7 @@ def run(cfg: DictConfig):
                 device=cfg.device,
                 score_threshold=cfg.get("score_threshold"),
                 detector_inference=_detector_inference(cfg),
+                hidden_below=float(cfg.get("hidden_below", 0.15)),
             )
             stages = _cascade_stages(cfg, est, refine_ckpt)
         log.info("kspecpose evaluate: %s", stages)
