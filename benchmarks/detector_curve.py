@@ -63,9 +63,9 @@ def evaluate(ckpt: Path, data: list, models: dict, a: argparse.Namespace) -> dic
 
     module = DetectorModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
     if a.inference:
-        import yaml
+        from kspecpose.models.centernet import inference_settings_from_pairs
 
-        module.net.set_inference(**{k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.inference)})
+        module.net.set_inference(**inference_settings_from_pairs(a.inference))
     detector = module
     labelled = getattr(module.net, "identity_head", False)
     if a.identifier is not None:

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 from kornia.core.check import KORNIA_CHECK
 
+from kspecpose.box_identity import BoxIdentity
 from kspecpose.estimates import Identity, PoseEstimate, known_label_probs
 from kspecpose.estimator_inputs import PoseEstimatorInputError, image_to_tensor, intrinsics_to_tensor
 from kspecpose.geometry import crop_and_resize, square_box
@@ -43,7 +44,7 @@ def _resolve_objects(objects: Any) -> dict[int, Any] | None:
     return resolve_models(objects)
 
 
-class PoseEstimator:
+class PoseEstimator(BoxIdentity):
     """The full cascade on one RGB image: detect, crop, rough pose, iterative refinement.
 
     Args:
@@ -270,159 +271,6 @@ class PoseEstimator:
         return det.boxes[keep].float(), det.scores[keep].float(), labels[keep], None if probs is None else probs[keep]
 
     @torch.no_grad()
-    def identify(
-        self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, candidates: torch.Tensor | None = None, exact_boxes: bool = False
-    ) -> Identity:
-        """Which known object each box holds: the training-free cascade of every object in every box, in one batch.
-
-        Args:
-            image: (3, H, W) float in [0, 1]; K: (3, 3); boxes: (N, 4) ``(x1, y1, x2, y2)``, N >= 1.
-            candidates: optional (N, C) obj_ids to verify per box (e.g. the detector's best labels), -1 for none;
-                every row needs at least one. ``None``: every known object, screened as below.
-            exact_boxes: the boxes are exact (ground truth); as :meth:`~kspecpose.coarse.TemplateCascade.__call__`.
-
-        With ``cascade.identify_top`` = k (default 2) of fewer than the candidates (every known object, or the given
-        ones), every candidate is first screened by :meth:`~kspecpose.coarse.TemplateCascade.coarse_scores` and only
-        the best k per box go through the whole cascade (about 2x faster for five objects; accuracy in
-        docs/accuracy.md).
-
-        Returns:
-            :class:`Identity`: per box the object whose verified pose scores best (``CascadeResult.score``), the
-            runner-up among the candidates, and the winner's cascade result.
-        """
-        from kspecpose.coarse import TemplateCascade, TemplateMatcher
-
-        if self._identifier is None:
-            tc = dict(self._template or {})
-            matcher = TemplateMatcher(self.objects, settings=tc.get("templates"), match_settings=tc.get("match"))
-            self._identifier = TemplateCascade(self.objects, matcher, settings=tc.get("cascade"), verify=tc.get("verify"))
-        ids = torch.tensor(sorted(self.objects), dtype=torch.long)
-        N, M = boxes.shape[0], ids.numel()
-        KORNIA_CHECK(N >= 1, "identify: no boxes")
-        img, Kd, bx = image.to(self.device), K.to(self.device), boxes.to(self.device)
-        # Candidates per box, (N, C) indices into ids (-1: none): every object, or the best few by the cheap coarse
-        # stage, or the given ones.
-        top = int(self._identifier.settings.identify_top)
-        cand = torch.arange(M).expand(N, M)
-        if candidates is not None:
-            candidates = torch.as_tensor(candidates, dtype=torch.long).cpu().reshape(N, -1)
-            unknown = sorted({int(i) for i in candidates.reshape(-1).tolist() if i >= 0} - set(self.objects))
-            KORNIA_CHECK(not unknown, f"identify: candidates hold unknown obj_ids {unknown}; known: {sorted(self.objects)}")
-            KORNIA_CHECK(bool((candidates >= 0).any(1).all()), "identify: every box needs at least one candidate (-1 = none)")
-            lookup = {int(i): j for j, i in enumerate(ids.tolist())}
-            cand = torch.tensor([[lookup.get(int(i), -1) for i in row] for row in candidates.tolist()], dtype=torch.long)
-        if 0 < top < cand.shape[1] and bool(((cand >= 0).sum(1) > top).any()):
-            # The cheap coarse stage screens each box's candidates to the best `top`; ties (look-alike parts that verify
-            # alike) keep the earlier candidate (the lower obj_id, or the detector's more likely label).
-            sn, sc = (cand >= 0).nonzero(as_tuple=True)
-            coarse = torch.full(cand.shape, -float("inf"))
-            coarse[sn, sc] = self._identifier.coarse_scores(
-                img[None].expand(sn.numel(), -1, -1, -1), Kd[None].expand(sn.numel(), 3, 3), bx[sn.to(bx.device)], ids[cand[sn, sc]],
-                exact_boxes,
-            ).cpu().float()
-            order = torch.argsort(coarse, dim=1, descending=True, stable=True)[:, :top]
-            cand = torch.where(torch.isfinite(coarse.gather(1, order)), cand.gather(1, order), torch.full_like(order, -1))
-        C = cand.shape[1]
-        # One cascade row per valid (box, candidate) pair, all in one batch.
-        bn, bc = (cand >= 0).nonzero(as_tuple=True)
-        L = bn.numel()
-        # The parts are compared on the box as given; the winner's second look is the caller's (estimate).
-        res = self._identifier(img[None].expand(L, -1, -1, -1), Kd[None].expand(L, 3, 3), bx[bn.to(bx.device)], ids[cand[bn, bc]],
-                               exact_boxes, second_look=False)
-        score = torch.full((N, C), -float("inf"))
-        score[bn, bc] = res.score.cpu().float()
-        raw = torch.zeros(N, C)
-        raw[bn, bc] = res.verification.raw.cpu().float()
-        pos = torch.full((N, C), -1, dtype=torch.long)
-        pos[bn, bc] = torch.arange(L)
-        # Ties (e.g. look-alike parts that verify alike) go to the raw score, then to the earlier candidate.
-        order = torch.argsort(score + 1e-6 * raw, dim=1, descending=True, stable=True)
-        n = torch.arange(N)
-        best = order[:, 0]
-        runner_ids = torch.full((N,), -1, dtype=torch.long)
-        runner_scores = torch.zeros(N)
-        if C > 1:
-            second = order[:, 1]
-            has = torch.isfinite(score[n, second])
-            runner_ids = torch.where(has, ids[cand[n, second].clamp(min=0)], runner_ids)
-            runner_scores = torch.where(has, score[n, second], runner_scores)
-        return Identity(
-            obj_ids=ids[cand[n, best]],
-            scores=score[n, best],
-            runner_up_ids=runner_ids,
-            runner_up_scores=runner_scores,
-            result=_select_result(res, pos[n, best].to(res.R.device)),
-        )
-
-    def _identify_detections(self, x: torch.Tensor, K: torch.Tensor, b: torch.Tensor, ids: torch.Tensor, probs: torch.Tensor | None) -> Identity | None:
-        """The identity of the boxes whose label is missing (-1) or unsure (probability below ``label_trust``).
-
-        A sure box keeps its label as its only candidate, so that the template path still gets every box's pose
-        from one cascade batch; with a learned rough stage only the unsure boxes are verified.
-        """
-        from kspecpose.coarse import CascadeSettings, TemplateCascade
-
-        if probs is None:
-            return self.identify(x, K, b) if bool((ids < 0).any()) else None
-        # The identity cascade's settings, without building its matcher when no box turns out unsure.
-        if self._identifier is not None:
-            settings = self._identifier.settings
-        else:
-            settings = CascadeSettings.from_dict(dict(self._template or {}).get("cascade") or {})
-        k = int(settings.identify_top)
-        # identify_top 0 means every known object, as for a class-agnostic box.
-        top_p, top_j = probs.cpu().topk(probs.shape[1] if k <= 0 else min(k, probs.shape[1]), dim=1)
-        unsure = top_p[:, 0] < float(settings.label_trust)
-        template_path = isinstance(self.rough, TemplateCascade)
-        # A working range voids an answer placed outside it (a sure nut label on a box the detector got wrong gives
-        # a nut's pose nowhere near the table): such a box is tried as the other parts too.
-        ranged = template_path and self.rough.verifier.settings.working_range is not None
-        # The template path with reidentify_below goes through the identity even when every label is sure: a sure
-        # label whose answer verifies poorly is then tried as the other parts.
-        if not bool(unsure.any()) and not (template_path and (float(settings.reidentify_below) > 0 or ranged)):
-            return None
-        order = torch.tensor(sorted(self.objects), dtype=torch.long)
-        cand = torch.where(top_p > 0, order[top_j], torch.full_like(top_j, -1))
-        cand[~unsure, 1:] = -1
-        cand[:, 0] = ids.cpu()
-        if template_path:
-            return self._reidentify_doubtful(x, K, b, self.identify(x, K, b, candidates=cand), cand, float(settings.reidentify_below), ranged)
-        sub = unsure.nonzero().flatten()
-        part = self.identify(x, K, b[sub.to(b.device)], candidates=cand[sub])
-        out_ids = ids.cpu().clone()
-        out_ids[sub] = part.obj_ids
-        runner_ids = torch.full_like(out_ids, -1)
-        runner_ids[sub] = part.runner_up_ids
-        runner_scores = torch.zeros(out_ids.shape[0])
-        runner_scores[sub] = part.runner_up_scores
-        scores = torch.ones(out_ids.shape[0])
-        scores[sub] = part.scores
-        return Identity(obj_ids=out_ids, scores=scores, runner_up_ids=runner_ids, runner_up_scores=runner_scores, result=None)
-
-    def _reidentify_doubtful(
-        self, x: torch.Tensor, K: torch.Tensor, b: torch.Tensor, identity: Identity, tried: torch.Tensor, cut: float, void_too: bool = False
-    ) -> Identity:
-        """Boxes whose answer verifies below ``cut`` (and with ``void_too`` those that verify 0: no pose of their
-        candidates inside the working range explains them) tried as the known objects they were not tried as, the
-        better kept (:mod:`kspecpose.reidentify`)."""
-        from kspecpose.reidentify import merge_identity, untried_candidates
-
-        if (cut <= 0 and not void_too) or identity.result is None:
-            return identity
-        doubtful = identity.scores < cut
-        if void_too:
-            doubtful = doubtful | (identity.scores <= 0)
-        rows = doubtful.nonzero().flatten()
-        if rows.numel() == 0:
-            return identity
-        others = untried_candidates(tried[rows], sorted(self.objects))
-        has = (others >= 0).any(1)
-        rows, others = rows[has], others[has]
-        if rows.numel() == 0:
-            return identity
-        again = self.identify(x, K, b[rows.to(b.device)], candidates=others)
-        return merge_identity(identity, rows, again)
-
     @torch.no_grad()
     def rough_poses(
         self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool = False
@@ -586,17 +434,6 @@ class PoseEstimator:
         if bool(hidden.any()):
             log.debug("PoseEstimator: %d of %d poses hidden behind the image's others, dropped", int(hidden.sum()), len(estimates))
         return [e for e, h in zip(estimates, hidden.tolist()) if not h]
-
-
-def _select_result(res: Any, rows: torch.Tensor) -> Any:
-    """The rows ``rows`` of a :class:`~kspecpose.coarse.CascadeResult` (batch dim 0, or 1 for the per-stage poses)."""
-    from dataclasses import replace
-
-    return replace(
-        res, R=res.R[rows], t=res.t[rows], score=res.score[rows], verification=res.verification.select(rows),
-        R_iters=res.R_iters[:, rows], t_iters=res.t_iters[:, rows],
-        n_hypotheses=None if res.n_hypotheses is None else res.n_hypotheses[rows.cpu()],
-    )
 
 
 def _existing(path: str | Path, what: str) -> str:

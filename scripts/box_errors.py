@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 from kspecpose.data.bop import BopDataset, resolve_obj_ids
 from kspecpose.geometry import symmetry_transforms
 from kspecpose.metrics import add_s, mssd
+from kspecpose.models.centernet import inference_settings_from_pairs
 from kspecpose.pipeline import PoseEstimator
 from miss_causes import parse_overrides
 
@@ -66,10 +67,9 @@ def main() -> None:
                     choices=["gt", "det", "size", "centre", "rebox"])
     ap.add_argument("--boxes-only", action="store_true", help="the box errors only (no cascade runs)")
     ap.add_argument("--object", default=None, help="only the instances of this obj_id or name")
-    ap.add_argument("--test-scales", default=None, help="comma-separated CenterNet test scales instead of the checkpoint's")
-    ap.add_argument("--voting", choices=["on", "off"], default=None, help="CenterNet box voting (default: the code's)")
-    ap.add_argument("--vote-iou", type=float, default=None)
-    ap.add_argument("--flip", action="store_true", help="CenterNet: also the mirrored image at each scale")
+    ap.add_argument("--inference", action="append", default=[], metavar="KEY=VALUE",
+                    help="a CenterNet.set_inference setting, e.g. box_voting=false or test_scales=[1,1.5,2] (repeat for "
+                         "more), as benchmarks/detector_curve.py takes them")
     ap.add_argument("overrides", nargs="*", help="template.GROUP.KEY=VALUE settings of the cascade")
     a = ap.parse_args()
     ds = BopDataset(a.data_root, a.split)
@@ -78,17 +78,8 @@ def main() -> None:
     est = PoseEstimator.from_checkpoints(detector=Path(a.checkpoint_dir) / "detect.ckpt", rough="template", objects=models,
                                          score_threshold=a.score, template=parse_overrides(a.overrides))
     cascade = est.rough
-    inference: dict = {}
-    if a.test_scales is not None:
-        inference["test_scales"] = [float(f) for f in a.test_scales.split(",")]
-    if a.voting is not None:
-        inference["box_voting"] = a.voting == "on"
-    if a.vote_iou is not None:
-        inference["vote_iou"] = a.vote_iou
-    if a.flip:
-        inference["test_flip"] = True
-    if inference:
-        est.detector.net.set_inference(**inference)
+    if a.inference:
+        est.detector.net.set_inference(**inference_settings_from_pairs(a.inference))
     points = {i: m.sample_points(500, seed=0) for i, m in models.items()}
     syms = {i: symmetry_transforms(m.symmetries or {}, 10.0) for i, m in models.items()}
     n_inst = 0

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from kspecpose.lit.detector_module import DetectorModule, detector_num_classes
-from kspecpose.models.centernet import CenterNet, centre_focal_loss, centre_heatmap_targets
+from kspecpose.models.centernet import CenterNet, centre_focal_loss, centre_heatmap_targets, inference_settings_from_pairs
 from kspecpose.models.detector import build_detector
 
 
@@ -228,3 +228,13 @@ def test_set_inference_changes_the_test_time_settings_and_refuses_unknown_ones()
         net.set_inference(test_scales=[])
     with pytest.raises(Exception, match="vote_iou"):
         net.set_inference(vote_iou=1.5)
+
+
+def test_command_line_pairs_become_inference_settings_and_bad_ones_are_refused_by_name():
+    net = CenterNet(num_classes=2, min_size=48, max_size=64, width=16)
+    net.set_inference(**inference_settings_from_pairs(["test_scales=[1,1.5,2]", "box_voting=false", "vote_iou=0.5"]))
+    assert (net.test_scales, net.box_voting, net.vote_iou) == ((1.0, 1.5, 2.0), False, 0.5)
+    with pytest.raises(Exception, match="expected KEY=VALUE"):
+        inference_settings_from_pairs(["box_voting"])
+    with pytest.raises(Exception, match="'width'"):
+        inference_settings_from_pairs(["width=8"])

@@ -413,4 +413,22 @@ class CenterNet(nn.Module):
         return out
 
 
-__all__ = ["CenterNet", "centre_focal_loss", "centre_heatmap_targets"]
+def inference_settings_from_pairs(pairs: Sequence[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings (a command line's) as :meth:`CenterNet.set_inference` settings, each value read as YAML.
+
+    Example:
+        >>> inference_settings_from_pairs(["box_voting=false", "test_scales=[1, 1.5, 2]"])
+        {'box_voting': False, 'test_scales': [1, 1.5, 2]}
+    """
+    import yaml
+
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = str(pair).partition("=")
+        KORNIA_CHECK(bool(sep) and bool(key), f"detector setting {pair!r}: expected KEY=VALUE, e.g. test_scales=[1,1.5,2]")
+        KORNIA_CHECK(key in CenterNet.INFERENCE_SETTINGS, f"detector setting {key!r}: expected one of {CenterNet.INFERENCE_SETTINGS}")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+__all__ = ["CenterNet", "centre_focal_loss", "centre_heatmap_targets", "inference_settings_from_pairs"]
