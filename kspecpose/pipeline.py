@@ -72,7 +72,8 @@ class PoseEstimator(BoxIdentity):
         score_threshold: detections below it are dropped.
         hidden_below: a pose less than this share of whose silhouette lies in front of the image's other poses is
             dropped (:class:`~kspecpose.occlusion.OcclusionCheck`: a box found twice, whole and in pieces, gives a
-            piece posed behind the whole); 0 keeps every pose. ``PoseEstimate.visible_fraction`` reports the share.
+            piece posed behind the whole; only a pose nearer by half a diameter and verified at most 0.1 lower hides
+            another); 0 keeps every pose. ``PoseEstimate.visible_fraction`` reports the share.
         device: where the nets run (default: CUDA when available, else CPU).
 
     Convention:
@@ -428,7 +429,7 @@ class PoseEstimator(BoxIdentity):
         """The estimates that the image's other estimates do not hide, with their visible shares."""
         if self.occlusion is None:
             return estimates
-        hidden, vis = self.occlusion(self.objects, ids.cpu(), R.cpu(), t.cpu(), K.cpu(), image_size)
+        hidden, vis = self.occlusion(self.objects, ids.cpu(), R.cpu(), t.cpu(), K.cpu(), image_size, scores=[e.score for e in estimates])
         for e, v in zip(estimates, vis.tolist()):
             e.visible_fraction = float(v)
         if bool(hidden.any()):

@@ -6,7 +6,7 @@ import trimesh
 from kornia.core.exceptions import BaseError, ShapeError
 
 from kspecpose.objects import ObjectModel
-from kspecpose.occlusion import OcclusionCheck, hidden_poses, visible_fractions
+from kspecpose.occlusion import OcclusionCheck, hidden_poses, occluder_pairs, visible_fractions
 from kspecpose.pipeline import PoseEstimate, PoseEstimator
 
 K = torch.tensor([[300.0, 0.0, 63.5], [0.0, 300.0, 47.5], [0.0, 0.0, 1.0]])
@@ -29,8 +29,10 @@ def test_visible_fractions_smoke_and_conventions():
     c = _layer((4, 10), slice(None), slice(5, 10), 300.0)  # right half, as far as b: equal depths hide nothing
     v = visible_fractions(torch.stack([a, b, c]))
     torch.testing.assert_close(v, torch.tensor([1.0, 0.5, 1.0]))
-    # A pose not kept hides nothing, but still gets its own share.
-    v = visible_fractions(torch.stack([a, b, c]), keep=torch.tensor([False, True, True]))
+    # A pose not allowed to hide another hides nothing, but still gets its own share.
+    allowed = torch.ones(3, 3, dtype=torch.bool)
+    allowed[0] = False
+    v = visible_fractions(torch.stack([a, b, c]), occluders=allowed)
     torch.testing.assert_close(v, torch.tensor([1.0, 1.0, 1.0]))
     # One pose alone, and a pose with no pixel at all, are fully visible.
     torch.testing.assert_close(visible_fractions(b[None]), torch.ones(1))
@@ -55,14 +57,28 @@ def test_hidden_poses_removes_the_least_visible_first():
 def test_exceptions():
     with pytest.raises(ShapeError):
         visible_fractions(torch.zeros(3, 4))
-    with pytest.raises(BaseError, match="keep"):
-        visible_fractions(torch.zeros(2, 3, 4), keep=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(BaseError, match="occluders"):
+        visible_fractions(torch.zeros(2, 3, 4), occluders=torch.ones(3, 3, dtype=torch.bool))
+    with pytest.raises(BaseError, match="scores"):
+        occluder_pairs(torch.tensor([1.0, 2.0]), torch.ones(2), torch.ones(3), 0.5, 0.1)
+    with pytest.raises(BaseError, match="depth_margin"):
+        OcclusionCheck(0.15, depth_margin=-1.0)
     with pytest.raises(BaseError, match="hidden_below"):
         hidden_poses(torch.zeros(2, 3, 4), 1.5)
     with pytest.raises(BaseError, match="hidden_below"):
         OcclusionCheck(-0.1)
     with pytest.raises(BaseError, match="max_side"):
         OcclusionCheck(0.15, max_side=4)
+
+
+def test_only_a_nearer_better_verified_pose_hides_another():
+    z, d = torch.tensor([300.0, 420.0, 305.0, 150.0]), torch.full((4,), 75.0)
+    pairs = occluder_pairs(z, d, torch.tensor([0.83, 0.88, 0.80, 0.40]), 0.5, 0.1)
+    # 0 hides 1 (120 mm nearer, 0.05 lower); 0 and 2 are one part posed twice (5 mm apart); 3 is near but verifies
+    # 0.4, so it hides nothing it is in front of.
+    assert pairs[0, 1] and not pairs[0, 2] and not pairs[2, 0] and not pairs[3].any()
+    assert not pairs.diagonal().any()
+    assert occluder_pairs(z, d, None, 0.5, 0.1)[3].tolist() == [True, True, True, False]
 
 
 def test_occlusion_check_renders_at_a_reduced_size_with_the_same_shares(part):
@@ -85,6 +101,9 @@ def test_the_estimator_drops_a_pose_hidden_behind_another(part):
     ests = [PoseEstimate(1, R[i], t[i], 0.9, torch.zeros(4)) for i in range(3)]
     kept = est._drop_hidden(ests, torch.ones(3, dtype=torch.long), R, t, K, (96, 128))
     assert [float(e.t[2]) for e in kept] == [200.0, 300.0]
+    # The same pose in front verified far worse than the one behind it hides nothing.
+    doubtful = [PoseEstimate(1, R[i], t[i], s, torch.zeros(4)) for i, s in enumerate([0.3, 0.9, 0.9])]
+    assert len(est._drop_hidden(doubtful, torch.ones(3, dtype=torch.long), R, t, K, (96, 128))) == 3
     assert all(e.visible_fraction == pytest.approx(1.0) for e in kept)
     assert "visible_fraction" in kept[0].to_json()
     off = PoseEstimator(part, rough="template", device="cpu", hidden_below=0.0)
