@@ -25,6 +25,7 @@ SCRIPTS = [
     ("cascade.py", ["--quick"], []),
     ("template_cascade.py", ["--quick"], []),
     ("template_matching.py", ["--quick"], []),
+    ("occlusion.py", ["--images", "10"], []),
 ]
 
 
