@@ -193,8 +193,8 @@ class OcclusionCheck:
         their verification scores (None: any nearer pose may hide)."""
         KORNIA_CHECK_SHAPE(R, ["N", "3", "3"])
         KORNIA_CHECK_SHAPE(t, ["N", "3"])
-        if R.shape[0] == 0:
-            return torch.zeros(0, dtype=torch.bool), torch.zeros(0)
+        if R.shape[0] <= 1:  # nothing to hide it, and no render needed
+            return torch.zeros(R.shape[0], dtype=torch.bool), torch.ones(R.shape[0])
         ids = [int(i) for i in torch.as_tensor(obj_ids).reshape(-1).tolist()]
         diameters = torch.tensor([float(models[i].diameter) for i in ids], dtype=torch.float32)
         pairs = occluder_pairs(t[:, 2].float().cpu(), diameters, None if scores is None else torch.as_tensor(scores, dtype=torch.float32).cpu(),

@@ -156,6 +156,9 @@ def run(cfg: DictConfig):
             )
             stages = _cascade_stages(cfg, est, refine_ckpt)
         log.info("kspecpose evaluate: %s", stages)
+        if est.occlusion is not None:
+            log.info("kspecpose evaluate: a pose less than %.0f %% visible in front of the image's other poses is dropped (hidden_below)",
+                     100 * est.occlusion.hidden_below)
         net = getattr(getattr(est, "detector", None), "net", None)
         if net is not None and hasattr(net, "set_inference"):
             log.info("kspecpose evaluate: detector at test scales %s, box voting %s, mirrored pass %s",
