@@ -20,6 +20,9 @@ from typing import Any
 import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
+# The default share below which a pose counts as hidden (chosen on a held-out split, docs/accuracy.md session 21).
+HIDDEN_BELOW = 0.15
+
 
 def visible_fractions(depth: torch.Tensor, occluders: torch.Tensor | None = None) -> torch.Tensor:
     """Each rendered pose's share of its silhouette that no pose allowed to hide it is in front of.
@@ -146,7 +149,7 @@ class OcclusionCheck:
     """
 
     def __init__(
-        self, hidden_below: float = 0.15, depth_margin: float = 0.5, score_margin: float = 0.1, max_side: int = 320, render_backend: str = "torch"
+        self, hidden_below: float = HIDDEN_BELOW, depth_margin: float = 0.5, score_margin: float = 0.1, max_side: int = 320, render_backend: str = "torch"
     ) -> None:
         KORNIA_CHECK(0.0 <= float(hidden_below) <= 1.0, f"OcclusionCheck: hidden_below must be in [0, 1], got {hidden_below}")
         KORNIA_CHECK(float(depth_margin) >= 0, f"OcclusionCheck: depth_margin must be >= 0 diameters, got {depth_margin}")
@@ -204,4 +207,4 @@ class OcclusionCheck:
         return hidden.cpu(), vis.cpu()
 
 
-__all__ = ["OcclusionCheck", "hidden_poses", "occluder_pairs", "visible_fractions"]
+__all__ = ["HIDDEN_BELOW", "OcclusionCheck", "hidden_poses", "occluder_pairs", "visible_fractions"]

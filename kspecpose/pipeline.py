@@ -14,6 +14,7 @@ from kornia.core.check import KORNIA_CHECK
 from kspecpose.box_identity import BoxIdentity
 from kspecpose.estimates import Identity, PoseEstimate, known_label_probs
 from kspecpose.estimator_inputs import PoseEstimatorInputError, image_to_tensor, intrinsics_to_tensor
+from kspecpose.occlusion import HIDDEN_BELOW, OcclusionCheck
 from kspecpose.geometry import crop_and_resize, square_box
 from kspecpose.refine.refiner import refine_in_boxes
 
@@ -91,7 +92,7 @@ class PoseEstimator(BoxIdentity):
         device: str | torch.device | None = None,
         template: Mapping[str, Any] | None = None,
         guard: bool = True,
-        hidden_below: float = 0.15,
+        hidden_below: float = HIDDEN_BELOW,
     ) -> None:
         KORNIA_CHECK(len(objects) > 0, "PoseEstimator: no objects given")
         KORNIA_CHECK(rough is not None, "PoseEstimator: a rough stage (RoughPoseModule or 'template') is required")
@@ -121,8 +122,6 @@ class PoseEstimator(BoxIdentity):
         self.edge_refiner = edge_refiner
         self.score_threshold = float(score_threshold)
         self.guard = bool(guard)
-        from kspecpose.occlusion import OcclusionCheck
-
         self.occlusion = OcclusionCheck(hidden_below) if float(hidden_below) > 0 else None
         self.class_agnostic = bool(getattr(detector, "class_agnostic", False))
         self._template = template
@@ -144,7 +143,7 @@ class PoseEstimator(BoxIdentity):
         template: Mapping[str, Any] | None = None,
         identifier: str | Path | None = None,
         detector_inference: Mapping[str, Any] | None = None,
-        hidden_below: float = 0.15,
+        hidden_below: float = HIDDEN_BELOW,
     ) -> "PoseEstimator":
         """Build the cascade from stage checkpoints written by ``python train.py stage=S checkpoint_dir=DIR``.
 

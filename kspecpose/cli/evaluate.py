@@ -112,6 +112,9 @@ def run(cfg: DictConfig):
             log.warning("%s: %d images are not in %s/%s (or beyond max_images) and were not scored",
                         cfg.results, len(unused), cfg.data_root, cfg.split)
     elif cfg.mode in ("cascade", "rough", "template"):
+        from kspecpose.occlusion import HIDDEN_BELOW
+
+        hidden_below = float(cfg.get("hidden_below", HIDDEN_BELOW))
         if cfg.mode == "template":
             if cfg.boxes not in ("gt", "detector"):
                 raise ValueError(f"boxes: expected gt or detector, got {cfg.boxes!r}")
@@ -132,7 +135,7 @@ def run(cfg: DictConfig):
                 device=cfg.device,
                 score_threshold=cfg.get("score_threshold"),
                 detector_inference=_detector_inference(cfg),
-                hidden_below=float(cfg.get("hidden_below", 0.15)),
+                hidden_below=hidden_below,
                 template=_template_settings(cfg),
             )
             stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> spins -> verification"
@@ -152,7 +155,7 @@ def run(cfg: DictConfig):
                 device=cfg.device,
                 score_threshold=cfg.get("score_threshold"),
                 detector_inference=_detector_inference(cfg),
-                hidden_below=float(cfg.get("hidden_below", 0.15)),
+                hidden_below=hidden_below,
             )
             stages = _cascade_stages(cfg, est, refine_ckpt)
         log.info("kspecpose evaluate: %s", stages)

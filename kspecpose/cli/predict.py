@@ -74,9 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="depths in mm at which the camera sees the parts: a pose outside scores 0, and a detector's box "
                          "answered outside it is tried as the other parts (default: no range)")
     ap.add_argument("--score-threshold", type=float, default=None, help="default: the detector checkpoint's own (model.score_threshold)")
-    ap.add_argument("--hidden-below", type=float, default=0.15, metavar="SHARE",
+    ap.add_argument("--hidden-below", type=float, default=None, metavar="SHARE",
                     help="drop a pose less than this share of whose silhouette lies in front of the image's other poses "
-                         "(a part found whole and in pieces; 0 keeps every pose)")
+                         "(a part found whole and in pieces; 0 keeps every pose; default: the estimator's, "
+                         "kspecpose.occlusion.HIDDEN_BELOW)")
     ap.add_argument("--device", default=None)
     return ap
 
@@ -135,8 +136,11 @@ def _run(args: argparse.Namespace) -> int:
     refine = ckpt / "refine.ckpt"
     if args.rough != "template" and not refine.is_file():
         log.warning("%s not found: poses are the rough stage's, unrefined", refine)
-    if not 0.0 <= args.hidden_below <= 1.0:
-        raise PredictError(f"--hidden-below: expected a share in [0, 1], got {args.hidden_below}")
+    from kspecpose.occlusion import HIDDEN_BELOW
+
+    hidden_below = HIDDEN_BELOW if args.hidden_below is None else args.hidden_below
+    if not 0.0 <= hidden_below <= 1.0:
+        raise PredictError(f"--hidden-below: expected a share in [0, 1], got {hidden_below}")
     est = PoseEstimator.from_checkpoints(
         detector=det if boxes is None else None,
         # The box classifier (python train.py stage=identify) labels the detector's boxes where it was trained.
@@ -149,7 +153,7 @@ def _run(args: argparse.Namespace) -> int:
         device=args.device,
         score_threshold=args.score_threshold,
         template=template,
-        hidden_below=args.hidden_below,
+        hidden_below=hidden_below,
     )
     poses = est.estimate(image, K, boxes=boxes, obj_ids=obj_ids)
     print(json.dumps({"image": str(args.image), "poses": [p.to_json() for p in poses]}, indent=2))
