@@ -24,6 +24,16 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 HIDDEN_BELOW = 0.15
 
 
+def _occluder_mask(occluders: torch.Tensor | None, N: int, device: torch.device) -> torch.Tensor:
+    """(N, N) bool ``[j, i]`` (j may hide i), the diagonal off: ``occluders``, checked, or every other pose."""
+    eye = torch.eye(N, dtype=torch.bool, device=device)
+    if occluders is None:
+        return ~eye
+    allowed = torch.as_tensor(occluders, dtype=torch.bool).to(device)
+    KORNIA_CHECK(allowed.shape == (N, N), f"occluders must be ({N}, {N}), got {tuple(allowed.shape)}")
+    return allowed & ~eye
+
+
 def visible_fractions(depth: torch.Tensor, occluders: torch.Tensor | None = None) -> torch.Tensor:
     """Each rendered pose's share of its silhouette that no pose allowed to hide it is in front of.
 
@@ -46,10 +56,7 @@ def visible_fractions(depth: torch.Tensor, occluders: torch.Tensor | None = None
     """
     KORNIA_CHECK_SHAPE(depth, ["N", "H", "W"])
     N = depth.shape[0]
-    eye = torch.eye(N, dtype=torch.bool, device=depth.device)
-    allowed = ~eye if occluders is None else torch.as_tensor(occluders, dtype=torch.bool).to(depth.device)
-    KORNIA_CHECK(allowed.shape == (N, N), f"visible_fractions: occluders must be ({N}, {N}), got {tuple(allowed.shape)}")
-    allowed = allowed & ~eye
+    allowed = _occluder_mask(occluders, N, depth.device)
     inf = torch.tensor(float("inf"), dtype=depth.dtype, device=depth.device)
     z = torch.where(depth > 0, depth, inf)
     area = (depth > 0).flatten(1).sum(1)
@@ -87,7 +94,7 @@ def hidden_poses(depth: torch.Tensor, hidden_below: float, occluders: torch.Tens
     KORNIA_CHECK_SHAPE(depth, ["N", "H", "W"])
     KORNIA_CHECK(0.0 <= float(hidden_below) <= 1.0, f"hidden_poses: hidden_below must be in [0, 1], got {hidden_below}")
     N = depth.shape[0]
-    allowed = ~torch.eye(N, dtype=torch.bool, device=depth.device) if occluders is None else torch.as_tensor(occluders, dtype=torch.bool).to(depth.device)
+    allowed = _occluder_mask(occluders, N, depth.device)
     hidden = torch.zeros(N, dtype=torch.bool, device=depth.device)
     vis = visible_fractions(depth, allowed)
     while float(hidden_below) > 0 and int((~hidden).sum()) > 1:
