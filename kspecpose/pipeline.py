@@ -122,7 +122,8 @@ class PoseEstimator(BoxIdentity):
         self.edge_refiner = edge_refiner
         self.score_threshold = float(score_threshold)
         self.guard = bool(guard)
-        self.occlusion = OcclusionCheck(hidden_below) if float(hidden_below) > 0 else None
+        # 0 turns the check off; any other value goes through OcclusionCheck's range check (a negative share is refused).
+        self.occlusion = OcclusionCheck(hidden_below) if float(hidden_below) != 0 else None
         self.class_agnostic = bool(getattr(detector, "class_agnostic", False))
         self._template = template
         self._identifier: Any = rough if isinstance(rough, TemplateCascade) else None

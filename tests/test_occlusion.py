@@ -108,4 +108,6 @@ def test_the_estimator_drops_a_pose_hidden_behind_another(part):
     assert "visible_fraction" in kept[0].to_json()
     off = PoseEstimator(part, rough="template", device="cpu", hidden_below=0.0)
     assert off.occlusion is None
+    with pytest.raises(BaseError, match="hidden_below"):
+        PoseEstimator(part, rough="template", device="cpu", hidden_below=-0.1)
     assert len(off._drop_hidden([PoseEstimate(1, R[i], t[i], 0.9, torch.zeros(4)) for i in range(3)], torch.ones(3, dtype=torch.long), R, t, K, (96, 128))) == 3
