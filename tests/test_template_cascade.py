@@ -307,3 +307,29 @@ def test_second_look_of_a_box_whose_part_skips_a_stage(parts):
         view = cascade.verifier.view(img[1:], KK[1:], box[1:])
         again = cascade.verifier(view, torch.arange(1), ids[1:], looked.R[1:], looked.t[1:])
         assert abs(float(again.score[0]) - float(looked.score[1])) < 1e-4
+
+
+def test_unsearched_hypotheses_join_a_detector_box_and_not_an_exact_one(parts):
+    """unsearched_hypotheses: a detector's box also gets the hypotheses of the templates placed in it as given, verified
+    beside the searched ones (more are verified, and the answer is still right); an exact box has no
+    search, so none are added; a negative count is refused."""
+    import dataclasses
+
+    models, cascade = parts
+    model = models[2]
+    R_gt = random_rotations(1, torch.Generator().manual_seed(17)).float()
+    img, box, t_gt = scene(model, R_gt)
+    side = float((box[0, 2:] - box[0, :2]).max())
+    off = box + torch.tensor([[0.05, -0.04, 0.08, 0.02]]) * side
+    ids = torch.tensor([model.obj_id])
+    plain = TemplateCascade(models, cascade.matcher, dataclasses.replace(CASCADE, rebox_below=0.0, unsearched_hypotheses=0))
+    both = TemplateCascade(models, cascade.matcher, dataclasses.replace(CASCADE, rebox_below=0.0, unsearched_hypotheses=3))
+    a, b = plain(img, K[None], off, ids), both(img, K[None], off, ids)
+    assert int(b.n_hypotheses[0]) > int(a.n_hypotheses[0])
+    assert float(add_s(b.R, b.t, R_gt, t_gt, model.sample_points(300))) < 0.1 * model.diameter
+    assert 0.0 <= float(b.score[0]) <= 1.0 and torch.isfinite(b.t).all()
+    assert b.R_iters.shape == a.R_iters.shape and b.stages == a.stages
+    ea, eb = plain(img, K[None], box, ids, exact_boxes=True), both(img, K[None], box, ids, exact_boxes=True)
+    assert int(ea.n_hypotheses[0]) == int(eb.n_hypotheses[0]) and torch.equal(ea.R, eb.R)
+    with pytest.raises(Exception, match="unsearched_hypotheses"):
+        CascadeSettings(unsearched_hypotheses=-1)

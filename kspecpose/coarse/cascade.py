@@ -76,6 +76,14 @@ class CascadeSettings:
             better-verified of the two answers is kept (0: never). A box a few % off starts the templates off in depth
             and centre; a first answer near the part gives a better box. Chosen on a held-out L-bracket split
             (docs/accuracy.md): 0.8 searches about a third of the detector's boxes twice.
+        unsearched_hypotheses: with boxes that are not exact (a detector's), this many more distinct hypotheses per
+            box from the templates placed in the box as given, beside the ``n_hypotheses`` of the placement search
+            (``MatchSettings.search_shift`` / ``search_scale``), all aligned and verified alike (0: none). The search
+            rescues a box a few % off and gives the wrong templates room in a good box; with both kinds of start the
+            verification chooses. Measured on the L-bracket (docs/accuracy.md, detector section, session 22): 6 (as
+            many as the searched) posed 24 more of 485 found boxes right and 10 fewer, at about 10 % more time, but end
+            to end on the test split ADD-S@0.1d fell 62.6 -> 60.9 % while ADD and MSSD rose 1.4 and 2.1 points, so it
+            is off by default.
         reidentify_below: with a detector's labels, a box whose answer under the label(s) it was verified as scores
             below this is also run as the other known objects (the best ``identify_top`` by the coarse stage), and
             the better-verified answer is kept (:mod:`kspecpose.reidentify`; 0: never). A detector sure of a wrong
@@ -103,6 +111,7 @@ class CascadeSettings:
     identify_top: int = 2
     label_trust: float = 0.6
     rebox_below: float = 0.8
+    unsearched_hypotheses: int = 0
     reidentify_below: float = 0.0
 
     def __post_init__(self) -> None:
@@ -112,6 +121,8 @@ class CascadeSettings:
         KORNIA_CHECK(int(self.identify_top) >= 0, f"CascadeSettings.identify_top must be >= 0, got {self.identify_top}")
         KORNIA_CHECK(0.0 <= float(self.label_trust) <= 1.0, f"CascadeSettings.label_trust must be in [0, 1], got {self.label_trust}")
         KORNIA_CHECK(float(self.rebox_below) >= 0.0, f"CascadeSettings.rebox_below must be >= 0, got {self.rebox_below}")
+        KORNIA_CHECK(int(self.unsearched_hypotheses) >= 0,
+                     f"CascadeSettings.unsearched_hypotheses must be >= 0, got {self.unsearched_hypotheses}")
         KORNIA_CHECK(0.0 <= float(self.reidentify_below) <= 1.0,
                      f"CascadeSettings.reidentify_below must be in [0, 1], got {self.reidentify_below}")
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
@@ -302,21 +313,26 @@ class TemplateCascade:
     def _hypotheses(
         self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor, view: Any, exact_boxes: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        # Distinct hypotheses per box, best template first: (owner, R, t) with owner the box of each row.
-        m = self.matcher.match(image, box, K, ids, k=int(self.settings.n_templates), search=not exact_boxes)
-        scores = m.scores
-        if self.settings.verify_templates:
-            B = box.shape[0]
-            rows = torch.arange(B).repeat_interleave(m.R.shape[1])
-            scores = self.verifier(view, rows, ids[rows], m.R.reshape(-1, 3, 3), m.t.reshape(-1, 3)).raw.reshape(B, -1)
-        owner_l, R_l, t_l = [], [], []
-        for b in range(box.shape[0]):
-            sym = getattr(self.models[int(ids[b])], "symmetries", None)
-            sel = pose_nms(m.R[b], scores[b], sym, float(self.settings.nms_deg), int(self.settings.n_hypotheses))
-            owner_l.append(torch.full((len(sel),), b, dtype=torch.long))
-            R_l.append(m.R[b, sel])
-            t_l.append(m.t[b, sel])
-        return torch.cat(owner_l), torch.cat(R_l), torch.cat(t_l)
+        # Distinct hypotheses per box, best template first: (owner, R, t) with owner the box of each row. A detector's
+        # box gets those of the placement search, then those of the templates placed in it as given.
+        st = self.settings
+        kinds = [(not exact_boxes, int(st.n_hypotheses))]
+        if not exact_boxes and int(st.unsearched_hypotheses) > 0:
+            kinds.append((False, int(st.unsearched_hypotheses)))
+        per_box: list[list[tuple[torch.Tensor, torch.Tensor]]] = [[] for _ in range(box.shape[0])]
+        for search, n in kinds:
+            m = self.matcher.match(image, box, K, ids, k=int(st.n_templates), search=search)
+            scores = m.scores
+            if st.verify_templates:
+                B = box.shape[0]
+                rows = torch.arange(B).repeat_interleave(m.R.shape[1])
+                scores = self.verifier(view, rows, ids[rows], m.R.reshape(-1, 3, 3), m.t.reshape(-1, 3)).raw.reshape(B, -1)
+            for b in range(box.shape[0]):
+                sym = getattr(self.models[int(ids[b])], "symmetries", None)
+                sel = pose_nms(m.R[b], scores[b], sym, float(st.nms_deg), n)
+                per_box[b].append((m.R[b, sel], m.t[b, sel]))
+        owner = torch.cat([torch.full((sum(len(R) for R, _ in hs),), b, dtype=torch.long) for b, hs in enumerate(per_box)])
+        return owner, torch.cat([R for hs in per_box for R, _ in hs]), torch.cat([t for hs in per_box for _, t in hs])
 
     def _align(
         self, refiner: Any, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor,
