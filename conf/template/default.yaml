@@ -20,7 +20,7 @@ cascade:
   rebox_below: 0.8       # a detector's box: an answer scored below this is searched again from its own box, the better
                          # kept (0: never; held-out bracket split, scripts/box_errors.py: a third of the boxes, ADD-S 69.8 -> 73.3)
   unsearched_hypotheses: 0  # a detector's box: also this many hypotheses of the templates placed in it as given, beside
-                         # the searched ones (e.g. 6; on found bracket boxes +24 / -10 poses, end to end mixed: left off,
+                         # the searched ones (e.g. 6; on found bracket boxes +24 / -10 poses, end to end mixed; off,
                          # docs/accuracy.md, detector section, session 22)
   label_trust: 0.6       # a detector label at least this sure is kept; below, its best identify_top labels are verified
                          # (calib split, benchmarks/detector_curve.py --trust-sweep: 71.1 % right at 0.6-0.9, 65.9 % labels alone)

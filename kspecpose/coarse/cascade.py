@@ -82,8 +82,9 @@ class CascadeSettings:
             rescues a box a few % off and gives the wrong templates room in a good box; with both kinds of start the
             verification chooses. Measured on the L-bracket (docs/accuracy.md, detector section, session 22): 6 (as
             many as the searched) posed 24 more of 485 found boxes right and 10 fewer, at about 10 % more time, but end
-            to end on the test split ADD-S@0.1d fell 62.6 -> 60.9 % while ADD and MSSD rose 1.4 and 2.1 points, so it
-            is off by default.
+            to end on the test split ADD-S@0.1d fell 62.6 -> 60.9 % while ADD and MSSD rose 1.4 and 2.1 points (on
+            the held-out split all three rose 0.8-1.6), and the built-in parts are not measured, so it is off by
+            default.
         reidentify_below: with a detector's labels, a box whose answer under the label(s) it was verified as scores
             below this is also run as the other known objects (the best ``identify_top`` by the coarse stage), and
             the better-verified answer is kept (:mod:`kspecpose.reidentify`; 0: never). A detector sure of a wrong
