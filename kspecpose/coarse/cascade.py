@@ -320,7 +320,8 @@ class TemplateCascade:
         kinds = [(not exact_boxes, int(st.n_hypotheses))]
         if not exact_boxes and int(st.unsearched_hypotheses) > 0:
             kinds.append((False, int(st.unsearched_hypotheses)))
-        per_box: list[list[tuple[torch.Tensor, torch.Tensor]]] = [[] for _ in range(box.shape[0])]
+        syms = [getattr(self.models[int(ids[b])], "symmetries", None) for b in range(box.shape[0])]
+        picks = []  # (matches, the selected rows of each box) of each kind
         for search, n in kinds:
             m = self.matcher.match(image, box, K, ids, k=int(st.n_templates), search=search)
             scores = m.scores
@@ -328,12 +329,15 @@ class TemplateCascade:
                 B = box.shape[0]
                 rows = torch.arange(B).repeat_interleave(m.R.shape[1])
                 scores = self.verifier(view, rows, ids[rows], m.R.reshape(-1, 3, 3), m.t.reshape(-1, 3)).raw.reshape(B, -1)
-            for b in range(box.shape[0]):
-                sym = getattr(self.models[int(ids[b])], "symmetries", None)
-                sel = pose_nms(m.R[b], scores[b], sym, float(st.nms_deg), n)
-                per_box[b].append((m.R[b, sel], m.t[b, sel]))
-        owner = torch.cat([torch.full((sum(len(R) for R, _ in hs),), b, dtype=torch.long) for b, hs in enumerate(per_box)])
-        return owner, torch.cat([R for hs in per_box for R, _ in hs]), torch.cat([t for hs in per_box for _, t in hs])
+            picks.append((m, [pose_nms(m.R[b], scores[b], syms[b], float(st.nms_deg), n) for b in range(box.shape[0])]))
+        # Rows grouped by box, each box's searched hypotheses first (its first row is the stage-0 template).
+        owner_l, R_l, t_l = [], [], []
+        for b in range(box.shape[0]):
+            for m, sels in picks:
+                owner_l.append(torch.full((len(sels[b]),), b, dtype=torch.long))
+                R_l.append(m.R[b, sels[b]])
+                t_l.append(m.t[b, sels[b]])
+        return torch.cat(owner_l), torch.cat(R_l), torch.cat(t_l)
 
     def _align(
         self, refiner: Any, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor,
