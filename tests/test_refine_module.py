@@ -73,6 +73,24 @@ def test_symmetric_loss_ignores_a_symmetry_flip(models, batch):
     assert float(plain._pose_loss(R_sym, batch.t, batch)) > 0.1
 
 
+def test_nearest_symmetric_gt_picks_the_equivalent_and_its_translation(models, batch):
+    # The housing's 90 deg turn about z is a symmetry: an estimate there is 0 deg from the GT's equivalent, and that
+    # equivalent is (R_gt S_R, R_gt S_t + t_gt), so ADD against it is 0 as well.
+    from kspecpose.lit.object_tensors import ObjectTensors
+    from kspecpose.metrics import add
+
+    objs = ObjectTensors(models, sym_step_deg=5.0)
+    Rz = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    R_est = batch.R @ Rz
+    err, R_ref, t_ref = objs.nearest_symmetric_gt(R_est, batch.R, batch.t, batch.obj_id)
+    assert err.shape == (batch.R.shape[0],) and float(err.max()) < 1e-2
+    torch.testing.assert_close(R_ref, R_est, atol=1e-4, rtol=0)
+    pts = models[2].sample_points(200, seed=0)[None].expand(batch.R.shape[0], -1, -1)
+    assert float(add(R_est, batch.t, R_ref, t_ref, pts).max()) < 1e-2
+    with pytest.raises(KeyError, match="obj_id"):
+        objs.nearest_symmetric_gt(R_est, batch.R, batch.t, batch.obj_id + 40)
+
+
 def test_ablation_switches(models, batch):
     no_mask = _module(models, use_mask=False)
     assert no_mask.phase == 2  # the gate needs the mask head

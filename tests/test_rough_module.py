@@ -154,7 +154,7 @@ def test_allocentric_targets_shared_by_symmetric_views_and_decoded_back():
         vp2, ipr2 = module.targets(b2)
         assert torch.equal(vp2, vp) and torch.equal(ipr2, ipr)
     # Decoding the allocentric GT classes lands within bin resolution of the GT (symmetric-aware).
-    from kspecpose.lit.rough_module import symmetric_rotation_error_deg
+    from kspecpose.lit.object_tensors import symmetric_rotation_error_deg
 
     out = RoughPoseOutput(torch.nn.functional.one_hot(vp, 64).float() * 20, torch.nn.functional.one_hot(ipr, 60).float() * 20,
                           b["offset"])

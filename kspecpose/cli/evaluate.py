@@ -57,7 +57,7 @@ def _template_settings(cfg: DictConfig) -> dict:
     """``cfg.template`` as the estimator's dict, with ``verify.working_range: auto`` resolved from the split's
     ``kspecpose_generate.json`` (:func:`~kspecpose.data.generated_working_range`; no range for a dataset not
     generated here)."""
-    from kspecpose.data import generated_working_range
+    from kspecpose.data.generate import WORKING_RANGE_MARGIN, generated_working_range
 
     tpl = OmegaConf.to_container(cfg.template, resolve=True)
     verify = dict(tpl.get("verify") or {})
@@ -69,7 +69,7 @@ def _template_settings(cfg: DictConfig) -> dict:
                      "(set template.verify.working_range=[z_min,z_max] in mm)", cfg.data_root, cfg.split)
         else:
             log.info("template.verify.working_range=auto: poses verify only at %.0f-%.0f mm (the split's camera distances "
-                     "/ and x 1.5)", *wr)
+                     "/ and x %g)", *wr, WORKING_RANGE_MARGIN)
         tpl["verify"] = verify
     return tpl
 

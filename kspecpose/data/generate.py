@@ -149,7 +149,11 @@ def _check_manifest(root: Path, manifest: dict[str, Any]) -> None:
     atomic_write_text(path, json.dumps(runs, indent=2, sort_keys=True))
 
 
-def generated_working_range(root: str | Path, split: str, margin: float = 1.5) -> tuple[float, float] | None:
+# How far past the generated camera distances a part may lie (see generated_working_range).
+WORKING_RANGE_MARGIN = 1.5
+
+
+def generated_working_range(root: str | Path, split: str, margin: float = WORKING_RANGE_MARGIN) -> tuple[float, float] | None:
     """The depths (mm) at which the camera of a generated split sees its parts, from its ``kspecpose_generate.json``.
 
     The scenes were rendered from ``scene.distance_range`` (camera to look-at point); the parts lie around that point

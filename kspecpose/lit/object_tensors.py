@@ -79,6 +79,29 @@ class ObjectTensors(nn.Module):
             raise KeyError(f"{self.owner}: obj_id {bad} not among the module's objects {self.obj_ids}")
         return rows
 
+    def nearest_symmetric_gt(
+        self, R_est: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor, obj_id: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The GT's symmetric equivalent nearest in rotation to each estimate, the reference of symmetric-aware ADD.
+
+        Args:
+            R_est: (B, 3, 3); R_gt: (B, 3, 3); t_gt: (B, 3) mm; obj_id: (B,).
+
+        Returns:
+            rot_err: (B,) degrees to that equivalent; R_ref: (B, 3, 3); t_ref: (B, 3).
+
+        Convention:
+            Object-to-camera poses; a symmetry ``(S_R, S_t)`` acts in the model frame, so the equivalent pose is
+            ``(R_gt S_R, R_gt S_t + t_gt)`` (BOP ``models_info.json`` symmetries).
+        """
+        rows = self.rows(obj_id)
+        sR, st = self.sym_R[rows].to(R_est), self.sym_t[rows].to(R_est)
+        rot_err, best = symmetric_rotation_error_deg(R_est, R_gt, sR, self.sym_mask[rows])
+        b = torch.arange(R_est.shape[0], device=R_est.device)
+        R_ref = R_gt @ sR[b, best]
+        t_ref = torch.einsum("bij,bj->bi", R_gt, st[b, best]) + t_gt
+        return rot_err, R_ref, t_ref
+
 
 def symmetric_rotation_error_deg(
     R_est: torch.Tensor, R_gt: torch.Tensor, sym_R: torch.Tensor, sym_mask: torch.Tensor | None = None

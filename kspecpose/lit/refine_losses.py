@@ -6,7 +6,7 @@ one home that a config check, a notebook or another project's module can read wi
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -65,6 +65,49 @@ def loss_settings(loss: Mapping[str, Any] | str | None) -> dict[str, Any]:
     return out
 
 
+def pose_matching_loss(
+    cfg: Mapping[str, Any],
+    R: torch.Tensor,
+    t: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    points: torch.Tensor,
+    diameter: torch.Tensor,
+    center: torch.Tensor | None = None,
+    sym: Mapping[str, torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """The pose term of :func:`loss_settings` ``cfg``: cosine or L1 point matching, optionally over symmetries.
+
+    Args:
+        R, R_gt: (B, 3, 3); t, t_gt: (B, 3) mm; points: (B, N, 3) model points, mm; diameter: (B,) mm;
+        center: (B, 3) the cosine loss's centre where ``cfg['center']`` is ``'bbox'``;
+        sym: ``sym_R`` (B, S, 3, 3), ``sym_t`` (B, S, 3), ``sym_mask`` (B, S) where ``cfg['symmetric']``.
+    """
+    from kspecpose.losses import cosine_point_matching_loss, point_matching_l1_loss
+
+    sym = dict(sym or {})
+    if cfg["name"] == "cosine":
+        return cosine_point_matching_loss(R, t, R_gt, t_gt, points, center if cfg["center"] == "bbox" else None, **sym)
+    if cfg["normalize_by_diameter"]:
+        # L1 in diameters: the same pose error weighs alike for a nut and a housing.
+        s = 1.0 / diameter.to(R)
+        points, t, t_gt = points * s[:, None, None], t * s[:, None], t_gt * s[:, None]
+        if sym:
+            sym["sym_t"] = sym["sym_t"] * s[:, None, None]
+    return point_matching_l1_loss(R, t, R_gt, t_gt, points, **sym)
+
+
+def multiscale_flow_loss(
+    flows: Sequence[torch.Tensor], flow_gt: torch.Tensor, valid: torch.Tensor, weights: Sequence[float]
+) -> torch.Tensor:
+    """EPE of each flow level (finest first) against the full-resolution target, weighted by ``weights`` (normalised)."""
+    from kspecpose.losses import flow_epe_loss
+
+    w = [float(x) for x in weights][: len(flows)]
+    total = sum(w)
+    return sum(wi / total * flow_epe_loss(f, flow_gt, valid) for wi, f in zip(w, flows) if wi > 0)
+
+
 @dataclass
 class RefineLossOutput:
     """One iteration's losses (``None`` for a term that is off in this phase or ablation).
@@ -80,4 +123,4 @@ class RefineLossOutput:
     mask: torch.Tensor | None = None
 
 
-__all__ = ["FLOW_SCALE_WEIGHTS", "POSE_LOSSES", "RefineLossOutput", "loss_settings"]
+__all__ = ["FLOW_SCALE_WEIGHTS", "POSE_LOSSES", "RefineLossOutput", "loss_settings", "multiscale_flow_loss", "pose_matching_loss"]

@@ -24,10 +24,11 @@ from torch import nn
 from kspecpose.geometry import CROP_BOXES
 from kspecpose.lit.batch_fields import batch_field
 from kspecpose.lit.checkpoint_objects import object_set_or_none, save_object_set, verify_object_set
-from kspecpose.lit.object_tensors import ObjectTensors, as_object_models, symmetric_rotation_error_deg
+from kspecpose.lit.object_tensors import ObjectTensors, as_object_models
 from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, build_optimizers
 from kspecpose.lit.refine_losses import FLOW_SCALE_WEIGHTS, POSE_LOSSES, RefineLossOutput, loss_settings
-from kspecpose.losses import cosine_point_matching_loss, flow_epe_loss, mask_iou, mask_loss, point_matching_l1_loss
+from kspecpose.lit.refine_losses import multiscale_flow_loss, pose_matching_loss
+from kspecpose.losses import flow_epe_loss, mask_iou, mask_loss
 from kspecpose.metrics import PoseAccuracy, add, add_s
 from kspecpose.models.refine_net import RefineNet, RefineOutput
 from kspecpose.objects import ObjectModel
@@ -238,19 +239,24 @@ class RefinerModule(pl.LightningModule):
         """The :class:`~kspecpose.refine.Refiner` (same net, in-loop renderer) for crops of this size."""
         self._need_objects()
         if crop_size not in self._refiners:
-            hp = self.hparams
-            self._refiners[crop_size] = Refiner(
-                self.net,
-                self.models,
-                n_iter=hp.n_iter_test,
-                crop_size=crop_size,
-                pad=float(hp.crop_pad),
-                crop_box=hp.crop_box,
-                render_backend=hp.render_backend,
-                edge_width=hp.edge_width,
-                sharp_angle_deg=hp.sharp_angle_deg,
-            )
+            self._refiners[crop_size] = self._new_refiner(self.hparams.n_iter_test, crop_size, self.hparams.render_backend)
         return self._refiners[crop_size]
+
+    def _new_refiner(self, n_iter: int, crop_size: int, render_backend: str, renderer: Any = None, post: Any = None) -> Refiner:
+        hp = self.hparams
+        return Refiner(
+            self.net,
+            self.models,
+            n_iter=int(n_iter),
+            crop_size=int(crop_size),
+            pad=float(hp.crop_pad),
+            crop_box=hp.crop_box,
+            renderer=renderer,
+            render_backend=render_backend,
+            edge_width=hp.edge_width,
+            sharp_angle_deg=hp.sharp_angle_deg,
+            post=post,
+        )
 
     def make_refiner(
         self,
@@ -277,17 +283,11 @@ class RefinerModule(pl.LightningModule):
                 "untrained and returns the pose it was given; train on (stage=refine) until the IoU gate opens phase 2"
             )
         self.net.eval()
-        return Refiner(
-            self.net,
-            self.models,
-            n_iter=hp.n_iter_test if n_iter is None else int(n_iter),
-            crop_size=int(hp.crop_size if crop_size is None else crop_size),
-            pad=float(hp.crop_pad),
-            crop_box=hp.crop_box,
+        return self._new_refiner(
+            hp.n_iter_test if n_iter is None else n_iter,
+            hp.crop_size if crop_size is None else crop_size,
+            render_backend or hp.render_backend,
             renderer=renderer,
-            render_backend=render_backend or hp.render_backend,
-            edge_width=hp.edge_width,
-            sharp_angle_deg=hp.sharp_angle_deg,
             post=post,
         )
 
@@ -295,26 +295,12 @@ class RefinerModule(pl.LightningModule):
     def _pose_loss(self, R: torch.Tensor, t: torch.Tensor, batch: Any) -> torch.Tensor:
         objs = self.loss_objects
         rows = objs.rows(_field(batch, "obj_id"))
-        R_gt, t_gt = _field(batch, "R").to(R), _field(batch, "t").to(t)
-        pts = self.loss_points[rows].to(R)
-        sym = {}
+        sym = None
         if self.loss_cfg["symmetric"]:
             sym = {"sym_R": objs.sym_R[rows].to(R), "sym_t": objs.sym_t[rows].to(R), "sym_mask": objs.sym_mask[rows]}
-        if self.loss_cfg["name"] == "cosine":
-            center = self.centers[rows].to(R) if self.loss_cfg["center"] == "bbox" else None
-            return cosine_point_matching_loss(R, t, R_gt, t_gt, pts, center, **sym)
-        if self.loss_cfg["normalize_by_diameter"]:
-            # L1 in diameters: the same pose error weighs alike for a nut and a housing.
-            s = 1.0 / objs.diameter[rows].to(R)
-            pts, t, t_gt = pts * s[:, None, None], t * s[:, None], t_gt * s[:, None]
-            if sym:
-                sym["sym_t"] = sym["sym_t"] * s[:, None, None]
-        return point_matching_l1_loss(R, t, R_gt, t_gt, pts, **sym)
-
-    def _flow_loss(self, out: RefineOutput, flow_gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        w = [float(x) for x in self.loss_cfg["flow_scale_weights"]][: len(out.flow)]
-        total = sum(w)
-        return sum(wi / total * flow_epe_loss(f, flow_gt, valid) for wi, f in zip(w, out.flow) if wi > 0)
+        R_gt, t_gt = _field(batch, "R").to(R), _field(batch, "t").to(t)
+        pts, centers = self.loss_points[rows].to(R), self.centers[rows].to(R)
+        return pose_matching_loss(self.loss_cfg, R, t, R_gt, t_gt, pts, objs.diameter[rows], centers, sym)
 
     def losses(
         self,
@@ -336,7 +322,7 @@ class RefinerModule(pl.LightningModule):
             res.pose = self._pose_loss(R_pred, t_pred, batch)
             total = total + float(w["pose"]) * res.pose
         if out.flow is not None:
-            res.flow = self._flow_loss(out, flow_gt, flow_valid)
+            res.flow = multiscale_flow_loss(out.flow, flow_gt, flow_valid, self.loss_cfg["flow_scale_weights"])
             total = total + float(w["flow"]) * res.flow
         if out.mask_logits is not None:
             res.mask = mask_loss(out.mask_logits, _field(batch, "mask_visib"), kind=self.loss_cfg["mask_kind"])
@@ -401,14 +387,10 @@ class RefinerModule(pl.LightningModule):
         ADD, rotation and translation use the GT's symmetric equivalent nearest in rotation.
         """
         objs = self._need_objects()
-        rows = objs.rows(_field(batch, "obj_id"))
+        obj_id = _field(batch, "obj_id")
         R_gt, t_gt = _field(batch, "R").to(R), _field(batch, "t").to(t)
-        sR, st = objs.sym_R[rows].to(R), objs.sym_t[rows].to(R)
-        rot_err, best = symmetric_rotation_error_deg(R, R_gt, sR, objs.sym_mask[rows])
-        b = torch.arange(R.shape[0], device=R.device)
-        R_ref = R_gt @ sR[b, best]
-        t_ref = torch.einsum("bij,bj->bi", R_gt, st[b, best]) + t_gt
-        pts = self.metric_points[rows].to(R)
+        rot_err, R_ref, t_ref = objs.nearest_symmetric_gt(R, R_gt, t_gt, obj_id)
+        pts = self.metric_points[objs.rows(obj_id)].to(R)
         return {
             "add": add(R, t, R_ref, t_ref, pts),
             "add_s": add_s(R, t, R_gt, t_gt, pts),

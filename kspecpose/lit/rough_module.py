@@ -20,7 +20,7 @@ from torch import nn
 from kspecpose.geometry import ViewpointBins, canonical_pose
 from kspecpose.lit.batch_fields import batch_field
 from kspecpose.lit.checkpoint_objects import object_set_or_none, save_object_set, verify_object_set
-from kspecpose.lit.object_tensors import ObjectTensors, as_object_models, symmetric_rotation_error_deg
+from kspecpose.lit.object_tensors import ObjectTensors, as_object_models
 from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, build_optimizers
 from kspecpose.metrics import PoseAccuracy, rotation_error_deg
 from kspecpose.models.rough_decode import (
@@ -321,12 +321,8 @@ class RoughPoseModule(pl.LightningModule):
             rot_err = rotation_error_deg(R_est, _field(batch, "R_canon").to(R_est))
             t_ref = _field(batch, "t_canon").to(t_est)
         else:
-            rows = self.objects.rows(obj_id)
-            sR, st = self.objects.sym_R[rows], self.objects.sym_t[rows]
-            rot_err, best = symmetric_rotation_error_deg(R_est, R_gt, sR, self.objects.sym_mask[rows])
             # The GT's symmetric equivalent nearest in rotation: ADD against it is the symmetric-aware ADD.
-            R_ref = R_gt @ sR[torch.arange(B, device=rows.device), best]
-            t_ref = torch.einsum("bij,bj->bi", R_gt, st[torch.arange(B, device=rows.device), best]) + t_gt
+            rot_err, R_ref, t_ref = self.objects.nearest_symmetric_gt(R_est, R_gt, t_gt, obj_id)
             # ADD-S does not depend on which equivalent is the reference (up to the symmetry's discretisation).
             m.pose.update(R_est, t_est, R_ref, t_ref, obj_id)
         m.rot_err.update(rot_err)
