@@ -359,8 +359,8 @@ class PoseEstimator(BoxIdentity):
         if identity is not None:
             ids = identity.obj_ids
         if identity is not None and identity.result is not None and isinstance(self.rough, TemplateCascade):
-            # The identity already ran this cascade for the winning object: its pose, given its second look, is the answer.
-            res = identity.result if exact else self.rough.second_look(identity.result, imgs, Kb, b.to(self.device), ids.to(self.device))
+            # The identity already ran this cascade for the winning object: its pose, given its second looks, is the answer.
+            res = self.rough.look_again(identity.result, imgs, Kb, b.to(self.device), ids.to(self.device), exact)
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
             start_ver = res.verification
         elif isinstance(self.rough, TemplateCascade):

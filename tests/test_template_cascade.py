@@ -333,3 +333,37 @@ def test_unsearched_hypotheses_join_a_detector_box_and_not_an_exact_one(parts):
     assert int(ea.n_hypotheses[0]) == int(eb.n_hypotheses[0]) and torch.equal(ea.R, eb.R)
     with pytest.raises(Exception, match="unsearched_hypotheses"):
         CascadeSettings(unsearched_hypotheses=-1)
+
+
+def test_doubtful_answers_are_searched_again_with_a_wider_hypothesis_set(parts):
+    """retry_below: an answer scored below the cut is searched for again in the same box with more template matches,
+    ranked by the verification, and more hypotheses; the better-verified answer is kept, so the score never falls.
+    It applies to exact boxes too, a cut of 0 never retries, and bad settings are refused by name."""
+    models, cascade = parts
+    R_gt = random_rotations(2, torch.Generator().manual_seed(23)).float()
+    imgs, boxes, ts, ids = [], [], [], []
+    for i, oid in enumerate((2, 5)):
+        img, box, t = scene(models[oid], R_gt[i : i + 1])
+        imgs.append(img), boxes.append(box), ts.append(t), ids.append(oid)
+    img, box, t_gt, ids = torch.cat(imgs), torch.cat(boxes), torch.cat(ts), torch.tensor(ids)
+    Kb = K[None].expand(2, 3, 3)
+    never = TemplateCascade(models, cascade.matcher, dataclasses.replace(CASCADE, retry_below=0.0))
+    always = TemplateCascade(models, cascade.matcher, dataclasses.replace(CASCADE, retry_below=1.0, retry_templates=30,
+                                                                          retry_hypotheses=6))
+    once, twice = never(img, Kb, box, ids, exact_boxes=True), always(img, Kb, box, ids, exact_boxes=True)
+    assert bool((twice.n_hypotheses > once.n_hypotheses).all())
+    assert bool((twice.score >= once.score - 1e-6).all())
+    assert torch.allclose(twice.verification.score, twice.score)
+    assert twice.R_iters.shape == once.R_iters.shape and twice.stages == once.stages
+    for i, oid in enumerate(ids.tolist()):
+        m = models[oid]
+        assert float(add_s(twice.R[i : i + 1], twice.t[i : i + 1], R_gt[i : i + 1], t_gt[i : i + 1], m.sample_points(300))) < 0.1 * m.diameter
+    # A detector's box: after the second look, the same retry.
+    side = float((box[0, 2:] - box[0, :2]).max())
+    off = box[:1] + torch.tensor([[0.05, -0.04, 0.08, 0.02]]) * side
+    d1, d2 = never(img[:1], Kb[:1], off, ids[:1]), always(img[:1], Kb[:1], off, ids[:1])
+    assert int(d2.n_hypotheses[0]) > int(d1.n_hypotheses[0]) and float(d2.score[0]) >= float(d1.score[0]) - 1e-6
+    with pytest.raises(Exception, match="retry_below"):
+        CascadeSettings(retry_below=1.5)
+    with pytest.raises(Exception, match="retry_hypotheses"):
+        CascadeSettings(retry_hypotheses=0)

@@ -22,6 +22,10 @@ cascade:
   unsearched_hypotheses: 0  # a detector's box: also this many hypotheses of the templates placed in it as given, beside
                          # the searched ones (e.g. 6; on found bracket boxes +24 / -10 poses, end to end mixed; off,
                          # docs/accuracy.md, detector section, session 22)
+  retry_below: 0.0       # an answer scored below this is searched again with retry_templates matches ranked by the
+                         # verification and retry_hypotheses hypotheses, the better kept (0: never; docs/accuracy.md, session 23)
+  retry_templates: 80
+  retry_hypotheses: 12
   label_trust: 0.6       # a detector label at least this sure is kept; below, its best identify_top labels are verified
                          # (calib split, benchmarks/detector_curve.py --trust-sweep: 71.1 % right at 0.6-0.9, 65.9 % labels alone)
   reidentify_below: 0.0  # a detector's box whose answer under its label(s) verifies below this is also run as the

@@ -1,7 +1,9 @@
-"""The training-free cascade's second look: a doubtful answer from a detector's box, searched for again from its own box.
+"""The training-free cascade's second looks at a doubtful answer: from its own box, and with a wider search.
 
 A detector's box is a few % off in centre and size, and the template stage places its templates in the box, so an
-answer near the part gives a better box (the box of its projection) than the one it came from.
+answer near the part gives a better box (the box of its projection) than the one it came from (:func:`second_look`).
+An answer that verifies poorly from any box mostly had no hypothesis near the part, so a wider hypothesis set in the
+same box is tried (:func:`wider_look`). Either way the better-verified answer is kept.
 """
 
 from __future__ import annotations
@@ -120,6 +122,42 @@ def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, bo
     again = cascade._run(image[r], K[r], boxes2.to(box), ids, False)
     # Both answers verified in the view of the given box: the second run's own scores are of another crop.
     ver2 = cascade.verifier(cascade.verifier.view(image[r], K[r], box[r]), torch.arange(len(rows)), ids, again.R, again.t)
+    return keep_better_answers(res, rows, again, ver2)
+
+
+@torch.no_grad()
+def wider_look(
+    cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool
+) -> Any:
+    """Answers scored below ``CascadeSettings.retry_below``, searched for again with a wider hypothesis set.
+
+    A low score mostly means that no hypothesis started near the part: from GT boxes, the true pose verifies better
+    than the answer in two thirds of the L-bracket's misses. The retry reads ``retry_templates`` template matches,
+    ranks them by the verification (``verify_templates``) and keeps ``retry_hypotheses`` distinct ones, in the same
+    box; the better-verified of the two answers is kept, so a retry that finds nothing better changes nothing.
+    ``res`` is updated in place and returned.
+
+    Args:
+        cascade: the :class:`~kspecpose.coarse.TemplateCascade` that made ``res``.
+        res: the cascade's result for these B boxes; image, K, box, obj_ids, exact_boxes: as ``TemplateCascade.__call__``.
+    """
+    st = cascade.settings
+    cut = float(st.retry_below)
+    rows = (res.score < cut).nonzero().flatten()
+    if cut <= 0 or rows.numel() == 0:
+        return res
+    r = rows.to(box.device)
+    ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()[rows.cpu()]
+    wide = dataclasses.replace(st, n_templates=max(int(st.retry_templates), int(st.n_templates)),
+                               n_hypotheses=int(st.retry_hypotheses), verify_templates=True)
+    again = cascade._run(image[r], K[r], box[r], ids, exact_boxes, wide)
+    # The same box, so the same view: the retry's verification compares with the first answer's as it stands.
+    return keep_better_answers(res, rows, again, again.verification)
+
+
+def keep_better_answers(res: Any, rows: torch.Tensor, again: Any, ver2: Verification) -> Any:
+    """Where a second run over ``rows`` of ``res`` verifies at least as well (``ver2``, in the view of the given
+    boxes), its answer, verification and per-stage poses replace the first's; ``res`` is updated and returned."""
     better = (ver2.score >= res.score[rows]).cpu()
     take, sel = rows[better.to(rows.device)], better.nonzero().flatten()
     res.R[take], res.t[take] = again.R[sel], again.t[sel]
@@ -136,4 +174,4 @@ def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, bo
     return res
 
 
-__all__ = ["add_stage_times", "answer_boxes", "second_look", "stage_steps"]
+__all__ = ["add_stage_times", "answer_boxes", "keep_better_answers", "second_look", "stage_steps", "wider_look"]
