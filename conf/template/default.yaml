@@ -20,8 +20,8 @@ cascade:
   rebox_below: 0.8       # a detector's box: an answer scored below this is searched again from its own box, the better
                          # kept (0: never; held-out bracket split, scripts/box_errors.py: a third of the boxes, ADD-S 69.8 -> 73.3)
   unsearched_hypotheses: 0  # a detector's box: also this many hypotheses of the templates placed in it as given, beside
-                         # the searched ones (e.g. 6; on found bracket boxes +24 / -10 poses, end to end mixed; off,
-                         # docs/accuracy.md, detector section, session 22)
+                         # the searched ones (e.g. 6; on found bracket boxes +24 / -10 poses, end to end mixed; the
+                         # built-in parts unchanged under any id at 1.2x the time: off; docs/accuracy.md, sessions 22-23)
   retry_below: 0.0       # an answer scored below this is searched again with retry_templates matches ranked by the
                          # verification and retry_hypotheses hypotheses, the better kept (0: never; docs/accuracy.md, session 23)
   retry_templates: 80

@@ -61,8 +61,8 @@ class CascadeSettings:
             verification chooses. Measured on the L-bracket (docs/accuracy.md, detector section, session 22): 6 (as
             many as the searched) posed 24 more of 485 found boxes right and 10 fewer, at about 10 % more time, but end
             to end on the test split ADD-S@0.1d fell 62.6 -> 60.9 % while ADD and MSSD rose 1.4 and 2.1 points (on
-            the held-out split all three rose 0.8-1.6), and the built-in parts are not measured, so it is off by
-            default.
+            the held-out split all three rose 0.8-1.6). On the built-in parts (session 23) the poses under any id did
+            not change (65.1 -> 65.2 %) at 1.2x the time, so it is off by default.
         retry_below: an answer whose calibrated score is below this (after the second look, for a detector's box) is
             searched for once more with a wider hypothesis set, ``retry_templates`` template matches ranked by the
             verification (as ``verify_templates``) and ``retry_hypotheses`` distinct hypotheses, and the
