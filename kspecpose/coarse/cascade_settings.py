@@ -64,9 +64,9 @@ class CascadeSettings:
             the held-out split all three rose 0.8-1.6). On the built-in parts (session 23) the poses under any id did
             not change (65.1 -> 65.2 %) at 1.2x the time, so it is off by default.
         retry_below: an answer whose calibrated score is below this (after the second look, for a detector's box) is
-            searched for once more with a wider hypothesis set, ``retry_templates`` template matches ranked by the
-            verification (as ``verify_templates``) and ``retry_hypotheses`` distinct hypotheses, and the
-            better-verified answer is kept (0: never; :func:`kspecpose.coarse.second_look.wider_look`). A low score
+            searched for once more with a wider hypothesis set, ``retry_templates`` template matches (at least
+            ``n_templates``) ranked by the verification (as ``verify_templates``) and ``retry_hypotheses`` distinct
+            hypotheses, and the better-verified answer is kept (0: never; :func:`kspecpose.coarse.second_look.wider_look`). A low score
             mostly means the right pose was never among the hypotheses: from GT boxes, in 44 of the L-bracket's 67
             misses the true pose verifies better than the answer. Measured in docs/accuracy.md ("Session 23").
         retry_templates, retry_hypotheses: the wider hypothesis set of ``retry_below``.

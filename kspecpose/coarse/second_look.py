@@ -100,6 +100,14 @@ def add_stage_times(stages: list[str], stage_s: list[float], other: list[str], o
         stage_s[k] += sec
 
 
+def _doubtful(res: Any, cut: float, obj_ids: torch.Tensor, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    # The rows of ``res`` scored below ``cut`` (on the result's device and on the boxes'), and their ids; None: none.
+    rows = (res.score < cut).nonzero().flatten()
+    if cut <= 0 or rows.numel() == 0:
+        return None
+    return rows, rows.to(device), torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()[rows.cpu()]
+
+
 @torch.no_grad()
 def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> Any:
     """Answers scored below ``CascadeSettings.rebox_below``, searched for again from their own box.
@@ -112,12 +120,10 @@ def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, bo
         cascade: the :class:`~kspecpose.coarse.TemplateCascade` that made ``res``.
         res: the cascade's result for these B boxes; image, K, box, obj_ids: as ``TemplateCascade.__call__``.
     """
-    cut = float(cascade.settings.rebox_below)
-    rows = (res.score < cut).nonzero().flatten()
-    if cut <= 0 or rows.numel() == 0:
+    doubtful = _doubtful(res, float(cascade.settings.rebox_below), obj_ids, box.device)
+    if doubtful is None:
         return res
-    r = rows.to(box.device)
-    ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()[rows.cpu()]
+    rows, r, ids = doubtful
     boxes2 = answer_boxes(cascade.models, res.R[rows], res.t[rows], K[r], ids, image.shape[-2], image.shape[-1], fallback=box[r])
     again = cascade._run(image[r], K[r], boxes2.to(box), ids, False)
     # Both answers verified in the view of the given box: the second run's own scores are of another crop.
@@ -132,9 +138,10 @@ def wider_look(
     """Answers scored below ``CascadeSettings.retry_below``, searched for again with a wider hypothesis set.
 
     A low score mostly means that no hypothesis started near the part: from GT boxes, the true pose verifies better
-    than the answer in two thirds of the L-bracket's misses. The retry reads ``retry_templates`` template matches,
-    ranks them by the verification (``verify_templates``) and keeps ``retry_hypotheses`` distinct ones, in the same
-    box; the better-verified of the two answers is kept, so a retry that finds nothing better changes nothing.
+    than the answer in two thirds of the L-bracket's misses. The retry reads ``retry_templates`` template matches (at
+    least ``n_templates``), ranks them by the verification (``verify_templates``) and keeps ``retry_hypotheses``
+    distinct ones, in the same box; the retry's answer replaces the first only where it verifies at least as well, so
+    the score never falls.
     ``res`` is updated in place and returned.
 
     Args:
@@ -142,12 +149,10 @@ def wider_look(
         res: the cascade's result for these B boxes; image, K, box, obj_ids, exact_boxes: as ``TemplateCascade.__call__``.
     """
     st = cascade.settings
-    cut = float(st.retry_below)
-    rows = (res.score < cut).nonzero().flatten()
-    if cut <= 0 or rows.numel() == 0:
+    doubtful = _doubtful(res, float(st.retry_below), obj_ids, box.device)
+    if doubtful is None:
         return res
-    r = rows.to(box.device)
-    ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()[rows.cpu()]
+    rows, r, ids = doubtful
     wide = dataclasses.replace(st, n_templates=max(int(st.retry_templates), int(st.n_templates)),
                                n_hypotheses=int(st.retry_hypotheses), verify_templates=True)
     again = cascade._run(image[r], K[r], box[r], ids, exact_boxes, wide)
