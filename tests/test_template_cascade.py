@@ -21,7 +21,8 @@ F = 600.0
 K = torch.tensor([[F, 0.0, 127.5], [0.0, F, 127.5], [0.0, 0.0, 1.0]])
 # A coarse grid keeps the test fast; the cascade's alignment and spins make up for it.
 TEMPLATES = TemplateSettings(32, 24, template_size=96, n_points=64)
-CASCADE = CascadeSettings(n_templates=20, n_hypotheses=4, n_keep=2, spin_step_deg=30.0, coarse_crop=96, crop_sizes=(160, 256))
+CASCADE = CascadeSettings(n_templates=20, n_hypotheses=4, n_keep=2, spin_step_deg=30.0, coarse_crop=96, crop_sizes=(160, 256),
+                          retry_below=0.0)  # the wider look is tested on its own
 
 
 def scene(model, R: torch.Tensor, side_px: float = 100.0):
@@ -120,6 +121,23 @@ def test_pose_nms_keeps_one_of_each_symmetric_pair():
             if a < b:
                 eq = R[b] @ sR
                 assert float(rotation_error_deg(R[a].expand_as(eq), eq).min()) >= 20.0
+
+
+def test_pose_nms_leaves_out_what_was_taken_and_its_symmetric_twins():
+    """taken: rotations already tried suppress their neighbourhood and their symmetric equivalents, and are never
+    returned; what is left is what the suppression without them keeps after them."""
+    R = random_rotations(30, torch.Generator().manual_seed(2)).float()
+    sym = builtin("housing").symmetries
+    scores = torch.linspace(1, 0, 30)
+    plain = pose_nms(R, scores, sym, 20.0, 30)
+    taken = R[plain[:3]]
+    new = pose_nms(R, scores, sym, 20.0, 30, taken=taken)
+    assert set(new.tolist()).isdisjoint(plain[:3].tolist())
+    assert new.tolist() == plain[3:].tolist()
+    sR, _ = symmetry_transforms(sym, 5.0)
+    twin = taken[:1] @ sR[-1:]  # a symmetric equivalent of a taken rotation is the same hypothesis
+    assert pose_nms(twin, torch.ones(1), sym, 20.0, 5, taken=taken).numel() == 0
+    assert torch.equal(pose_nms(R, scores, sym, 20.0, 30, taken=torch.zeros(0, 3, 3)), plain)
 
 
 def test_estimator_scores_every_pose_and_rejects_bad_boxes(parts):
@@ -336,8 +354,8 @@ def test_unsearched_hypotheses_join_a_detector_box_and_not_an_exact_one(parts):
 
 
 def test_doubtful_answers_are_searched_again_with_a_wider_hypothesis_set(parts):
-    """retry_below: an answer scored below the cut is searched for again in the same box with more template matches,
-    ranked by the verification, and more hypotheses; the better-verified answer is kept, so the score never falls.
+    """retry_below: an answer scored below the cut is searched for again in the same box with more template matches
+    and hypotheses that the first run did not try; the better-verified answer is kept, so the score never falls.
     It applies to exact boxes too, a cut of 0 never retries, and bad settings are refused by name."""
     models, cascade = parts
     R_gt = random_rotations(2, torch.Generator().manual_seed(23)).float()
@@ -367,3 +385,32 @@ def test_doubtful_answers_are_searched_again_with_a_wider_hypothesis_set(parts):
         CascadeSettings(retry_below=1.5)
     with pytest.raises(Exception, match="retry_hypotheses"):
         CascadeSettings(retry_hypotheses=0)
+    with pytest.raises(Exception, match="retry_margin"):
+        CascadeSettings(retry_margin=-0.1)
+
+
+def test_the_wider_look_stops_after_its_coarse_stage_where_nothing_new_comes_near(parts):
+    """retry_margin: a box whose new hypotheses all score well below its answer after the coarse stage is not taken
+    further (its answer stays as it was), while the other box of the batch is retried to the end and verified in its
+    own view; the coarse stage's hypotheses of both are counted."""
+    from kspecpose.coarse.second_look import wider_look
+
+    models, cascade = parts
+    R_gt = random_rotations(2, torch.Generator().manual_seed(29)).float()
+    (img_h, box_h, _), (img_p, box_p, _) = scene(models[2], R_gt[:1]), scene(models[5], R_gt[1:])
+    img, box, ids = torch.cat([img_h, img_p]), torch.cat([box_h, box_p]), torch.tensor([2, 5])
+    Kb = K[None].expand(2, 3, 3)
+    retry = TemplateCascade(models, cascade.matcher, dataclasses.replace(CASCADE, retry_below=1.0, retry_templates=30,
+                                                                         retry_hypotheses=3, retry_margin=0.0))
+    res = retry(img, Kb, box, ids, exact_boxes=True, second_look=False)
+    res.score[0] = 0.999  # nothing new can come within 0 of this after its coarse stage
+    res.score[1] = 0.0  # and anything does here
+    res.verification.score[:] = res.score
+    R_before, n_before = res.R.clone(), res.n_hypotheses.clone()
+    out = wider_look(retry, res, img, Kb, box, ids, exact_boxes=True)
+    assert torch.equal(out.R[0], R_before[0]) and float(out.score[0]) == pytest.approx(0.999)
+    assert bool((out.n_hypotheses > n_before).all())
+    assert out.R_iters.shape[:2] == (len(out.stages), 2) and torch.isfinite(out.R_iters).all()
+    view = retry.verifier.view(img[1:], Kb[1:], box[1:])
+    again = retry.verifier(view, torch.arange(1), ids[1:], out.R[1:], out.t[1:])
+    assert abs(float(again.score[0]) - float(out.score[1])) < 1e-4

@@ -18,6 +18,7 @@ look-alike's neighbourhood (``scripts/miss_causes.py``), and no alignment turns 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Mapping
@@ -30,7 +31,7 @@ from kornia.core.check import KORNIA_CHECK
 from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
 from kspecpose.coarse.cascade_settings import CascadeSettings
-from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, keep_better
+from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, keep_better
 from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box
 
 
@@ -58,6 +59,38 @@ class CascadeResult:
     stages: list[str] = field(default_factory=list)
     stage_s: list[float] = field(default_factory=list)
     n_hypotheses: torch.Tensor | None = None
+
+
+@dataclass
+class _Search:
+    # A run between its coarse stage and the rest (``TemplateCascade._start`` / ``_finish``): the hypotheses of B boxes
+    # with the box of each row (``owner``), and the stages recorded so far.
+    ids: torch.Tensor
+    view: Any
+    owner: torch.Tensor
+    R: torch.Tensor
+    t: torch.Tensor
+    ver: Verification | None
+    stages: list[str]
+    stage_s: list[float]
+    R_iters: list[torch.Tensor]
+    t_iters: list[torch.Tensor]
+    n_verified: torch.Tensor
+    clock: float
+
+    def best_scores(self) -> torch.Tensor:
+        """(B,) calibrated score of each box's best hypothesis so far."""
+        return self.ver.score[TemplateCascade._best(self.ver, self.owner, len(self.ids))]
+
+    def subset(self, boxes: torch.Tensor) -> "_Search":
+        """The search of some of its boxes only ((M,) long box indices, on the CPU), rows renumbered."""
+        new = torch.full((len(self.ids),), -1, dtype=torch.long)
+        new[boxes] = torch.arange(len(boxes))
+        rows = (new[self.owner] >= 0).nonzero().flatten()
+        view = VerifyView(*(getattr(self.view, f.name)[boxes.to(self.view.edges.device)] for f in dataclasses.fields(VerifyView)))
+        return _Search(self.ids[boxes], view, new[self.owner[rows]], self.R[rows], self.t[rows], self.ver.select(rows),
+                       list(self.stages), list(self.stage_s), [r[boxes] for r in self.R_iters], [t[boxes] for t in self.t_iters],
+                       self.n_verified[boxes].clone(), self.clock)
 
 
 class TemplateCascade:
@@ -212,27 +245,40 @@ class TemplateCascade:
 
     def _hypotheses(
         self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor, view: Any, exact_boxes: bool = False,
-        st: CascadeSettings | None = None,
+        st: CascadeSettings | None = None, novel: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         # Distinct hypotheses per box, best template first: (owner, R, t) with owner the box of each row. A detector's
-        # box gets those of the placement search, then those of the templates placed in it as given.
+        # box gets those of the placement search, then those of the templates placed in it as given. ``novel`` (the
+        # wider look, with the wider settings ``st``): the hypotheses that this cascade's own settings pick from the
+        # same matches were tried by the first run, so they are left out and only new ones are refined.
         st = st or self.settings
-        kinds = [(not exact_boxes, int(st.n_hypotheses))]
+        first_st = self.settings
+        kinds = [(not exact_boxes, int(st.n_hypotheses), int(first_st.n_hypotheses))]
         if not exact_boxes and int(st.unsearched_hypotheses) > 0:
-            kinds.append((False, int(st.unsearched_hypotheses)))
-        syms = [getattr(self.models[int(ids[b])], "symmetries", None) for b in range(box.shape[0])]
+            kinds.append((False, int(st.unsearched_hypotheses), int(first_st.unsearched_hypotheses)))
+        B = box.shape[0]
+        syms = [getattr(self.models[int(ids[b])], "symmetries", None) for b in range(B)]
+        nms, n_first_matches = float(st.nms_deg), int(first_st.n_templates)
         picks = []  # (matches, the selected rows of each box) of each kind
-        for search, n in kinds:
+        for search, n, n_first in kinds:
             m = self.matcher.match(image, box, K, ids, k=int(st.n_templates), search=search)
             scores = m.scores
             if st.verify_templates:
-                B = box.shape[0]
                 rows = torch.arange(B).repeat_interleave(m.R.shape[1])
                 scores = self.verifier(view, rows, ids[rows], m.R.reshape(-1, 3, 3), m.t.reshape(-1, 3)).raw.reshape(B, -1)
-            picks.append((m, [pose_nms(m.R[b], scores[b], syms[b], float(st.nms_deg), n) for b in range(box.shape[0])]))
+            sels = []
+            for b in range(B):
+                if not novel:
+                    sels.append(pose_nms(m.R[b], scores[b], syms[b], nms, n))
+                    continue
+                # The top matches are the first run's, in the same order, so its picks are found again.
+                first = pose_nms(m.R[b, :n_first_matches], scores[b, :n_first_matches], syms[b], nms, n_first)
+                sel = pose_nms(m.R[b], scores[b], syms[b], nms, n, taken=m.R[b, first])
+                sels.append(sel if sel.numel() > 0 else first[:1])  # nothing new: the first run's best again
+            picks.append((m, sels))
         # Rows grouped by box, each box's searched hypotheses first (its first row is the stage-0 template).
         owner_l, R_l, t_l = [], [], []
-        for b in range(box.shape[0]):
+        for b in range(B):
             for m, sels in picks:
                 owner_l.append(torch.full((len(sels[b]),), b, dtype=torch.long))
                 R_l.append(m.R[b, sels[b]])
@@ -288,14 +334,7 @@ class TemplateCascade:
         Returns:
             (B,) score in [0, 1].
         """
-        B = box.shape[0]
-        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
-        KORNIA_CHECK(ids.numel() == B, f"TemplateCascade.coarse_scores: {ids.numel()} ids for {B} boxes")
-        view = self.verifier.view(image, K, box)
-        owner, R, t = self._hypotheses(image, K, box, ids, view, exact_boxes)
-        R, t = self._align(self.coarse, image, K, box, ids, R, t, owner, limit=False)
-        ver = self.verifier(view, owner, ids[owner], R, t)
-        return ver.score[self._best(ver, owner, B)]
+        return self._start(image, K, box, obj_ids, exact_boxes, self.settings).best_scores()
 
     @torch.no_grad()
     def __call__(
@@ -337,51 +376,60 @@ class TemplateCascade:
 
     def _run(
         self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool,
-        st: CascadeSettings | None = None,
+        st: CascadeSettings | None = None, novel: bool = False,
     ) -> CascadeResult:
         st = st or self.settings
+        return self._finish(self._start(image, K, box, obj_ids, exact_boxes, st, novel), image, K, box, st)
+
+    def _start(
+        self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool,
+        st: CascadeSettings, novel: bool = False,
+    ) -> _Search:
+        # The template hypotheses of each box, aligned at the coarse crop and verified: the first half of a run.
         clock = time.perf_counter()
         B = box.shape[0]
         ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         KORNIA_CHECK(ids.numel() == B, f"TemplateCascade: {ids.numel()} ids for {B} boxes")
         view = self.verifier.view(image, K, box)
-        owner, R, t = self._hypotheses(image, K, box, ids, view, exact_boxes, st)
-        n_verified = torch.zeros(B, dtype=torch.long)
-        stages = ["template"]
-        stage_s = [time.perf_counter() - clock]
-        clock = time.perf_counter()
+        owner, R, t = self._hypotheses(image, K, box, ids, view, exact_boxes, st, novel)
         first = torch.tensor([int((owner == b).nonzero()[0]) for b in range(B)])
-        R_iters, t_iters = [R[first]], [t[first]]
+        s = _Search(ids, view, owner, R, t, None, ["template"], [time.perf_counter() - clock], [R[first]], [t[first]],
+                    torch.zeros(B, dtype=torch.long), time.perf_counter())
+        s.R, s.t = self._align(self.coarse, image, K, box, ids, R, t, owner, limit=False)
+        s.ver = self._verify(s, s.R, s.t, owner)
+        self._record(s, f"edge_align@{st.coarse_crop}", s.ver, s.R, s.t, owner)
+        return s
 
-        def verify(R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> Verification:
-            n_verified.index_add_(0, owner, torch.ones_like(owner))
-            return self.verifier(view, owner, ids[owner], R, t)
+    def _verify(self, s: _Search, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> Verification:
+        s.n_verified.index_add_(0, owner, torch.ones_like(owner))
+        return self.verifier(s.view, owner, s.ids[owner], R, t)
+
+    def _record(self, s: _Search, name: str, ver: Verification, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> None:
+        best = self._best(ver, owner, len(s.ids))
+        s.stages.append(name)
+        s.stage_s.append(time.perf_counter() - s.clock)
+        s.clock = time.perf_counter()
+        s.R_iters.append(R[best])
+        s.t_iters.append(t[best])
+
+    def _finish(self, s: _Search, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, st: CascadeSettings) -> CascadeResult:
+        # The second half of a run: keep the best few, their turns and spins, the fine crops, the verified answer.
+        B, ids, view = len(s.ids), s.ids, s.view
+        s.clock = time.perf_counter()
 
         def align(refiner: Any, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, limit: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
             return self._align(refiner, image, K, box, ids, R, t, owner, limit)
 
-        def record(name: str, ver: Verification, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor) -> None:
-            nonlocal clock
-            best = self._best(ver, owner, B)
-            stages.append(name)
-            stage_s.append(time.perf_counter() - clock)
-            clock = time.perf_counter()
-            R_iters.append(R[best])
-            t_iters.append(t[best])
-
-        # Coarse alignment of every hypothesis, then keep the best few.
-        R, t = align(self.coarse, R, t, owner, limit=False)
-        ver = verify(R, t, owner)
-        record(f"edge_align@{st.coarse_crop}", ver, R, t, owner)
+        owner, R, t, ver = s.owner, s.R, s.t, s.ver
         keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
         owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
         # The look-alike turns of the kept hypotheses, aligned like them, then the best few of both.
         turned = self._turned(R, t, owner, ids)
         if turned is not None:
             tu_R, tu_t = align(self.coarse, turned[1], turned[2], turned[0], limit=False)
-            ver = Verification.cat([ver, verify(tu_R, tu_t, turned[0])])
+            ver = Verification.cat([ver, self._verify(s, tu_R, tu_t, turned[0])])
             owner, R, t = torch.cat([owner, turned[0]]), torch.cat([R, tu_R]), torch.cat([t, tu_t])
-            record("turns", ver, R, t, owner)
+            self._record(s, "turns", ver, R, t, owner)
             keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
             owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
         # Spins about the near-symmetry axis of each kept hypothesis (the unspun ones keep their verification).
@@ -398,15 +446,15 @@ class TemplateCascade:
                 sp_t.append(ts[0])
             if sp_owner:
                 spun = torch.cat(sp_owner), torch.cat(sp_R), torch.cat(sp_t)
-                ver = Verification.cat([ver, verify(spun[1], spun[2], spun[0])])
+                ver = Verification.cat([ver, self._verify(s, spun[1], spun[2], spun[0])])
                 owner, R, t = torch.cat([owner, spun[0]]), torch.cat([R, spun[1]]), torch.cat([t, spun[2]])
-                record("spins", ver, R, t, owner)
+                self._record(s, "spins", ver, R, t, owner)
                 keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
                 owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
         # Fine alignment at rising crop sizes; the last verification picks the answer.
         for size, refiner in zip(st.crop_sizes, self.fine):
             R_new, t_new = align(refiner, R, t, owner)
-            ver_new = verify(R_new, t_new, owner)
+            ver_new = self._verify(s, R_new, t_new, owner)
             if st.fine_guard:
                 # A finer alignment that verifies worse than its start (edges of a lit side pulling the outline in,
                 # and the depth with it) is undone for that hypothesis.
@@ -414,13 +462,13 @@ class TemplateCascade:
                 ver = Verification.where(worse, ver, ver_new)
             else:
                 R, t, ver = R_new, t_new, ver_new
-            record(f"edge_align@{size}", ver, R, t, owner)
+            self._record(s, f"edge_align@{size}", ver, R, t, owner)
         best = self._choose(ver, owner, B, 1, R, t, ids[owner], view) if int(st.duel_top) >= 2 else self._best(ver, owner, B)
         final = ver.select(best)
         return CascadeResult(
             R=R[best], t=t[best], score=final.score, verification=final,
-            R_iters=torch.stack(R_iters), t_iters=torch.stack(t_iters), stages=stages, stage_s=stage_s,
-            n_hypotheses=n_verified,
+            R_iters=torch.stack(s.R_iters), t_iters=torch.stack(s.t_iters), stages=s.stages, stage_s=s.stage_s,
+            n_hypotheses=s.n_verified,
         )
 
 

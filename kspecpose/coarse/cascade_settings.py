@@ -64,12 +64,17 @@ class CascadeSettings:
             the held-out split all three rose 0.8-1.6). On the built-in parts (session 23) the poses under any id did
             not change (65.1 -> 65.2 %) at 1.2x the time, so it is off by default.
         retry_below: an answer whose calibrated score is below this (after the second look, for a detector's box) is
-            searched for once more with a wider hypothesis set, ``retry_templates`` template matches (at least
-            ``n_templates``) ranked by the verification (as ``verify_templates``) and ``retry_hypotheses`` distinct
-            hypotheses, and the better-verified answer is kept (0: never; :func:`kspecpose.coarse.second_look.wider_look`). A low score
-            mostly means the right pose was never among the hypotheses: from GT boxes, in 44 of the L-bracket's 67
-            misses the true pose verifies better than the answer. Measured in docs/accuracy.md ("Session 23").
+            searched for once more in the same box (:func:`kspecpose.coarse.second_look.wider_look`; 0: never):
+            ``retry_templates`` template matches (at least ``n_templates``) give ``retry_hypotheses`` distinct
+            hypotheses that the first run did not try, and the better-verified answer is kept. A low score mostly
+            means the right pose was never among the hypotheses: from GT boxes, in 44 of the L-bracket's 67 misses the
+            true pose verifies better than the answer. Measured in docs/accuracy.md ("Session 24"): with 0.8, GT
+            boxes, ADD-S@0.1d +3.9 points on the L-bracket (+2.0 on a held-out split) and +1.7 on the built-in parts,
+            at about 1.6x the time, which breaks the 1.0 s target: off by default.
         retry_templates, retry_hypotheses: the wider hypothesis set of ``retry_below``.
+        retry_margin: the retry goes on past its coarse stage (to the turns, spins and fine crops, about two thirds of
+            its time) only for a box whose best new hypothesis there scores at least the answer's score minus this
+            (1: always).
         reidentify_below: with a detector's labels, a box whose answer under the label(s) it was verified as scores
             below this is also run as the other known objects (the best ``identify_top`` by the coarse stage), and
             the better-verified answer is kept (:mod:`kspecpose.reidentify`; 0: never). A detector sure of a wrong
@@ -100,7 +105,8 @@ class CascadeSettings:
     unsearched_hypotheses: int = 0
     retry_below: float = 0.0
     retry_templates: int = 80
-    retry_hypotheses: int = 12
+    retry_hypotheses: int = 6
+    retry_margin: float = 0.05
     reidentify_below: float = 0.0
 
     def __post_init__(self) -> None:
@@ -115,6 +121,7 @@ class CascadeSettings:
         KORNIA_CHECK(0.0 <= float(self.retry_below) <= 1.0, f"CascadeSettings.retry_below must be in [0, 1], got {self.retry_below}")
         KORNIA_CHECK(int(self.retry_templates) >= 1 and int(self.retry_hypotheses) >= 1,
                      f"CascadeSettings: retry_templates and retry_hypotheses must be >= 1, got {self.retry_templates}, {self.retry_hypotheses}")
+        KORNIA_CHECK(0.0 <= float(self.retry_margin) <= 1.0, f"CascadeSettings.retry_margin must be in [0, 1], got {self.retry_margin}")
         KORNIA_CHECK(0.0 <= float(self.reidentify_below) <= 1.0,
                      f"CascadeSettings.reidentify_below must be in [0, 1], got {self.reidentify_below}")
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")

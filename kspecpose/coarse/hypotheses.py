@@ -20,6 +20,7 @@ def pose_nms(
     symmetries: Mapping[str, Any] | None,
     min_angle_deg: float,
     k: int,
+    taken: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Greedy non-maximum suppression of rotations in pose space, up to the object's symmetries.
 
@@ -31,6 +32,8 @@ def pose_nms(
         symmetries: the object's BOP ``models_info`` entry, or None.
         min_angle_deg: suppression radius.
         k: at most this many are kept.
+        taken: (M, 3, 3) rotations already tried (e.g. by a first search): they suppress like kept ones but are not
+            returned, so only new hypotheses come back.
 
     Returns:
         (M,) long indices into ``R``, M <= k, best first.
@@ -43,6 +46,8 @@ def pose_nms(
         >>> flip = {"symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}
         >>> pose_nms(R, torch.tensor([4., 3., 2., 1.]), flip, 10.0, 5).tolist()  # 180 deg about z is a twin
         [0, 3]
+        >>> pose_nms(R, torch.tensor([4., 3., 2., 1.]), None, 10.0, 5, taken=R[:1]).tolist()  # only new ones
+        [2, 3]
     """
     KORNIA_CHECK_SHAPE(R, ["N", "3", "3"])
     KORNIA_CHECK(scores.shape == R.shape[:1], f"pose_nms: {scores.shape} scores for {R.shape[0]} rotations")
@@ -50,6 +55,9 @@ def pose_nms(
     order = scores.argsort(descending=True)
     kept: list[int] = []
     kept_eq: list[torch.Tensor] = []
+    if taken is not None and taken.numel() > 0:
+        KORNIA_CHECK_SHAPE(taken, ["M", "3", "3"])
+        kept_eq = [(taken.to(R)[:, None] @ S_R[None]).reshape(-1, 3, 3)]
     for i in order.tolist():
         if len(kept) >= int(k):
             break

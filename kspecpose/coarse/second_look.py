@@ -139,9 +139,9 @@ def wider_look(
 
     A low score mostly means that no hypothesis started near the part: from GT boxes, the true pose verifies better
     than the answer in two thirds of the L-bracket's misses. The retry reads ``retry_templates`` template matches (at
-    least ``n_templates``), ranks them by the verification (``verify_templates``) and keeps ``retry_hypotheses``
-    distinct ones, in the same box; the retry's answer replaces the first only where it verifies at least as well, so
-    the score never falls.
+    least ``n_templates``), ranked as the first run ranks them, and refines ``retry_hypotheses`` distinct ones that the
+    first run did not try (those it picked from the same matches are left out), in the same box; the retry's answer
+    replaces the first only where it verifies at least as well, so the score never falls.
     ``res`` is updated in place and returned.
 
     Args:
@@ -154,8 +154,20 @@ def wider_look(
         return res
     rows, r, ids = doubtful
     wide = dataclasses.replace(st, n_templates=max(int(st.retry_templates), int(st.n_templates)),
-                               n_hypotheses=int(st.retry_hypotheses), verify_templates=True)
-    again = cascade._run(image[r], K[r], box[r], ids, exact_boxes, wide)
+                               n_hypotheses=int(st.retry_hypotheses))
+    search = cascade._start(image[r], K[r], box[r], ids, exact_boxes, wide, novel=True)
+    # After the coarse stage a new hypothesis that is not near the answer's score seldom overtakes it: the turns,
+    # spins and fine crops (about two thirds of a run) go on only for the boxes where one is.
+    go = (search.best_scores().cpu() >= res.score[rows].cpu() - float(st.retry_margin)).nonzero().flatten()
+    if res.n_hypotheses is not None:
+        res.n_hypotheses[rows.cpu()] += search.n_verified
+        search.n_verified.zero_()
+    if go.numel() == 0:
+        add_stage_times(res.stages, res.stage_s, search.stages, search.stage_s)
+        return res
+    if go.numel() < len(rows):
+        search, rows, r = search.subset(go), rows[go.to(rows.device)], r[go.to(r.device)]
+    again = cascade._finish(search, image[r], K[r], box[r], wide)
     # The same box, so the same view: the retry's verification compares with the first answer's as it stands.
     return keep_better_answers(res, rows, again, again.verification)
 
