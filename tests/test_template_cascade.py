@@ -138,6 +138,11 @@ def test_pose_nms_leaves_out_what_was_taken_and_its_symmetric_twins():
     twin = taken[:1] @ sR[-1:]  # a symmetric equivalent of a taken rotation is the same hypothesis
     assert pose_nms(twin, torch.ones(1), sym, 20.0, 5, taken=taken).numel() == 0
     assert torch.equal(pose_nms(R, scores, sym, 20.0, 30, taken=torch.zeros(0, 3, 3)), plain)
+    # A narrower radius around what was taken lets its farther neighbours back in, never the taken ones themselves.
+    near = pose_nms(R, scores, sym, 20.0, 30, taken=taken, taken_deg=1.0)
+    assert set(near.tolist()).isdisjoint(plain[:3].tolist()) and len(near) >= len(new)
+    with pytest.raises(Exception, match="retry_taken_deg"):
+        CascadeSettings(retry_taken_deg=-1.0)
 
 
 def test_estimator_scores_every_pose_and_rejects_bad_boxes(parts):

@@ -28,6 +28,7 @@ cascade:
   retry_templates: 80
   retry_hypotheses: 6
   retry_margin: 0.05     # the retry goes past its coarse stage only where a new hypothesis scores within this of the answer
+  retry_taken_deg: 10.0  # a match is new when more than this from each of the first run's hypotheses (held-out bracket: +16 / -4 against +9 / -4 at 25)
   label_trust: 0.6       # a detector label at least this sure is kept; below, its best identify_top labels are verified
                          # (calib split, benchmarks/detector_curve.py --trust-sweep: 71.1 % right at 0.6-0.9, 65.9 % labels alone)
   reidentify_below: 0.0  # a detector's box whose answer under its label(s) verifies below this is also run as the

@@ -273,7 +273,7 @@ class TemplateCascade:
                     continue
                 # The top matches are the first run's, in the same order, so its picks are found again.
                 first = pose_nms(m.R[b, :n_first_matches], scores[b, :n_first_matches], syms[b], nms, n_first)
-                sel = pose_nms(m.R[b], scores[b], syms[b], nms, n, taken=m.R[b, first])
+                sel = pose_nms(m.R[b], scores[b], syms[b], nms, n, taken=m.R[b, first], taken_deg=float(st.retry_taken_deg))
                 sels.append(sel if sel.numel() > 0 else first[:1])  # nothing new: the first run's best again
             picks.append((m, sels))
         # Rows grouped by box, each box's searched hypotheses first (its first row is the stage-0 template).

@@ -72,6 +72,9 @@ class CascadeSettings:
             boxes, ADD-S@0.1d +3.9 points on the L-bracket (+2.0 on a held-out split) and +1.7 on the built-in parts,
             at about 1.6x the time, which breaks the 1.0 s target: off by default.
         retry_templates, retry_hypotheses: the wider hypothesis set of ``retry_below``.
+        retry_taken_deg: a match counts as new when it is more than this from each of the first run's hypotheses (up
+            to symmetry); the new ones are still ``nms_deg`` apart. 10 rather than the NMS's 25: a better-placed
+            template near a tried hypothesis comes back in (held-out L-bracket split, paired: +16 / -4 against +9 / -4).
         retry_margin: the retry goes on past its coarse stage (to the turns, spins and fine crops, about two thirds of
             its time) only for a box whose best new hypothesis there scores at least the answer's score minus this
             (1: always).
@@ -107,6 +110,7 @@ class CascadeSettings:
     retry_templates: int = 80
     retry_hypotheses: int = 6
     retry_margin: float = 0.05
+    retry_taken_deg: float = 10.0
     reidentify_below: float = 0.0
 
     def __post_init__(self) -> None:
@@ -121,6 +125,7 @@ class CascadeSettings:
         KORNIA_CHECK(0.0 <= float(self.retry_below) <= 1.0, f"CascadeSettings.retry_below must be in [0, 1], got {self.retry_below}")
         KORNIA_CHECK(int(self.retry_templates) >= 1 and int(self.retry_hypotheses) >= 1,
                      f"CascadeSettings: retry_templates and retry_hypotheses must be >= 1, got {self.retry_templates}, {self.retry_hypotheses}")
+        KORNIA_CHECK(float(self.retry_taken_deg) >= 0.0, f"CascadeSettings.retry_taken_deg must be >= 0, got {self.retry_taken_deg}")
         KORNIA_CHECK(0.0 <= float(self.retry_margin) <= 1.0, f"CascadeSettings.retry_margin must be in [0, 1], got {self.retry_margin}")
         KORNIA_CHECK(0.0 <= float(self.reidentify_below) <= 1.0,
                      f"CascadeSettings.reidentify_below must be in [0, 1], got {self.reidentify_below}")

@@ -21,6 +21,7 @@ def pose_nms(
     min_angle_deg: float,
     k: int,
     taken: torch.Tensor | None = None,
+    taken_deg: float | None = None,
 ) -> torch.Tensor:
     """Greedy non-maximum suppression of rotations in pose space, up to the object's symmetries.
 
@@ -34,6 +35,7 @@ def pose_nms(
         k: at most this many are kept.
         taken: (M, 3, 3) rotations already tried (e.g. by a first search): they suppress like kept ones but are not
             returned, so only new hypotheses come back.
+        taken_deg: suppression radius around ``taken`` (default ``min_angle_deg``).
 
     Returns:
         (M,) long indices into ``R``, M <= k, best first.
@@ -55,12 +57,16 @@ def pose_nms(
     order = scores.argsort(descending=True)
     kept: list[int] = []
     kept_eq: list[torch.Tensor] = []
+    taken_eq = None
     if taken is not None and taken.numel() > 0:
         KORNIA_CHECK_SHAPE(taken, ["M", "3", "3"])
-        kept_eq = [(taken.to(R)[:, None] @ S_R[None]).reshape(-1, 3, 3)]
+        taken_eq = (taken.to(R)[:, None] @ S_R[None]).reshape(-1, 3, 3)
+    taken_deg = float(min_angle_deg if taken_deg is None else taken_deg)
     for i in order.tolist():
         if len(kept) >= int(k):
             break
+        if taken_eq is not None and bool((rotation_error_deg(R[i].expand_as(taken_eq), taken_eq) < taken_deg).any()):
+            continue
         if kept_eq:
             eq = torch.cat(kept_eq)  # (M * S, 3, 3)
             if bool((rotation_error_deg(R[i].expand_as(eq), eq) < min_angle_deg).any()):
