@@ -70,7 +70,7 @@ class CascadeSettings:
             means the right pose was never among the hypotheses: from GT boxes, in 44 of the L-bracket's 67 misses the
             true pose verifies better than the answer. Measured in docs/accuracy.md ("Session 24"): with 0.8, GT
             boxes, ADD-S@0.1d +3.9 points on the L-bracket (+2.0 on a held-out split) and +1.7 on the built-in parts,
-            at about 1.6x the time, which breaks the 1.0 s target: off by default.
+            at about 1.6x the time (both with ``retry_taken_deg`` 25), which breaks the 1.0 s target: off by default.
         retry_templates, retry_hypotheses: the wider hypothesis set of ``retry_below``.
         retry_taken_deg: a match counts as new when it is more than this from each of the first run's hypotheses (up
             to symmetry); the new ones are still ``nms_deg`` apart. 10 rather than the NMS's 25: a better-placed

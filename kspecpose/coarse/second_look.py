@@ -159,6 +159,8 @@ def wider_look(
     # After the coarse stage a new hypothesis that is not near the answer's score seldom overtakes it: the turns,
     # spins and fine crops (about two thirds of a run) go on only for the boxes where one is.
     go = (search.best_scores().cpu() >= res.score[rows].cpu() - float(st.retry_margin)).nonzero().flatten()
+    # Every retried box is charged its coarse hypotheses here; from now on the search counts only what the boxes that
+    # go on verify, which keep_better_answers adds.
     if res.n_hypotheses is not None:
         res.n_hypotheses[rows.cpu()] += search.n_verified
         search.n_verified.zero_()
