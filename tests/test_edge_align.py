@@ -174,3 +174,21 @@ def test_errors(housing):
         ea.refine_crop(torch.zeros(2, 3, S, S), K_FULL.expand(2, 3, 3), ids, R0, t0, valid=torch.ones(2, 1, 8, 8))
     with pytest.raises(Exception, match="truncate"):
         EdgeAlignRefiner(housing, truncate=(0.1, 0.0))
+
+
+def test_the_alignments_adam_step_is_torchs():
+    from kspecpose.refine.edge_align import _adam_update
+
+    g = torch.Generator().manual_seed(0)
+    p_ref = torch.randn(4, 3, generator=g, requires_grad=True)
+    p = p_ref.detach().clone()
+    m, v = torch.zeros_like(p), torch.zeros_like(p)
+    opt = torch.optim.Adam([p_ref], lr=0.1)
+    for k in range(12):
+        grad = torch.randn(4, 3, generator=g)
+        lr = 0.1 * (1 + k) / 12  # the alignment changes the rate every step
+        opt.param_groups[0]["lr"] = lr
+        p_ref.grad = grad.clone()
+        opt.step()
+        _adam_update(p, grad, m, v, lr, k + 1)
+    torch.testing.assert_close(p, p_ref.detach(), rtol=1e-6, atol=1e-7)

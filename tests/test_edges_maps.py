@@ -37,3 +37,39 @@ def test_orientation_of_a_diagonal_line():
     e[0, 0, idx, idx] = 1.0  # the line v = u: its normal is at -45 deg, i.e. 135 deg modulo 180
     theta = edge_orientation(e)[0, 0, 10, 10]
     assert math.cos(2 * (float(theta) - 0.75 * math.pi)) == pytest.approx(1.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("radius", [0, 1, 2, 5])
+@pytest.mark.parametrize("shape", [(2, 1, 17, 23), (1, 3, 4, 9)])
+def test_binary_dilation_is_max_pooling(radius, shape):
+    import torch.nn.functional as F
+
+    from kspecpose.edges import binary_dilation
+
+    m = torch.rand(shape, generator=torch.Generator().manual_seed(radius)) > 0.93
+    want = F.max_pool2d(m.float(), 2 * radius + 1, 1, radius) > 0.5
+    assert torch.equal(binary_dilation(m, radius), want)
+    # The in-image neighbours only: the pixels past the border count as False.
+    assert not bool(binary_dilation(torch.zeros(1, 1, 3, 3, dtype=torch.bool), 2).any())
+
+
+def test_binary_dilation_refuses_a_float_mask():
+    from kspecpose.edges import binary_dilation
+
+    with pytest.raises(Exception, match="bool"):
+        binary_dilation(torch.zeros(1, 1, 4, 4), 1)
+
+
+@pytest.mark.parametrize("n", [1, 4, 8])
+def test_sparse_orientation_channels_equal_the_dense_comparison(n):
+    from kspecpose.edges.maps import _orientation_channels
+
+    g = torch.Generator().manual_seed(n)
+    on = torch.rand(2, 1, 31, 29, generator=g) > 0.8
+    theta = torch.rand(2, 1, 31, 29, generator=g) * math.pi
+    theta[0, 0, 0, :8] = torch.arange(8) * math.pi / 8  # exactly on channel centres and borders
+    step = math.pi / n
+    centres = torch.arange(n, dtype=theta.dtype) * step
+    diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
+    dense = on & (diff.abs() <= step * (1.0 + 1e-4)) if n > 1 else on
+    assert torch.equal(_orientation_channels(on, theta, n), dense)

@@ -80,7 +80,7 @@ def duel_scores(
     edges = (r.edges > 0.5) & view.valid[index]  # (N, 1, S, S)
     theta = edge_orientation(edges.float())
     # Forward support of every rendered edge pixel, in its own orientation channel (the verifier's forward term).
-    support = edge_weight(_read_oriented(view.dist[index], theta, edges[:, 0]), float(st.tolerance))[:, None] * edges  # (N, 1, S, S)
+    support = edge_weight(_read_oriented(view.dist, index, theta, edges[:, 0]), float(st.tolerance))[:, None] * edges  # (N, 1, S, S)
     # i's edge pixels within `separation` of any of j's edges (orientation-agnostic) are shared, the rest are i's own.
     zero = torch.zeros_like(theta[ii])
     d_pair = oriented_distance_at(edges[jj].float(), zero, edges[ii], zero, 1, float(separation))

@@ -34,6 +34,7 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
 from kspecpose.coarse.templates import settings_from_dict
 from kspecpose.edges import (
+    binary_dilation,
     edge_orientation,
     image_edges,
     orientation_channel,
@@ -199,11 +200,14 @@ def edge_weight(d: torch.Tensor, tolerance: float) -> torch.Tensor:
     return ((hi - d) / (hi - lo)).clamp(0.0, 1.0)
 
 
-def _read_oriented(dist: torch.Tensor, theta: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
-    # (N, O, S, S) distance maps read at each pixel in the channel of that pixel's own orientation: (N, S, S).
-    ch = orientation_channel(theta[:, 0], dist.shape[1])  # (N, S, S)
-    d = torch.gather(dist, 1, ch[:, None]).squeeze(1)
-    return torch.where(where, d, torch.zeros_like(d))
+def _read_oriented(dist: torch.Tensor, index: torch.Tensor, theta: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
+    # The (B, O, S, S) distance maps of the boxes read for each of N hypotheses (box ``index``) at its ``where``
+    # pixels, in the channel of the pixel's own orientation (``theta`` (N, 1, S, S)): (N, S, S), 0 elsewhere. Only
+    # those pixels are gathered: a copy of the maps per hypothesis was a third of the verification's time.
+    n, v, u = where.nonzero(as_tuple=True)
+    out = torch.zeros(where.shape, dtype=dist.dtype, device=dist.device)
+    out[n, v, u] = dist[index[n], orientation_channel(theta[n, 0, v, u], dist.shape[1]), v, u]
+    return out
 
 
 def _masked_mean(w: torch.Tensor, where: torch.Tensor, min_count: int) -> torch.Tensor:
@@ -278,7 +282,7 @@ class PoseVerifier:
         valid = crop_and_resize(torch.ones_like(image[:, :1]), crop_box, S) > 0.5
         edges = image_edges(crop, st.canny_low, st.canny_high, st.canny_sigma)
         # Canny fires on the step into the zero padding of a crop that leaves the image: drop those edges.
-        inside = -F.max_pool2d(-valid.to(edges.dtype), 5, 1, 2) > 0.5
+        inside = ~binary_dilation(~valid, 2)
         edges = edges * inside
         theta = edge_orientation(edges)
         dist = oriented_distance_maps(edges, theta, st.n_orientations, offsets=subpixel_edge_offsets(crop, edges, st.canny_sigma))
@@ -309,24 +313,23 @@ class PoseVerifier:
         R_ok = torch.where(finite[:, None, None], R, torch.eye(3, device=R.device, dtype=R.dtype).expand(N, 3, 3))
         t_ok = torch.where(finite[:, None], t, torch.tensor([0.0, 0.0, 1e6], device=t.device, dtype=t.dtype))
         r = self.renderer.render(self.models, obj_ids, R_ok.float(), t_ok.float(), view.K_crop[index].float(), edges=True)
-        mask = r.mask.float()
         m_edges = r.edges > 0.5
-        contour = (mask > 0.5) & (F.max_pool2d(1.0 - mask, 3, 1, 1) > 0)
+        inner = r.mask.bool()
+        contour = inner & binary_dilation(~inner, 1)
         m_theta = edge_orientation(m_edges.float())
-        img_dist = view.dist[index]
         valid = view.valid[index, 0]
         tol = float(st.tolerance)
         min_count = 4
         # Forward: model edge pixels explained by image edges of their orientation (inside the image only).
         fwd_where = m_edges[:, 0] & valid
-        w = edge_weight(_read_oriented(img_dist, m_theta, fwd_where), tol)
+        w = edge_weight(_read_oriented(view.dist, index, m_theta, fwd_where), tol)
         forward = _masked_mean(w, fwd_where, min_count)
         sil_where = contour[:, 0] & valid
         # The renderer's edge map holds the contour too, so its orientations serve both terms.
-        silhouette = _masked_mean(edge_weight(_read_oriented(img_dist, m_theta, sil_where), tol), sil_where, min_count)
+        silhouette = _masked_mean(edge_weight(_read_oriented(view.dist, index, m_theta, sil_where), tol), sil_where, min_count)
         # Backward: image edge pixels inside the grown silhouette explained by model edges of their orientation.
         g = int(st.grow)
-        grown = F.max_pool2d(mask, 2 * g + 1, 1, g) > 0.5 if g > 0 else mask > 0.5
+        grown = binary_dilation(inner, g)
         img_edges = view.edges[index, 0] > 0.5
         bwd_where = img_edges & grown[:, 0]
         # Only distances below 2 * tolerance count, so the model edges are searched that far around each image

@@ -7,6 +7,7 @@ Convention:
 """
 
 from kspecpose.edges.maps import (
+    binary_dilation,
     edge_orientation,
     image_edges,
     orientation_channel,
@@ -17,4 +18,4 @@ from kspecpose.edges.maps import (
     subpixel_edge_offsets,
 )
 
-__all__ = ["edge_orientation", "image_edges", "orientation_channel", "oriented_distance_at", "oriented_distance_maps", "sample_binned", "sample_map", "subpixel_edge_offsets"]
+__all__ = ["binary_dilation", "edge_orientation", "image_edges", "orientation_channel", "oriented_distance_at", "oriented_distance_maps", "sample_binned", "sample_map", "subpixel_edge_offsets"]

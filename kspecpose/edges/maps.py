@@ -174,15 +174,58 @@ def orientation_channel(theta: torch.Tensor, n_orientations: int) -> torch.Tenso
     return torch.remainder(torch.round(theta / step).long(), n_orientations)
 
 
+def _channel_membership(theta: torch.Tensor, n: int) -> torch.Tensor:
+    # (...) angles -> (..., n) bool: channel c holds the angles within one channel width of its centre c * pi / n, so
+    # each angle lands in its two nearest channels.
+    step = math.pi / n
+    centres = torch.arange(n, device=theta.device, dtype=theta.dtype) * step
+    diff = torch.remainder(theta[..., None] - centres + 0.5 * math.pi, math.pi) - 0.5 * math.pi
+    return diff.abs() <= step * (1.0 + 1e-4)
+
+
 def _orientation_channels(on: torch.Tensor, theta: torch.Tensor | None, n: int) -> torch.Tensor:
-    # (B, 1, H, W) bool edge pixels -> (B, n, H, W) bool: channel c holds those within one channel width of its
-    # centre c * pi / n, so each pixel lands in its two nearest channels.
+    # (B, 1, H, W) bool edge pixels -> (B, n, H, W) bool, each pixel in the channels of _channel_membership. Only the
+    # edge pixels' angles are compared: edges are a few % of a map, and the dense comparison was most of the time.
     if n == 1:
         return on
-    step = math.pi / n
-    centres = torch.arange(n, device=on.device, dtype=theta.dtype) * step
-    diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
-    return on & (diff.abs() <= step * (1.0 + 1e-4))
+    out = torch.zeros((on.shape[0], n) + tuple(on.shape[2:]), dtype=torch.bool, device=on.device)
+    b, _, v, u = on.nonzero(as_tuple=True)
+    e, c = _channel_membership(theta[b, 0, v, u], n).nonzero(as_tuple=True)
+    out[b[e], c, v[e], u[e]] = True
+    return out
+
+
+def binary_dilation(mask: torch.Tensor, radius: int) -> torch.Tensor:
+    """True where any pixel of the ``(2 radius + 1)``-square around a pixel (inside the map) is True.
+
+    The same as ``F.max_pool2d(mask.float(), 2 * radius + 1, 1, radius) > 0.5``, as shifted ORs of bytes in two
+    passes: CPU max pooling of float maps was a tenth of the training-free cascade's time.
+
+    Args:
+        mask: (B, C, H, W) bool; radius: >= 0 px.
+
+    Returns:
+        (B, C, H, W) bool.
+
+    Example:
+        >>> m = torch.zeros(1, 1, 5, 5, dtype=torch.bool); m[0, 0, 0, 2] = True
+        >>> binary_dilation(m, 1)[0, 0].int().tolist()[:3]
+        [[0, 1, 1, 1, 0], [0, 1, 1, 1, 0], [0, 0, 0, 0, 0]]
+    """
+    KORNIA_CHECK_SHAPE(mask, ["B", "C", "H", "W"])
+    KORNIA_CHECK(mask.dtype == torch.bool, f"binary_dilation: expected a bool mask, got {mask.dtype}")
+    KORNIA_CHECK(int(radius) >= 0, f"binary_dilation: radius must be >= 0, got {radius}")
+    out = mask
+    for dim in (-1, -2):
+        L = out.shape[dim]
+        acc = out.clone()
+        for s in range(1, min(int(radius), L - 1) + 1):
+            ahead = acc.narrow(dim, s, L - s)
+            ahead |= out.narrow(dim, 0, L - s)
+            behind = acc.narrow(dim, 0, L - s)
+            behind |= out.narrow(dim, s, L - s)
+        out = acc
+    return out
 
 
 def oriented_distance_maps(
@@ -375,6 +418,7 @@ def sample_map(dist: torch.Tensor, uv: torch.Tensor, outside: float) -> torch.Te
 
 
 __all__ = [
+    "binary_dilation",
     "edge_orientation",
     "image_edges",
     "orientation_channel",

@@ -23,6 +23,7 @@ from kornia.filters import spatial_gradient
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from kspecpose.edges import (
+    binary_dilation,
     edge_orientation,
     image_edges,
     orientation_channel,
@@ -49,6 +50,17 @@ def _pixel_lookup(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     v = uv[..., 1].round().long().clamp(0, H - 1)
     flat = img[:, 0].reshape(img.shape[0], -1)
     return torch.gather(flat, 1, v * W + u)
+
+
+def _adam_update(p: torch.Tensor, g: torch.Tensor, m: torch.Tensor, v: torch.Tensor, lr: float, step: int,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+    # torch.optim.Adam's update of one parameter, op for op (the same numbers): the optimizer's own step (param groups,
+    # hooks, checks) cost 1 ms of the 1.2 ms of each of the alignment's few-element steps.
+    b1, b2 = betas
+    m.lerp_(g, 1 - b1)
+    v.mul_(b2).addcmul_(g, g, value=1 - b2)
+    denom = (v.sqrt() / (1 - b2**step) ** 0.5).add_(eps)
+    p.addcdiv_(m, denom, value=-(lr / (1 - b1**step)))
 
 
 def _pad_stack(sets: list[torch.Tensor], width: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -177,7 +189,7 @@ class EdgeAlignRefiner:
         if valid is not None:
             KORNIA_CHECK(valid.shape == edge_map.shape, f"valid: expected shape {tuple(edge_map.shape)}, got {tuple(valid.shape)}")
             # Canny fires on the step into the zero padding: keep only edges well inside the image.
-            inside = -F.max_pool2d(-(valid > 0.5).to(edge_map.dtype), 5, 1, 2)
+            inside = ~binary_dilation(~(valid > 0.5), 2)
             edge_map = edge_map * inside
         S = float(max(edge_map.shape[-2:]))
         with torch.no_grad():
@@ -254,7 +266,8 @@ class EdgeAlignRefiner:
         # Silhouette: mask pixels with a background neighbour, moved half a pixel outwards onto the
         # contour (else the fit grows the object by that much) and back-projected with their depth.
         g = spatial_gradient(mask, mode="sobel")[:, 0]  # (B, 2, H, W), points into the object
-        border = (mask > 0.5) & (F.max_pool2d(1.0 - mask, 3, 1, 1) > 0)
+        inner = r.mask.bool()
+        border = inner & binary_dilation(~inner, 1)
         K_inv = torch.linalg.inv(K)
         sil_sets, sil_bins = [], []
         for i in range(len(ids)):
@@ -352,7 +365,7 @@ class EdgeAlignRefiner:
         xy = torch.zeros(B, 2, device=R0.device, requires_grad=True)
         logz = torch.zeros(B, device=R0.device, requires_grad=True)
         groups = [(rot, self.lr_rot), (xy, self.lr_xy), (logz, self.lr_z)]
-        opt = torch.optim.Adam([{"params": [p], "lr": lr} for p, lr in groups])
+        moments = [(torch.zeros_like(p), torch.zeros_like(p)) for p, _ in groups]
         axes_cam = torch.einsum("bij,bj->bi", R0, axes)
 
         def pose(rot, xy, logz):
@@ -362,12 +375,11 @@ class EdgeAlignRefiner:
         for i in range(self.n_steps):
             # Cosine decay: large steps find the basin, small ones settle without Adam's jitter.
             scale = 0.5 * (1.0 + math.cos(math.pi * i / max(1, self.n_steps)))
-            for g, (_, lr) in zip(opt.param_groups, groups):
-                g["lr"] = lr * scale
-            opt.zero_grad(set_to_none=True)
             R, t = pose(rot, xy, logz)
-            self._cost(dist, pts, w, bins, R, t, K, cap).sum().backward()
-            opt.step()
+            grads = torch.autograd.grad(self._cost(dist, pts, w, bins, R, t, K, cap).sum(), [p for p, _ in groups])
+            with torch.no_grad():
+                for (p, lr), (m, v), g in zip(groups, moments, grads):
+                    _adam_update(p, g, m, v, lr * scale, i + 1)
         with torch.no_grad():
             R, t = pose(rot, xy, logz)
         return R.detach(), t.detach()
