@@ -192,3 +192,22 @@ def test_the_alignments_adam_step_is_torchs():
         opt.step()
         _adam_update(p, grad, m, v, lr, k + 1)
     torch.testing.assert_close(p, p_ref.detach(), rtol=1e-6, atol=1e-7)
+
+
+def test_the_alignments_rotation_is_kornias_axis_angle_and_differentiable_at_zero():
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    from kspecpose.refine.edge_align import _rotation_from_axis_angle
+
+    r = torch.cat([torch.zeros(1, 3), torch.randn(6, 3, generator=torch.Generator().manual_seed(1)) * 0.3,
+                   torch.tensor([[2.5, -0.5, 0.1]])])
+    torch.testing.assert_close(_rotation_from_axis_angle(r), axis_angle_to_rotation_matrix(r), atol=1e-6, rtol=0)
+    torch.testing.assert_close(_rotation_from_axis_angle(torch.zeros(2, 3)), torch.eye(3).expand(2, 3, 3))
+    r64 = r[1:].double().requires_grad_(True)
+    assert torch.autograd.gradcheck(_rotation_from_axis_angle, (r64,))
+    # At zero the derivative is the cross-product matrix, as the descent's first step needs.
+    zero = torch.zeros(1, 3, dtype=torch.float64, requires_grad=True)
+    J = torch.autograd.functional.jacobian(lambda x: _rotation_from_axis_angle(x)[0], zero)[:, :, 0, :]  # (3, 3, 3)
+    J_k = torch.autograd.functional.jacobian(lambda x: axis_angle_to_rotation_matrix(x)[0], zero)[:, :, 0, :]
+    torch.testing.assert_close(J, J_k)
+    assert bool(torch.isfinite(J).all())

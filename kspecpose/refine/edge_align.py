@@ -20,7 +20,6 @@ import torch
 import torch.nn.functional as F
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.filters import spatial_gradient
-from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from kspecpose.edges import (
     binary_dilation,
@@ -31,7 +30,7 @@ from kspecpose.edges import (
     sample_binned,
     subpixel_edge_offsets,
 )
-from kspecpose.geometry import apply_pose_delta, crop_and_resize, crop_box_from_pose, crop_intrinsics
+from kspecpose.geometry import crop_and_resize, crop_box_from_pose, crop_intrinsics
 from kspecpose.geometry.camera import check_intrinsics, project_points, transform_points
 from kspecpose.refine.refiner import (
     LazyRenderer,
@@ -50,6 +49,19 @@ def _pixel_lookup(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     v = uv[..., 1].round().long().clamp(0, H - 1)
     flat = img[:, 0].reshape(img.shape[0], -1)
     return torch.gather(flat, 1, v * W + u)
+
+
+def _rotation_from_axis_angle(r: torch.Tensor) -> torch.Tensor:
+    # (B, 3) axis-angle -> (B, 3, 3), Rodrigues' formula as I + A [r]x + B [r]x^2 with A = sin(th) / th and
+    # B = (1 - cos(th)) / th^2 = 2 (sin(th / 2) / th)^2 (no cancellation near 0). kornia's conversion (the same matrix to
+    # float rounding) evaluates a Taylor and a Rodrigues branch and blends them: three times the ops, in a loop of
+    # a few hundred steps where each op's overhead is the cost. Differentiable at r = 0 (the first step's start).
+    th = torch.sqrt((r * r).sum(-1) + 1e-20)
+    a = torch.sin(th) / th
+    h = torch.sin(0.5 * th) / th
+    z = torch.zeros_like(th)
+    x = torch.stack([z, -r[:, 2], r[:, 1], r[:, 2], z, -r[:, 0], -r[:, 1], r[:, 0], z], dim=-1).reshape(-1, 3, 3)
+    return torch.eye(3, dtype=r.dtype, device=r.device) + a[:, None, None] * x + (2.0 * h * h)[:, None, None] * (x @ x)
 
 
 def _adam_update(p: torch.Tensor, g: torch.Tensor, m: torch.Tensor, v: torch.Tensor, lr: float, step: int,
@@ -236,7 +248,7 @@ class EdgeAlignRefiner:
     def _points(
         self, ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """What to align at this pose: model-frame points (B, M, 3), weights (B, M) summing to 1 per
+        """What to align at this pose: model-frame points (B, 3, M), weights (B, M) summing to 1 per
         sample, and each point's orientation bin (B, M), fixed until the next re-render."""
         r = self.renderer.render(self.models, ids, R, t, K, edges=False)
         depth = r.depth.to(t.dtype)
@@ -285,7 +297,7 @@ class EdgeAlignRefiner:
         s_pts, s_ok = _pad_stack(sil_sets, 3, t)
         e_bin, _ = _pad_stack(edge_bins, 1, t)
         s_bin, _ = _pad_stack(sil_bins, 1, t)
-        pts = torch.cat([e_pts, s_pts], dim=1)
+        pts = torch.cat([e_pts, s_pts], dim=1).transpose(1, 2).contiguous()
         bins = torch.cat([e_bin, s_bin], dim=1)[..., 0].long()
         # Each non-empty set gets half the weight: a long silhouette should not drown the inner edges.
         e_w = e_ok.to(t.dtype) / e_ok.sum(1, keepdim=True).clamp_min(1)
@@ -295,7 +307,8 @@ class EdgeAlignRefiner:
 
     @staticmethod
     def _cost(dist, pts, w, bins, R, t, K, cap: float) -> torch.Tensor:
-        uv = project_points(transform_points(R, t, pts), K)
+        # pts (B, 3, M), coordinate-major: R @ pts is several times faster on a CPU than (B, M, 3) @ R^T.
+        uv = project_points(torch.baddbmm(t[:, :, None], R, pts).transpose(1, 2), K)
         d = sample_binned(dist, uv, bins, outside=cap).clamp(max=cap)
         return (w * d).sum(dim=1)
 
@@ -367,10 +380,16 @@ class EdgeAlignRefiner:
         groups = [(rot, self.lr_rot), (xy, self.lr_xy), (logz, self.lr_z)]
         moments = [(torch.zeros_like(p), torch.zeros_like(p)) for p, _ in groups]
         axes_cam = torch.einsum("bij,bj->bi", R0, axes)
+        # apply_pose_delta's update with what does not change hoisted out of the steps (its checks, the projected
+        # centre, the solve with K): the steps are small-tensor work, where each op's overhead is the cost.
+        uvw = torch.einsum("bij,bj->bi", K, t0)
+        centre, K_inv = uvw[:, :2] / uvw[:, 2:3], torch.linalg.inv(K)
 
         def pose(rot, xy, logz):
             r = rot - (rot * axes_cam).sum(-1, keepdim=True) * axes_cam
-            return apply_pose_delta(R0, t0, axis_angle_to_rotation_matrix(r), xy * S, torch.exp(logz), K)
+            uv = centre + xy * S
+            ray = torch.einsum("bij,bj->bi", K_inv, torch.cat([uv, torch.ones_like(uv[:, :1])], dim=1))
+            return _rotation_from_axis_angle(r) @ R0, ray / ray[:, 2:3] * (t0[:, 2] * torch.exp(logz))[:, None]
 
         for i in range(self.n_steps):
             # Cosine decay: large steps find the basin, small ones settle without Adam's jitter.
