@@ -22,9 +22,9 @@ cascade:
   unsearched_hypotheses: 0  # a detector's box: also this many hypotheses of the templates placed in it as given, beside
                          # the searched ones (e.g. 6; on found bracket boxes +24 / -10 poses, end to end mixed; the
                          # built-in parts unchanged under any id at 1.2x the time: off; docs/accuracy.md, sessions 22-23)
-  retry_below: 0.0       # an answer scored below this is searched again with retry_hypotheses new hypotheses from
-                         # retry_templates matches, the better kept (0: never; 0.8: GT boxes ADD-S@0.1d +1.7 to +3.9
-                         # points at about 1.6x the time; docs/accuracy.md, session 24)
+  retry_below: 0.8       # an answer scored below this is searched again with retry_hypotheses new hypotheses from
+                         # retry_templates matches, the better kept (0: never, about 0.75x the time; GT boxes ADD-S@0.1d
+                         # +2.1 to +3.6 points; docs/accuracy.md, session 25)
   retry_templates: 80
   retry_hypotheses: 6
   retry_margin: 0.05     # the retry goes past its coarse stage only where a new hypothesis scores within this of the answer

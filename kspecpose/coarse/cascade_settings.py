@@ -68,9 +68,11 @@ class CascadeSettings:
             ``retry_templates`` template matches (at least ``n_templates``) give ``retry_hypotheses`` distinct
             hypotheses that the first run did not try, and the better-verified answer is kept. A low score mostly
             means the right pose was never among the hypotheses: from GT boxes, in 44 of the L-bracket's 67 misses the
-            true pose verifies better than the answer. Measured in docs/accuracy.md ("Session 24"): with 0.8, GT
-            boxes, ADD-S@0.1d +3.9 points on the L-bracket (+2.0 on a held-out split) and +1.7 on the built-in parts,
-            at about 1.6x the time (both with ``retry_taken_deg`` 25), which breaks the 1.0 s target: off by default.
+            true pose verifies better than the answer. Measured in docs/accuracy.md ("Session 25"): with 0.8 (the
+            default since session 25), GT boxes, ADD-S@0.1d +3.6 points on the L-bracket and on a held-out split of it
+            and +2.1 on the built-in parts, at about 1.3x the time without it (0.98 s per object on the
+            2-core CPU, at the 1.0 s target: the verification and the alignment were made faster first). 0 gives
+            the time back.
         retry_templates, retry_hypotheses: the wider hypothesis set of ``retry_below``.
         retry_taken_deg: a match counts as new when it is more than this from each of the first run's hypotheses (up
             to symmetry); the new ones are still ``nms_deg`` apart. 10 rather than the NMS's 25: a better-placed
@@ -106,7 +108,7 @@ class CascadeSettings:
     label_trust: float = 0.6
     rebox_below: float = 0.8
     unsearched_hypotheses: int = 0
-    retry_below: float = 0.0
+    retry_below: float = 0.8
     retry_templates: int = 80
     retry_hypotheses: int = 6
     retry_margin: float = 0.05
