@@ -23,7 +23,7 @@ cascade:
                          # the searched ones (e.g. 6; on found bracket boxes +24 / -10 poses, end to end mixed; the
                          # built-in parts unchanged under any id at 1.2x the time: off; docs/accuracy.md, sessions 22-23)
   retry_below: 0.8       # an answer scored below this is searched again with retry_hypotheses new hypotheses from
-                         # retry_templates matches, the better kept (0: never, about 0.75x the time; GT boxes ADD-S@0.1d
+                         # retry_templates matches, the better kept (0: never, about 0.7x the time; GT boxes ADD-S@0.1d
                          # +2.1 to +3.6 points; docs/accuracy.md, session 25)
   retry_templates: 80
   retry_hypotheses: 6

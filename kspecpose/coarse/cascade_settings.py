@@ -70,7 +70,7 @@ class CascadeSettings:
             means the right pose was never among the hypotheses: from GT boxes, in 44 of the L-bracket's 67 misses the
             true pose verifies better than the answer. Measured in docs/accuracy.md ("Session 25"): with 0.8 (the
             default since session 25), GT boxes, ADD-S@0.1d +3.6 points on the L-bracket and on a held-out split of it
-            and +2.1 on the built-in parts, at about 1.3x the time without it (0.98 s per object on the
+            and +2.1 on the built-in parts, at about 1.4x the time without it (0.95-1.01 s per object on the
             2-core CPU, at the 1.0 s target: the verification and the alignment were made faster first). 0 gives
             the time back.
         retry_templates, retry_hypotheses: the wider hypothesis set of ``retry_below``.
