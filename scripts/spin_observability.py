@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 BINS = ((0, 5), (5, 15), (15, 40), (40, 10**9))
 
@@ -58,6 +57,7 @@ def main() -> None:
     from kspecpose.coarse import TemplateCascade
     from kspecpose.coarse.hypotheses import spin_poses
     from kspecpose.data.bop import BopDataset, resolve_obj_ids
+    from kspecpose.edges import binary_dilation
     from kspecpose.evaluation.starts import match_to_instances, read_bop19_csv
     from kspecpose.geometry import bop_symmetry_step_deg, crop_and_resize, symmetry_transforms
     from kspecpose.metrics import mssd
@@ -102,7 +102,7 @@ def main() -> None:
             view = ver.view(sc.image[None], sc.K[None], box)
             S = int(ver.settings.crop_size)
             vis = crop_and_resize(sc.masks_visib[g][None, None].float(), view.crop_box, S)[0, 0] > 0.5
-            vis = (F.max_pool2d(vis[None, None].float(), 5, 1, 2)[0, 0] > 0.5).numpy()
+            vis = binary_dilation(vis[None, None], 2)[0, 0].numpy()
             allR, allt = torch.cat([R, Rs]), torch.cat([t, ts])
             rendered = torch.full((len(allR),), o)
             if other is not None:

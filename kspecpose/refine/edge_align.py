@@ -32,6 +32,7 @@ from kspecpose.edges import (
 )
 from kspecpose.geometry import crop_and_resize, crop_box_from_pose, crop_intrinsics
 from kspecpose.geometry.camera import check_intrinsics, project_points, transform_points
+from kspecpose.geometry.pose_update import _project_centre
 from kspecpose.refine.refiner import (
     LazyRenderer,
     RefinerResult,
@@ -382,8 +383,7 @@ class EdgeAlignRefiner:
         axes_cam = torch.einsum("bij,bj->bi", R0, axes)
         # apply_pose_delta's update with what does not change hoisted out of the steps (its checks, the projected
         # centre, the solve with K): the steps are small-tensor work, where each op's overhead is the cost.
-        uvw = torch.einsum("bij,bj->bi", K, t0)
-        centre, K_inv = uvw[:, :2] / uvw[:, 2:3], torch.linalg.inv(K)
+        centre, K_inv = _project_centre(t0, K), torch.linalg.inv(K)
 
         def pose(rot, xy, logz):
             r = rot - (rot * axes_cam).sum(-1, keepdim=True) * axes_cam
