@@ -73,3 +73,53 @@ def test_sparse_orientation_channels_equal_the_dense_comparison(n):
     diff = torch.remainder(theta - centres.view(1, n, 1, 1) + 0.5 * math.pi, math.pi) - 0.5 * math.pi
     dense = on & (diff.abs() <= step * (1.0 + 1e-4)) if n > 1 else on
     assert torch.equal(_orientation_channels(on, theta, n), dense)
+
+
+@pytest.mark.parametrize("rho", [1.5, 1.0, 0.0])
+@pytest.mark.parametrize("shape", [(3, 1, 37, 53), (1, 1, 12, 9)])
+def test_orientation_at_chosen_pixels_is_the_dense_one_there(rho, shape):
+    # Lines of random direction (and a few isolated pixels), up to the map's borders, where the replicate padding counts.
+    g = torch.Generator().manual_seed(int(10 * rho) + shape[-1])
+    e = (torch.rand(shape, generator=g) > 0.97).float()
+    for b in range(shape[0]):
+        a = torch.rand(4, generator=g) * torch.tensor([shape[-2], shape[-1], shape[-2], shape[-1]])
+        s = torch.linspace(0, 1, 200)
+        v = (a[0] + (a[2] - a[0]) * s).long().clamp(0, shape[-2] - 1)
+        u = (a[1] + (a[3] - a[1]) * s).long().clamp(0, shape[-1] - 1)
+        e[b, 0, v, u] = 1.0
+    where = e > 0.5
+    dense = edge_orientation(e, rho=rho)
+    at = edge_orientation(e, rho=rho, where=where)
+    # Angles modulo pi: compare the doubled angles, away from isotropic points (crossings), where any angle is right.
+    from kspecpose.edges.maps import _gaussian_blur, _sobel
+
+    gu, gv = _sobel(_gaussian_blur(e, 1.0))
+    J = torch.cat([gu * gu, gu * gv, gv * gv], 1)
+    J = _gaussian_blur(J, rho) if rho > 0 else J
+    trace = J[:, 0:1] + J[:, 2:3]  # (and no gradient at all: on a line's ridge when rho is 0)
+    coherent = (((J[:, 0:1] - J[:, 2:3]) ** 2 + 4 * J[:, 1:2] ** 2).sqrt() > 1e-3 * trace) & (trace > 1e-4)
+    sel = where & coherent
+    torch.testing.assert_close(torch.cos(2 * at[sel]), torch.cos(2 * dense[sel]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(torch.sin(2 * at[sel]), torch.sin(2 * dense[sel]), atol=1e-4, rtol=0)
+    assert not bool(at[~where].any())
+
+
+def test_the_shifted_sobel_is_kornias():
+    from kornia.filters import spatial_gradient
+
+    from kspecpose.edges.maps import _sobel
+
+    x = torch.rand(2, 1, 13, 17, generator=torch.Generator().manual_seed(3))
+    gu, gv = _sobel(x)
+    k = spatial_gradient(x, mode="sobel", order=1)
+    torch.testing.assert_close(gu, k[:, :, 0], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(gv, k[:, :, 1], atol=1e-6, rtol=1e-5)
+
+
+def test_orientation_where_must_be_a_bool_map_of_the_same_shape():
+    e = torch.zeros(1, 1, 8, 8)
+    with pytest.raises(Exception, match="where"):
+        edge_orientation(e, where=torch.zeros(1, 1, 8, 8))
+    with pytest.raises(Exception, match="where"):
+        edge_orientation(e, where=torch.zeros(1, 1, 4, 8, dtype=torch.bool))
+    assert not bool(edge_orientation(e, where=torch.zeros(1, 1, 8, 8, dtype=torch.bool)).any())

@@ -78,7 +78,7 @@ def duel_scores(
     st = verifier.settings
     r = verifier.renderer.render(verifier.models, obj_ids, R.float(), t.float(), view.K_crop[index].float(), edges=True)
     edges = (r.edges > 0.5) & view.valid[index]  # (N, 1, S, S)
-    theta = edge_orientation(edges.float())
+    theta = edge_orientation(edges.float(), where=edges)
     # Forward support of every rendered edge pixel, in its own orientation channel (the verifier's forward term).
     support = edge_weight(_read_oriented(view.dist, index, theta, edges[:, 0]), float(st.tolerance))[:, None] * edges  # (N, 1, S, S)
     # i's edge pixels within `separation` of any of j's edges (orientation-agnostic) are shared, the rest are i's own.

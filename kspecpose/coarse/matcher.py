@@ -417,7 +417,7 @@ class TemplateMatcher:
         ids = _as_id_list(obj_id, B)
         dev = edges.device
         edges = edges.float()
-        dist = oriented_distance_maps(edges, edge_orientation(edges), self.match_settings.n_orientations)
+        dist = oriented_distance_maps(edges, edge_orientation(edges, where=edges > 0.5), self.match_settings.n_orientations)
         box = box.to(dist)
         groups: dict[int, list[int]] = {}
         for b, i in enumerate(ids):

@@ -284,7 +284,7 @@ class PoseVerifier:
         # Canny fires on the step into the zero padding of a crop that leaves the image: drop those edges.
         inside = ~binary_dilation(~valid, 2)
         edges = edges * inside
-        theta = edge_orientation(edges)
+        theta = edge_orientation(edges, where=edges > 0.5)
         dist = oriented_distance_maps(edges, theta, st.n_orientations, offsets=subpixel_edge_offsets(crop, edges, st.canny_sigma))
         return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box)
 
@@ -316,7 +316,9 @@ class PoseVerifier:
         m_edges = r.edges > 0.5
         inner = r.mask.bool()
         contour = inner & binary_dilation(~inner, 1)
-        m_theta = edge_orientation(m_edges.float())
+        # The contour term reads the edges' orientation at the mask's outline, about half of which lies a pixel off
+        # the rendered lines, where the structure tensor of the lines still holds their direction.
+        m_theta = edge_orientation(m_edges.float(), where=m_edges | contour)
         valid = view.valid[index, 0]
         tol = float(st.tolerance)
         min_count = 4

@@ -209,7 +209,7 @@ class EdgeAlignRefiner:
             on = (edge_map > 0.5).float()
             # A tighter structure-tensor window than the templates' (rho 1.5): the fit needs orientations right
             # next to corners, where a wide window mixes the two edges.
-            return oriented_distance_maps(on, edge_orientation(on, rho=1.0), self.orientation_bins, empty_distance=S, offsets=offsets)
+            return oriented_distance_maps(on, edge_orientation(on, rho=1.0, where=on > 0.5), self.orientation_bins, empty_distance=S, offsets=offsets)
 
     def model_edge_points(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Points along a model's sharp edges and the edges' unit directions, both (P, 3), mm, model frame.
