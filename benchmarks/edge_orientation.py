@@ -16,14 +16,13 @@ import argparse
 import math
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import machine_info  # noqa: E402
+from machine import machine_info, wall_times  # noqa: E402
 
 from kspecpose.edges import binary_dilation, edge_orientation  # noqa: E402
 from kspecpose.data.scenes import random_rotation  # noqa: E402
@@ -32,13 +31,7 @@ from kspecpose.render import Renderer  # noqa: E402
 
 
 def _median_ms(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+    return 1e3 * statistics.median(wall_times(fn, torch.device("cpu"), warmup=1, iters=repeats))
 
 
 def main() -> None:

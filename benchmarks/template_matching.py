@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import machine_info  # noqa: E402
+from machine import machine_info, wall_times  # noqa: E402
 
 from kspecpose.coarse import (  # noqa: E402
     MatchSettings,
@@ -82,13 +82,7 @@ def tight_boxes(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def timed(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+    return statistics.median(wall_times(fn, torch.device("cpu"), warmup=1, iters=repeats)) * 1e3
 
 
 def bench_speed(repeats: int) -> None:

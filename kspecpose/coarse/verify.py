@@ -327,7 +327,6 @@ class PoseVerifier:
         w = edge_weight(_read_oriented(view.dist, index, m_theta, fwd_where), tol)
         forward = _masked_mean(w, fwd_where, min_count)
         sil_where = contour[:, 0] & valid
-        # The renderer's edge map holds the contour too, so its orientations serve both terms.
         silhouette = _masked_mean(edge_weight(_read_oriented(view.dist, index, m_theta, sil_where), tol), sil_where, min_count)
         # Backward: image edge pixels inside the grown silhouette explained by model edges of their orientation.
         g = int(st.grow)

@@ -29,12 +29,19 @@ def _kernel(sigma: float) -> int:
 _BANDED_MAX_SIDE = 512
 
 
+@functools.lru_cache(maxsize=16)
+def _taps(sigma: float, ksize: int) -> torch.Tensor:
+    # (ksize,) float64 kornia's normalised 1-D Gaussian.
+    r = ksize // 2
+    k = torch.exp(-(torch.arange(-r, r + 1, dtype=torch.float64) ** 2) / (2.0 * sigma**2))
+    return k / k.sum()
+
+
 @functools.lru_cache(maxsize=64)
 def _blur_matrix(n: int, sigma: float, ksize: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     # (n, n) banded matrix of kornia's 1-D Gaussian (window ksize), with replicate borders folded into the edge columns.
     r = ksize // 2
-    k = torch.exp(-(torch.arange(-r, r + 1, dtype=torch.float64) ** 2) / (2.0 * sigma**2))
-    k = k / k.sum()
+    k = _taps(sigma, ksize)
     rows = torch.arange(n).repeat_interleave(ksize)
     cols = (torch.arange(n)[:, None] + torch.arange(-r, r + 1)[None]).clamp(0, n - 1).reshape(-1)
     M = torch.zeros(n, n, dtype=torch.float64).index_put_((rows, cols), k.repeat(n), accumulate=True)
@@ -64,14 +71,6 @@ def _sobel(y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     sv = p[..., :-2, :] + 2.0 * p[..., 1:-1, :] + p[..., 2:, :]
     su = p[..., :, :-2] + 2.0 * p[..., :, 1:-1] + p[..., :, 2:]
     return (sv[..., 2:] - sv[..., :-2]) * 0.125, (su[..., 2:, :] - su[..., :-2, :]) * 0.125
-
-
-@functools.lru_cache(maxsize=16)
-def _taps(sigma: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    # (k,) kornia's 1-D Gaussian of window _kernel(sigma), as _blur_matrix's rows hold it.
-    r = _kernel(sigma) // 2
-    k = torch.exp(-(torch.arange(-r, r + 1, dtype=torch.float64) ** 2) / (2.0 * sigma**2))
-    return (k / k.sum()).to(dtype=dtype, device=device)
 
 
 def edge_orientation(
@@ -131,12 +130,13 @@ def edge_orientation(
     if rho > 0:
         # The blur along u over the whole map (one matrix product, as the dense blur's first half), then along v
         # only at the wanted pixels: a window of rows each, replicate borders as the blur's.
-        k = _taps(float(rho), x.dtype, x.device)
-        r = k.numel() // 2
-        J = J @ _blur_matrix(W, float(rho), k.numel(), x.dtype, x.device).T
+        ksize = _kernel(rho)
+        k = _taps(float(rho), ksize).to(dtype=x.dtype, device=x.device)
+        r = ksize // 2
+        J = J @ _blur_matrix(W, float(rho), ksize, x.dtype, x.device).T
         rows = (v[:, None] + torch.arange(-r, r + 1, device=x.device)).clamp(0, H - 1)  # (n, k)
         flat = (b[:, None] * H + rows) * W + u[:, None]
-        Jn = J.permute(0, 2, 3, 1).reshape(-1, 3).index_select(0, flat.reshape(-1)).reshape(-1, k.numel(), 3)
+        Jn = J.permute(0, 2, 3, 1).reshape(-1, 3).index_select(0, flat.reshape(-1)).reshape(-1, ksize, 3)
         Jn = torch.einsum("nkc,k->nc", Jn, k)
     else:
         Jn = J[b, :, v, u]
