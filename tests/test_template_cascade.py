@@ -99,6 +99,43 @@ def test_a_pose_outside_the_working_range_verifies_zero(parts):
     torch.testing.assert_close(got_out.forward, base.forward, atol=1e-5, rtol=0.0)
 
 
+def test_an_exact_box_disfavours_a_pose_that_falls_short_of_it(parts):
+    """A pose 8 % farther draws a smaller outline than the exact box: the box term lowers it, not the true pose."""
+    models, cascade = parts
+    model = next(m for m in models.values() if m.name == "housing")
+    R_gt = random_rotations(1, torch.Generator().manual_seed(5)).float()
+    img, box, t_gt = scene(model, R_gt)
+    R2, t2 = torch.cat([R_gt, R_gt]), torch.cat([t_gt, t_gt * 1.08])
+    args = (torch.zeros(2, dtype=torch.long), torch.full((2,), model.obj_id), R2, t2)
+    ver = PoseVerifier(models, dataclasses.replace(cascade.verifier.settings, box_tolerance=0.05, found_box_tolerance=0.0))
+    exact = ver(ver.view(img, K[None], box, exact=True), *args)
+    found = ver(ver.view(img, K[None], box), *args)
+    # The true outline fills its box: the term is 1 there, and a found box (no term) scores the same.
+    torch.testing.assert_close(exact.raw[0], found.raw[0], atol=1e-6, rtol=0.0)
+    assert float(exact.raw[1]) < 0.8 * float(found.raw[1])
+    assert float(exact.raw[0]) > float(exact.raw[1])
+
+
+def test_box_term_is_one_sided_and_finite():
+    from kspecpose.coarse.verify import box_term
+
+    m = torch.zeros(3, 40, 40, dtype=torch.bool)
+    m[0, 10:30, 10:30] = True  # fills the box
+    m[1, 14:26, 14:26] = True  # 4 px short on every side
+    box = torch.tensor([[9.5, 9.5, 29.5, 29.5]]).expand(3, 4)  # m[2] is empty
+    got = box_term(m, box, torch.full((3,), 0.1))
+    torch.testing.assert_close(got, torch.tensor([1.0, math.exp(-4 * 3 / 2.0), 1.0]), atol=1e-5, rtol=0.0)
+    # Larger than its box (occluded or truncated parts): no cost; tolerance 0: no term.
+    assert float(box_term(m[:1], torch.tensor([[14.0, 14.0, 26.0, 26.0]]), torch.tensor([0.1]))) == 1.0
+    assert float(box_term(m[1:2], box[:1], torch.tensor([0.0]))) == 1.0
+
+
+@pytest.mark.parametrize("bad", [{"box_tolerance": -0.1}, {"found_box_tolerance": -1.0}])
+def test_box_tolerances_are_checked(bad):
+    with pytest.raises(Exception, match="box_tolerance"):
+        VerifySettings(**bad)
+
+
 @pytest.mark.parametrize("bad", [(300.0,), (500.0, 200.0), (0.0, 100.0), (float("nan"), 100.0), ("near", "far")])
 def test_working_range_is_checked(bad):
     with pytest.raises(Exception, match="working_range"):

@@ -39,6 +39,9 @@ verify:
   weight_forward: 1.0    # model edges explained by image edges
   weight_backward: 1.0   # image edges inside the silhouette explained by the model
   weight_silhouette: 1.0
+  box_tolerance: 0.2     # an exact box (boxes=gt) reaching past a pose's silhouette by 20 % of its side costs raw x 1/e:
+                         # the box holds the outline a lit side hides from the edges (0: off; docs/accuracy.md, session 27)
+  found_box_tolerance: 0.0  # the same for a detector's boxes (0: off)
   calibration: [4.34, 0.456]  # score = sigmoid(a (raw - b)): scripts/calibrate_verifier.py on a generated calib split
   working_range: auto    # [z_min, z_max] mm: the depths at which your camera sees the parts; a pose outside verifies 0,
                          # and a detector's box answered outside it is tried as the other parts. auto (kspecpose

@@ -390,7 +390,7 @@ class TemplateCascade:
         B = box.shape[0]
         ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         KORNIA_CHECK(ids.numel() == B, f"TemplateCascade: {ids.numel()} ids for {B} boxes")
-        view = self.verifier.view(image, K, box)
+        view = self.verifier.view(image, K, box, exact=exact_boxes)
         owner, R, t = self._hypotheses(image, K, box, ids, view, exact_boxes, st, novel)
         first = torch.tensor([int((owner == b).nonzero()[0]) for b in range(B)])
         s = _Search(ids, view, owner, R, t, None, ["template"], [time.perf_counter() - clock], [R[first]], [t[first]],

@@ -13,7 +13,8 @@ refinement stages compare directly:
   edges yet have the wrong outline).
 
 ``raw = forward^wf * backward^wb * silhouette^ws / (wf + wb + ws)``-th root (a weighted geometric mean,
-in [0, 1]); ``score = sigmoid(a * (raw - b))`` (shifted and scaled to span [0, 1], :func:`calibrated`), a logistic map whose two numbers are fitted on
+in [0, 1]), times the **box term** where the box is exact (:func:`box_term`: how far the box reaches past the
+rendered silhouette; 1 for a pose whose outline fills its box); ``score = sigmoid(a * (raw - b))`` (shifted and scaled to span [0, 1], :func:`calibrated`), a logistic map whose two numbers are fitted on
 generated data with known poses (``scripts/calibrate_verifier.py``, a split apart from the test split) so that
 ``score`` estimates the probability that the pose is right up to the part's look-alike rotations (ADD-S within
 10 % of the diameter). It does not know the spin that a hidden set screw leaves open: docs/accuracy.md gives its
@@ -64,6 +65,13 @@ class VerifySettings:
         canny_low, canny_high, canny_sigma: kornia Canny settings of the image edges.
         calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``; the default was fitted by
             ``python scripts/calibrate_verifier.py DATA --split calib`` on 106 poses of a generated split (seed 2000).
+        box_tolerance: how far an exact box (ground truth, ``exact=True`` in :meth:`PoseVerifier.view`) may reach
+            past the hypothesis's rendered silhouette, as a fraction of the box's longer side: ``raw`` is multiplied
+            by ``exp(-reach / box_tolerance)``, ``reach`` summed over the four sides beyond a 1-px slack. The box holds
+            what the edges may not show (a lit side as bright as the background behind it): a pose farther away or
+            turned, that fits the edges it can see, falls short of it. One-sided, so occlusion and truncation (a
+            box smaller than the whole silhouette) cost nothing. 0: no box term.
+        found_box_tolerance: the same for boxes that are not exact (a detector's); 0: no box term.
         working_range: ``(z_min, z_max)`` in mm, the depths at which the camera can see the parts (the working
             distance of the cell), or ``None``. A pose whose depth lies outside verifies 0 (``raw`` and ``score``):
             the box of a small part far away is filled as well by a larger part farther still, and nothing in the
@@ -85,6 +93,8 @@ class VerifySettings:
     canny_high: float = 0.2
     canny_sigma: float = 1.0
     calibration: tuple[float, float] = (4.34, 0.456)
+    box_tolerance: float = 0.2
+    found_box_tolerance: float = 0.0
     working_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
@@ -93,6 +103,10 @@ class VerifySettings:
         KORNIA_CHECK(float(self.tolerance) > 0, f"VerifySettings.tolerance must be > 0, got {self.tolerance}")
         w = (self.weight_forward, self.weight_backward, self.weight_silhouette)
         KORNIA_CHECK(min(w) >= 0 and sum(w) > 0, f"VerifySettings: weights must be >= 0 and not all 0, got {w}")
+        KORNIA_CHECK(
+            float(self.box_tolerance) >= 0 and float(self.found_box_tolerance) >= 0,
+            f"VerifySettings.box_tolerance and found_box_tolerance must be >= 0 (0: off), got {self.box_tolerance}, {self.found_box_tolerance}",
+        )
         KORNIA_CHECK(len(self.calibration) == 2, f"VerifySettings.calibration must be (a, b), got {self.calibration}")
         if self.working_range is not None:
             r = tuple(self.working_range)
@@ -117,6 +131,8 @@ class VerifyView:
         dist: (B, O, S, S) oriented distance maps of the image edges, px.
         valid: (B, 1, S, S) bool, where the crop lies inside its source image.
         crop_box: (B, 4) the crops in the image.
+        box_crop: (B, 4) the boxes in crop pixels (continuous, pixel centres at integers).
+        box_tolerance: (B,) the box term's tolerance of each box (:class:`VerifySettings`), 0 where it has none.
     """
 
     K_crop: torch.Tensor
@@ -125,6 +141,8 @@ class VerifyView:
     dist: torch.Tensor
     valid: torch.Tensor
     crop_box: torch.Tensor
+    box_crop: torch.Tensor
+    box_tolerance: torch.Tensor
 
     def __len__(self) -> int:
         return int(self.K_crop.shape[0])
@@ -261,13 +279,15 @@ class PoseVerifier:
         S = int(self.settings.crop_size)
         self.renderer = LazyRenderer(S, S, render_backend, 1.0, 40.0, renderer)
 
-    def view(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor) -> VerifyView:
+    def view(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, exact: bool = False) -> VerifyView:
         """Image edges and their distance maps in the verification crop of each box.
 
         Args:
             image: (B, 3, H, W) RGB (or (B, 1, H, W) grey) in [0, 1], one per box.
             K: (B, 3, 3) intrinsics of the images.
             box: (B, 4) object boxes in image pixels.
+            exact: the boxes are the parts' exact visible boxes (ground truth): their box term uses
+                ``box_tolerance``, else ``found_box_tolerance``.
         """
         KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
         check_boxes(box)
@@ -286,7 +306,11 @@ class PoseVerifier:
         edges = edges * inside
         theta = edge_orientation(edges, where=edges > 0.5)
         dist = oriented_distance_maps(edges, theta, st.n_orientations, offsets=subpixel_edge_offsets(crop, edges, st.canny_sigma))
-        return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box)
+        side = (crop_box[:, 2:] - crop_box[:, :2]).repeat(1, 2)
+        box_crop = (box - crop_box[:, :2].repeat(1, 2)) / side * S - 0.5
+        tol = float(st.box_tolerance if exact else st.found_box_tolerance)
+        return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box, box_crop,
+                          torch.full((B,), tol, dtype=box.dtype, device=box.device))
 
     @torch.no_grad()
     def __call__(self, view: VerifyView, index: torch.Tensor, obj_ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> Verification:
@@ -344,9 +368,46 @@ class PoseVerifier:
         ok = finite
         if st.working_range is not None:
             ok = finite & (t[:, 2] >= st.working_range[0]) & (t[:, 2] <= st.working_range[1])
-        raw = torch.where(ok, log_raw.exp(), empty)
+        raw = torch.where(ok, log_raw.exp() * box_term(inner[:, 0], view.box_crop[index], view.box_tolerance[index]), empty)
         score = torch.where(ok, calibrated(raw, st.calibration), empty)
         return Verification(score, raw, forward * finite, backward * finite, silhouette * finite)
+
+
+def box_term(mask: torch.Tensor, box: torch.Tensor, tolerance: torch.Tensor, slack: float = 1.0) -> torch.Tensor:
+    """How well rendered silhouettes fill their boxes: ``exp(-reach / (tolerance * L))`` in (0, 1].
+
+    ``reach`` is the sum over the four sides of how far the box reaches past the silhouette's extent, beyond
+    ``slack`` px; ``L`` the box's longer side. A silhouette larger than its box costs nothing.
+
+    Args:
+        mask: (N, S, S) bool rendered silhouettes.
+        box: (N, 4) ``(x1, y1, x2, y2)`` in the mask's pixels (continuous, pixel centres at integers).
+        tolerance: (N,) fraction of ``L``; 0 gives 1 (no term).
+
+    Example:
+        >>> m = torch.zeros(1, 32, 32, dtype=torch.bool); m[0, 8:24, 8:20] = True   # extent [7.5, 23.5] x [7.5, 19.5]
+        >>> box = torch.tensor([[7.5, 7.5, 23.5, 23.5]])                              # 4 px wider on the right
+        >>> round(float(box_term(m, box, torch.tensor([0.1]))), 3)                   # exp(-(4 - 1) / (0.1 * 16))
+        0.153
+        >>> float(box_term(m, torch.tensor([[9.5, 9.5, 17.5, 19.5]]), torch.tensor([0.1])))
+        1.0
+    """
+    N, H, W = mask.shape
+    rows, cols = mask.any(2), mask.any(1)
+    iv = torch.arange(H, device=mask.device, dtype=box.dtype)
+    iu = torch.arange(W, device=mask.device, dtype=box.dtype)
+    big = float(max(H, W)) * 4.0
+    u0 = torch.where(cols, iu, big).amin(1) - 0.5
+    u1 = torch.where(cols, iu, -big).amax(1) + 0.5
+    v0 = torch.where(rows, iv, big).amin(1) - 0.5
+    v1 = torch.where(rows, iv, -big).amax(1) + 0.5
+    reach = torch.stack([u0 - box[:, 0], v0 - box[:, 1], box[:, 2] - u1, box[:, 3] - v1], 1)
+    reach = (reach - slack).clamp_min(0).sum(1)
+    L = (box[:, 2:] - box[:, :2]).amax(1).clamp_min(1.0)
+    on = tolerance > 0
+    out = torch.exp(-reach / (tolerance.clamp_min(1e-12) * L))
+    # An empty silhouette has no extent: its terms are 0 already, and the box term must not be NaN.
+    return torch.where(on & mask.flatten(1).any(1), out, torch.ones_like(out))
 
 
 def calibrated(raw: torch.Tensor, calibration: tuple[float, float]) -> torch.Tensor:
@@ -392,4 +453,4 @@ def calibrate(raw: torch.Tensor, correct: torch.Tensor, steps: int = 500) -> tup
     return float(a.detach()), float(b.detach())
 
 
-__all__ = ["PoseVerifier", "Verification", "VerifySettings", "VerifyView", "calibrate", "calibrated", "edge_weight", "keep_better"]
+__all__ = ["PoseVerifier", "Verification", "VerifySettings", "VerifyView", "box_term", "calibrate", "calibrated", "edge_weight", "keep_better"]
