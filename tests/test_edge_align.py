@@ -211,3 +211,33 @@ def test_the_alignments_rotation_is_kornias_axis_angle_and_differentiable_at_zer
     J_k = torch.autograd.functional.jacobian(lambda x: axis_angle_to_rotation_matrix(x)[0], zero)[:, :, 0, :]
     torch.testing.assert_close(J, J_k)
     assert bool(torch.isfinite(J).all())
+
+
+def test_an_exact_box_holds_the_depth_where_half_the_outline_is_hidden(housing):
+    """Edges only on the left half of the part (a lit side as bright as the background hides the rest): from a
+    start 6 % too far, the box of the true outline (``box_weight``) pulls the depth back, and a box the outline fills
+    costs nothing."""
+    R, t, _, _, ids, _ = _trials(housing, 2, 4, seed=4)
+    K = K_FULL.expand(4, 3, 3)
+    crop_box = crop_box_from_pose(t, K, housing[2].diameter, 1.5)
+    K_crop = crop_intrinsics(K, crop_box, 96)
+    out = Renderer(96, 96, backend="torch").render(housing, ids, R, t, K_crop)
+    box = torch.stack([torch.tensor([float(uu.min()) - 0.5, float(vv.min()) - 0.5, float(uu.max()) + 0.5, float(vv.max()) + 0.5])
+                       for vv, uu in (torch.nonzero(m[0], as_tuple=True) for m in out.mask)])
+    edges = out.edges.clone()
+    for i in range(4):
+        edges[i, :, :, int((box[i, 0] + box[i, 2]) / 2) :] = 0.0
+    t0 = t * 1.06
+    plain = EdgeAlignRefiner(housing, crop_size=96).refine_crop(torch.zeros(4, 3, 96, 96), K_crop, ids, R, t0, edge_map=edges)
+    boxed_ea = EdgeAlignRefiner(housing, crop_size=96, box_weight=0.3)
+    boxed = boxed_ea.refine_crop(torch.zeros(4, 3, 96, 96), K_crop, ids, R, t0, edge_map=edges, box=box)
+    dz_plain = (plain.t[:, 2] / t[:, 2] - 1).abs()
+    dz_boxed = (boxed.t[:, 2] / t[:, 2] - 1).abs()
+    # Measured: 3.2 % left by the edges alone, 0.6 % with the box.
+    assert float(dz_boxed.mean()) < 0.02 and float(dz_boxed.mean()) < 0.5 * float(dz_plain.mean()), (dz_plain, dz_boxed)
+    # At the true pose the outline fills the box: the box adds nothing to the cost.
+    no_box = EdgeAlignRefiner(housing, crop_size=96).refine_crop(torch.zeros(4, 3, 96, 96), K_crop, ids, R, t, edge_map=edges)
+    at_gt = boxed_ea.refine_crop(torch.zeros(4, 3, 96, 96), K_crop, ids, R, t, edge_map=edges, box=box)
+    torch.testing.assert_close(at_gt.cost[0], no_box.cost[0], atol=1e-5, rtol=0.0)
+    with pytest.raises(Exception, match="box_weight"):
+        EdgeAlignRefiner(housing, box_weight=-1.0)

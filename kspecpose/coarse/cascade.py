@@ -77,6 +77,7 @@ class _Search:
     t_iters: list[torch.Tensor]
     n_verified: torch.Tensor
     clock: float
+    exact: bool = False
 
     def best_scores(self) -> torch.Tensor:
         """(B,) calibrated score of each box's best hypothesis so far."""
@@ -90,7 +91,7 @@ class _Search:
         view = VerifyView(*(getattr(self.view, f.name)[boxes.to(self.view.edges.device)] for f in dataclasses.fields(VerifyView)))
         return _Search(self.ids[boxes], view, new[self.owner[rows]], self.R[rows], self.t[rows], self.ver.select(rows),
                        list(self.stages), list(self.stage_s), [r[boxes] for r in self.R_iters], [t[boxes] for t in self.t_iters],
-                       self.n_verified[boxes].clone(), self.clock)
+                       self.n_verified[boxes].clone(), self.clock, self.exact)
 
 
 class TemplateCascade:
@@ -132,6 +133,7 @@ class TemplateCascade:
         self.settings = settings or CascadeSettings()
         self.verifier = PoseVerifier(self.models, verify, render_backend=render_backend)
         st, kw = self.settings, dict(edge_align or {})
+        kw.setdefault("box_weight", float(st.align_box_weight))
         self.coarse = EdgeAlignRefiner(self.models, render_backend=render_backend, crop_size=int(st.coarse_crop),
                                        n_outer=int(st.coarse_outer), n_steps=int(st.coarse_steps), **kw)
         self.fine = [
@@ -287,7 +289,7 @@ class TemplateCascade:
 
     def _align(
         self, refiner: Any, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, ids: torch.Tensor,
-        R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, limit: bool = True,
+        R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, limit: bool = True, exact: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         # One crop around each box, its edge distance maps shared by all the box's hypotheses.
         st = self.settings
@@ -303,7 +305,11 @@ class TemplateCascade:
         dist = refiner.distance_maps(crop, valid=valid)
         K_crop = crop_intrinsics(K.to(cb), cb, S)
         o = owner[rows]
-        res = refiner.refine_crop(None, K_crop[o], ids[o], R[rows], t[rows], dist=dist[o])
+        box_crop = None
+        if exact and refiner.box_weight > 0:
+            side = (cb[:, 2:] - cb[:, :2]).repeat(1, 2)
+            box_crop = ((box.to(cb) - cb[:, :2].repeat(1, 2)) / side * S - 0.5)[o]
+        res = refiner.refine_crop(None, K_crop[o], ids[o], R[rows], t[rows], dist=dist[o], box=box_crop)
         R, t = R.clone(), t.clone()
         R[rows], t[rows] = res.R, res.t
         return R, t
@@ -394,8 +400,8 @@ class TemplateCascade:
         owner, R, t = self._hypotheses(image, K, box, ids, view, exact_boxes, st, novel)
         first = torch.tensor([int((owner == b).nonzero()[0]) for b in range(B)])
         s = _Search(ids, view, owner, R, t, None, ["template"], [time.perf_counter() - clock], [R[first]], [t[first]],
-                    torch.zeros(B, dtype=torch.long), time.perf_counter())
-        s.R, s.t = self._align(self.coarse, image, K, box, ids, R, t, owner, limit=False)
+                    torch.zeros(B, dtype=torch.long), time.perf_counter(), bool(exact_boxes))
+        s.R, s.t = self._align(self.coarse, image, K, box, ids, R, t, owner, limit=False, exact=bool(exact_boxes))
         s.ver = self._verify(s, s.R, s.t, owner)
         self._record(s, f"edge_align@{st.coarse_crop}", s.ver, s.R, s.t, owner)
         return s
@@ -418,7 +424,7 @@ class TemplateCascade:
         s.clock = time.perf_counter()
 
         def align(refiner: Any, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, limit: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-            return self._align(refiner, image, K, box, ids, R, t, owner, limit)
+            return self._align(refiner, image, K, box, ids, R, t, owner, limit, s.exact)
 
         owner, R, t, ver = s.owner, s.R, s.t, s.ver
         keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)

@@ -36,6 +36,8 @@ class CascadeSettings:
             image (the coarse crop always): the rising sizes stop at the image's own resolution.
         align_pad: the alignment crops are ``square_box(box, align_pad)``: one crop per box and stage, so the
             edge maps are computed once and shared by all the box's hypotheses.
+        align_box_weight: with exact boxes, EdgeAlign's cost per px by which the box reaches past the pose's outline
+            (``EdgeAlignRefiner(box_weight=...)``); 0: off.
         duel_top: at each choice (the hypotheses kept after a stage, and the answer), the best ``duel_top`` distinct
             hypotheses per box by verification are re-ranked by :func:`~kspecpose.coarse.duel.duel_scores`, on
             the edges where they differ (0, the default: by the verification alone; measured in docs/accuracy.md,
@@ -102,6 +104,7 @@ class CascadeSettings:
     fine_steps: int = 15
     align_pad: float = 1.5
     max_upsample: float = 2.5
+    align_box_weight: float = 0.0
     duel_top: int = 0
     fine_guard: bool = False
     identify_top: int = 2

@@ -115,6 +115,9 @@ class EdgeAlignRefiner:
         orientation_bins: directional chamfer matching: a model point is matched only to image
             edges of similar orientation (within about 1.5 bins of ``180 / orientation_bins`` degrees);
             1 turns it off. Dense edge maps (bolt holes, reflections) have far fewer false matches.
+        box_weight: with exact boxes (``refine_crop(box=...)``), px of cost per px by which a box side reaches past
+            the projected points beyond a 1-px slack: the box holds an outline that the image's edges may not show (a
+            lit side as bright as the background), which would otherwise let the fit shrink away from it. 0: off.
         subpixel: distances to the image edges' sub-pixel positions (:func:`~kspecpose.edges.subpixel_edge_offsets`)
             rather than to their pixel centres, so the depth is set by the edges to a fraction of a pixel.
 
@@ -159,6 +162,7 @@ class EdgeAlignRefiner:
         visibility_tol: float = 0.02,
         orientation_bins: int = 8,
         subpixel: bool = True,
+        box_weight: float = 0.0,
     ) -> None:
         KORNIA_CHECK(int(n_outer) >= 1 and int(n_steps) >= 0, "EdgeAlignRefiner: n_outer must be >= 1 and n_steps >= 0")
         KORNIA_CHECK(len(truncate) == 2 and min(truncate) > 0, f"EdgeAlignRefiner: truncate must be two fractions > 0, got {truncate}")
@@ -178,6 +182,8 @@ class EdgeAlignRefiner:
         KORNIA_CHECK(int(orientation_bins) >= 1, f"EdgeAlignRefiner: orientation_bins must be >= 1, got {orientation_bins}")
         self.orientation_bins = int(orientation_bins)
         self.subpixel = bool(subpixel)
+        KORNIA_CHECK(float(box_weight) >= 0, f"EdgeAlignRefiner: box_weight must be >= 0, got {box_weight}")
+        self.box_weight = float(box_weight)
         self.renderer = LazyRenderer(self.crop_size, self.crop_size, render_backend, 1.0, self.sharp_angle_deg, renderer)
         self._edge_points: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -307,11 +313,20 @@ class EdgeAlignRefiner:
         return pts, w / w.sum(1, keepdim=True).clamp_min(1e-12), bins
 
     @staticmethod
-    def _cost(dist, pts, w, bins, R, t, K, cap: float) -> torch.Tensor:
+    def _cost(dist, pts, w, bins, R, t, K, cap: float, box: torch.Tensor | None = None, box_weight: float = 0.0) -> torch.Tensor:
         # pts (B, 3, M), coordinate-major: R @ pts is several times faster on a CPU than (B, M, 3) @ R^T.
         uv = project_points(torch.baddbmm(t[:, :, None], R, pts).transpose(1, 2), K)
         d = sample_binned(dist, uv, bins, outside=cap).clamp(max=cap)
-        return (w * d).sum(dim=1)
+        cost = (w * d).sum(dim=1)
+        if box is None or box_weight <= 0:
+            return cost
+        # The points' extent against the box: silhouette points lie on the outline, so their extremes are its extent.
+        on = (w > 0)[..., None]
+        lo = torch.where(on, uv, torch.full_like(uv, float("inf"))).amin(1)
+        hi = torch.where(on, uv, torch.full_like(uv, float("-inf"))).amax(1)
+        reach = torch.cat([lo - box[:, :2], box[:, 2:] - hi], dim=1)
+        reach = torch.where(torch.isfinite(reach), reach, torch.zeros_like(reach))
+        return cost + box_weight * (reach - 1.0).clamp_min(0).sum(1)
 
     # ------------------------------------------------------------------ refine
     def refine_crop(
@@ -324,6 +339,7 @@ class EdgeAlignRefiner:
         edge_map: torch.Tensor | None = None,
         valid: torch.Tensor | None = None,
         dist: torch.Tensor | None = None,
+        box: torch.Tensor | None = None,
     ) -> RefinerResult:
         """Refine poses on crops (e.g. the refine data's crops, or the learned refiner's last crop).
 
@@ -337,6 +353,8 @@ class EdgeAlignRefiner:
                 rest (the border of zero padding) are dropped. ``None``: all of the crop.
             dist: (B, O, S, S) :meth:`distance_maps` computed already (e.g. one per box, shared by several
                 hypotheses through ``expand``); then ``crop``, ``edge_map`` and ``valid`` are not read.
+            box: (B, 4) the parts' exact visible boxes in crop pixels (continuous, pixel centres at integers), for
+                ``box_weight``; ``None``: no box cost.
 
         Returns:
             :class:`RefinerResult` with one entry per outer iteration and ``cost`` (N + 1, B),
@@ -353,6 +371,10 @@ class EdgeAlignRefiner:
         R, t, K = R.detach().float(), t.detach().float(), K_crop.detach().float()
         axes = self._symmetry_axes(ids, t)
         cap_end = self.truncate[1] * S
+        if box is not None:
+            KORNIA_CHECK_SHAPE(box, ["B", "4"])
+            box = box.detach().float()
+        bw = self.box_weight if box is not None else 0.0
         Rs, ts, costs = [R], [t], []
         with torch.enable_grad():
             for k in range(self.n_outer):
@@ -360,20 +382,20 @@ class EdgeAlignRefiner:
                 cap = (self.truncate[0] + (self.truncate[1] - self.truncate[0]) * frac) * S
                 with torch.no_grad():
                     pts, w, bins = self._points(ids, R, t, K)
-                    costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end))
-                R, t = self._descend(dist, pts, w, bins, R, t, K, axes, cap, S)
+                    costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, box, bw))
+                R, t = self._descend(dist, pts, w, bins, R, t, K, axes, cap, S, box, bw)
                 Rs.append(R)
                 ts.append(t)
         with torch.no_grad():
             pts, w, bins = self._points(ids, R, t, K)
-            costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end))
+            costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, box, bw))
         cost = torch.stack(costs)
         R_iters, t_iters = torch.stack(Rs), torch.stack(ts)
         best = cost.argmin(dim=0)
         b = torch.arange(B, device=R.device)
         return RefinerResult(R=R_iters[best, b], t=t_iters[best, b], R_iters=R_iters, t_iters=t_iters, cost=cost)
 
-    def _descend(self, dist, pts, w, bins, R0, t0, K, axes, cap: float, S: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def _descend(self, dist, pts, w, bins, R0, t0, K, axes, cap: float, S: float, box=None, box_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         B = R0.shape[0]
         rot = torch.zeros(B, 3, device=R0.device, requires_grad=True)
         xy = torch.zeros(B, 2, device=R0.device, requires_grad=True)
@@ -395,7 +417,7 @@ class EdgeAlignRefiner:
             # Cosine decay: large steps find the basin, small ones settle without Adam's jitter.
             scale = 0.5 * (1.0 + math.cos(math.pi * i / max(1, self.n_steps)))
             R, t = pose(rot, xy, logz)
-            grads = torch.autograd.grad(self._cost(dist, pts, w, bins, R, t, K, cap).sum(), [p for p, _ in groups])
+            grads = torch.autograd.grad(self._cost(dist, pts, w, bins, R, t, K, cap, box, box_weight).sum(), [p for p, _ in groups])
             with torch.no_grad():
                 for (p, lr), (m, v), g in zip(groups, moments, grads):
                     _adam_update(p, g, m, v, lr * scale, i + 1)
