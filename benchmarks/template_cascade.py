@@ -33,6 +33,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="3 images")
     ap.add_argument("--cascade", nargs="*", default=[], metavar="KEY=VALUE",
                     help="CascadeSettings fields as YAML values, e.g. turn_orders=[] n_hypotheses=8")
+    ap.add_argument("--verify", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="VerifySettings fields as YAML values, e.g. box_tolerance=0")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -50,7 +52,7 @@ def main() -> None:
         generate_dataset(root, num_scenes=3, images_per_scene=4, split=args.split, seed=1000, progress=False)
     ds = BopDataset(root, args.split)
     models = ds.models
-    print(machine_info("cpu"), f"threads {torch.get_num_threads()}", " ".join(args.cascade))
+    print(machine_info("cpu"), f"threads {torch.get_num_threads()}", " ".join(args.cascade + args.verify))
     with tempfile.TemporaryDirectory() as cache:
         matcher = TemplateMatcher(models, cache_dir=cache)
         print("| part | cold template build, s |\n|---|---|")
@@ -61,7 +63,8 @@ def main() -> None:
         import yaml
 
         settings = {k: yaml.safe_load(v) for k, _, v in (c.partition("=") for c in args.cascade)}
-        cascade = TemplateCascade(models, matcher, settings=settings)
+        verify = {k: yaml.safe_load(v) for k, _, v in (c.partition("=") for c in args.verify)}
+        cascade = TemplateCascade(models, matcher, settings=settings, verify=verify)
         for oid in sorted(models):  # the near-symmetry axes are found once per part, outside the timing
             cascade.near_axis(oid)
         n_img = 3 if args.quick else args.images

@@ -104,7 +104,7 @@ class CascadeSettings:
     fine_steps: int = 15
     align_pad: float = 1.5
     max_upsample: float = 2.5
-    align_box_weight: float = 0.0
+    align_box_weight: float = 0.3
     duel_top: int = 0
     fine_guard: bool = False
     identify_top: int = 2
