@@ -233,7 +233,7 @@ def test_an_exact_box_holds_the_depth_where_half_the_outline_is_hidden(housing):
     boxed = boxed_ea.refine_crop(torch.zeros(4, 3, 96, 96), K_crop, ids, R, t0, edge_map=edges, box=box)
     dz_plain = (plain.t[:, 2] / t[:, 2] - 1).abs()
     dz_boxed = (boxed.t[:, 2] / t[:, 2] - 1).abs()
-    # Measured: 3.2 % left by the edges alone, 0.6 % with the box.
+    # Measured: 3.2 % left by the edges alone, 0.4 % with the box.
     assert float(dz_boxed.mean()) < 0.02 and float(dz_boxed.mean()) < 0.5 * float(dz_plain.mean()), (dz_plain, dz_boxed)
     # At the true pose the outline fills the box: the box adds nothing to the cost.
     no_box = EdgeAlignRefiner(housing, crop_size=96).refine_crop(torch.zeros(4, 3, 96, 96), K_crop, ids, R, t, edge_map=edges)

@@ -313,19 +313,31 @@ class EdgeAlignRefiner:
         return pts, w / w.sum(1, keepdim=True).clamp_min(1e-12), bins
 
     @staticmethod
-    def _cost(dist, pts, w, bins, R, t, K, cap: float, box: torch.Tensor | None = None, box_weight: float = 0.0) -> torch.Tensor:
+    def _with_extremes(pts, w, bins, R, t, K, box_weight: float):
+        # The box cost reads the outline's extent at four points: the leftmost, topmost, rightmost and bottommost of
+        # the pose's points, chosen at each re-render and appended (weight 0 in the chamfer). Taking the extremes of
+        # all points at every descent step instead made EdgeAlign a fifth slower.
+        uv = project_points(torch.baddbmm(t[:, :, None], R, pts).transpose(1, 2), K)
+        on = (w > 0)[..., None]
+        lo = torch.where(on, uv, torch.full_like(uv, float("inf"))).argmin(1)
+        hi = torch.where(on, uv, torch.full_like(uv, float("-inf"))).argmax(1)
+        idx = torch.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]], 1)  # (B, 4)
+        ext = torch.gather(pts, 2, idx[:, None, :].expand(-1, 3, -1))
+        bw = box_weight * on[..., 0].any(1).to(t.dtype)  # no points, no extent
+        return (torch.cat([pts, ext], 2), torch.cat([w, torch.zeros_like(w[:, :4])], 1),
+                torch.cat([bins, torch.zeros_like(bins[:, :4])], 1), bw)
+
+    @staticmethod
+    def _cost(dist, pts, w, bins, R, t, K, cap: float, box: torch.Tensor | None = None, box_weight: torch.Tensor | None = None) -> torch.Tensor:
         # pts (B, 3, M), coordinate-major: R @ pts is several times faster on a CPU than (B, M, 3) @ R^T.
         uv = project_points(torch.baddbmm(t[:, :, None], R, pts).transpose(1, 2), K)
         d = sample_binned(dist, uv, bins, outside=cap).clamp(max=cap)
         cost = (w * d).sum(dim=1)
-        if box is None or box_weight <= 0:
+        if box is None or box_weight is None:
             return cost
-        # The points' extent against the box: silhouette points lie on the outline, so their extremes are its extent.
-        on = (w > 0)[..., None]
-        lo = torch.where(on, uv, torch.full_like(uv, float("inf"))).amin(1)
-        hi = torch.where(on, uv, torch.full_like(uv, float("-inf"))).amax(1)
-        reach = torch.cat([lo - box[:, :2], box[:, 2:] - hi], dim=1)
-        reach = torch.where(torch.isfinite(reach), reach, torch.zeros_like(reach))
+        # The last four points are the outline's extremes (_with_extremes): how far the box reaches past them.
+        e = uv[:, -4:]
+        reach = torch.stack([e[:, 0, 0] - box[:, 0], e[:, 1, 1] - box[:, 1], box[:, 2] - e[:, 2, 0], box[:, 3] - e[:, 3, 1]], 1)
         return cost + box_weight * (reach - 1.0).clamp_min(0).sum(1)
 
     # ------------------------------------------------------------------ refine
@@ -374,7 +386,8 @@ class EdgeAlignRefiner:
         if box is not None:
             KORNIA_CHECK_SHAPE(box, ["B", "4"])
             box = box.detach().float()
-        bw = self.box_weight if box is not None else 0.0
+        use_box = box is not None and self.box_weight > 0
+        bw = None
         Rs, ts, costs = [R], [t], []
         with torch.enable_grad():
             for k in range(self.n_outer):
@@ -382,12 +395,16 @@ class EdgeAlignRefiner:
                 cap = (self.truncate[0] + (self.truncate[1] - self.truncate[0]) * frac) * S
                 with torch.no_grad():
                     pts, w, bins = self._points(ids, R, t, K)
+                    if use_box:
+                        pts, w, bins, bw = self._with_extremes(pts, w, bins, R, t, K, self.box_weight)
                     costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, box, bw))
                 R, t = self._descend(dist, pts, w, bins, R, t, K, axes, cap, S, box, bw)
                 Rs.append(R)
                 ts.append(t)
         with torch.no_grad():
             pts, w, bins = self._points(ids, R, t, K)
+            if use_box:
+                pts, w, bins, bw = self._with_extremes(pts, w, bins, R, t, K, self.box_weight)
             costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, box, bw))
         cost = torch.stack(costs)
         R_iters, t_iters = torch.stack(Rs), torch.stack(ts)
@@ -395,7 +412,7 @@ class EdgeAlignRefiner:
         b = torch.arange(B, device=R.device)
         return RefinerResult(R=R_iters[best, b], t=t_iters[best, b], R_iters=R_iters, t_iters=t_iters, cost=cost)
 
-    def _descend(self, dist, pts, w, bins, R0, t0, K, axes, cap: float, S: float, box=None, box_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    def _descend(self, dist, pts, w, bins, R0, t0, K, axes, cap: float, S: float, box=None, box_weight=None) -> tuple[torch.Tensor, torch.Tensor]:
         B = R0.shape[0]
         rot = torch.zeros(B, 3, device=R0.device, requires_grad=True)
         xy = torch.zeros(B, 2, device=R0.device, requires_grad=True)
