@@ -43,6 +43,10 @@ from kspecpose.refine.refiner import (
 )
 
 
+# (u, v) of the leftmost, topmost, rightmost and bottommost points, flattened: u0, v1, u2, v3.
+_EXTREME_COORDS = torch.tensor([0, 3, 4, 7])
+
+
 def _pixel_lookup(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     # Nearest-pixel read of a (B, 1, H, W) map at (B, P, 2); indices clamped (callers mask out-of-view points).
     H, W = img.shape[-2:]
@@ -328,17 +332,28 @@ class EdgeAlignRefiner:
                 torch.cat([bins, torch.zeros_like(bins[:, :4])], 1), bw)
 
     @staticmethod
-    def _cost(dist, pts, w, bins, R, t, K, cap: float, box: torch.Tensor | None = None, box_weight: torch.Tensor | None = None) -> torch.Tensor:
+    def _cost(dist, pts, w, bins, R, t, K, cap: float, box: tuple[torch.Tensor, torch.Tensor] | None = None,
+              box_weight: torch.Tensor | None = None) -> torch.Tensor:
         # pts (B, 3, M), coordinate-major: R @ pts is several times faster on a CPU than (B, M, 3) @ R^T.
         uv = project_points(torch.baddbmm(t[:, :, None], R, pts).transpose(1, 2), K)
         d = sample_binned(dist, uv, bins, outside=cap).clamp(max=cap)
         cost = (w * d).sum(dim=1)
         if box is None or box_weight is None:
             return cost
-        # The last four points are the outline's extremes (_with_extremes): how far the box reaches past them.
-        e = uv[:, -4:]
-        reach = torch.stack([e[:, 0, 0] - box[:, 0], e[:, 1, 1] - box[:, 1], box[:, 2] - e[:, 2, 0], box[:, 3] - e[:, 3, 1]], 1)
-        return cost + box_weight * (reach - 1.0).clamp_min(0).sum(1)
+        # The last four points are the outline's extremes (_with_extremes); box = (sign, offset) of _box_terms, so
+        # that sign * (u0, v1, u2, v3) + offset is box_weight x (how far the box reaches past them - 1 px). The
+        # descent is small-tensor work: few ops per step is what keeps it cheap.
+        sign, offset = box
+        e = uv[:, -4:].reshape(-1, 8)[:, _EXTREME_COORDS]
+        return cost + torch.addcmul(offset, e, sign).clamp_min(0).sum(1)
+
+    @staticmethod
+    def _box_terms(box: torch.Tensor, box_weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # reach = (u0 - x1, v1 - y1, x2 - u2, y2 - v3); box_weight x (reach - 1) = sign * coords + offset.
+        w = box_weight[:, None]
+        sign = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=box.dtype, device=box.device) * w
+        offset = (torch.cat([-box[:, :2], box[:, 2:]], 1) - 1.0) * w
+        return sign, offset
 
     # ------------------------------------------------------------------ refine
     def refine_crop(
@@ -395,17 +410,21 @@ class EdgeAlignRefiner:
                 cap = (self.truncate[0] + (self.truncate[1] - self.truncate[0]) * frac) * S
                 with torch.no_grad():
                     pts, w, bins = self._points(ids, R, t, K)
+                    terms = None
                     if use_box:
                         pts, w, bins, bw = self._with_extremes(pts, w, bins, R, t, K, self.box_weight)
-                    costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, box, bw))
-                R, t = self._descend(dist, pts, w, bins, R, t, K, axes, cap, S, box, bw)
+                        terms = self._box_terms(box, bw)
+                    costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, terms, bw))
+                R, t = self._descend(dist, pts, w, bins, R, t, K, axes, cap, S, terms, bw)
                 Rs.append(R)
                 ts.append(t)
         with torch.no_grad():
             pts, w, bins = self._points(ids, R, t, K)
+            terms = None
             if use_box:
                 pts, w, bins, bw = self._with_extremes(pts, w, bins, R, t, K, self.box_weight)
-            costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, box, bw))
+                terms = self._box_terms(box, bw)
+            costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, terms, bw))
         cost = torch.stack(costs)
         R_iters, t_iters = torch.stack(Rs), torch.stack(ts)
         best = cost.argmin(dim=0)
