@@ -15,7 +15,7 @@ cascade:
   coarse_crop: 96        # first EdgeAlign crop, px
   crop_sizes: [160, 256] # fine EdgeAlign crops, rising
   align_box_weight: 0.3  # exact boxes (boxes=gt): EdgeAlign's cost per px by which the box reaches past the pose's outline
-                         # (0: off; with box_tolerance 0.2, GT boxes ADD-S@0.1d +2.9 to +9.9 points; docs/accuracy.md, session 27)
+                         # (0: off; with box_tolerance 0.2, GT boxes ADD-S@0.1d +2.7 to +9.5 points; docs/accuracy.md, session 27)
   fine_guard: false      # true: a fine alignment that does not verify better than its start is undone (no gain measured)
   duel_top: 0            # e.g. 6: each choice re-ranks the best few hypotheses on the edges where they differ (no gain measured)
   identify_top: 2        # PoseEstimator.identify: objects per box given the whole cascade after a coarse screen (0: all)
