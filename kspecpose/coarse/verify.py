@@ -66,8 +66,9 @@ class VerifySettings:
         calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``; the default was fitted by
             ``python scripts/calibrate_verifier.py DATA --split calib`` on 106 poses of a generated split (seed 2000).
         box_tolerance: how far an exact box (ground truth, ``exact=True`` in :meth:`PoseVerifier.view`) may reach
-            past the hypothesis's rendered silhouette, as a fraction of the box's longer side: ``raw`` is multiplied
-            by ``exp(-reach / box_tolerance)``, ``reach`` summed over the four sides beyond a 1-px slack. The box holds
+            past the hypothesis's rendered silhouette, as a fraction of the box's longer side ``L``: ``raw`` is
+            multiplied by ``exp(-reach / (box_tolerance * L))``, ``reach`` in px summed over the four sides beyond a
+            1-px slack (:func:`box_term`). The box holds
             what the edges may not show (a lit side as bright as the background behind it): a pose farther away or
             turned, that fits the edges it can see, falls short of it. One-sided, so occlusion and truncation (a
             box smaller than the whole silhouette) cost nothing. 0: no box term.
