@@ -132,3 +132,22 @@ def test_refine_crop_box_takes_in_the_observed_box():
         refine_crop_box(t, Kb, 30.0, 1.5, observed=far[:1])
     with pytest.raises(Exception, match="x2 > x1"):
         refine_crop_box(t, Kb, 30.0, 1.5, observed=far[:, [2, 3, 0, 1]])
+
+
+def test_box_in_crop_maps_like_the_crop_intrinsics():
+    """Box corners land where K_crop sends the same source points, and a box hugging source pixels hugs the crop's."""
+    from kspecpose.geometry import box_in_crop
+
+    K = torch.tensor([[[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]]).expand(2, 3, 3)
+    crop = torch.tensor([[250.0, 180.0, 390.0, 300.0], [10.0, 20.0, 74.0, 84.0]])
+    box = torch.tensor([[270.5, 190.0, 360.0, 290.5], [12.0, 30.0, 60.0, 80.0]])
+    K_crop = crop_intrinsics(K, crop, (60, 70))
+    got = box_in_crop(box, crop, (60, 70))
+    # Through the intrinsics: a source pixel coordinate u -> K_crop K^-1 (u, v, 1).
+    A = K_crop @ torch.linalg.inv(K)
+    for corner in ((0, 1), (2, 3)):
+        uv1 = torch.cat([box[:, corner], torch.ones(2, 1)], 1)
+        want = torch.einsum("bij,bj->bi", A, uv1)[:, :2]
+        torch.testing.assert_close(got[:, corner], want, atol=1e-4, rtol=0.0)
+    # The crop box itself spans the whole crop, pixel edges at -0.5 and side - 0.5.
+    torch.testing.assert_close(box_in_crop(crop, crop, (60, 70)), torch.tensor([[-0.5, -0.5, 69.5, 59.5]] * 2), atol=1e-5, rtol=0.0)

@@ -32,7 +32,7 @@ from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
 from kspecpose.coarse.cascade_settings import CascadeSettings
 from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, keep_better
-from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box
+from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, square_box
 
 
 @dataclass
@@ -305,10 +305,7 @@ class TemplateCascade:
         dist = refiner.distance_maps(crop, valid=valid)
         K_crop = crop_intrinsics(K.to(cb), cb, S)
         o = owner[rows]
-        box_crop = None
-        if exact and refiner.box_weight > 0:
-            side = (cb[:, 2:] - cb[:, :2]).repeat(1, 2)
-            box_crop = ((box.to(cb) - cb[:, :2].repeat(1, 2)) / side * S - 0.5)[o]
+        box_crop = box_in_crop(box.to(cb), cb, S)[o] if exact else None
         res = refiner.refine_crop(None, K_crop[o], ids[o], R[rows], t[rows], dist=dist[o], box=box_crop)
         R, t = R.clone(), t.clone()
         R[rows], t[rows] = res.R, res.t

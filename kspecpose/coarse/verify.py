@@ -43,7 +43,7 @@ from kspecpose.edges import (
     oriented_distance_maps,
     subpixel_edge_offsets,
 )
-from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box
+from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, square_box
 from kspecpose.geometry.camera import check_intrinsics
 from kspecpose.geometry.crops import check_boxes
 
@@ -307,8 +307,7 @@ class PoseVerifier:
         edges = edges * inside
         theta = edge_orientation(edges, where=edges > 0.5)
         dist = oriented_distance_maps(edges, theta, st.n_orientations, offsets=subpixel_edge_offsets(crop, edges, st.canny_sigma))
-        side = (crop_box[:, 2:] - crop_box[:, :2]).repeat(1, 2)
-        box_crop = (box - crop_box[:, :2].repeat(1, 2)) / side * S - 0.5
+        box_crop = box_in_crop(box, crop_box, S)
         tol = float(st.box_tolerance if exact else st.found_box_tolerance)
         return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box, box_crop,
                           torch.full((B,), tol, dtype=box.dtype, device=box.device))

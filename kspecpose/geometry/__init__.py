@@ -20,6 +20,7 @@ from kspecpose.geometry.camera import project_points, transform_points
 from kspecpose.geometry.crops import (
     CROP_BOXES,
     bop_bbox_to_box,
+    box_in_crop,
     box_to_bop_bbox,
     crop_and_resize,
     crop_box_from_pose,
@@ -43,6 +44,7 @@ __all__ = [
     "apply_pose_delta",
     "bop_bbox_to_box",
     "bop_symmetry_step_deg",
+    "box_in_crop",
     "box_to_bop_bbox",
     "canonical_pose",
     "crop_and_resize",

@@ -217,6 +217,33 @@ def crop_intrinsics(K: torch.Tensor, box: torch.Tensor, size: int | tuple[int, i
     return A @ K
 
 
+def box_in_crop(box: torch.Tensor, crop_box: torch.Tensor, size: int | tuple[int, int] = 240) -> torch.Tensor:
+    """A box in the pixels of the crop that :func:`crop_and_resize` makes from ``crop_box``.
+
+    Convention:
+        The same map as :func:`crop_intrinsics`: ``u_crop = (u - x1) / s - 0.5``, pixel centres at integers in
+        both images, so a box hugging source pixels hugs the crop's.
+
+    Args:
+        box: (B, 4) ``(x1, y1, x2, y2)`` in source pixels.
+        crop_box: (B, 4) the crops in the source.
+        size: crop side ``S`` or ``(H, W)``.
+
+    Returns:
+        (B, 4) the boxes in crop pixels.
+
+    Example:
+        >>> box_in_crop(torch.tensor([[280., 200., 360., 280.]]), torch.tensor([[270., 190., 370., 290.]]), 200)
+        tensor([[ 19.5000,  19.5000, 179.5000, 179.5000]])
+    """
+    check_boxes(box)
+    check_boxes(crop_box, "crop_box")
+    h, w = _size_hw(size)
+    side = (crop_box[:, 2:] - crop_box[:, :2]).repeat(1, 2)
+    out_side = torch.tensor([w, h, w, h], dtype=box.dtype, device=box.device)
+    return (box - crop_box[:, :2].repeat(1, 2)) / side * out_side - 0.5
+
+
 def crop_and_resize(
     image: torch.Tensor,
     box: torch.Tensor,

@@ -317,43 +317,37 @@ class EdgeAlignRefiner:
         return pts, w / w.sum(1, keepdim=True).clamp_min(1e-12), bins
 
     @staticmethod
-    def _with_extremes(pts, w, bins, R, t, K, box_weight: float):
+    def _with_box_extremes(pts, w, bins, R, t, K, box: torch.Tensor, box_weight: float):
         # The box cost reads the outline's extent at four points: the leftmost, topmost, rightmost and bottommost of
         # the pose's points, chosen at each re-render and appended (weight 0 in the chamfer). Taking the extremes of
-        # all points at every descent step instead made EdgeAlign a fifth slower.
+        # all points at every descent step instead made EdgeAlign a fifth slower. Returns the extended points and
+        # the box terms (sign, offset) of _cost: sign * (u0, v1, u2, v3) + offset is box_weight x (reach - 1 px),
+        # reach = (u0 - x1, v1 - y1, x2 - u2, y2 - v3).
         uv = project_points(torch.baddbmm(t[:, :, None], R, pts).transpose(1, 2), K)
         on = (w > 0)[..., None]
         lo = torch.where(on, uv, torch.full_like(uv, float("inf"))).argmin(1)
         hi = torch.where(on, uv, torch.full_like(uv, float("-inf"))).argmax(1)
         idx = torch.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]], 1)  # (B, 4)
         ext = torch.gather(pts, 2, idx[:, None, :].expand(-1, 3, -1))
-        bw = box_weight * on[..., 0].any(1).to(t.dtype)  # no points, no extent
+        bw = (box_weight * on[..., 0].any(1).to(t.dtype))[:, None]  # no points, no extent
+        sign = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=box.dtype, device=box.device) * bw
+        offset = (torch.cat([-box[:, :2], box[:, 2:]], 1) - 1.0) * bw
         return (torch.cat([pts, ext], 2), torch.cat([w, torch.zeros_like(w[:, :4])], 1),
-                torch.cat([bins, torch.zeros_like(bins[:, :4])], 1), bw)
+                torch.cat([bins, torch.zeros_like(bins[:, :4])], 1), (sign, offset))
 
     @staticmethod
-    def _cost(dist, pts, w, bins, R, t, K, cap: float, box: tuple[torch.Tensor, torch.Tensor] | None = None,
-              box_weight: torch.Tensor | None = None) -> torch.Tensor:
+    def _cost(dist, pts, w, bins, R, t, K, cap: float, box_terms: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         # pts (B, 3, M), coordinate-major: R @ pts is several times faster on a CPU than (B, M, 3) @ R^T.
         uv = project_points(torch.baddbmm(t[:, :, None], R, pts).transpose(1, 2), K)
         d = sample_binned(dist, uv, bins, outside=cap).clamp(max=cap)
         cost = (w * d).sum(dim=1)
-        if box is None or box_weight is None:
+        if box_terms is None:
             return cost
-        # The last four points are the outline's extremes (_with_extremes); box = (sign, offset) of _box_terms, so
-        # that sign * (u0, v1, u2, v3) + offset is box_weight x (how far the box reaches past them - 1 px). The
-        # descent is small-tensor work: few ops per step is what keeps it cheap.
-        sign, offset = box
+        # The last four points are the outline's extremes (_with_box_extremes). The descent is small-tensor work:
+        # few ops per step is what keeps it cheap.
+        sign, offset = box_terms
         e = uv[:, -4:].reshape(-1, 8)[:, _EXTREME_COORDS]
         return cost + torch.addcmul(offset, e, sign).clamp_min(0).sum(1)
-
-    @staticmethod
-    def _box_terms(box: torch.Tensor, box_weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        # reach = (u0 - x1, v1 - y1, x2 - u2, y2 - v3); box_weight x (reach - 1) = sign * coords + offset.
-        w = box_weight[:, None]
-        sign = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=box.dtype, device=box.device) * w
-        offset = (torch.cat([-box[:, :2], box[:, 2:]], 1) - 1.0) * w
-        return sign, offset
 
     # ------------------------------------------------------------------ refine
     def refine_crop(
@@ -402,36 +396,34 @@ class EdgeAlignRefiner:
             KORNIA_CHECK_SHAPE(box, ["B", "4"])
             box = box.detach().float()
         use_box = box is not None and self.box_weight > 0
-        bw = None
+
+        def points(R: torch.Tensor, t: torch.Tensor):
+            pts, w, bins = self._points(ids, R, t, K)
+            if not use_box:
+                return pts, w, bins, None
+            return self._with_box_extremes(pts, w, bins, R, t, K, box, self.box_weight)
+
         Rs, ts, costs = [R], [t], []
         with torch.enable_grad():
             for k in range(self.n_outer):
                 frac = k / max(1, self.n_outer - 1)
                 cap = (self.truncate[0] + (self.truncate[1] - self.truncate[0]) * frac) * S
                 with torch.no_grad():
-                    pts, w, bins = self._points(ids, R, t, K)
-                    terms = None
-                    if use_box:
-                        pts, w, bins, bw = self._with_extremes(pts, w, bins, R, t, K, self.box_weight)
-                        terms = self._box_terms(box, bw)
-                    costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, terms, bw))
-                R, t = self._descend(dist, pts, w, bins, R, t, K, axes, cap, S, terms, bw)
+                    pts, w, bins, terms = points(R, t)
+                    costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, terms))
+                R, t = self._descend(dist, pts, w, bins, R, t, K, axes, cap, S, terms)
                 Rs.append(R)
                 ts.append(t)
         with torch.no_grad():
-            pts, w, bins = self._points(ids, R, t, K)
-            terms = None
-            if use_box:
-                pts, w, bins, bw = self._with_extremes(pts, w, bins, R, t, K, self.box_weight)
-                terms = self._box_terms(box, bw)
-            costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, terms, bw))
+            pts, w, bins, terms = points(R, t)
+            costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, terms))
         cost = torch.stack(costs)
         R_iters, t_iters = torch.stack(Rs), torch.stack(ts)
         best = cost.argmin(dim=0)
         b = torch.arange(B, device=R.device)
         return RefinerResult(R=R_iters[best, b], t=t_iters[best, b], R_iters=R_iters, t_iters=t_iters, cost=cost)
 
-    def _descend(self, dist, pts, w, bins, R0, t0, K, axes, cap: float, S: float, box=None, box_weight=None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _descend(self, dist, pts, w, bins, R0, t0, K, axes, cap: float, S: float, box_terms=None) -> tuple[torch.Tensor, torch.Tensor]:
         B = R0.shape[0]
         rot = torch.zeros(B, 3, device=R0.device, requires_grad=True)
         xy = torch.zeros(B, 2, device=R0.device, requires_grad=True)
@@ -453,7 +445,7 @@ class EdgeAlignRefiner:
             # Cosine decay: large steps find the basin, small ones settle without Adam's jitter.
             scale = 0.5 * (1.0 + math.cos(math.pi * i / max(1, self.n_steps)))
             R, t = pose(rot, xy, logz)
-            grads = torch.autograd.grad(self._cost(dist, pts, w, bins, R, t, K, cap, box, box_weight).sum(), [p for p, _ in groups])
+            grads = torch.autograd.grad(self._cost(dist, pts, w, bins, R, t, K, cap, box_terms).sum(), [p for p, _ in groups])
             with torch.no_grad():
                 for (p, lr), (m, v), g in zip(groups, moments, grads):
                     _adam_update(p, g, m, v, lr * scale, i + 1)
