@@ -233,8 +233,9 @@ def box_in_crop(box: torch.Tensor, crop_box: torch.Tensor, size: int | tuple[int
         (B, 4) the boxes in crop pixels.
 
     Example:
-        >>> box_in_crop(torch.tensor([[280., 200., 360., 280.]]), torch.tensor([[270., 190., 370., 290.]]), 200)
-        tensor([[ 19.5000,  19.5000, 179.5000, 179.5000]])
+        >>> b = box_in_crop(torch.tensor([[280., 200., 360., 280.]]), torch.tensor([[270., 190., 370., 290.]]), 200)
+        >>> torch.allclose(b, torch.tensor([[19.5, 19.5, 179.5, 179.5]]), atol=1e-4)
+        True
     """
     check_boxes(box)
     check_boxes(crop_box, "crop_box")
