@@ -10,6 +10,9 @@ cascade:
   spin_step_deg: 20.0    # spins about the near-symmetry axis (0: none)
   turn_orders: [2, 3, 4, 6]  # look-alike turns about near n-fold axes (an L turned half-way round), each kept
                          # hypothesis turned, aligned and verified ([]: none); docs/accuracy.md, "Look-alike turns"
+  tilt_deg: []           # a rod-like part's kept hypotheses also tilted +-each angle out of the image plane at the
+                         # depth that keeps its projected length ([]: none); docs/accuracy.md, session 28
+  tilt_elongation: 2.0   # rod-like: extent along the main axis >= this x the extent across
   verify_templates: false  # true: the template matches ranked by the verification before the pose NMS (a gain on the
                          # L-bracket, a loss on the built-in parts, 1.5x the time; docs/accuracy.md)
   coarse_crop: 96        # first EdgeAlign crop, px

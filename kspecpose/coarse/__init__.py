@@ -11,7 +11,7 @@ matches a crop with its box in one batched gather over all templates::
 
 from kspecpose.coarse.cascade import CascadeResult, CascadeSettings, TemplateCascade
 from kspecpose.coarse.duel import duel_scores
-from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
+from kspecpose.coarse.hypotheses import pose_nms, rod_axis, spin_angles, spin_poses, tilt_poses
 from kspecpose.coarse.verify import (
     PoseVerifier,
     Verification,
@@ -58,8 +58,10 @@ __all__ = [
     "edge_weight",
     "keep_better",
     "pose_nms",
+    "rod_axis",
     "spin_angles",
     "spin_poses",
+    "tilt_poses",
     "EdgeTemplates",
     "MatchSettings",
     "TemplateCacheError",

@@ -29,7 +29,7 @@ import torch
 from kornia.core.check import KORNIA_CHECK
 
 from kspecpose.coarse.duel import duel_scores
-from kspecpose.coarse.hypotheses import pose_nms, spin_angles, spin_poses
+from kspecpose.coarse.hypotheses import pose_nms, rod_axis, spin_angles, spin_poses, tilt_poses
 from kspecpose.coarse.cascade_settings import CascadeSettings
 from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, keep_better
 from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, square_box
@@ -143,6 +143,7 @@ class TemplateCascade:
         ]
         self._axes: dict[int, tuple[torch.Tensor, torch.Tensor] | None] = {}
         self._turns: dict[int, list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]] = {}
+        self._rods: dict[int, tuple[torch.Tensor, torch.Tensor] | None] = {}
 
     def near_axis(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The model-frame near-symmetry axis and a point on it of ``obj_id`` (None if it has none)."""
@@ -157,6 +158,27 @@ class TemplateCascade:
             self._axes[obj_id] = (torch.tensor(cont[0].axis), torch.tensor(cont[0].offset)) if cont else None
             self._turns[obj_id] = self._new_turns(obj_id, [n for n in ns if not n.exact and n.order >= 2], self._axes[obj_id])
         return self._axes[obj_id]
+
+    def rod_axis(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """:func:`~kspecpose.coarse.hypotheses.rod_axis` of ``obj_id`` (``CascadeSettings.tilt_elongation``), cached."""
+        obj_id = int(obj_id)
+        if obj_id not in self._rods:
+            self._rods[obj_id] = rod_axis(self.models[obj_id].sample_points(2000, seed=0), float(self.settings.tilt_elongation))
+        return self._rods[obj_id]
+
+    @staticmethod
+    def _each(R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, ids: torch.Tensor, make: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        # (owner, R, t) of the poses that make(obj_id, R (1, 3, 3), t (1, 3)) -> ((A, 3, 3), (A, 3)) or None gives
+        # each hypothesis: its turns, tilts or spins.
+        o_l, R_l, t_l = [], [], []
+        for i in range(len(owner)):
+            out = make(int(ids[owner[i]]), R[i : i + 1], t[i : i + 1])
+            if out is None or len(out[0]) == 0:
+                continue
+            o_l.append(owner[i].expand(len(out[0])))
+            R_l.append(out[0])
+            t_l.append(out[1])
+        return (torch.cat(o_l), torch.cat(R_l), torch.cat(t_l)) if o_l else None
 
     def near_turns(self, obj_id: int) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         """The look-alike turns of ``obj_id``: (axis (3,), a point on it (3,), angles (A,) radians) per near n-fold
@@ -196,14 +218,35 @@ class TemplateCascade:
 
     def _turned(self, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         # (owner, R, t) of every hypothesis turned by every look-alike angle of its part's near n-fold axes.
-        o_l, R_l, t_l = [], [], []
-        for i in range(len(owner)):
-            for axis, offset, angles in self.near_turns(int(ids[owner[i]])):
-                Rs, ts = spin_poses(R[i : i + 1], t[i : i + 1], axis, offset, angles)
-                o_l.append(owner[i].expand(len(angles)))
-                R_l.append(Rs[0])
-                t_l.append(ts[0])
-        return (torch.cat(o_l), torch.cat(R_l), torch.cat(t_l)) if o_l else None
+        def turns(obj_id: int, R1: torch.Tensor, t1: torch.Tensor):
+            moved = [spin_poses(R1, t1, axis, offset, angles) for axis, offset, angles in self.near_turns(obj_id)]
+            return (torch.cat([m[0][0] for m in moved]), torch.cat([m[1][0] for m in moved])) if moved else None
+
+        return self._each(R, t, owner, ids, turns)
+
+    def _tilted(self, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, ids: torch.Tensor, st: CascadeSettings):
+        # (owner, R, t) of every hypothesis of a rod-like part tilted by +-each tilt_deg.
+        if not st.tilt_deg:
+            return None
+        angles = torch.tensor([s * math.radians(float(a)) for a in st.tilt_deg for s in (1.0, -1.0)])
+
+        def tilts(obj_id: int, R1: torch.Tensor, t1: torch.Tensor):
+            rod = self.rod_axis(obj_id)
+            return None if rod is None else tuple(x[0] for x in tilt_poses(R1, t1, rod[0], rod[1], angles))
+
+        return self._each(R, t, owner, ids, tilts)
+
+    def _spun(self, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, ids: torch.Tensor, st: CascadeSettings):
+        # (owner, R, t) of every hypothesis spun about its part's near-symmetry axis by every spin step but 0.
+        if float(st.spin_step_deg) <= 0:
+            return None
+        angles = spin_angles(float(st.spin_step_deg))[1:]
+
+        def spins(obj_id: int, R1: torch.Tensor, t1: torch.Tensor):
+            ax = self.near_axis(obj_id)
+            return None if ax is None else tuple(x[0] for x in spin_poses(R1, t1, ax[0], ax[1], angles))
+
+        return self._each(R, t, owner, ids, spins)
 
     def _select(self, ver: Verification, owner: torch.Tensor, B: int, n: int, R: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         # Per box, the best n hypotheses by verification that are distinct up to symmetry.
@@ -416,7 +459,7 @@ class TemplateCascade:
         s.t_iters.append(t[best])
 
     def _finish(self, s: _Search, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, st: CascadeSettings) -> CascadeResult:
-        # The second half of a run: keep the best few, their turns and spins, the fine crops, the verified answer.
+        # The second half of a run: keep the best few, their turns, tilts and spins, the fine crops, the verified answer.
         B, ids, view = len(s.ids), s.ids, s.view
         s.clock = time.perf_counter()
 
@@ -426,34 +469,25 @@ class TemplateCascade:
         owner, R, t, ver = s.owner, s.R, s.t, s.ver
         keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
         owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
-        # The look-alike turns of the kept hypotheses, aligned like them, then the best few of both.
-        turned = self._turned(R, t, owner, ids)
-        if turned is not None:
-            tu_R, tu_t = align(self.coarse, turned[1], turned[2], turned[0], limit=False)
-            ver = Verification.cat([ver, self._verify(s, tu_R, tu_t, turned[0])])
-            owner, R, t = torch.cat([owner, turned[0]]), torch.cat([R, tu_R]), torch.cat([t, tu_t])
-            self._record(s, "turns", ver, R, t, owner)
+
+        def join(name: str, new: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None, aligned: bool) -> None:
+            # New hypotheses (aligned at the coarse crop first, or not) verified beside the kept ones, then the best few.
+            nonlocal owner, R, t, ver
+            if new is None:
+                return
+            n_R, n_t = align(self.coarse, new[1], new[2], new[0], limit=False) if aligned else (new[1], new[2])
+            ver = Verification.cat([ver, self._verify(s, n_R, n_t, new[0])])
+            owner, R, t = torch.cat([owner, new[0]]), torch.cat([R, n_R]), torch.cat([t, n_t])
+            self._record(s, name, ver, R, t, owner)
             keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
             owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
-        # Spins about the near-symmetry axis of each kept hypothesis (the unspun ones keep their verification).
-        if float(st.spin_step_deg) > 0:
-            angles = spin_angles(float(st.spin_step_deg))[1:]
-            sp_owner, sp_R, sp_t = [], [], []
-            for i in range(len(owner)):
-                ax = self.near_axis(int(ids[owner[i]]))
-                if ax is None:
-                    continue
-                Rs, ts = spin_poses(R[i : i + 1], t[i : i + 1], ax[0], ax[1], angles)
-                sp_owner.append(owner[i].expand(len(angles)))
-                sp_R.append(Rs[0])
-                sp_t.append(ts[0])
-            if sp_owner:
-                spun = torch.cat(sp_owner), torch.cat(sp_R), torch.cat(sp_t)
-                ver = Verification.cat([ver, self._verify(s, spun[1], spun[2], spun[0])])
-                owner, R, t = torch.cat([owner, spun[0]]), torch.cat([R, spun[1]]), torch.cat([t, spun[2]])
-                self._record(s, "spins", ver, R, t, owner)
-                keep = self._choose(ver, owner, B, int(st.n_keep), R, t, ids[owner], view)
-                owner, R, t, ver = owner[keep], R[keep], t[keep], ver.select(keep)
+
+        # The look-alike turns of the kept hypotheses, aligned like them; a rod's tilts out of the image plane at the
+        # depth that keeps its length, aligned alike; spins about the near-symmetry axis (verified as they are: a
+        # spin of a near-symmetric part moves few edges). After each, the best few of all.
+        join("turns", self._turned(R, t, owner, ids), aligned=True)
+        join("tilts", self._tilted(R, t, owner, ids, st), aligned=True)
+        join("spins", self._spun(R, t, owner, ids, st), aligned=False)
         # Fine alignment at rising crop sizes; the last verification picks the answer.
         for size, refiner in zip(st.crop_sizes, self.fine):
             R_new, t_new = align(refiner, R, t, owner)

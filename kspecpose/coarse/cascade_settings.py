@@ -27,6 +27,13 @@ class CascadeSettings:
         turn_orders: n-fold turns tried about the axes that are not near-continuous
             (:func:`~kspecpose.objects.near_symmetries` ``orders``); each kept hypothesis turned by the look-alike
             angles of every such axis is aligned at the coarse crop and verified beside it (() = none).
+        tilt_deg: a rod-like part's kept hypotheses (after the turns) are also tried with the long axis turned this
+            many degrees towards and away from the camera, at the depth that keeps its projected length
+            (:func:`~kspecpose.coarse.hypotheses.tilt_poses`), aligned at the coarse crop and verified beside them
+            (() = none). Seen from the side, a rod's outline gives its length and little of its depth: a farther,
+            flatter pose fits where the lit side hides an outline, and no alignment tilts it back.
+        tilt_elongation: a part counts as rod-like when its extent along its main axis (the points' principal
+            direction) is at least this many times its extent across.
         verify_templates: rank the ``n_templates`` matches by the verification instead of the matcher's chamfer score
             before the pose NMS (off by default: on a held-out split of the L-bracket it found 8 poses and lost 4 of
             105, on the built-in calib split it lost 5 and found 4, at about 1.5x the time; docs/accuracy.md).
@@ -95,6 +102,8 @@ class CascadeSettings:
     spin_step_deg: float = 20.0
     max_spin_deviation: float = 0.15
     turn_orders: tuple[int, ...] = (2, 3, 4, 6)
+    tilt_deg: tuple[float, ...] = ()
+    tilt_elongation: float = 2.0
     verify_templates: bool = False
     coarse_crop: int = 96
     coarse_outer: int = 2
@@ -135,6 +144,9 @@ class CascadeSettings:
         KORNIA_CHECK(0.0 <= float(self.reidentify_below) <= 1.0,
                      f"CascadeSettings.reidentify_below must be in [0, 1], got {self.reidentify_below}")
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
+        KORNIA_CHECK(all(0.0 < float(a) < 90.0 for a in self.tilt_deg),
+                     f"CascadeSettings.tilt_deg must be angles in (0, 90) deg, got {self.tilt_deg}")
+        KORNIA_CHECK(float(self.tilt_elongation) >= 1.0, f"CascadeSettings.tilt_elongation must be >= 1, got {self.tilt_elongation}")
         KORNIA_CHECK(all(int(s) >= 16 for s in self.crop_sizes) and int(self.coarse_crop) >= 16,
                      f"CascadeSettings: crop sizes must be >= 16 px, got {self.coarse_crop}, {self.crop_sizes}")
 
