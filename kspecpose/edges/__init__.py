@@ -14,8 +14,9 @@ from kspecpose.edges.maps import (
     oriented_distance_at,
     oriented_distance_maps,
     sample_binned,
+    sample_binned_grad,
     sample_map,
     subpixel_edge_offsets,
 )
 
-__all__ = ["binary_dilation", "edge_orientation", "image_edges", "orientation_channel", "oriented_distance_at", "oriented_distance_maps", "sample_binned", "sample_map", "subpixel_edge_offsets"]
+__all__ = ["binary_dilation", "edge_orientation", "image_edges", "orientation_channel", "oriented_distance_at", "oriented_distance_maps", "sample_binned", "sample_binned_grad", "sample_map", "subpixel_edge_offsets"]

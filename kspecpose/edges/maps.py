@@ -441,6 +441,16 @@ def sample_binned(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor, outs
         >>> [round(x, 4) for x in v[0].tolist()]
         [1.5, 5.5, -1.0]
     """
+    u0, v0, fu, fv, corner, inside = _bilinear_corners(dist, uv, bins)
+    c00, c01, c10, c11 = corner(0), corner(1), corner(2), corner(3)
+    val = (1 - fv) * ((1 - fu) * c00 + fu * c01) + fv * ((1 - fu) * c10 + fu * c11)
+    return torch.where(inside, val, torch.full_like(val, outside))
+
+
+def _bilinear_corners(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor):
+    # What a bilinear read of (B, C, H, W) at (B, P, 2) in channels (B, P) needs: the clamped lower corner, the
+    # fractions (differentiable in uv), the four corner values (a function of 0-3: (0,0), (0,1), (1,0), (1,1) as
+    # (dv, du)) and where the point lies on the maps.
     B, C, H, W = dist.shape
     u = uv[..., 0].clamp(0, W - 1)
     v = uv[..., 1].clamp(0, H - 1)
@@ -450,13 +460,48 @@ def sample_binned(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor, outs
     base = bins * (H * W) + v0.long() * W + u0.long()
     flat = dist.reshape(B, C * H * W)
     du, dv = (1 if W > 1 else 0), (W if H > 1 else 0)
+    offsets = (0, du, dv, dv + du)
 
-    def at(off: int) -> torch.Tensor:
-        return torch.gather(flat, 1, base + off)
+    def corner(k: int) -> torch.Tensor:
+        return torch.gather(flat, 1, base + offsets[k])
 
-    val = (1 - fv) * ((1 - fu) * at(0) + fu * at(du)) + fv * ((1 - fu) * at(dv) + fu * at(dv + du))
     inside = (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
-    return torch.where(inside, val, torch.full_like(val, outside))
+    return u0, v0, fu, fv, corner, inside
+
+
+def sample_binned_grad(
+    dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor, outside: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`sample_binned` and its derivatives in ``u`` and ``v``, without autograd.
+
+    For a descent that chains the gradient by hand (``EdgeAlignRefiner``'s steps, where autograd's graph costs more
+    than the arithmetic). The derivatives are those autograd gives :func:`sample_binned`: zero where a point lies
+    off the maps or on the far side of the border clamp.
+
+    Args:
+        dist: (B, C, H, W); uv: (B, P, 2) pixels; bins: (B, P) long channels; outside: the value off the maps.
+
+    Returns:
+        value, d value / du, d value / dv: each (B, P).
+
+    Example:
+        >>> d = torch.arange(8.).reshape(1, 2, 1, 4) ** 2
+        >>> val, du, dv = sample_binned_grad(d, torch.tensor([[[1.5, 0.], [9., 0.]]]), torch.tensor([[1, 1]]), outside=-1.)
+        >>> [round(x, 4) for x in val[0].tolist()], [round(x, 4) for x in du[0].tolist()]
+        ([30.5, -1.0], [11.0, 0.0])
+    """
+    uv = uv.detach()
+    u0, v0, fu, fv, corner, inside = _bilinear_corners(dist, uv, bins)
+    c00, c01, c10, c11 = corner(0), corner(1), corner(2), corner(3)
+    top, bottom = (1 - fu) * c00 + fu * c01, (1 - fu) * c10 + fu * c11
+    val = (1 - fv) * top + fv * bottom
+    H, W = dist.shape[-2:]
+    on_u = inside & (uv[..., 0] >= 0) & (uv[..., 0] <= W - 1)
+    on_v = inside & (uv[..., 1] >= 0) & (uv[..., 1] <= H - 1)
+    zero = torch.zeros_like(val)
+    d_u = torch.where(on_u, (1 - fv) * (c01 - c00) + fv * (c11 - c10), zero)
+    d_v = torch.where(on_v, bottom - top, zero)
+    return torch.where(inside, val, torch.full_like(val, outside)), d_u, d_v
 
 
 def sample_map(dist: torch.Tensor, uv: torch.Tensor, outside: float) -> torch.Tensor:
@@ -477,6 +522,7 @@ __all__ = [
     "orientation_channel",
     "oriented_distance_maps",
     "sample_binned",
+    "sample_binned_grad",
     "sample_map",
     "subpixel_edge_offsets",
 ]

@@ -4,7 +4,7 @@ The cost is a one-sided chamfer distance: the visible sharp-edge points and silh
 model, projected at the current pose, look up the distance transform of the crop's Canny edge map
 (kornia ``canny`` and ``distance_transform``). The pose is a DeepIM-style delta (rotation about the
 object centre, image-plane shift, log depth ratio, :func:`~kspecpose.geometry.apply_pose_delta`)
-fitted by Adam. Every outer iteration re-renders the depth at the current pose to decide which
+fitted by Adam, on a gradient chained by hand (no autograd graph: each step is small-tensor work). Every outer iteration re-renders the depth at the current pose to decide which
 sharp-edge points are visible and where the silhouette runs, so occluded edges never pull.
 Sharp edges are what stays stable on specular parts (paper §III-D), which makes them a natural
 training-free cost.
@@ -28,6 +28,7 @@ from kspecpose.edges import (
     orientation_channel,
     oriented_distance_maps,
     sample_binned,
+    sample_binned_grad,
     subpixel_edge_offsets,
 )
 from kspecpose.geometry import crop_and_resize, crop_box_from_pose, crop_intrinsics
@@ -45,6 +46,7 @@ from kspecpose.refine.refiner import (
 
 # (u, v) of the leftmost, topmost, rightmost and bottommost points, flattened: u0, v1, u2, v3.
 _EXTREME_COORDS = torch.tensor([0, 3, 4, 7])
+_U_OF_EXTREMES = torch.tensor([1.0, 0.0, 1.0, 0.0])
 
 
 def _pixel_lookup(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
@@ -67,6 +69,22 @@ def _rotation_from_axis_angle(r: torch.Tensor) -> torch.Tensor:
     z = torch.zeros_like(th)
     x = torch.stack([z, -r[:, 2], r[:, 1], r[:, 2], z, -r[:, 0], -r[:, 1], r[:, 0], z], dim=-1).reshape(-1, 3, 3)
     return torch.eye(3, dtype=r.dtype, device=r.device) + a[:, None, None] * x + (2.0 * h * h)[:, None, None] * (x @ x)
+
+
+def _left_jacobian_t(r: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    # J_l(r)^T q for (B, 3) r, q: J_l = I + b1 [r]x + b2 [r]x^2 is the derivative of the rotation vector's exponential
+    # (d Exp(r) = [J_l dr]x Exp(r)), so a gradient q in the rotation's own (left) increment is J_l^T q in r.
+    # b1 = (1 - cos th) / th^2 = 2 (sin(th / 2) / th)^2; b2 = (th - sin th) / th^3, by its series below 0.05 rad
+    # (where float32 cancels).
+    th2 = (r * r).sum(-1)
+    th = torch.sqrt(th2 + 1e-20)
+    h = torch.sin(0.5 * th) / th
+    b1 = 2.0 * h * h
+    small = th < 0.05
+    safe = torch.where(small, torch.ones_like(th), th)
+    b2 = torch.where(small, 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0, (safe - torch.sin(safe)) / safe**3)
+    rq = torch.linalg.cross(r, q)
+    return q - b1[:, None] * rq + b2[:, None] * torch.linalg.cross(r, rq)
 
 
 def _adam_update(p: torch.Tensor, g: torch.Tensor, m: torch.Tensor, v: torch.Tensor, lr: float, step: int,
@@ -404,17 +422,16 @@ class EdgeAlignRefiner:
             return self._with_box_extremes(pts, w, bins, R, t, K, box, self.box_weight)
 
         Rs, ts, costs = [R], [t], []
-        with torch.enable_grad():
+        # The descent chains its own gradient (_cost_grad): no autograd graph, whatever the caller's grad mode.
+        with torch.no_grad():
             for k in range(self.n_outer):
                 frac = k / max(1, self.n_outer - 1)
                 cap = (self.truncate[0] + (self.truncate[1] - self.truncate[0]) * frac) * S
-                with torch.no_grad():
-                    pts, w, bins, terms = points(R, t)
-                    costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, terms))
+                pts, w, bins, terms = points(R, t)
+                costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, terms))
                 R, t = self._descend(dist, pts, w, bins, R, t, K, axes, cap, S, terms)
                 Rs.append(R)
                 ts.append(t)
-        with torch.no_grad():
             pts, w, bins, terms = points(R, t)
             costs.append(self._cost(dist, pts, w, bins, R, t, K, cap_end, terms))
         cost = torch.stack(costs)
@@ -423,11 +440,37 @@ class EdgeAlignRefiner:
         b = torch.arange(B, device=R.device)
         return RefinerResult(R=R_iters[best, b], t=t_iters[best, b], R_iters=R_iters, t_iters=t_iters, cost=cost)
 
+    @staticmethod
+    def _cost_grad(dist, pts, w, bins, R, t, K, cap: float, box_terms=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The gradient of :meth:`_cost` (summed over the batch) in the camera-frame pose: (B, 3, 3) in ``R`` and
+        (B, 3) in ``t``, chained by hand (the descent's steps are small-tensor work, where autograd's graph costs more
+        than the arithmetic)."""
+        cam = torch.baddbmm(t[:, :, None], R, pts)  # (B, 3, M)
+        z = cam[:, 2].clamp(min=1e-6)
+        x, y = cam[:, 0] / z, cam[:, 1] / z
+        fx, fy, sk = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
+        u = fx * x + sk * y + K[:, 0, 2, None]
+        v = fy * y + K[:, 1, 2, None]
+        val, d_u, d_v = sample_binned_grad(dist, torch.stack([u, v], -1), bins, outside=cap)
+        live = w * (val <= cap).to(w.dtype)  # the cap's clamp passes no gradient above it
+        g_u, g_v = live * d_u, live * d_v
+        if box_terms is not None:
+            # The box terms read u of the leftmost, v of the topmost, u of the rightmost and v of the bottommost point.
+            sign, offset = box_terms
+            e = torch.stack([u[:, -4], v[:, -3], u[:, -2], v[:, -1]], 1)
+            g_e = sign * (torch.addcmul(offset, e, sign) >= 0).to(sign.dtype)
+            g_u = torch.cat([g_u[:, :-4], (g_u[:, -4:] + g_e * _U_OF_EXTREMES.to(g_e))], 1)
+            g_v = torch.cat([g_v[:, :-4], (g_v[:, -4:] + g_e * (1 - _U_OF_EXTREMES.to(g_e)))], 1)
+        a, b = g_u / z, g_v / z
+        g_cam = torch.stack([a * fx, a * sk + b * fy, -(a * (u - K[:, 0, 2, None]) + b * (v - K[:, 1, 2, None]))], 1)
+        g_cam = g_cam * (cam[:, 2:3] >= 1e-6).to(g_cam.dtype)
+        return torch.bmm(g_cam, pts.transpose(1, 2)), g_cam.sum(2)
+
     def _descend(self, dist, pts, w, bins, R0, t0, K, axes, cap: float, S: float, box_terms=None) -> tuple[torch.Tensor, torch.Tensor]:
         B = R0.shape[0]
-        rot = torch.zeros(B, 3, device=R0.device, requires_grad=True)
-        xy = torch.zeros(B, 2, device=R0.device, requires_grad=True)
-        logz = torch.zeros(B, device=R0.device, requires_grad=True)
+        rot = R0.new_zeros(B, 3)
+        xy = R0.new_zeros(B, 2)
+        logz = R0.new_zeros(B)
         groups = [(rot, self.lr_rot), (xy, self.lr_xy), (logz, self.lr_z)]
         moments = [(torch.zeros_like(p), torch.zeros_like(p)) for p, _ in groups]
         axes_cam = torch.einsum("bij,bj->bi", R0, axes)
@@ -436,22 +479,34 @@ class EdgeAlignRefiner:
         centre, K_inv = _project_centre(t0, K), torch.linalg.inv(K)
 
         def pose(rot, xy, logz):
+            # The rotation turns about the object centre, never about the symmetry axis; the centre moves in the image
+            # by xy (crop sides) and in depth by exp(logz).
             r = rot - (rot * axes_cam).sum(-1, keepdim=True) * axes_cam
             uv = centre + xy * S
             ray = torch.einsum("bij,bj->bi", K_inv, torch.cat([uv, torch.ones_like(uv[:, :1])], dim=1))
-            return _rotation_from_axis_angle(r) @ R0, ray / ray[:, 2:3] * (t0[:, 2] * torch.exp(logz))[:, None]
+            n = ray / ray[:, 2:3]
+            return r, _rotation_from_axis_angle(r) @ R0, n, ray[:, 2], n * (t0[:, 2] * torch.exp(logz))[:, None]
 
         for i in range(self.n_steps):
             # Cosine decay: large steps find the basin, small ones settle without Adam's jitter.
             scale = 0.5 * (1.0 + math.cos(math.pi * i / max(1, self.n_steps)))
-            R, t = pose(rot, xy, logz)
-            grads = torch.autograd.grad(self._cost(dist, pts, w, bins, R, t, K, cap, box_terms).sum(), [p for p, _ in groups])
-            with torch.no_grad():
-                for (p, lr), (m, v), g in zip(groups, moments, grads):
-                    _adam_update(p, g, m, v, lr * scale, i + 1)
-        with torch.no_grad():
-            R, t = pose(rot, xy, logz)
-        return R.detach(), t.detach()
+            r, R, n, ray_z, t = pose(rot, xy, logz)
+            g_R, g_t = self._cost_grad(dist, pts, w, bins, R, t, K, cap, box_terms)
+            # R = Exp(r) R0: the rotation's increment is vee of the skew part of g_R R^T, then J_l^T, then the
+            # projection off the symmetry axis.
+            N = g_R @ R.transpose(1, 2)
+            q = torch.stack([N[:, 2, 1] - N[:, 1, 2], N[:, 0, 2] - N[:, 2, 0], N[:, 1, 0] - N[:, 0, 1]], 1)
+            g_r = _left_jacobian_t(r, q)
+            g_rot = g_r - (g_r * axes_cam).sum(-1, keepdim=True) * axes_cam
+            # t = n s with n = ray / ray_z (n_z = 1), ray = K^-1 (centre + xy S, 1), s = z0 exp(logz) = t_z.
+            g_n = g_t * t[:, 2:3]
+            g_ray = (g_n - F.pad((g_n * n).sum(-1, keepdim=True), (2, 0))) / ray_z[:, None]
+            g_xy = S * torch.einsum("bij,bi->bj", K_inv[:, :, :2], g_ray)
+            g_logz = (g_t * t).sum(-1)
+            for (p, lr), (m, v), g in zip(groups, moments, (g_rot, g_xy, g_logz)):
+                _adam_update(p, g, m, v, lr * scale, i + 1)
+        _, R, _, _, t = pose(rot, xy, logz)
+        return R, t
 
     def __call__(
         self,
