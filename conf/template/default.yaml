@@ -1,5 +1,5 @@
 # The training-free cascade (`PoseEstimator(objects, rough="template", template=...)`, `kspecpose evaluate mode=template`):
-# template hypotheses -> pose NMS -> EdgeAlign -> look-alike turns -> spins about a near-symmetry axis -> EdgeAlign at rising
+# template hypotheses -> pose NMS -> EdgeAlign -> look-alike turns -> a rod's tilts -> spins about a near-symmetry axis -> EdgeAlign at rising
 # crop sizes -> verification.
 # Fields of kspecpose.coarse.CascadeSettings / VerifySettings / MatchSettings; omitted ones keep the code's defaults.
 cascade:
@@ -10,8 +10,9 @@ cascade:
   spin_step_deg: 20.0    # spins about the near-symmetry axis (0: none)
   turn_orders: [2, 3, 4, 6]  # look-alike turns about near n-fold axes (an L turned half-way round), each kept
                          # hypothesis turned, aligned and verified ([]: none); docs/accuracy.md, "Look-alike turns"
-  tilt_deg: []           # a rod-like part's kept hypotheses also tilted +-each angle out of the image plane at the
-                         # depth that keeps its projected length ([]: none); docs/accuracy.md, session 28
+  tilt_deg: [15, 35]     # a rod-like part's kept hypotheses also tilted +-each angle out of the image plane at the
+                         # depth that keeps its projected length ([]: none; GT boxes, the shaft's ADD-S@0.1d +3 / -0
+                         # and +5 / -3 on two splits; docs/accuracy.md, session 28)
   tilt_elongation: 2.0   # rod-like: extent along the main axis >= this x the extent across
   verify_templates: false  # true: the template matches ranked by the verification before the pose NMS (a gain on the
                          # L-bracket, a loss on the built-in parts, 1.5x the time; docs/accuracy.md)

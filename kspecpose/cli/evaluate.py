@@ -138,7 +138,7 @@ def run(cfg: DictConfig):
                 hidden_below=hidden_below,
                 template=_template_settings(cfg),
             )
-            stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> spins -> verification"
+            stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> tilts -> spins -> verification"
             if learned:
                 stages += f" -> refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)} (kept only where it verifies better)"
         else:

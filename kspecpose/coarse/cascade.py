@@ -3,6 +3,7 @@
 For each box::
 
     top templates ──► pose NMS up to symmetry ──► EdgeAlign (coarse crop) ──► verify, keep the best few
+        ──► look-alike turns, a rod's tilts (each aligned at the coarse crop) ──► verify, keep the best few
         ──► spins about the near-symmetry axis ──► verify, keep the best few
         ──► EdgeAlign at rising crop sizes ──► verify ──► the best pose and its calibrated score
 
@@ -13,7 +14,10 @@ set-screw hole has similar template scores at every spin about its axis, and onl
 a resolution where the hole is several pixels wide tells them apart. A part that looks like itself only
 after a half turn (an L-bracket whose plate and wall swap, a boss apart) gets that turn of each kept
 hypothesis as a hypothesis of its own: the template ranking and its pose NMS often keep only the
-look-alike's neighbourhood (``scripts/miss_causes.py``), and no alignment turns a pose half-way round.
+look-alike's neighbourhood (``scripts/miss_causes.py``), and no alignment turns a pose half-way round. A rod (a
+shaft, a pin) seen from the side shows its length and hardly its depth: a farther, flatter pose fits as well where a
+lit side hides an outline, so each kept hypothesis is also tried tilted out of the image plane at the depth that keeps
+its projected length (:func:`~kspecpose.coarse.hypotheses.tilt_poses`).
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ class CascadeResult:
         R: (B, 3, 3), t: (B, 3) object-to-camera, mm.
         score: (B,) calibrated verification score in [0, 1]; verification: all its terms.
         R_iters: (T, B, 3, 3), t_iters: (T, B, 3): the best hypothesis after each stage (0: the top
-            template, then the coarse alignment, the look-alike turns, the spins, and each fine crop size).
+            template, then the coarse alignment, the look-alike turns, the tilts, the spins, and each fine crop size).
         stages: the T stage names.
         stage_s: (T,) wall seconds each stage took for the whole batch (the template match, each alignment with
             its verification, the spins' verification).

@@ -31,7 +31,9 @@ class CascadeSettings:
             many degrees towards and away from the camera, at the depth that keeps its projected length
             (:func:`~kspecpose.coarse.hypotheses.tilt_poses`), aligned at the coarse crop and verified beside them
             (() = none). Seen from the side, a rod's outline gives its length and little of its depth: a farther,
-            flatter pose fits where the lit side hides an outline, and no alignment tilts it back.
+            flatter pose fits where the lit side hides an outline, and no alignment tilts it back. Measured in
+            docs/accuracy.md ("Session 28"): (15, 35) against (), GT boxes, the shaft's ADD-S@0.1d +3 / -0 on the
+            built-in test split and +5 / -3 on a held-out one; (25,) +2 / -1, (15, 30, 45) +4 / -1.
         tilt_elongation: a part counts as rod-like when its extent along its main axis (the points' principal
             direction) is at least this many times its extent across.
         verify_templates: rank the ``n_templates`` matches by the verification instead of the matcher's chamfer score
@@ -102,7 +104,7 @@ class CascadeSettings:
     spin_step_deg: float = 20.0
     max_spin_deviation: float = 0.15
     turn_orders: tuple[int, ...] = (2, 3, 4, 6)
-    tilt_deg: tuple[float, ...] = ()
+    tilt_deg: tuple[float, ...] = (15.0, 35.0)
     tilt_elongation: float = 2.0
     verify_templates: bool = False
     coarse_crop: int = 96
