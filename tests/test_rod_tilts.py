@@ -89,7 +89,7 @@ def test_tilt_settings_are_checked(bad):
 
 def test_the_shaft_is_a_rod_and_the_pulley_is_not(tmp_path):
     """The built-in shaft (75 mm long, 10 mm across) gets tilted hypotheses, the pulley (a disc) none: with
-    ``tilt_deg`` a "tilts" stage joins the shaft's run with 2 x len(tilt_deg) hypotheses per kept one, and no
+    ``tilt_deg`` (on by default; here one angle) a "tilts" stage joins the shaft's run with 2 x len(tilt_deg) hypotheses per kept one, and no
     pulley run changes."""
     shaft, pulley = builtin("shaft"), builtin("pulley_with_screw")
     models = {m.obj_id: m for m in (shaft, pulley)}
@@ -102,8 +102,9 @@ def test_the_shaft_is_a_rod_and_the_pulley_is_not(tmp_path):
     matcher = TemplateMatcher(models, small, cache_dir=tmp_path)
     base = dict(n_templates=8, n_hypotheses=2, n_keep=2, spin_step_deg=90.0, coarse_crop=64, crop_sizes=(96,),
                 retry_below=0.0, turn_orders=())
-    plain = TemplateCascade(models, matcher, CascadeSettings(**base))
+    plain = TemplateCascade(models, matcher, CascadeSettings(**base, tilt_deg=()))
     tilted = TemplateCascade(models, matcher, CascadeSettings(**base, tilt_deg=(25.0,)))
+    assert CascadeSettings().tilt_deg == (15.0, 35.0)  # on by default
     R = random_rotations(1, torch.Generator().manual_seed(11)).float()
     for model, has in ((shaft, True), (pulley, False)):
         z = F * model.diameter / 90.0
