@@ -81,7 +81,7 @@ def test_a_rod_along_the_ray_is_left_alone_and_shapes_are_checked():
         tilt_poses(R, t, torch.tensor([0.0, 0.0, 1.0]), torch.zeros(3), torch.tensor(0.3))
 
 
-@pytest.mark.parametrize("bad", [{"tilt_deg": (0.0,)}, {"tilt_deg": (95.0,)}, {"tilt_elongation": 0.5}])
+@pytest.mark.parametrize("bad", [{"tilt_deg": (0.0,)}, {"tilt_deg": (95.0,)}, {"tilt_elongation": 0.5}, {"tilt_top": 0}])
 def test_tilt_settings_are_checked(bad):
     with pytest.raises(Exception, match="tilt"):
         CascadeSettings(**bad)
@@ -104,6 +104,7 @@ def test_the_shaft_is_a_rod_and_the_pulley_is_not(tmp_path):
                 retry_below=0.0, turn_orders=())
     plain = TemplateCascade(models, matcher, CascadeSettings(**base, tilt_deg=()))
     tilted = TemplateCascade(models, matcher, CascadeSettings(**base, tilt_deg=(25.0,)))
+    top1 = TemplateCascade(models, matcher, CascadeSettings(**base, tilt_deg=(25.0,), tilt_top=1))
     assert CascadeSettings().tilt_deg == (15.0, 35.0)  # on by default
     R = random_rotations(1, torch.Generator().manual_seed(11)).float()
     for model, has in ((shaft, True), (pulley, False)):
@@ -119,6 +120,8 @@ def test_the_shaft_is_a_rod_and_the_pulley_is_not(tmp_path):
         assert ("tilts" in r1.stages) == has and "tilts" not in r0.stages
         extra = 2 * base["n_keep"] if has else 0
         assert int(r1.n_hypotheses[0]) == int(r0.n_hypotheses[0]) + extra
+        # tilt_top=1: only the best kept hypothesis of the box is tilted.
+        assert int(top1(img, K[None], box, ids, exact_boxes=True).n_hypotheses[0]) == int(r0.n_hypotheses[0]) + extra // 2
         assert torch.isfinite(r1.t).all() and 0.0 <= float(r1.score[0]) <= 1.0
 
 

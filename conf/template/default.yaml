@@ -13,6 +13,7 @@ cascade:
   tilt_deg: [15, 35]     # a rod-like part's kept hypotheses also tilted +-each angle out of the image plane at the
                          # depth that keeps its projected length ([]: none; GT boxes, the shaft's ADD-S@0.1d +3 / -0
                          # and +5 / -3 on two splits; docs/accuracy.md, session 28)
+  tilt_top: 2            # the best this many kept hypotheses of each box are tilted
   tilt_elongation: 2.0   # rod-like: extent along the main axis >= this x the extent across
   verify_templates: false  # true: the template matches ranked by the verification before the pose NMS (a gain on the
                          # L-bracket, a loss on the built-in parts, 1.5x the time; docs/accuracy.md)

@@ -229,10 +229,14 @@ class TemplateCascade:
         return self._each(R, t, owner, ids, turns)
 
     def _tilted(self, R: torch.Tensor, t: torch.Tensor, owner: torch.Tensor, ids: torch.Tensor, st: CascadeSettings):
-        # (owner, R, t) of every hypothesis of a rod-like part tilted by +-each tilt_deg.
+        # (owner, R, t) of the best tilt_top hypotheses of each box (the rows come best first per box) of a rod-like
+        # part, tilted by +-each tilt_deg.
         if not st.tilt_deg:
             return None
         angles = torch.tensor([s * math.radians(float(a)) for a in st.tilt_deg for s in (1.0, -1.0)])
+        rank = torch.tensor([int((owner[:i] == owner[i]).sum()) for i in range(len(owner))], dtype=torch.long)
+        top = (rank < int(st.tilt_top)).nonzero().flatten()
+        R, t, owner = R[top], t[top], owner[top]
 
         def tilts(obj_id: int, R1: torch.Tensor, t1: torch.Tensor):
             rod = self.rod_axis(obj_id)

@@ -34,6 +34,7 @@ class CascadeSettings:
             flatter pose fits where the lit side hides an outline, and no alignment tilts it back. Measured in
             docs/accuracy.md ("Session 28"): (15, 35) against (), GT boxes, the shaft's ADD-S@0.1d +3 / -0 on the
             built-in test split and +5 / -3 on a held-out one; (25,) +2 / -1, (15, 30, 45) +4 / -1.
+        tilt_top: the best this many of each box's kept hypotheses are tilted.
         tilt_elongation: a part counts as rod-like when its extent along its main axis (the points' principal
             direction) is at least this many times its extent across.
         verify_templates: rank the ``n_templates`` matches by the verification instead of the matcher's chamfer score
@@ -105,6 +106,7 @@ class CascadeSettings:
     max_spin_deviation: float = 0.15
     turn_orders: tuple[int, ...] = (2, 3, 4, 6)
     tilt_deg: tuple[float, ...] = (15.0, 35.0)
+    tilt_top: int = 2
     tilt_elongation: float = 2.0
     verify_templates: bool = False
     coarse_crop: int = 96
@@ -148,6 +150,7 @@ class CascadeSettings:
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
         KORNIA_CHECK(all(0.0 < float(a) < 90.0 for a in self.tilt_deg),
                      f"CascadeSettings.tilt_deg must be angles in (0, 90) deg, got {self.tilt_deg}")
+        KORNIA_CHECK(int(self.tilt_top) >= 1, f"CascadeSettings.tilt_top must be >= 1, got {self.tilt_top}")
         KORNIA_CHECK(float(self.tilt_elongation) >= 1.0, f"CascadeSettings.tilt_elongation must be >= 1, got {self.tilt_elongation}")
         KORNIA_CHECK(all(int(s) >= 16 for s in self.crop_sizes) and int(self.coarse_crop) >= 16,
                      f"CascadeSettings: crop sizes must be >= 16 px, got {self.coarse_crop}, {self.crop_sizes}")
