@@ -210,8 +210,9 @@ def test_evaluate_template_mode_needs_no_checkpoint(trained, tmp_path, monkeypat
     assert table[-1]["object"] == "mean" and {r["object"] for r in table[:-1]} <= {"nut", "shaft"}
     for r in table:
         assert 0.0 <= float(r["ADD-S@0.1d"]) <= 100.0 and 0.0 <= float(r["MSSD@0.1d"]) <= 100.0
-    # template, coarse alignment, spins, one fine size
-    assert {int(r["step"]) for r in _rows(out / "iterations.csv")} == {0, 1, 2, 3}
+    # template, coarse alignment, the shaft's tilts (a rod; with a shaft in the split), spins, one fine size
+    rod = any(r["object"] == "shaft" for r in table[:-1])
+    assert {int(r["step"]) for r in _rows(out / "iterations.csv")} == set(range(4 + rod))
     assert "training-free" in (out / "table.md").read_text().splitlines()[0]
     assert _rows(out / "table_by_size.csv")
     # The diagnostics read that run: depth / tilt errors of the shaft, and how observable each spin is.
@@ -250,8 +251,9 @@ def test_refiner_after_the_template_path_and_from_its_poses(trained, tmp_path, m
     rc = kspecpose_main(["evaluate", "mode=template", "boxes=gt", "template_refiner=true", "n_iter=2", f"data_root={data}",
                          "split=test", f"checkpoint_dir={ckpt}", "num_points=50", f"output_dir={out}", *small])
     assert rc == 0
-    # the template's 4 stages, then 2 refiner iterations
-    assert {int(r["step"]) for r in _rows(out / "iterations.csv")} == set(range(6))
+    # the template's 4 stages (5 with the shaft's tilts), then 2 refiner iterations
+    rod = any(r["object"] == "shaft" for r in _rows(out / "table.csv")[:-1])
+    assert {int(r["step"]) for r in _rows(out / "iterations.csv")} == set(range(6 + rod))
     assert "refiner x2" in (out / "table.md").read_text().splitlines()[0]
     rc = kspecpose_main(["evaluate", "mode=template", "boxes=gt", "template_refiner=true", f"data_root={data}", "split=test",
                          f"checkpoint_dir={tmp_path / 'none'}", f"output_dir={tmp_path / 'y'}", *small])
