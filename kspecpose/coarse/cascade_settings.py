@@ -30,7 +30,7 @@ class CascadeSettings:
         tilt_deg: a rod-like part's kept hypotheses (after the turns) are also tried with the long axis turned this
             many degrees towards and away from the camera, at the depth that keeps its projected length
             (:func:`~kspecpose.coarse.hypotheses.tilt_poses`), aligned at the coarse crop and verified beside them
-            (() = none). Seen from the side, a rod's outline gives its length and little of its depth: a farther,
+            (() = none; the wider look of ``retry_below`` tilts nothing). Seen from the side, a rod's outline gives its length and little of its depth: a farther,
             flatter pose fits where the lit side hides an outline, and no alignment tilts it back. Measured in
             docs/accuracy.md ("Session 28"): (15, 35) against (), GT boxes, the shaft's ADD-S@0.1d +3 / -0 on the
             built-in test split and +5 / -3 on a held-out one; (25,) +2 / -1, (15, 30, 45) +4 / -1.

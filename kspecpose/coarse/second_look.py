@@ -153,8 +153,10 @@ def wider_look(
     if doubtful is None:
         return res
     rows, r, ids = doubtful
+    # No tilts in the retry: from GT boxes they changed no answer there (+1 / -0 over two splits, docs/accuracy.md,
+    # session 28) and cost a third of the tilts' time.
     wide = dataclasses.replace(st, n_templates=max(int(st.retry_templates), int(st.n_templates)),
-                               n_hypotheses=int(st.retry_hypotheses))
+                               n_hypotheses=int(st.retry_hypotheses), tilt_deg=())
     search = cascade._start(image[r], K[r], box[r], ids, exact_boxes, wide, novel=True)
     # After the coarse stage a new hypothesis that is not near the answer's score seldom overtakes it: the turns,
     # spins and fine crops (about two thirds of a run) go on only for the boxes where one is.
