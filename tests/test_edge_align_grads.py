@@ -11,7 +11,7 @@ from kspecpose.edges import sample_binned, sample_binned_grad
 from kspecpose.geometry.pose_update import _project_centre
 from kspecpose.objects import builtin
 from kspecpose.refine import EdgeAlignRefiner
-from kspecpose.refine.edge_align import _adam_update, _left_jacobian_t, _rotation_from_axis_angle
+from kspecpose.refine.edge_align import _adam_update, _delta_pose, _left_jacobian_t, _rotation_from_axis_angle
 
 D = torch.float64
 
@@ -74,31 +74,24 @@ def test_left_jacobian_chains_the_rotation_vector(size):
 
 
 def autograd_descent(ea, dist, pts, w, bins, R0, t0, K, axes, cap, S, box_terms):
-    # The descent as autograd would run it: the same parametrisation, Adam and schedule.
+    # The descent as autograd would run it: the same pose update, Adam and schedule, autograd's gradient of _cost.
     B = R0.shape[0]
     rot = torch.zeros(B, 3, dtype=D, requires_grad=True)
     xy = torch.zeros(B, 2, dtype=D, requires_grad=True)
     logz = torch.zeros(B, dtype=D, requires_grad=True)
     groups = [(rot, ea.lr_rot), (xy, ea.lr_xy), (logz, ea.lr_z)]
     moments = [(torch.zeros_like(p), torch.zeros_like(p)) for p, _ in groups]
-    a = torch.einsum("bij,bj->bi", R0, axes)
-    centre, K_inv = _project_centre(t0, K), torch.linalg.inv(K)
-
-    def pose(rot, xy, logz):
-        r = rot - (rot * a).sum(-1, keepdim=True) * a
-        uv = centre + xy * S
-        ray = torch.einsum("bij,bj->bi", K_inv, torch.cat([uv, torch.ones_like(uv[:, :1])], dim=1))
-        return _rotation_from_axis_angle(r) @ R0, ray / ray[:, 2:3] * (t0[:, 2] * torch.exp(logz))[:, None]
-
+    fixed = (R0, t0[:, 2], _project_centre(t0, K), torch.linalg.inv(K), torch.einsum("bij,bj->bi", R0, axes), S)
     for i in range(ea.n_steps):
         scale = 0.5 * (1.0 + math.cos(math.pi * i / max(1, ea.n_steps)))
-        R, t = pose(rot, xy, logz)
+        _, R, _, _, t = _delta_pose(rot, xy, logz, *fixed)
         grads = torch.autograd.grad(ea._cost(dist, pts, w, bins, R, t, K, cap, box_terms).sum(), [p for p, _ in groups])
         with torch.no_grad():
             for (p, lr), (m, v), gr in zip(groups, moments, grads):
                 _adam_update(p, gr, m, v, lr * scale, i + 1)
     with torch.no_grad():
-        return pose(rot, xy, logz)
+        _, R, _, _, t = _delta_pose(rot, xy, logz, *fixed)
+    return R, t
 
 
 @pytest.mark.parametrize("with_axis", [False, True])

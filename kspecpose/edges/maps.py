@@ -441,15 +441,15 @@ def sample_binned(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor, outs
         >>> [round(x, 4) for x in v[0].tolist()]
         [1.5, 5.5, -1.0]
     """
-    u0, v0, fu, fv, corner, inside = _bilinear_corners(dist, uv, bins)
+    fu, fv, corner, inside = _bilinear_corners(dist, uv, bins)
     c00, c01, c10, c11 = corner(0), corner(1), corner(2), corner(3)
     val = (1 - fv) * ((1 - fu) * c00 + fu * c01) + fv * ((1 - fu) * c10 + fu * c11)
     return torch.where(inside, val, torch.full_like(val, outside))
 
 
 def _bilinear_corners(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor):
-    # What a bilinear read of (B, C, H, W) at (B, P, 2) in channels (B, P) needs: the clamped lower corner, the
-    # fractions (differentiable in uv), the four corner values (a function of 0-3: (0,0), (0,1), (1,0), (1,1) as
+    # What a bilinear read of (B, C, H, W) at (B, P, 2) in channels (B, P) needs: the fractions past the clamped
+    # lower corner (differentiable in uv), the four corner values (a function of 0-3: (0,0), (0,1), (1,0), (1,1) as
     # (dv, du)) and where the point lies on the maps.
     B, C, H, W = dist.shape
     u = uv[..., 0].clamp(0, W - 1)
@@ -466,7 +466,7 @@ def _bilinear_corners(dist: torch.Tensor, uv: torch.Tensor, bins: torch.Tensor):
         return torch.gather(flat, 1, base + offsets[k])
 
     inside = (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
-    return u0, v0, fu, fv, corner, inside
+    return fu, fv, corner, inside
 
 
 def sample_binned_grad(
@@ -491,7 +491,7 @@ def sample_binned_grad(
         ([30.5, -1.0], [11.0, 0.0])
     """
     uv = uv.detach()
-    u0, v0, fu, fv, corner, inside = _bilinear_corners(dist, uv, bins)
+    fu, fv, corner, inside = _bilinear_corners(dist, uv, bins)
     c00, c01, c10, c11 = corner(0), corner(1), corner(2), corner(3)
     top, bottom = (1 - fu) * c00 + fu * c01, (1 - fu) * c10 + fu * c11
     val = (1 - fv) * top + fv * bottom

@@ -46,7 +46,6 @@ from kspecpose.refine.refiner import (
 
 # (u, v) of the leftmost, topmost, rightmost and bottommost points, flattened: u0, v1, u2, v3.
 _EXTREME_COORDS = torch.tensor([0, 3, 4, 7])
-_U_OF_EXTREMES = torch.tensor([1.0, 0.0, 1.0, 0.0])
 
 
 def _pixel_lookup(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
@@ -85,6 +84,17 @@ def _left_jacobian_t(r: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     b2 = torch.where(small, 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0, (safe - torch.sin(safe)) / safe**3)
     rq = torch.linalg.cross(r, q)
     return q - b1[:, None] * rq + b2[:, None] * torch.linalg.cross(r, rq)
+
+
+def _delta_pose(rot, xy, logz, R0, z0, centre, K_inv, axes_cam, S: float):
+    # EdgeAlign's pose at its descent parameters: R = Exp(r) R0, turned about the object centre and never about the
+    # symmetry axis (r is rot off axes_cam); the centre moved in the image by xy (crop sides) and in depth by exp(logz).
+    # Returns r, R, n = ray / ray_z, ray_z and t = n z0 exp(logz).
+    r = rot - (rot * axes_cam).sum(-1, keepdim=True) * axes_cam
+    uv = centre + xy * S
+    ray = torch.einsum("bij,bj->bi", K_inv, torch.cat([uv, torch.ones_like(uv[:, :1])], dim=1))
+    n = ray / ray[:, 2:3]
+    return r, _rotation_from_axis_angle(r) @ R0, n, ray[:, 2], n * (z0 * torch.exp(logz))[:, None]
 
 
 def _adam_update(p: torch.Tensor, g: torch.Tensor, m: torch.Tensor, v: torch.Tensor, lr: float, step: int,
@@ -451,17 +461,18 @@ class EdgeAlignRefiner:
         fx, fy, sk = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
         u = fx * x + sk * y + K[:, 0, 2, None]
         v = fy * y + K[:, 1, 2, None]
-        val, d_u, d_v = sample_binned_grad(dist, torch.stack([u, v], -1), bins, outside=cap)
-        live = w * (val <= cap).to(w.dtype)  # the cap's clamp passes no gradient above it
-        g_u, g_v = live * d_u, live * d_v
+        uv = torch.stack([u, v], -1)
+        val, d_u, d_v = sample_binned_grad(dist, uv, bins, outside=cap)
+        live = (w * (val <= cap).to(w.dtype))[..., None]  # the cap's clamp passes no gradient above it
+        g_uv = live * torch.stack([d_u, d_v], -1)  # (B, M, 2)
         if box_terms is not None:
-            # The box terms read u of the leftmost, v of the topmost, u of the rightmost and v of the bottommost point.
+            # The box terms read the extremes' coordinates that _cost reads (_EXTREME_COORDS of the last four points).
             sign, offset = box_terms
-            e = torch.stack([u[:, -4], v[:, -3], u[:, -2], v[:, -1]], 1)
-            g_e = sign * (torch.addcmul(offset, e, sign) >= 0).to(sign.dtype)
-            g_u = torch.cat([g_u[:, :-4], (g_u[:, -4:] + g_e * _U_OF_EXTREMES.to(g_e))], 1)
-            g_v = torch.cat([g_v[:, :-4], (g_v[:, -4:] + g_e * (1 - _U_OF_EXTREMES.to(g_e)))], 1)
-        a, b = g_u / z, g_v / z
+            e = uv[:, -4:].reshape(-1, 8)[:, _EXTREME_COORDS]
+            g_ext = torch.zeros_like(g_uv[:, -4:]).reshape(-1, 8)
+            g_ext[:, _EXTREME_COORDS] = sign * (torch.addcmul(offset, e, sign) >= 0).to(sign.dtype)
+            g_uv = torch.cat([g_uv[:, :-4], g_uv[:, -4:] + g_ext.reshape(-1, 4, 2)], 1)
+        a, b = g_uv[..., 0] / z, g_uv[..., 1] / z
         g_cam = torch.stack([a * fx, a * sk + b * fy, -(a * (u - K[:, 0, 2, None]) + b * (v - K[:, 1, 2, None]))], 1)
         g_cam = g_cam * (cam[:, 2:3] >= 1e-6).to(g_cam.dtype)
         return torch.bmm(g_cam, pts.transpose(1, 2)), g_cam.sum(2)
@@ -476,21 +487,13 @@ class EdgeAlignRefiner:
         axes_cam = torch.einsum("bij,bj->bi", R0, axes)
         # apply_pose_delta's update with what does not change hoisted out of the steps (its checks, the projected
         # centre, the solve with K): the steps are small-tensor work, where each op's overhead is the cost.
-        centre, K_inv = _project_centre(t0, K), torch.linalg.inv(K)
-
-        def pose(rot, xy, logz):
-            # The rotation turns about the object centre, never about the symmetry axis; the centre moves in the image
-            # by xy (crop sides) and in depth by exp(logz).
-            r = rot - (rot * axes_cam).sum(-1, keepdim=True) * axes_cam
-            uv = centre + xy * S
-            ray = torch.einsum("bij,bj->bi", K_inv, torch.cat([uv, torch.ones_like(uv[:, :1])], dim=1))
-            n = ray / ray[:, 2:3]
-            return r, _rotation_from_axis_angle(r) @ R0, n, ray[:, 2], n * (t0[:, 2] * torch.exp(logz))[:, None]
+        K_inv = torch.linalg.inv(K)
+        fixed = (R0, t0[:, 2], _project_centre(t0, K), K_inv, axes_cam, S)
 
         for i in range(self.n_steps):
             # Cosine decay: large steps find the basin, small ones settle without Adam's jitter.
             scale = 0.5 * (1.0 + math.cos(math.pi * i / max(1, self.n_steps)))
-            r, R, n, ray_z, t = pose(rot, xy, logz)
+            r, R, n, ray_z, t = _delta_pose(rot, xy, logz, *fixed)
             g_R, g_t = self._cost_grad(dist, pts, w, bins, R, t, K, cap, box_terms)
             # R = Exp(r) R0: the rotation's increment is vee of the skew part of g_R R^T, then J_l^T, then the
             # projection off the symmetry axis.
@@ -505,7 +508,7 @@ class EdgeAlignRefiner:
             g_logz = (g_t * t).sum(-1)
             for (p, lr), (m, v), g in zip(groups, moments, (g_rot, g_xy, g_logz)):
                 _adam_update(p, g, m, v, lr * scale, i + 1)
-        _, R, _, _, t = pose(rot, xy, logz)
+        _, R, _, _, t = _delta_pose(rot, xy, logz, *fixed)
         return R, t
 
     def __call__(
