@@ -48,6 +48,8 @@ class CascadeSettings:
             edge maps are computed once and shared by all the box's hypotheses.
         align_box_weight: with exact boxes, EdgeAlign's cost per px by which the box reaches past the pose's outline
             (``EdgeAlignRefiner(box_weight=...)``); 0: off.
+        align_color_edges: EdgeAlign aligns to the crop's colour edges (``EdgeAlignRefiner(color_edges=True)``)
+            instead of its grey-level edges.
         duel_top: at each choice (the hypotheses kept after a stage, and the answer), the best ``duel_top`` distinct
             hypotheses per box by verification are re-ranked by :func:`~kspecpose.coarse.duel.duel_scores`, on
             the edges where they differ (0, the default: by the verification alone; measured in docs/accuracy.md,
@@ -118,6 +120,7 @@ class CascadeSettings:
     align_pad: float = 1.5
     max_upsample: float = 2.5
     align_box_weight: float = 0.3
+    align_color_edges: bool = False
     duel_top: int = 0
     fine_guard: bool = False
     identify_top: int = 2

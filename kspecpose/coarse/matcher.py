@@ -40,6 +40,8 @@ class MatchSettings:
         truncate: distances are cut at ``truncate * max(w, h)`` of the box (outliers and clutter
             cost the same bounded amount).
         canny_low, canny_high, canny_sigma: kornia Canny hysteresis thresholds and pre-blur.
+        color_edges: Canny on the crop's colour gradient instead of its grey level
+            (:func:`~kspecpose.edges.color.color_canny`).
         aspect_weight: penalty per unit of ``|log|`` mismatch between the box's aspect ratio and the
             template's.
         ray_correction: tilt each rotation by the ray to the object centre (templates are rendered on
@@ -57,6 +59,7 @@ class MatchSettings:
     canny_low: float = 0.1
     canny_high: float = 0.2
     canny_sigma: float = 1.0
+    color_edges: bool = False
     aspect_weight: float = 0.5
     ray_correction: bool = True
     search_shift: float = 0.04
@@ -387,7 +390,7 @@ class TemplateMatcher:
             Batched :class:`TemplateMatch`, (B, k, ...).
         """
         ms = self.match_settings
-        edges = image_edges(crops, ms.canny_low, ms.canny_high, ms.canny_sigma)
+        edges = image_edges(crops, ms.canny_low, ms.canny_high, ms.canny_sigma, color=bool(ms.color_edges))
         return self.match_edges(edges, box, K_crop, obj_id, k, search)
 
     def match_edges(

@@ -63,6 +63,8 @@ class VerifySettings:
             backward term (edges on the true contour fall just outside a slightly small render).
         weight_forward, weight_backward, weight_silhouette: exponents of the weighted geometric mean.
         canny_low, canny_high, canny_sigma: kornia Canny settings of the image edges.
+        color_edges: Canny on the crop's colour gradient instead of its grey level
+            (:func:`~kspecpose.edges.color.color_canny`: an outline that differs from its background in hue only).
         calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``; the default was fitted by
             ``python scripts/calibrate_verifier.py DATA --split calib`` on 106 poses of a generated split (seed 2000).
         box_tolerance: how far an exact box (ground truth, ``exact=True`` in :meth:`PoseVerifier.view`) may reach
@@ -93,6 +95,7 @@ class VerifySettings:
     canny_low: float = 0.1
     canny_high: float = 0.2
     canny_sigma: float = 1.0
+    color_edges: bool = False
     calibration: tuple[float, float] = (4.34, 0.456)
     box_tolerance: float = 0.2
     found_box_tolerance: float = 0.0
@@ -301,12 +304,12 @@ class PoseVerifier:
         crop_box = square_box(box, st.pad)
         crop = crop_and_resize(image, crop_box, S)
         valid = crop_and_resize(torch.ones_like(image[:, :1]), crop_box, S) > 0.5
-        edges = image_edges(crop, st.canny_low, st.canny_high, st.canny_sigma)
+        edges = image_edges(crop, st.canny_low, st.canny_high, st.canny_sigma, color=bool(st.color_edges))
         # Canny fires on the step into the zero padding of a crop that leaves the image: drop those edges.
         inside = ~binary_dilation(~valid, 2)
         edges = edges * inside
         theta = edge_orientation(edges, where=edges > 0.5)
-        dist = oriented_distance_maps(edges, theta, st.n_orientations, offsets=subpixel_edge_offsets(crop, edges, st.canny_sigma))
+        dist = oriented_distance_maps(edges, theta, st.n_orientations, offsets=subpixel_edge_offsets(crop, edges, st.canny_sigma, bool(st.color_edges)))
         box_crop = box_in_crop(box, crop_box, S)
         tol = float(st.box_tolerance if exact else st.found_box_tolerance)
         return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box, box_crop,

@@ -20,9 +20,7 @@ from kornia.contrib import distance_transform
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.filters import canny, gaussian_blur2d, spatial_gradient
 
-
-def _kernel(sigma: float) -> int:
-    return 2 * max(1, int(math.ceil(2.5 * sigma))) + 1
+from kspecpose.edges.color import _kernel, color_canny, color_gradient
 
 
 # Up to this side a blur runs as two matrix products; above it, kornia's convolution is the cheaper of the two.
@@ -149,13 +147,16 @@ def image_edges(
     low_threshold: float = 0.1,
     high_threshold: float = 0.2,
     sigma: float = 1.0,
+    color: bool = False,
 ) -> torch.Tensor:
-    """Binary Canny edges of an image (kornia), on its grey level.
+    """Binary Canny edges of an image (kornia), on its grey level or on its colour gradient.
 
     Args:
         image: (B, 3, H, W) RGB or (B, 1, H, W) grey, float in [0, 1].
         low_threshold, high_threshold: hysteresis thresholds on the gradient magnitude.
         sigma: Gaussian pre-blur in px.
+        color: Canny on the RGB colour gradient (:func:`~kspecpose.edges.color.color_canny`: outlines that differ in
+            hue but not in brightness) instead of the grey level; the same as grey for a grey image.
 
     Returns:
         (B, 1, H, W) float edge map in {0, 1}.
@@ -169,13 +170,15 @@ def image_edges(
     KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
     KORNIA_CHECK(image.shape[1] in (1, 3), f"image: expected 1 (grey) or 3 (RGB) channels, got {image.shape[1]}")
     KORNIA_CHECK(image.is_floating_point(), f"image: expected a float image in [0, 1], got {image.dtype}")
+    if color:
+        return color_canny(image, low_threshold, high_threshold, sigma)
     gray = rgb_to_grayscale(image) if image.shape[1] == 3 else image
     k = _kernel(sigma)
     _, edges = canny(gray, low_threshold, high_threshold, kernel_size=(k, k), sigma=(sigma, sigma))
     return (edges > 0).to(image.dtype)
 
 
-def subpixel_edge_offsets(image: torch.Tensor, edges: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
+def subpixel_edge_offsets(image: torch.Tensor, edges: torch.Tensor, sigma: float = 1.0, color: bool = False) -> torch.Tensor:
     """Sub-pixel position of each edge pixel's edge, as an offset from the pixel centre along the gradient.
 
     The gradient magnitude of the blurred grey image (Canny's own) is read at the pixel and one pixel either
@@ -186,6 +189,8 @@ def subpixel_edge_offsets(image: torch.Tensor, edges: torch.Tensor, sigma: float
     Args:
         image: (B, 3, H, W) RGB or (B, 1, H, W) grey in [0, 1]; edges: (B, 1, H, W) its edge map.
         sigma: the Canny pre-blur, px.
+        color: read the colour gradient's magnitude and direction (:func:`~kspecpose.edges.color.color_gradient`,
+            for edges of ``image_edges(..., color=True)``) instead of the grey level's.
 
     Returns:
         (B, 2, H, W) offsets ``(du, dv)`` in px, zero off the edges.
@@ -200,11 +205,15 @@ def subpixel_edge_offsets(image: torch.Tensor, edges: torch.Tensor, sigma: float
     """
     KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
     KORNIA_CHECK_SHAPE(edges, ["B", "1", "H", "W"])
-    gray = rgb_to_grayscale(image) if image.shape[1] == 3 else image[:, :1]
-    k = _kernel(sigma)
-    g = spatial_gradient(gaussian_blur2d(gray.float(), (k, k), (sigma, sigma)), mode="sobel", order=1)[:, 0]  # (B, 2, H, W)
-    mag = g.norm(dim=1, keepdim=True)
-    n = g / mag.clamp_min(1e-12)
+    if color:
+        mag, theta = color_gradient(image.float(), sigma)
+        n = torch.cat([torch.cos(theta), torch.sin(theta)], dim=1)  # the parabola's vertex is the same either way along it
+    else:
+        gray = rgb_to_grayscale(image) if image.shape[1] == 3 else image[:, :1]
+        k = _kernel(sigma)
+        g = spatial_gradient(gaussian_blur2d(gray.float(), (k, k), (sigma, sigma)), mode="sobel", order=1)[:, 0]  # (B, 2, H, W)
+        mag = g.norm(dim=1, keepdim=True)
+        n = g / mag.clamp_min(1e-12)
     B, _, H, W = mag.shape
     vv, uu = torch.meshgrid(torch.arange(H, dtype=mag.dtype), torch.arange(W, dtype=mag.dtype), indexing="ij")
 
@@ -410,16 +419,22 @@ def _distance_transform(channels: torch.Tensor, offsets: torch.Tensor | None = N
         th = theta.detach().float().numpy()[:, 0]
         vv, uu = np.mgrid[0:H, 0:W].astype(np.float32)
     for b in range(B):
+        if offsets is not None:
+            # Each channel reads its nearest sources' offsets and normals by flat index: the cosines once per crop,
+            # not once per channel, and one 1-D take instead of two-index gathers (the same values).
+            off_u, off_v = off[b, 0].ravel(), off[b, 1].ravel()
+            cos_t, sin_t = np.cos(th[b]).ravel(), np.sin(th[b]).ravel()
         for c in range(C):
             if not src[b, c].any():
                 continue
             if offsets is None:
                 out[b, c] = distance_transform_edt(~src[b, c])
                 continue
-            _, (iy, ix) = distance_transform_edt(~src[b, c], return_indices=True)
-            dx = uu - (ix + off[b, 0, iy, ix])
-            dy = vv - (iy + off[b, 1, iy, ix])
-            nx, ny = np.cos(th[b, iy, ix]), np.sin(th[b, iy, ix])
+            iy, ix = distance_transform_edt(~src[b, c], return_distances=False, return_indices=True)
+            flat = iy * W + ix
+            dx = uu - (ix + off_u.take(flat))
+            dy = vv - (iy + off_v.take(flat))
+            nx, ny = cos_t.take(flat), sin_t.take(flat)
             dn = dx * nx + dy * ny
             dt = np.maximum(np.abs(dy * nx - dx * ny) - 0.5, 0.0)
             out[b, c] = np.sqrt(dn * dn + dt * dt)

@@ -190,6 +190,7 @@ class EdgeAlignRefiner:
         canny_low: float = 0.1,
         canny_high: float = 0.2,
         canny_sigma: float = 1.0,
+        color_edges: bool = False,
         symmetric: bool | None = None,
         visibility_tol: float = 0.02,
         orientation_bins: int = 8,
@@ -209,6 +210,7 @@ class EdgeAlignRefiner:
         self.n_silhouette = int(n_silhouette)
         self.sharp_angle_deg = float(sharp_angle_deg)
         self.canny_low, self.canny_high, self.canny_sigma = float(canny_low), float(canny_high), float(canny_sigma)
+        self.color_edges = bool(color_edges)
         self.symmetric = symmetric
         self.visibility_tol = float(visibility_tol)
         KORNIA_CHECK(int(orientation_bins) >= 1, f"EdgeAlignRefiner: orientation_bins must be >= 1, got {orientation_bins}")
@@ -223,7 +225,8 @@ class EdgeAlignRefiner:
     def edge_map(self, crop: torch.Tensor) -> torch.Tensor:
         """(B, 1, S, S) binary Canny edges of an RGB (or grey) crop in [0, 1]."""
         KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
-        return image_edges(crop if crop.shape[1] == 3 else crop[:, :1], self.canny_low, self.canny_high, self.canny_sigma)
+        return image_edges(crop if crop.shape[1] == 3 else crop[:, :1], self.canny_low, self.canny_high, self.canny_sigma,
+                           color=self.color_edges and crop.shape[1] == 3)
 
     def distance_maps(
         self, crop: torch.Tensor | None, edge_map: torch.Tensor | None = None, valid: torch.Tensor | None = None
@@ -235,7 +238,7 @@ class EdgeAlignRefiner:
             KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
             edge_map = self.edge_map(crop.float())
             if self.subpixel:
-                offsets = subpixel_edge_offsets(crop.float(), edge_map, self.canny_sigma)
+                offsets = subpixel_edge_offsets(crop.float(), edge_map, self.canny_sigma, self.color_edges and crop.shape[1] == 3)
         KORNIA_CHECK_SHAPE(edge_map, ["B", "1", "H", "W"])
         if valid is not None:
             KORNIA_CHECK(valid.shape == edge_map.shape, f"valid: expected shape {tuple(edge_map.shape)}, got {tuple(valid.shape)}")
