@@ -14,6 +14,8 @@ import numpy as np
 import trimesh
 
 from kspecpose.objects import ObjectModel
+from kspecpose.objects.model import mesh_sharp_edges
+from kspecpose.render.simplify import RENDER_MAX_FACES, render_mesh
 
 # Edges between faces whose normals differ by less than this can never be occluding contours
 # (both faces face the same way), so they are dropped from the candidate list.
@@ -80,20 +82,45 @@ class MeshData:
         return self._shading
 
 
-def build_mesh_data(model: ObjectModel, sharp_angle_deg: float) -> MeshData:
-    """Extract :class:`MeshData` from a model (uses :meth:`ObjectModel.sharp_edges` for the sharp set).
+def _model_name(model: ObjectModel) -> str:
+    return f"model obj_id={getattr(model, 'obj_id', '?')} ({getattr(model, 'name', '?')})"
+
+
+def model_render_mesh(model: ObjectModel, max_faces: int = RENDER_MAX_FACES) -> trimesh.Trimesh:
+    """The mesh the renderers draw for ``model``: its own, decimated past ``max_faces`` faces
+    (:func:`~kspecpose.render.simplify.render_mesh`).
 
     Raises:
         RenderInputError: the model has no faces or non-finite vertices.
     """
-    verts = np.asarray(model.mesh.vertices, dtype=np.float64)
-    faces = np.asarray(model.mesh.faces, dtype=np.int64)
-    name = f"model obj_id={getattr(model, 'obj_id', '?')} ({getattr(model, 'name', '?')})"
+    name = _model_name(model)
+    verts, faces = np.asarray(model.mesh.vertices), np.asarray(model.mesh.faces)
     if len(verts) == 0 or len(faces) == 0 or faces.ndim != 2 or faces.shape[1] != 3:
         raise RenderInputError(f"{name}: the mesh is empty (no triangles to render)")
     if not np.isfinite(verts).all():
         raise RenderInputError(f"{name}: vertices contain NaN or infinity")
-    mesh = model.mesh
+    diameter = float(getattr(model, "diameter", 0.0) or np.ptp(verts, axis=0).max())
+    return render_mesh(model.mesh, diameter, max_faces, name=name)
+
+
+def build_mesh_data(model: ObjectModel, sharp_angle_deg: float, max_faces: int = RENDER_MAX_FACES,
+                    mesh: trimesh.Trimesh | None = None) -> MeshData:
+    """Extract :class:`MeshData` from a model: its mesh, decimated past ``max_faces`` faces
+    (:func:`~kspecpose.render.simplify.render_mesh`), and the sharp edges of that mesh.
+
+    Args:
+        model: the part.
+        sharp_angle_deg: the dihedral angle from which an edge is sharp (drawn in every view).
+        max_faces: the render mesh's face budget (0: the model's mesh as it is).
+        mesh: the render mesh, if made already (then ``max_faces`` is not read).
+
+    Raises:
+        RenderInputError: the model has no faces or non-finite vertices.
+    """
+    if mesh is None:
+        mesh = model_render_mesh(model, max_faces)
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
     nv = len(verts)
 
     adj_edges = np.sort(np.asarray(mesh.face_adjacency_edges, dtype=np.int64).reshape(-1, 2), axis=1)
@@ -101,7 +128,7 @@ def build_mesh_data(model: ObjectModel, sharp_angle_deg: float) -> MeshData:
     adj_angles = np.asarray(mesh.face_adjacency_angles, dtype=np.float64).reshape(-1)
     fn = np.asarray(mesh.face_normals, dtype=np.float64)
 
-    sharp = np.sort(np.asarray(model.sharp_edges(sharp_angle_deg), dtype=np.int64).reshape(-1, 2), axis=1)
+    sharp = np.sort(np.asarray(mesh_sharp_edges(mesh, sharp_angle_deg), dtype=np.int64).reshape(-1, 2), axis=1)
     sharp_keys = sharp[:, 0] * nv + sharp[:, 1]
     adj_keys = adj_edges[:, 0] * nv + adj_edges[:, 1]
     adj_sharp = np.isin(adj_keys, sharp_keys)
@@ -144,7 +171,7 @@ def _is_closed(mesh: trimesh.Trimesh) -> bool:
 
 
 class _Entry:
-    __slots__ = ("ref", "mesh_id", "nv", "nf", "data")
+    __slots__ = ("ref", "mesh_id", "nv", "nf", "data", "render")
 
     def __init__(self, model: ObjectModel, data: MeshData) -> None:
         try:
@@ -155,6 +182,7 @@ class _Entry:
         self.nv = len(model.mesh.vertices)
         self.nf = len(model.mesh.faces)
         self.data = data
+        self.render = None
 
     def matches(self, model: ObjectModel) -> bool:
         return (
@@ -182,8 +210,14 @@ class MeshDataCache:
         if e is not None and e.matches(model):
             self._entries.move_to_end(key)
             return e.data
-        data = build_mesh_data(model, sharp_angle_deg)
-        self._entries[key] = _Entry(model, data)
+        # The decimation (seconds on a large mesh) is shared by every sharp angle of one model.
+        render = next((x.render for x in self._entries.values() if x.render is not None and x.matches(model)), None)
+        if render is None:
+            render = model_render_mesh(model)
+        data = build_mesh_data(model, sharp_angle_deg, mesh=render)
+        entry = _Entry(model, data)
+        entry.render = render
+        self._entries[key] = entry
         self._entries.move_to_end(key)
         while len(self._entries) > self.capacity:
             self._entries.popitem(last=False)
