@@ -25,7 +25,9 @@ def image_to_tensor(image: Any, name: str = "image") -> torch.Tensor:
             raise PoseEstimatorInputError(f"{name}: expected an H x W x 3 array, got shape {image.shape}")
         if image.dtype != np.uint8:
             raise PoseEstimatorInputError(f"{name}: expected dtype uint8 for an H x W x 3 array, got {image.dtype}")
-        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+        # A read-only array (PIL's, a memory map) is copied: torch warns on wrapping memory it may not write.
+        arr = np.ascontiguousarray(image) if image.flags.writeable else np.array(image)
+        x = torch.from_numpy(arr).permute(2, 0, 1).float() / 255.0
     elif torch.is_tensor(image):
         if image.dim() == 3 and image.shape[0] == 3:
             x = image

@@ -65,7 +65,11 @@ class _SurfaceMatcher:
         self.ref_normal = np.asarray(mesh.face_normals, dtype=np.float64)[ref_face]
         self.query, _ = sample_surface(tri, n_query, rng)
         self.tree = cKDTree(self.ref)
-        self.mesh = mesh
+        # The exact point-to-surface queries read a CAD export's decimated copy (within 0.1 % of the diameter): on a
+        # 140 000-face mesh they took 14 s of a cold start.
+        from kspecpose.render.simplify import render_mesh
+
+        self.mesh = render_mesh(mesh, float(np.ptp(np.asarray(mesh.vertices), axis=0).max()), name="symmetry detection")
         self.k = k
         # Lateral slack: how far an on-surface point may be from its nearest sample.
         d0, _ = self.tree.query(self.query, k=1)
