@@ -83,3 +83,17 @@ def test_empty_model_is_a_clear_error():
 
     with pytest.raises(RenderInputError, match="obj_id=7"):
         model_render_mesh(Empty())
+
+
+def test_one_mesh_is_decimated_once(monkeypatch):
+    import fast_simplification
+
+    calls = []
+    real = fast_simplification.simplify
+    monkeypatch.setattr(fast_simplification, "simplify", lambda v, f, target_count: calls.append(target_count) or real(v, f, target_count=target_count))
+    mesh = _dense_pulley()
+    first = render_mesh(mesh, 30.0, max_faces=4000, tolerance=2e-3)
+    again = render_mesh(mesh, 31.0, max_faces=4000, tolerance=2e-3)  # a looser limit: the copy still holds
+    assert again is first and len(calls) == 1
+    render_mesh(mesh, 30.0, max_faces=8000, tolerance=2e-3)  # another budget is another copy
+    assert len(calls) == 2

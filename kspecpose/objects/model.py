@@ -19,7 +19,6 @@ log = logging.getLogger(__name__)
 _MM_RANGE = (1.0, 3000.0)
 
 
-
 def mesh_sharp_edges(mesh: trimesh.Trimesh, min_angle_deg: float = 40.0) -> np.ndarray:
     """(E, 2) int64 vertex index pairs of a mesh's edges whose faces meet at a dihedral angle of at least
     ``min_angle_deg``, and of its boundary edges (one face only: open boundaries are visible outlines too).
@@ -31,11 +30,13 @@ def mesh_sharp_edges(mesh: trimesh.Trimesh, min_angle_deg: float = 40.0) -> np.n
     adj = mesh.face_adjacency
     angles = np.degrees(mesh.face_adjacency_angles)
     sharp = mesh.face_adjacency_edges[angles >= min_angle_deg]
+    # Edges used by exactly one face: open boundaries are visible outlines too.
     edges = np.sort(mesh.edges_sorted, axis=1)
     uniq, counts = np.unique(edges, axis=0, return_counts=True)
     boundary = uniq[counts == 1]
     out = np.concatenate([np.sort(sharp, axis=1), boundary], axis=0) if len(adj) else boundary
     return np.unique(out, axis=0).astype(np.int64)
+
 
 class ObjectModelError(ValueError):
     """A mesh file or mesh that cannot be used as an object model; the message names the file."""

@@ -82,10 +82,6 @@ class MeshData:
         return self._shading
 
 
-def _model_name(model: ObjectModel) -> str:
-    return f"model obj_id={getattr(model, 'obj_id', '?')} ({getattr(model, 'name', '?')})"
-
-
 def model_render_mesh(model: ObjectModel, max_faces: int = RENDER_MAX_FACES) -> trimesh.Trimesh:
     """The mesh the renderers draw for ``model``: its own, decimated past ``max_faces`` faces
     (:func:`~kspecpose.render.simplify.render_mesh`).
@@ -93,7 +89,7 @@ def model_render_mesh(model: ObjectModel, max_faces: int = RENDER_MAX_FACES) -> 
     Raises:
         RenderInputError: the model has no faces or non-finite vertices.
     """
-    name = _model_name(model)
+    name = f"model obj_id={getattr(model, 'obj_id', '?')} ({getattr(model, 'name', '?')})"
     verts, faces = np.asarray(model.mesh.vertices), np.asarray(model.mesh.faces)
     if len(verts) == 0 or len(faces) == 0 or faces.ndim != 2 or faces.shape[1] != 3:
         raise RenderInputError(f"{name}: the mesh is empty (no triangles to render)")
@@ -103,8 +99,7 @@ def model_render_mesh(model: ObjectModel, max_faces: int = RENDER_MAX_FACES) -> 
     return render_mesh(model.mesh, diameter, max_faces, name=name)
 
 
-def build_mesh_data(model: ObjectModel, sharp_angle_deg: float, max_faces: int = RENDER_MAX_FACES,
-                    mesh: trimesh.Trimesh | None = None) -> MeshData:
+def build_mesh_data(model: ObjectModel, sharp_angle_deg: float, max_faces: int = RENDER_MAX_FACES) -> MeshData:
     """Extract :class:`MeshData` from a model: its mesh, decimated past ``max_faces`` faces
     (:func:`~kspecpose.render.simplify.render_mesh`), and the sharp edges of that mesh.
 
@@ -112,13 +107,11 @@ def build_mesh_data(model: ObjectModel, sharp_angle_deg: float, max_faces: int =
         model: the part.
         sharp_angle_deg: the dihedral angle from which an edge is sharp (drawn in every view).
         max_faces: the render mesh's face budget (0: the model's mesh as it is).
-        mesh: the render mesh, if made already (then ``max_faces`` is not read).
 
     Raises:
         RenderInputError: the model has no faces or non-finite vertices.
     """
-    if mesh is None:
-        mesh = model_render_mesh(model, max_faces)
+    mesh = model_render_mesh(model, max_faces)
     verts = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     nv = len(verts)
@@ -171,7 +164,7 @@ def _is_closed(mesh: trimesh.Trimesh) -> bool:
 
 
 class _Entry:
-    __slots__ = ("ref", "mesh_id", "nv", "nf", "data", "render")
+    __slots__ = ("ref", "mesh_id", "nv", "nf", "data")
 
     def __init__(self, model: ObjectModel, data: MeshData) -> None:
         try:
@@ -182,7 +175,6 @@ class _Entry:
         self.nv = len(model.mesh.vertices)
         self.nf = len(model.mesh.faces)
         self.data = data
-        self.render = None
 
     def matches(self, model: ObjectModel) -> bool:
         return (
@@ -210,14 +202,8 @@ class MeshDataCache:
         if e is not None and e.matches(model):
             self._entries.move_to_end(key)
             return e.data
-        # The decimation (seconds on a large mesh) is shared by every sharp angle of one model.
-        render = next((x.render for x in self._entries.values() if x.render is not None and x.matches(model)), None)
-        if render is None:
-            render = model_render_mesh(model)
-        data = build_mesh_data(model, sharp_angle_deg, mesh=render)
-        entry = _Entry(model, data)
-        entry.render = render
-        self._entries[key] = entry
+        data = build_mesh_data(model, sharp_angle_deg)
+        self._entries[key] = _Entry(model, data)
         self._entries.move_to_end(key)
         while len(self._entries) > self.capacity:
             self._entries.popitem(last=False)

@@ -17,6 +17,9 @@ decimated mesh; poses, metrics and model points keep the original.
 from __future__ import annotations
 
 import logging
+import math
+import weakref
+from collections import OrderedDict
 
 import numpy as np
 import trimesh
@@ -66,15 +69,40 @@ def render_mesh(mesh: trimesh.Trimesh, diameter: float, max_faces: int = RENDER_
     n = len(mesh.faces)
     if max_faces <= 0 or n <= max_faces:
         return mesh
+    limit = float(tolerance) * float(diameter)
+    # The renderers' cache, symmetry detection and near-symmetry detection all ask for the same mesh: decimate (or
+    # learn that it cannot be decimated, which can take a minute) once.
+    key = id(mesh)
+    hit = _decimated.get(key)
+    if hit is not None:
+        ref, nf, budget, light, dev, exhausted = hit
+        if ref() is mesh and nf == n and budget == int(max_faces) and dev <= limit and (light is not mesh or limit <= exhausted):
+            _decimated.move_to_end(key)
+            return light
+    light, dev, exhausted = _decimate(mesh, limit, int(max_faces), name)
+    _decimated[key] = (weakref.ref(mesh), n, int(max_faces), light, dev, exhausted)
+    while len(_decimated) > _CACHE_SIZE:
+        _decimated.popitem(last=False)
+    return light
+
+
+# id(mesh) -> (weak reference, faces, max_faces, the result, its deviation, the limit that could not be met or inf).
+_decimated: OrderedDict[int, tuple] = OrderedDict()
+_CACHE_SIZE = 32
+
+
+def _decimate(mesh: trimesh.Trimesh, limit: float, max_faces: int, name: str) -> tuple[trimesh.Trimesh, float, float]:
+    # The decimated copy, its deviation, and the limit it failed (inf where a failure does not depend on the limit);
+    # the mesh itself (deviation 0) where none is made.
+    n = len(mesh.faces)
     try:
         import fast_simplification
     except ImportError:
         log.warning("%s: %d faces, and fast_simplification is not installed: rendered undecimated (slow)", name, n)
-        return mesh
-    limit = float(tolerance) * float(diameter)
+        return mesh, 0.0, math.inf
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float32)
     f = np.ascontiguousarray(mesh.faces, dtype=np.int32)
-    budget, dev = int(max_faces), float("nan")
+    budget, dev = max_faces, float("nan")
     while budget < n:
         sv, sf = fast_simplification.simplify(v, f, target_count=budget)
         if not 0 < len(sf) <= 2 * budget:
@@ -82,16 +110,16 @@ def render_mesh(mesh: trimesh.Trimesh, diameter: float, max_faces: int = RENDER_
             # repeats the wait.
             log.warning("%s: %d faces, and quadric decimation to %d kept %d: rendered undecimated (slow; decimate the "
                         "mesh before using it)", name, n, budget, len(sf))
-            return mesh
+            return mesh, 0.0, math.inf
         light = trimesh.Trimesh(np.asarray(sv, dtype=np.float64), np.asarray(sf, dtype=np.int64), process=True)
         dev = surface_deviation(mesh, light)
         if dev <= limit:
             log.info("%s: %d faces decimated to %d for rendering (surface within %.4f mm)", name, n, len(light.faces), dev)
-            return light
+            return light, dev, math.inf
         budget *= 2
     log.warning("%s: %d faces could not be decimated within %.4f mm (last try %.4f mm): rendered undecimated (slow)",
                 name, n, limit, dev)
-    return mesh
+    return mesh, 0.0, limit
 
 
 __all__ = ["RENDER_MAX_FACES", "RENDER_TOLERANCE", "render_mesh", "surface_deviation"]
