@@ -35,7 +35,8 @@ def _crop(a: np.ndarray, x0: int, y0: int, S: int) -> np.ndarray:
     return p[y0 + pad[0][0]: y0 + pad[0][0] + S, x0 + pad[1][0]: x0 + pad[1][0] + S]
 
 
-def instance_rows(root: str, split: str, size: int, pad: float, min_visib: float, low: float, high: float, within: float):
+def instance_rows(root: str, split: str, size: int, pad: float, min_visib: float, low: float, high: float, within: float,
+                  min_brightness: float = 0.0):
     """(obj_id, recall grey, recall colour, clutter grey, clutter colour) per GT instance."""
     scenes = sorted(glob.glob(os.path.join(root, split, "*", "scene_gt.json")))
     if not scenes:
@@ -63,7 +64,7 @@ def instance_rows(root: str, split: str, size: int, pad: float, min_visib: float
                 ring = ~m & (distance_transform_edt(~m) > 3)
                 out = []
                 for color in (False, True):
-                    e = image_edges(t, low, high, 1.0, color=color)[0, 0].numpy() > 0.5
+                    e = image_edges(t, low, high, 1.0, color=color, min_brightness=min_brightness)[0, 0].numpy() > 0.5
                     d = distance_transform_edt(~e)
                     out.append((float((d[outline] <= within).mean()) if outline.any() else np.nan, float(e[ring].mean()) if ring.any() else np.nan))
                 rows.append((int(g["obj_id"]), out[0][0], out[1][0], out[0][1], out[1][1]))
@@ -80,8 +81,10 @@ def main() -> None:
     ap.add_argument("--low", type=float, default=0.1, help="Canny low threshold")
     ap.add_argument("--high", type=float, default=0.2, help="Canny high threshold")
     ap.add_argument("--within", type=float, default=1.5, help="px from an edge that counts an outline pixel as seen")
+    ap.add_argument("--min-brightness", type=float, default=0.0, help="image_edges' exposure floor (0: off)")
     a = ap.parse_args()
-    rows = np.array(instance_rows(a.data_root, a.split, a.size, a.pad, a.min_visib, a.low, a.high, a.within), dtype=np.float64)
+    rows = np.array(instance_rows(a.data_root, a.split, a.size, a.pad, a.min_visib, a.low, a.high, a.within,
+                                  a.min_brightness), dtype=np.float64)
     print(f"{a.data_root}/{a.split}: Canny {a.low} / {a.high}, crops {a.size} px at pad {a.pad}, outline within {a.within} px\n")
     print("| obj_id | instances | outline recall, grey | outline recall, colour | clutter, grey | clutter, colour |")
     print("|---|---|---|---|---|---|")

@@ -139,6 +139,7 @@ class TemplateCascade:
         st, kw = self.settings, dict(edge_align or {})
         kw.setdefault("box_weight", float(st.align_box_weight))
         kw.setdefault("color_edges", bool(st.align_color_edges))
+        kw.setdefault("min_brightness", float(st.align_min_brightness))
         self.coarse = EdgeAlignRefiner(self.models, render_backend=render_backend, crop_size=int(st.coarse_crop),
                                        n_outer=int(st.coarse_outer), n_steps=int(st.coarse_steps), **kw)
         self.fine = [

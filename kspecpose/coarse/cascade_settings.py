@@ -50,6 +50,8 @@ class CascadeSettings:
             (``EdgeAlignRefiner(box_weight=...)``); 0: off.
         align_color_edges: EdgeAlign aligns to the crop's colour edges (``EdgeAlignRefiner(color_edges=True)``)
             instead of its grey-level edges.
+        align_min_brightness: EdgeAlign brightens a crop darker than this at its bright end before Canny
+            (``EdgeAlignRefiner(min_brightness=...)``, as ``verify.min_brightness``); 0: off.
         duel_top: at each choice (the hypotheses kept after a stage, and the answer), the best ``duel_top`` distinct
             hypotheses per box by verification are re-ranked by :func:`~kspecpose.coarse.duel.duel_scores`, on
             the edges where they differ (0, the default: by the verification alone; measured in docs/accuracy.md,
@@ -121,6 +123,7 @@ class CascadeSettings:
     max_upsample: float = 2.5
     align_box_weight: float = 0.3
     align_color_edges: bool = False
+    align_min_brightness: float = 0.0
     duel_top: int = 0
     fine_guard: bool = False
     identify_top: int = 2

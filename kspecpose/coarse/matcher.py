@@ -42,6 +42,8 @@ class MatchSettings:
         canny_low, canny_high, canny_sigma: kornia Canny hysteresis thresholds and pre-blur.
         color_edges: Canny on the crop's colour gradient instead of its grey level
             (:func:`~kspecpose.edges.color.color_canny`).
+        min_brightness: a crop darker than this at its bright end is brightened to it before Canny
+            (:func:`~kspecpose.edges.exposure_gain`); 0: off.
         aspect_weight: penalty per unit of ``|log|`` mismatch between the box's aspect ratio and the
             template's.
         ray_correction: tilt each rotation by the ray to the object centre (templates are rendered on
@@ -60,6 +62,7 @@ class MatchSettings:
     canny_high: float = 0.2
     canny_sigma: float = 1.0
     color_edges: bool = False
+    min_brightness: float = 0.0
     aspect_weight: float = 0.5
     ray_correction: bool = True
     search_shift: float = 0.04
@@ -390,7 +393,8 @@ class TemplateMatcher:
             Batched :class:`TemplateMatch`, (B, k, ...).
         """
         ms = self.match_settings
-        edges = image_edges(crops, ms.canny_low, ms.canny_high, ms.canny_sigma, color=bool(ms.color_edges))
+        edges = image_edges(crops, ms.canny_low, ms.canny_high, ms.canny_sigma, color=bool(ms.color_edges),
+                            min_brightness=float(ms.min_brightness))
         return self.match_edges(edges, box, K_crop, obj_id, k, search)
 
     def match_edges(

@@ -65,6 +65,8 @@ class VerifySettings:
         canny_low, canny_high, canny_sigma: kornia Canny settings of the image edges.
         color_edges: Canny on the crop's colour gradient instead of its grey level
             (:func:`~kspecpose.edges.color.color_canny`: an outline that differs from its background in hue only).
+        min_brightness: a crop whose 99th-percentile grey level is below this is brightened to it before Canny
+            (:func:`~kspecpose.edges.exposure_gain`): an underexposed photo gives the edges of a well-exposed one. 0: off.
         calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``; the default was fitted by
             ``python scripts/calibrate_verifier.py DATA --split calib`` on 106 poses of a generated split (seed 2000).
         box_tolerance: how far an exact box (ground truth, ``exact=True`` in :meth:`PoseVerifier.view`) may reach
@@ -96,6 +98,7 @@ class VerifySettings:
     canny_high: float = 0.2
     canny_sigma: float = 1.0
     color_edges: bool = False
+    min_brightness: float = 0.0
     calibration: tuple[float, float] = (4.34, 0.456)
     box_tolerance: float = 0.2
     found_box_tolerance: float = 0.0
@@ -304,7 +307,8 @@ class PoseVerifier:
         crop_box = square_box(box, st.pad)
         crop = crop_and_resize(image, crop_box, S)
         valid = crop_and_resize(torch.ones_like(image[:, :1]), crop_box, S) > 0.5
-        edges = image_edges(crop, st.canny_low, st.canny_high, st.canny_sigma, color=bool(st.color_edges))
+        edges = image_edges(crop, st.canny_low, st.canny_high, st.canny_sigma, color=bool(st.color_edges),
+                            min_brightness=float(st.min_brightness))
         # Canny fires on the step into the zero padding of a crop that leaves the image: drop those edges.
         inside = ~binary_dilation(~valid, 2)
         edges = edges * inside

@@ -8,7 +8,9 @@ Convention:
 
 from kspecpose.edges.maps import (
     binary_dilation,
+    MAX_EXPOSURE_GAIN,
     edge_orientation,
+    exposure_gain,
     image_edges,
     orientation_channel,
     oriented_distance_at,
@@ -19,4 +21,4 @@ from kspecpose.edges.maps import (
     subpixel_edge_offsets,
 )
 
-__all__ = ["binary_dilation", "edge_orientation", "image_edges", "orientation_channel", "oriented_distance_at", "oriented_distance_maps", "sample_binned", "sample_binned_grad", "sample_map", "subpixel_edge_offsets"]
+__all__ = ["MAX_EXPOSURE_GAIN", "binary_dilation", "edge_orientation", "exposure_gain", "image_edges", "orientation_channel", "oriented_distance_at", "oriented_distance_maps", "sample_binned", "sample_binned_grad", "sample_map", "subpixel_edge_offsets"]

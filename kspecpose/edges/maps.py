@@ -142,12 +142,51 @@ def edge_orientation(
     return out
 
 
+# The most an underexposed image is brightened by before its edges are found: a frame at a quarter of its exposure
+# still reads as a well-exposed one, while the noise of a nearly black crop is not raised into edges.
+MAX_EXPOSURE_GAIN = 4.0
+
+
+def exposure_gain(image: torch.Tensor, min_brightness: float, max_gain: float = MAX_EXPOSURE_GAIN) -> torch.Tensor:
+    """The gain that lifts each image's bright end (its 99th-percentile grey level) to ``min_brightness``.
+
+    Canny's thresholds are absolute gradient magnitudes, and every gradient scales with the exposure: at a third of
+    the exposure most of an outline falls below them. Lifting a dark image to a brightness floor before Canny makes
+    the edges of an underexposed frame those of a well-exposed one; an image already as bright is left as it is (gain 1),
+    so the thresholds keep the meaning they were measured with.
+
+    Args:
+        image: (B, C, H, W) in [0, 1].
+        min_brightness: the floor of the 99th-percentile grey level (0: no gain).
+        max_gain: the largest gain.
+
+    Returns:
+        (B, 1, 1, 1) gains in [1, max_gain].
+
+    Example:
+        >>> img = torch.full((2, 1, 8, 8), 0.2); img[1] = 0.9
+        >>> [round(g, 4) for g in exposure_gain(img, 0.6).flatten().tolist()]
+        [3.0, 1.0]
+    """
+    KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
+    KORNIA_CHECK(0.0 <= float(min_brightness) <= 1.0, f"min_brightness: expected a grey level in [0, 1], got {min_brightness}")
+    KORNIA_CHECK(float(max_gain) >= 1.0, f"max_gain: expected >= 1, got {max_gain}")
+    ones = image.new_ones(image.shape[0], 1, 1, 1)
+    if float(min_brightness) <= 0.0:
+        return ones
+    gray = rgb_to_grayscale(image) if image.shape[1] == 3 else image.mean(1, keepdim=True)
+    bright = torch.quantile(gray.flatten(1).float(), 0.99, dim=1).to(image.dtype)
+    gain = float(min_brightness) / bright.clamp_min(1e-6)
+    return gain.clamp(1.0, float(max_gain)).reshape(-1, 1, 1, 1)
+
+
 def image_edges(
     image: torch.Tensor,
     low_threshold: float = 0.1,
     high_threshold: float = 0.2,
     sigma: float = 1.0,
     color: bool = False,
+    min_brightness: float = 0.0,
 ) -> torch.Tensor:
     """Binary Canny edges of an image (kornia), on its grey level or on its colour gradient.
 
@@ -157,6 +196,9 @@ def image_edges(
         sigma: Gaussian pre-blur in px.
         color: Canny on the RGB colour gradient (:func:`~kspecpose.edges.color.color_canny`: outlines that differ in
             hue but not in brightness) instead of the grey level; the same as grey for a grey image.
+        min_brightness: an image whose 99th-percentile grey level is below this is brightened to it first
+            (:func:`exposure_gain`, at most ``MAX_EXPOSURE_GAIN`` times), so that an underexposed photo gives the
+            edges of a well-exposed one; 0 leaves every image as it is.
 
     Returns:
         (B, 1, H, W) float edge map in {0, 1}.
@@ -170,6 +212,8 @@ def image_edges(
     KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
     KORNIA_CHECK(image.shape[1] in (1, 3), f"image: expected 1 (grey) or 3 (RGB) channels, got {image.shape[1]}")
     KORNIA_CHECK(image.is_floating_point(), f"image: expected a float image in [0, 1], got {image.dtype}")
+    if float(min_brightness) > 0.0:
+        image = image * exposure_gain(image, min_brightness)
     if color:
         return color_canny(image, low_threshold, high_threshold, sigma)
     gray = rgb_to_grayscale(image) if image.shape[1] == 3 else image
@@ -531,8 +575,10 @@ def sample_map(dist: torch.Tensor, uv: torch.Tensor, outside: float) -> torch.Te
 
 
 __all__ = [
+    "MAX_EXPOSURE_GAIN",
     "binary_dilation",
     "edge_orientation",
+    "exposure_gain",
     "image_edges",
     "orientation_channel",
     "oriented_distance_maps",

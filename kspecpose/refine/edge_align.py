@@ -140,6 +140,9 @@ class EdgeAlignRefiner:
         n_silhouette: silhouette points per outer iteration.
         sharp_angle_deg: dihedral angle above which a mesh edge counts as sharp.
         canny_low, canny_high, canny_sigma: kornia ``canny`` settings for the image edge map.
+        color_edges: Canny on the crop's colour gradient (:func:`~kspecpose.edges.color.color_canny`).
+        min_brightness: a crop darker than this at its bright end is brightened to it before Canny
+            (:func:`~kspecpose.edges.exposure_gain`: an underexposed photo aligns as a well-exposed one); 0: off.
         symmetric: ``True`` freezes the rotation about a model's continuous symmetry axis
             (it cannot be seen, so Adam would only drift along it); ``None`` does so for the models
             whose ``symmetries`` list a continuous axis; ``False`` never.
@@ -191,6 +194,7 @@ class EdgeAlignRefiner:
         canny_high: float = 0.2,
         canny_sigma: float = 1.0,
         color_edges: bool = False,
+        min_brightness: float = 0.0,
         symmetric: bool | None = None,
         visibility_tol: float = 0.02,
         orientation_bins: int = 8,
@@ -211,6 +215,8 @@ class EdgeAlignRefiner:
         self.sharp_angle_deg = float(sharp_angle_deg)
         self.canny_low, self.canny_high, self.canny_sigma = float(canny_low), float(canny_high), float(canny_sigma)
         self.color_edges = bool(color_edges)
+        KORNIA_CHECK(0.0 <= float(min_brightness) <= 1.0, f"EdgeAlignRefiner: min_brightness must be in [0, 1], got {min_brightness}")
+        self.min_brightness = float(min_brightness)
         self.symmetric = symmetric
         self.visibility_tol = float(visibility_tol)
         KORNIA_CHECK(int(orientation_bins) >= 1, f"EdgeAlignRefiner: orientation_bins must be >= 1, got {orientation_bins}")
@@ -226,7 +232,7 @@ class EdgeAlignRefiner:
         """(B, 1, S, S) binary Canny edges of an RGB (or grey) crop in [0, 1]."""
         KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
         return image_edges(crop if crop.shape[1] == 3 else crop[:, :1], self.canny_low, self.canny_high, self.canny_sigma,
-                           color=self.color_edges and crop.shape[1] == 3)
+                           color=self.color_edges and crop.shape[1] == 3, min_brightness=self.min_brightness)
 
     def distance_maps(
         self, crop: torch.Tensor | None, edge_map: torch.Tensor | None = None, valid: torch.Tensor | None = None
