@@ -35,6 +35,8 @@ def main() -> None:
                     help="CascadeSettings fields as YAML values, e.g. turn_orders=[] n_hypotheses=8")
     ap.add_argument("--verify", nargs="*", default=[], metavar="KEY=VALUE",
                     help="VerifySettings fields as YAML values, e.g. box_tolerance=0")
+    ap.add_argument("--match", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="MatchSettings fields as YAML values, e.g. min_brightness=0")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -52,16 +54,19 @@ def main() -> None:
         generate_dataset(root, num_scenes=3, images_per_scene=4, split=args.split, seed=1000, progress=False)
     ds = BopDataset(root, args.split)
     models = ds.models
-    print(machine_info("cpu"), f"threads {torch.get_num_threads()}", " ".join(args.cascade + args.verify))
+    print(machine_info("cpu"), f"threads {torch.get_num_threads()}", " ".join(args.cascade + args.verify + args.match))
+    import yaml
+
+    from kspecpose.coarse import MatchSettings
+
+    match = MatchSettings(**{k: yaml.safe_load(v) for k, _, v in (c.partition("=") for c in args.match)})
     with tempfile.TemporaryDirectory() as cache:
-        matcher = TemplateMatcher(models, cache_dir=cache)
+        matcher = TemplateMatcher(models, cache_dir=cache, match_settings=match)
         print("| part | cold template build, s |\n|---|---|")
         for oid in sorted(models):
             t0 = time.perf_counter()
             matcher.prepare([oid])
             print(f"| {models[oid].name} | {time.perf_counter() - t0:.2f} |")
-        import yaml
-
         settings = {k: yaml.safe_load(v) for k, _, v in (c.partition("=") for c in args.cascade)}
         verify = {k: yaml.safe_load(v) for k, _, v in (c.partition("=") for c in args.verify)}
         cascade = TemplateCascade(models, matcher, settings=settings, verify=verify)

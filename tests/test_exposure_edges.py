@@ -74,11 +74,13 @@ def test_settings_reach_matcher_alignment_and_verification():
 
     assert VerifySettings.from_dict({"min_brightness": 0.7}).min_brightness == 0.7
     assert MatchSettings(min_brightness=0.7).min_brightness == 0.7
-    st = CascadeSettings.from_dict({"align_min_brightness": 0.7})
     cube = ObjectModel.from_trimesh(trimesh.creation.box((20.0, 20.0, 30.0)), obj_id=1)
+    assert VerifySettings().min_brightness == MatchSettings().min_brightness == CascadeSettings().align_min_brightness == 0.7
+    assert EdgeAlignRefiner({1: cube}, crop_size=32).min_brightness == 0.7  # the default everywhere, as conf/template
+    st = CascadeSettings.from_dict({"align_min_brightness": 0.5})
     cascade = TemplateCascade({1: cube}, settings=st, render_backend="torch")
-    assert cascade.coarse.min_brightness == 0.7 and all(f.min_brightness == 0.7 for f in cascade.fine)
+    assert cascade.coarse.min_brightness == 0.5 and all(f.min_brightness == 0.5 for f in cascade.fine)
     dark = _scene(32) * 0.3
-    plain = EdgeAlignRefiner({1: cube}, crop_size=32).edge_map(dark)
+    plain = EdgeAlignRefiner({1: cube}, crop_size=32, min_brightness=0.0).edge_map(dark)
     lifted = EdgeAlignRefiner({1: cube}, crop_size=32, min_brightness=0.85).edge_map(dark)
     assert float(lifted.sum()) > 1.5 * float(plain.sum())

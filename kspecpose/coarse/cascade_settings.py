@@ -123,7 +123,7 @@ class CascadeSettings:
     max_upsample: float = 2.5
     align_box_weight: float = 0.3
     align_color_edges: bool = False
-    align_min_brightness: float = 0.0
+    align_min_brightness: float = 0.7
     duel_top: int = 0
     fine_guard: bool = False
     identify_top: int = 2

@@ -62,7 +62,7 @@ class MatchSettings:
     canny_high: float = 0.2
     canny_sigma: float = 1.0
     color_edges: bool = False
-    min_brightness: float = 0.0
+    min_brightness: float = 0.7
     aspect_weight: float = 0.5
     ray_correction: bool = True
     search_shift: float = 0.04

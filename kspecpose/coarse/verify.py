@@ -98,7 +98,7 @@ class VerifySettings:
     canny_high: float = 0.2
     canny_sigma: float = 1.0
     color_edges: bool = False
-    min_brightness: float = 0.0
+    min_brightness: float = 0.7
     calibration: tuple[float, float] = (4.34, 0.456)
     box_tolerance: float = 0.2
     found_box_tolerance: float = 0.0

@@ -194,7 +194,7 @@ class EdgeAlignRefiner:
         canny_high: float = 0.2,
         canny_sigma: float = 1.0,
         color_edges: bool = False,
-        min_brightness: float = 0.0,
+        min_brightness: float = 0.7,
         symmetric: bool | None = None,
         visibility_tol: float = 0.02,
         orientation_bins: int = 8,
