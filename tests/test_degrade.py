@@ -106,3 +106,42 @@ def test_degrade_split_errors(tmp_path):
     (tmp_path / "test_y").mkdir()
     with pytest.raises(Exception, match="not a finished degraded split"):
         degrade_split(tmp_path, "test", "test_y", Degradation(), progress=False)
+
+
+def _script(name):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_degrade_split_script_writes_a_custom_strength(tmp_path, capsys):
+    _tiny_split(tmp_path)
+    _script("degrade_split").main([str(tmp_path), "--split", "test", "--as", "blur1", "blur_sigma=1.0", "noise_std=0.01"])
+    meta = json.loads((tmp_path / "test_blur1" / "degradation.json").read_text())
+    assert meta["blur_sigma"] == 1.0 and meta["noise_std"] == 0.01 and meta["source_split"] == "test"
+    with pytest.raises(SystemExit):
+        _script("degrade_split").main([str(tmp_path), "--as", "x", "sharpness=2"])
+    assert "KEY one of" in capsys.readouterr().err
+
+
+def _eval_dir(root, name, passes):
+    d = root / name
+    d.mkdir()
+    (d / "table.csv").write_text("object,ADD@0.1d,ADD-S@0.1d,MSSD@0.1d\nmean,10.0,%.1f,20.0\n" % (100.0 * sum(passes) / len(passes)))
+    (d / "table_by_size.csv").write_text("object,size_px,ADD-S@0.1d\npulley,>=60,50.0\n")
+    rows = ["obj_id,scene_id,im_id,step,found,diameter,add,add_s,mssd,mspd,re_deg,te"]
+    rows += [f"1,0,{i},0,1,100.0,50.0,{5.0 if ok else 50.0},1,1,1,1" for i, ok in enumerate(passes)]
+    (d / "per_instance.csv").write_text("\n".join(rows) + "\n")
+    return d
+
+
+def test_robustness_table_pairs_runs_instance_by_instance(tmp_path, capsys):
+    ref = _eval_dir(tmp_path, "clean", [True, True, False, False])
+    run = _eval_dir(tmp_path, "dark", [True, False, True, True])
+    _script("robustness_table").main(["--ref", f"clean={ref}", f"dark={run}"])
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1].startswith("| dark | 10.0 | 75.0 | 20.0 | 50.0 / - / - / - / - | 2 / 1 |")
