@@ -132,8 +132,9 @@ def _degrade_file(src: Path, dst: Path, degradation: Degradation, seed: int) -> 
     out = (y[0].permute(1, 2, 0).numpy() * 255.0 + 0.5).astype(np.uint8)
     if degradation.jpeg_quality:
         out = jpeg_roundtrip(out, degradation.jpeg_quality)
-    # A lossless copy of the degraded pixels in the source's file name, so that the dataset's readers (which
-    # find the image by its name) read it unchanged; only the JPEG step above compresses.
+    # Written in the source's format and file name, since the dataset's readers find the image by its name: PNG is
+    # lossless, and a JPEG source is written at quality 100 without chroma subsampling (about 1 grey level of change),
+    # so that the degradation's own JPEG step above is the only compression that matters.
     fmt = "JPEG" if src.suffix.lower() in (".jpg", ".jpeg") else "PNG"
     Image.fromarray(out).save(dst, format=fmt, **({"quality": 100, "subsampling": 0} if fmt == "JPEG" else {}))
 
