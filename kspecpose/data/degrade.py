@@ -133,8 +133,8 @@ def _degrade_file(src: Path, dst: Path, degradation: Degradation, seed: int) -> 
     if degradation.jpeg_quality:
         out = jpeg_roundtrip(out, degradation.jpeg_quality)
     # Written in the source's format and file name, since the dataset's readers find the image by its name: PNG is
-    # lossless, and a JPEG source is written at quality 100 without chroma subsampling (0.1 grey levels on average, at most 3 on a built-in image),
-    # so that the degradation's own JPEG step above is the only compression that matters.
+    # lossless, and a JPEG source is written at quality 100 without chroma subsampling (0.1 grey levels on average,
+    # at most 3 on a built-in image), so the degradation's own JPEG step above is the only compression that matters.
     fmt = "JPEG" if src.suffix.lower() in (".jpg", ".jpeg") else "PNG"
     Image.fromarray(out).save(dst, format=fmt, **({"quality": 100, "subsampling": 0} if fmt == "JPEG" else {}))
 
