@@ -12,13 +12,9 @@ The n-th ``--before`` and ``--after`` folders are ``kspecpose evaluate`` outputs
 from __future__ import annotations
 
 import argparse
-import csv
 from pathlib import Path
 
-
-def _mean(run: Path, col: str) -> float:
-    with open(run / "table.csv", newline="") as f:
-        return float(next(r for r in csv.DictReader(f) if r["object"] == "mean")[col])
+from robustness_table import mean_row  # scripts/ is on the path when a script runs
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -57,8 +53,8 @@ def main(argv: list[str] | None = None) -> None:
     x = np.arange(n)
     for j, (col, title) in enumerate((("ADD-S@0.1d", "ADD-S@0.1d, %"), ("MSSD@0.1d", "MSSD@0.1d, %"))):
         ax = fig.add_subplot(2, 2, 3 + j)
-        b = [_mean(Path(d), col) for d in a.before]
-        c = [_mean(Path(d), col) for d in a.after]
+        b = [float(mean_row(Path(d))[col]) for d in a.before]
+        c = [float(mean_row(Path(d))[col]) for d in a.after]
         ax.bar(x - 0.2, b, 0.4, color="0.6", label=a.labels[0])
         ax.bar(x + 0.2, c, 0.4, color="tab:blue", label=a.labels[1])
         ax.set_xticks(x, a.names, rotation=45, ha="right", fontsize=8)

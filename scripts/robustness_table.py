@@ -27,19 +27,19 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 
 def _passes(run: Path, metric: str = "add_s") -> list[tuple[tuple[str, str, str], bool]]:
-    out = []
-    for r in _rows(run / "per_instance.csv"):
-        if r.get("step", "0") not in ("", None) and r["step"] != _last_step(run):
-            continue
-        ok = r["found"] == "1" and float(r[metric]) < 0.1 * float(r["diameter"])
-        out.append(((r["obj_id"], r["scene_id"], r["im_id"]), ok))
-    return out
+    """Each instance's key and whether it passes, at the run's last refinement step (its answer)."""
+    rows = _rows(run / "per_instance.csv")
+    last = max((r["step"] for r in rows if r.get("step")), key=int, default="")
+    return [
+        ((r["obj_id"], r["scene_id"], r["im_id"]), r["found"] == "1" and float(r[metric]) < 0.1 * float(r["diameter"]))
+        for r in rows
+        if not r.get("step") or r["step"] == last
+    ]
 
 
-def _last_step(run: Path, cache: dict = {}) -> str:  # noqa: B006 - a per-process memo
-    if run not in cache:
-        cache[run] = max((r["step"] for r in _rows(run / "per_instance.csv")), key=int)
-    return cache[run]
+def mean_row(run: Path) -> dict[str, str]:
+    """The ``mean`` row of a run's ``table.csv``."""
+    return next(r for r in _rows(run / "table.csv") if r["object"] == "mean")
 
 
 def paired(ref: Path, run: Path) -> tuple[int, int]:
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> None:
     print("| images | ADD@0.1d | ADD-S@0.1d | MSSD@0.1d | ADD-S >= 60 px: " + " / ".join(OBJECTS) + f" | ADD-S against {ref_name} (+ / -) |")
     print("|---|---|---|---|---|---|")
     for name, d in runs:
-        mean = next(r for r in _rows(d / "table.csv") if r["object"] == "mean")
+        mean = mean_row(d)
         big = {r["object"]: r for r in _rows(d / "table_by_size.csv") if r["size_px"] == ">=60"}
         per = " / ".join(f"{float(big[o]['ADD-S@0.1d']):.1f}" if o in big else "-" for o in OBJECTS)
         pm = "" if name == ref_name else "%d / %d" % paired(Path(ref_dir), d)

@@ -7,8 +7,8 @@ Convention:
 """
 
 from kspecpose.edges.maps import (
-    binary_dilation,
     MAX_EXPOSURE_GAIN,
+    binary_dilation,
     edge_orientation,
     exposure_gain,
     image_edges,

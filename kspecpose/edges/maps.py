@@ -171,9 +171,8 @@ def exposure_gain(image: torch.Tensor, min_brightness: float, max_gain: float = 
     KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
     KORNIA_CHECK(0.0 <= float(min_brightness) <= 1.0, f"min_brightness: expected a grey level in [0, 1], got {min_brightness}")
     KORNIA_CHECK(float(max_gain) >= 1.0, f"max_gain: expected >= 1, got {max_gain}")
-    ones = image.new_ones(image.shape[0], 1, 1, 1)
     if float(min_brightness) <= 0.0:
-        return ones
+        return image.new_ones(image.shape[0], 1, 1, 1)
     gray = rgb_to_grayscale(image) if image.shape[1] == 3 else image.mean(1, keepdim=True)
     bright = torch.quantile(gray.flatten(1).float(), 0.99, dim=1).to(image.dtype)
     gain = float(min_brightness) / bright.clamp_min(1e-6)
