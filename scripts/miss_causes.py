@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 from kspecpose.coarse.hypotheses import pose_nms
 from kspecpose.data.bop import BopDataset, resolve_obj_ids
 from kspecpose.geometry import symmetry_transforms
-from kspecpose.metrics import mssd, rotation_error_deg
+from kspecpose.metrics import add_s, mssd, rotation_error_deg
 from kspecpose.pipeline import PoseEstimator
 
 
@@ -57,7 +57,9 @@ def main() -> None:
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--min-box", type=float, default=0.0, help="only instances whose visible box is at least this many px")
     ap.add_argument("--object", default=None, help="only this obj_id or name")
-    ap.add_argument("--threshold", type=float, default=0.1, help="MSSD miss threshold, fraction of the diameter")
+    ap.add_argument("--threshold", type=float, default=0.1, help="miss threshold, fraction of the diameter")
+    ap.add_argument("--metric", choices=("mssd", "adds"), default="mssd",
+                    help="what a miss is: MSSD (symmetry-aware, the default) or ADD-S (BOP ADI: look-alike spins and flips are not misses)")
     ap.add_argument("--rank-depth", type=int, default=600, help="template matches read to find the truth's rank")
     ap.add_argument("overrides", nargs="*", help="template.GROUP.KEY=VALUE settings of the cascade")
     a = ap.parse_args()
@@ -101,8 +103,10 @@ def main() -> None:
             sR, st = syms[oid]
 
             def err(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-                # (N,) MSSD of N poses of this instance, in diameters.
+                # (N,) MSSD (or ADD-S) of N poses of this instance, in diameters.
                 N = R.shape[0]
+                if a.metric == "adds":
+                    return add_s(R.float(), t.float(), R_gt[j : j + 1].expand(N, 3, 3), t_gt[j : j + 1].expand(N, 3), points[oid]) / m.diameter
                 return mssd(R.float(), t.float(), R_gt[j : j + 1].expand(N, 3, 3), t_gt[j : j + 1].expand(N, 3), points[oid], sR, st) / m.diameter
 
             e = float(err(res.R[j : j + 1], res.t[j : j + 1]))
@@ -140,7 +144,7 @@ def main() -> None:
             causes[(cause, kind)] += 1
             c[cause] += 1
     misses = sum(causes.values())
-    print(f"\n{n_inst} instances, {misses} misses by MSSD >= {a.threshold} d\n")
+    print(f"\n{n_inst} instances, {misses} misses by {a.metric.upper()} >= {a.threshold} d\n")
     print("| cause | rotation > 30° (flip, spin) | rotation <= 30° (depth, tilt) | all |\n|---|---|---|---|")
     for cause in ("search", "verification", "alignment"):
         f, nr = causes[(cause, "flip")], causes[(cause, "near")]

@@ -35,6 +35,7 @@ from kornia.core.check import KORNIA_CHECK
 from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, rod_axis, spin_angles, spin_poses, tilt_poses
 from kspecpose.coarse.cascade_settings import CascadeSettings
+from kspecpose.edges import crop_scale
 from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, keep_better
 from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, square_box
 
@@ -140,6 +141,7 @@ class TemplateCascade:
         kw.setdefault("box_weight", float(st.align_box_weight))
         kw.setdefault("color_edges", bool(st.align_color_edges))
         kw.setdefault("min_brightness", float(st.align_min_brightness))
+        kw.setdefault("blur_reference", float(st.align_blur_reference))
         self.coarse = EdgeAlignRefiner(self.models, render_backend=render_backend, crop_size=int(st.coarse_crop),
                                        n_outer=int(st.coarse_outer), n_steps=int(st.coarse_steps), **kw)
         self.fine = [
@@ -355,7 +357,7 @@ class TemplateCascade:
             return R, t
         crop = crop_and_resize(image, cb, S)
         valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
-        dist = refiner.distance_maps(crop, valid=valid)
+        dist = refiner.distance_maps(crop, valid=valid, scale=crop_scale(cb, S))
         K_crop = crop_intrinsics(K.to(cb), cb, S)
         o = owner[rows]
         box_crop = box_in_crop(box.to(cb), cb, S)[o] if exact else None

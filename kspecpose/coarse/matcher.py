@@ -20,7 +20,7 @@ import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from kspecpose.edges import edge_orientation, image_edges, oriented_distance_maps
+from kspecpose.edges import crop_scale, edge_orientation, image_edges, oriented_distance_maps
 from kspecpose.coarse.template_cache import load_or_build_templates
 from kspecpose.coarse.templates import EdgeTemplates, TemplateSettings, settings_from_dict
 from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box, translation_from_box
@@ -44,6 +44,7 @@ class MatchSettings:
             (:func:`~kspecpose.edges.color.color_canny`).
         min_brightness: a crop darker than this at its bright end is brightened to it before Canny
             (:func:`~kspecpose.edges.exposure_gain`); 0: off.
+        blur_reference: as ``VerifySettings.blur_reference``, for the template match; 0: off.
         aspect_weight: penalty per unit of ``|log|`` mismatch between the box's aspect ratio and the
             template's.
         ray_correction: tilt each rotation by the ray to the object centre (templates are rendered on
@@ -63,6 +64,7 @@ class MatchSettings:
     canny_sigma: float = 1.0
     color_edges: bool = False
     min_brightness: float = 0.7
+    blur_reference: float = 0.0
     aspect_weight: float = 0.5
     ray_correction: bool = True
     search_shift: float = 0.04
@@ -75,6 +77,7 @@ class MatchSettings:
         KORNIA_CHECK(float(self.crop_pad) >= 1.0, f"MatchSettings.crop_pad must be >= 1, got {self.crop_pad}")
         KORNIA_CHECK(int(self.n_orientations) >= 1, f"MatchSettings.n_orientations must be >= 1, got {self.n_orientations}")
         KORNIA_CHECK(float(self.truncate) > 0, f"MatchSettings.truncate must be > 0, got {self.truncate}")
+        KORNIA_CHECK(float(self.blur_reference) >= 0, f"MatchSettings.blur_reference must be >= 0 px (0: off), got {self.blur_reference}")
         KORNIA_CHECK(float(self.aspect_weight) >= 0, f"MatchSettings.aspect_weight must be >= 0, got {self.aspect_weight}")
 
     @classmethod
@@ -374,11 +377,12 @@ class TemplateMatcher:
         side = (crop_box[:, 2] - crop_box[:, 0])[:, None] / S
         # Continuous coordinates map as X' = (X - x1) / s - 0.5 (crop_intrinsics' convention).
         box_crop = (box - crop_box[:, [0, 1, 0, 1]]) / side - 0.5
-        res = self.match_crops(crops, box_crop, K_crop, obj_id, k, search)
+        res = self.match_crops(crops, box_crop, K_crop, obj_id, k, search, scale=crop_scale(crop_box, S))
         return res[0] if single else res
 
     def match_crops(
-        self, crops: torch.Tensor, box: torch.Tensor, K_crop: torch.Tensor, obj_id: Any, k: int = 5, search: bool = True
+        self, crops: torch.Tensor, box: torch.Tensor, K_crop: torch.Tensor, obj_id: Any, k: int = 5, search: bool = True,
+        scale: torch.Tensor | None = None,
     ) -> TemplateMatch:
         """Match already cut crops (edges by kornia Canny).
 
@@ -388,13 +392,14 @@ class TemplateMatcher:
             K_crop: (B, 3, 3) intrinsics of the crops.
             obj_id: one id or (B,) ids.
             search: as :meth:`match`.
+            scale: (B,) crop px per image px, for ``blur_reference`` (``None``: no blur gain).
 
         Returns:
             Batched :class:`TemplateMatch`, (B, k, ...).
         """
         ms = self.match_settings
         edges = image_edges(crops, ms.canny_low, ms.canny_high, ms.canny_sigma, color=bool(ms.color_edges),
-                            min_brightness=float(ms.min_brightness))
+                            min_brightness=float(ms.min_brightness), blur_reference=float(ms.blur_reference), scale=scale)
         return self.match_edges(edges, box, K_crop, obj_id, k, search)
 
     def match_edges(

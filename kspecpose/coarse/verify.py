@@ -35,6 +35,7 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
 from kspecpose.coarse.templates import settings_from_dict
 from kspecpose.edges import (
+    crop_scale,
     binary_dilation,
     edge_orientation,
     image_edges,
@@ -67,6 +68,9 @@ class VerifySettings:
             (:func:`~kspecpose.edges.color.color_canny`: an outline that differs from its background in hue only).
         min_brightness: a crop whose 99th-percentile grey level is below this is brightened to it before Canny
             (:func:`~kspecpose.edges.exposure_gain`): an underexposed photo gives the edges of a well-exposed one. 0: off.
+        blur_reference: a crop whose edges are blurrier than a sharp image's of this blur (px of the image) has its gradients
+            raised to a sharp edge's peak before Canny (:func:`~kspecpose.edges.blur.blur_gain`): a soft photo keeps the
+            inner edges a sharp render shows. 0: off.
         calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``; the default was fitted by
             ``python scripts/calibrate_verifier.py DATA --split calib`` on 106 poses of a generated split (seed 2000).
         box_tolerance: how far an exact box (ground truth, ``exact=True`` in :meth:`PoseVerifier.view`) may reach
@@ -99,6 +103,7 @@ class VerifySettings:
     canny_sigma: float = 1.0
     color_edges: bool = False
     min_brightness: float = 0.7
+    blur_reference: float = 0.0
     calibration: tuple[float, float] = (4.34, 0.456)
     box_tolerance: float = 0.2
     found_box_tolerance: float = 0.0
@@ -108,6 +113,7 @@ class VerifySettings:
         KORNIA_CHECK(int(self.crop_size) >= 16, f"VerifySettings.crop_size must be >= 16 px, got {self.crop_size}")
         KORNIA_CHECK(float(self.pad) >= 1.0, f"VerifySettings.pad must be >= 1, got {self.pad}")
         KORNIA_CHECK(float(self.tolerance) > 0, f"VerifySettings.tolerance must be > 0, got {self.tolerance}")
+        KORNIA_CHECK(float(self.blur_reference) >= 0, f"VerifySettings.blur_reference must be >= 0 px (0: off), got {self.blur_reference}")
         w = (self.weight_forward, self.weight_backward, self.weight_silhouette)
         KORNIA_CHECK(min(w) >= 0 and sum(w) > 0, f"VerifySettings: weights must be >= 0 and not all 0, got {w}")
         KORNIA_CHECK(
@@ -308,7 +314,8 @@ class PoseVerifier:
         crop = crop_and_resize(image, crop_box, S)
         valid = crop_and_resize(torch.ones_like(image[:, :1]), crop_box, S) > 0.5
         edges = image_edges(crop, st.canny_low, st.canny_high, st.canny_sigma, color=bool(st.color_edges),
-                            min_brightness=float(st.min_brightness))
+                            min_brightness=float(st.min_brightness), blur_reference=float(st.blur_reference),
+                            scale=crop_scale(crop_box, S))
         # Canny fires on the step into the zero padding of a crop that leaves the image: drop those edges.
         inside = ~binary_dilation(~valid, 2)
         edges = edges * inside

@@ -186,6 +186,8 @@ def image_edges(
     sigma: float = 1.0,
     color: bool = False,
     min_brightness: float = 0.0,
+    blur_reference: float = 0.0,
+    scale: torch.Tensor | float | None = None,
 ) -> torch.Tensor:
     """Binary Canny edges of an image (kornia), on its grey level or on its colour gradient.
 
@@ -198,6 +200,11 @@ def image_edges(
         min_brightness: an image whose 99th-percentile grey level is below this is brightened to it first
             (:func:`exposure_gain`, at most ``MAX_EXPOSURE_GAIN`` times), so that an underexposed photo gives the
             edges of a well-exposed one; 0 leaves every image as it is.
+        blur_reference: an image whose edges are blurrier (:func:`~kspecpose.edges.blur.estimate_blur`) than a sharp
+            one's of this blur, px of the source image, has its gradients raised to a sharp edge's peak
+            (:func:`~kspecpose.edges.blur.blur_gain`) and its edges found again, so that a soft photo keeps the inner
+            edges a sharp render shows; an image no blurrier keeps its first edges exactly. 0 (or ``scale`` None): off.
+        scale: (B,) or a number, px of ``image`` per px of its source image (a crop enlarged k times: k).
 
     Returns:
         (B, 1, H, W) float edge map in {0, 1}.
@@ -213,11 +220,29 @@ def image_edges(
     KORNIA_CHECK(image.is_floating_point(), f"image: expected a float image in [0, 1], got {image.dtype}")
     if float(min_brightness) > 0.0:
         image = image * exposure_gain(image, min_brightness)
+    edges = _canny(image, low_threshold, high_threshold, sigma, color)
+    if float(blur_reference) > 0.0 and scale is not None:
+        from kspecpose.edges.blur import blur_gain, estimate_blur
+
+        blur = estimate_blur(image, edges)
+        # A crop blurred past its thresholds has too few edges to read its blur from: read it at a third of them.
+        faint = blur <= 0.0
+        if bool(faint.any()):
+            blur[faint] = estimate_blur(image[faint], _canny(image[faint], low_threshold / 3.0, high_threshold / 3.0, sigma, color))
+        gain = blur_gain(blur, scale, float(blur_reference), sigma).to(image.dtype)
+        soft = gain.flatten() > 1.0
+        if bool(soft.any()):
+            edges = edges.clone()
+            edges[soft] = _canny(image[soft] * gain[soft], low_threshold, high_threshold, sigma, color)
+    return edges
+
+
+def _canny(image: torch.Tensor, low: float, high: float, sigma: float, color: bool) -> torch.Tensor:
     if color:
-        return color_canny(image, low_threshold, high_threshold, sigma)
+        return color_canny(image, low, high, sigma)
     gray = rgb_to_grayscale(image) if image.shape[1] == 3 else image
     k = _kernel(sigma)
-    _, edges = canny(gray, low_threshold, high_threshold, kernel_size=(k, k), sigma=(sigma, sigma))
+    _, edges = canny(gray, low, high, kernel_size=(k, k), sigma=(sigma, sigma))
     return (edges > 0).to(image.dtype)
 
 

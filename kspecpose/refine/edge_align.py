@@ -22,6 +22,7 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.filters import spatial_gradient
 
 from kspecpose.edges import (
+    crop_scale,
     binary_dilation,
     edge_orientation,
     image_edges,
@@ -143,6 +144,8 @@ class EdgeAlignRefiner:
         color_edges: Canny on the crop's colour gradient (:func:`~kspecpose.edges.color.color_canny`).
         min_brightness: a crop darker than this at its bright end is brightened to it before Canny
             (:func:`~kspecpose.edges.exposure_gain`: an underexposed photo aligns as a well-exposed one); 0: off.
+        blur_reference: as ``VerifySettings.blur_reference``, for the crops whose scale is known (:meth:`distance_maps`'s
+            ``scale``); 0: off.
         symmetric: ``True`` freezes the rotation about a model's continuous symmetry axis
             (it cannot be seen, so Adam would only drift along it); ``None`` does so for the models
             whose ``symmetries`` list a continuous axis; ``False`` never.
@@ -195,6 +198,7 @@ class EdgeAlignRefiner:
         canny_sigma: float = 1.0,
         color_edges: bool = False,
         min_brightness: float = 0.7,
+        blur_reference: float = 0.0,
         symmetric: bool | None = None,
         visibility_tol: float = 0.02,
         orientation_bins: int = 8,
@@ -217,6 +221,8 @@ class EdgeAlignRefiner:
         self.color_edges = bool(color_edges)
         KORNIA_CHECK(0.0 <= float(min_brightness) <= 1.0, f"EdgeAlignRefiner: min_brightness must be in [0, 1], got {min_brightness}")
         self.min_brightness = float(min_brightness)
+        KORNIA_CHECK(float(blur_reference) >= 0.0, f"EdgeAlignRefiner: blur_reference must be >= 0 px (0: off), got {blur_reference}")
+        self.blur_reference = float(blur_reference)
         self.symmetric = symmetric
         self.visibility_tol = float(visibility_tol)
         KORNIA_CHECK(int(orientation_bins) >= 1, f"EdgeAlignRefiner: orientation_bins must be >= 1, got {orientation_bins}")
@@ -228,21 +234,26 @@ class EdgeAlignRefiner:
         self._edge_points: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     # ------------------------------------------------------------------ inputs
-    def edge_map(self, crop: torch.Tensor) -> torch.Tensor:
-        """(B, 1, S, S) binary Canny edges of an RGB (or grey) crop in [0, 1]."""
+    def edge_map(self, crop: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 1, S, S) binary Canny edges of an RGB (or grey) crop in [0, 1]; ``scale``: (B,) crop px per image px."""
         KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
         return image_edges(crop if crop.shape[1] == 3 else crop[:, :1], self.canny_low, self.canny_high, self.canny_sigma,
-                           color=self.color_edges and crop.shape[1] == 3, min_brightness=self.min_brightness)
+                           color=self.color_edges and crop.shape[1] == 3, min_brightness=self.min_brightness,
+                           blur_reference=self.blur_reference, scale=scale)
 
     def distance_maps(
-        self, crop: torch.Tensor | None, edge_map: torch.Tensor | None = None, valid: torch.Tensor | None = None
+        self, crop: torch.Tensor | None, edge_map: torch.Tensor | None = None, valid: torch.Tensor | None = None,
+        scale: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """(B, O, S, S) oriented distance maps of a crop's edges (Canny of ``crop`` unless ``edge_map`` is given), px."""
+        """(B, O, S, S) oriented distance maps of a crop's edges (Canny of ``crop`` unless ``edge_map`` is given), px.
+
+        ``scale``: (B,) crop px per image px, for ``blur_reference`` (``None``: no blur gain).
+        """
         offsets = None
         if edge_map is None:
             KORNIA_CHECK(crop is not None, "EdgeAlignRefiner: give a crop, an edge map or distance maps")
             KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
-            edge_map = self.edge_map(crop.float())
+            edge_map = self.edge_map(crop.float(), scale)
             if self.subpixel:
                 offsets = subpixel_edge_offsets(crop.float(), edge_map, self.canny_sigma, self.color_edges and crop.shape[1] == 3)
         KORNIA_CHECK_SHAPE(edge_map, ["B", "1", "H", "W"])
@@ -544,6 +555,7 @@ class EdgeAlignRefiner:
         box = crop_box_from_pose(t, K, model_diameters(self.models, ids, t), self.pad)
         crop = crop_and_resize(image.to(t), box, self.crop_size)
         valid = crop_and_resize(torch.ones_like(image[:, :1], dtype=t.dtype), box, self.crop_size)
-        res = self.refine_crop(crop, crop_intrinsics(K, box, self.crop_size), ids, R, t, valid=valid)
+        dist = self.distance_maps(crop, valid=valid, scale=crop_scale(box, self.crop_size))
+        res = self.refine_crop(crop, crop_intrinsics(K, box, self.crop_size), ids, R, t, dist=dist)
         res.boxes = box[None]
         return res
