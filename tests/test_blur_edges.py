@@ -108,6 +108,9 @@ def test_settings_reach_matcher_alignment_and_verification():
     from kspecpose.refine import EdgeAlignRefiner
 
     cube = ObjectModel.from_trimesh(trimesh.creation.box((20.0, 20.0, 30.0)), obj_id=1)
+    # The default everywhere, as conf/template.
+    assert VerifySettings().blur_reference == MatchSettings().blur_reference == CascadeSettings().align_blur_reference == 0.5
+    assert EdgeAlignRefiner({1: cube}, crop_size=32).blur_reference == 0.5
     assert VerifySettings.from_dict({"blur_reference": 0.5}).blur_reference == 0.5
     assert MatchSettings(blur_reference=0.5).blur_reference == 0.5
     for bad in (lambda: VerifySettings(blur_reference=-1.0), lambda: MatchSettings(blur_reference=-1.0),

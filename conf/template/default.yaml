@@ -23,7 +23,7 @@ cascade:
                          # (0: off; with box_tolerance 0.2, GT boxes ADD-S@0.1d +2.7 to +9.5 points; docs/accuracy.md, session 27)
   align_color_edges: false  # true: EdgeAlign reads Canny edges of the colour gradient, not of the grey level
   align_min_brightness: 0.7  # as verify.min_brightness, for EdgeAlign
-  align_blur_reference: 0.0  # as verify.blur_reference, for EdgeAlign
+  align_blur_reference: 0.5  # as verify.blur_reference, for EdgeAlign
   fine_guard: false      # true: a fine alignment that does not verify better than its start is undone (no gain measured)
   duel_top: 0            # e.g. 6: each choice re-ranks the best few hypotheses on the edges where they differ (no gain measured)
   identify_top: 2        # PoseEstimator.identify: objects per box given the whole cascade after a coarse screen (0: all)
@@ -56,8 +56,10 @@ verify:
   min_brightness: 0.7    # a crop whose 99th-percentile grey level is below this is brightened to it before Canny (at most 4x):
                          # an underexposed photo gives a well-exposed one's edges (a third of the exposure: ADD-S 67.1 -> 79.8 %,
                          # clean images within noise; docs/accuracy.md, session 30). 0: off
-  blur_reference: 0.0    # px: a crop whose edges are blurrier than a sharp image's of this blur has its gradients raised
-                         # to a sharp edge's peak before Canny (kspecpose.edges.blur_gain). 0: off
+  blur_reference: 0.5    # px: a crop whose edges are blurrier (kspecpose.edges.estimate_blur) than a sharp image's of this
+                         # blur has its gradients raised to a sharp edge's peak before Canny (kspecpose.edges.blur_gain, at most 3x):
+                         # defocus sigma 1 px ADD-S 68.8 -> 74.4 %, clean images and val2 within noise; docs/accuracy.md,
+                         # session 31. 0: off
   calibration: [4.34, 0.456]  # score = sigmoid(a (raw - b)): scripts/calibrate_verifier.py on a generated calib split
   working_range: auto    # [z_min, z_max] mm: the depths at which your camera sees the parts; a pose outside verifies 0,
                          # and a detector's box answered outside it is tried as the other parts. auto (kspecpose
@@ -66,7 +68,7 @@ verify:
 match:
   color_edges: false     # as verify.color_edges, for the template match
   min_brightness: 0.7    # as verify.min_brightness, for the template match
-  blur_reference: 0.0    # as verify.blur_reference, for the template match
+  blur_reference: 0.5    # as verify.blur_reference, for the template match
   search_shift: 0.04     # a detector's box: each template also tried 4 % of the box's side off its centre (3 x 3) ...
   search_scale: 0.08     # ... and at 1 +- 8 % of its size; boxes=gt (exact boxes) places them as given
                          # (scripts/box_errors.py on the L-bracket: ADD-S@0.1d 62.9 -> 69.0 % from the detector's boxes)

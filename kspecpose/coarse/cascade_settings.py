@@ -126,7 +126,7 @@ class CascadeSettings:
     align_box_weight: float = 0.3
     align_color_edges: bool = False
     align_min_brightness: float = 0.7
-    align_blur_reference: float = 0.0
+    align_blur_reference: float = 0.5
     duel_top: int = 0
     fine_guard: bool = False
     identify_top: int = 2

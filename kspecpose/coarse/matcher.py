@@ -64,7 +64,7 @@ class MatchSettings:
     canny_sigma: float = 1.0
     color_edges: bool = False
     min_brightness: float = 0.7
-    blur_reference: float = 0.0
+    blur_reference: float = 0.5
     aspect_weight: float = 0.5
     ray_correction: bool = True
     search_shift: float = 0.04

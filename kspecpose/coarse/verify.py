@@ -103,7 +103,7 @@ class VerifySettings:
     canny_sigma: float = 1.0
     color_edges: bool = False
     min_brightness: float = 0.7
-    blur_reference: float = 0.0
+    blur_reference: float = 0.5
     calibration: tuple[float, float] = (4.34, 0.456)
     box_tolerance: float = 0.2
     found_box_tolerance: float = 0.0

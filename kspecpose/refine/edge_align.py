@@ -198,7 +198,7 @@ class EdgeAlignRefiner:
         canny_sigma: float = 1.0,
         color_edges: bool = False,
         min_brightness: float = 0.7,
-        blur_reference: float = 0.0,
+        blur_reference: float = 0.5,
         symmetric: bool | None = None,
         visibility_tol: float = 0.02,
         orientation_bins: int = 8,
