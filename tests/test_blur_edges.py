@@ -6,7 +6,7 @@ import pytest
 import torch
 from kornia.filters import gaussian_blur2d
 
-from kspecpose.edges import MAX_BLUR_GAIN, binary_dilation, blur_gain, crop_scale, estimate_blur, image_edges
+from kspecpose.edges import MAX_BLUR_GAIN, MIN_BLUR_GAIN, binary_dilation, blur_gain, crop_scale, estimate_blur, image_edges
 
 
 def _blurred(img: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -55,6 +55,8 @@ def test_gain_is_one_at_the_reference_scales_with_the_crop_and_is_capped():
     g = blur_gain(torch.tensor([0.5, 1.0, 2.0, 50.0]), torch.tensor([1.0, 2.0, 2.0, 1.0]), 0.5).flatten()
     assert g[0].item() == 1.0 and g[1].item() == pytest.approx(1.0, abs=1e-6)  # the reference, at either scale
     assert g[2].item() > 1.2 and g[3].item() == MAX_BLUR_GAIN
+    # A crop a little blurrier than the reference is left as it is: the gain would move a few pixels at a Canny's cost.
+    assert blur_gain(torch.tensor([0.6]), 1.0, 0.5).item() == 1.0 < MIN_BLUR_GAIN
     # A crop enlarged twice reads twice its image's blur: the same image blur gains nothing there.
     assert blur_gain(torch.tensor([1.6]), 2.0, 0.8).item() == pytest.approx(1.0, abs=1e-6)
     assert blur_gain(torch.tensor([1.6]), 1.0, 0.8).item() > 1.3

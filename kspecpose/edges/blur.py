@@ -34,6 +34,9 @@ _S0, _S1 = 1.0, 2.0
 _SOBEL_VAR = 0.5
 # Fewer edge pixels than this give no estimate (0: as sharp as the reference, no gain).
 _MIN_EDGE_PIXELS = 20
+# A smaller gain moves a few edge pixels and costs a second Canny: below it the crop is left as it is. Half of a sharp
+# split's crops read a little blurrier than the reference; this keeps three quarters of them untouched.
+MIN_BLUR_GAIN = 1.1
 
 
 def _gradient_magnitude(gray: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -105,7 +108,7 @@ def blur_gain(
         max_gain: the largest gain.
 
     Returns:
-        (B, 1, 1, 1) gains in [1, max_gain].
+        (B, 1, 1, 1) gains in [1, max_gain]; a gain below ``MIN_BLUR_GAIN`` (1.1) is 1.
 
     Example:
         >>> g = blur_gain(torch.tensor([0.5, 2.0, 4.0]), 2.0, 0.5)
@@ -124,6 +127,7 @@ def blur_gain(
     c2 = float(canny_sigma) ** 2 + _SOBEL_VAR
     ref = (scale * float(reference)).square()
     gain = torch.sqrt((blur.square() + c2) / (ref + c2))
+    gain = torch.where(gain < MIN_BLUR_GAIN, torch.ones_like(gain), gain)
     return gain.clamp(1.0, float(max_gain)).reshape(-1, 1, 1, 1)
 
 
@@ -134,4 +138,4 @@ def crop_scale(crop_box: torch.Tensor, size: int) -> torch.Tensor:
     return float(size) / side
 
 
-__all__ = ["MAX_BLUR_GAIN", "blur_gain", "crop_scale", "estimate_blur"]
+__all__ = ["MAX_BLUR_GAIN", "MIN_BLUR_GAIN", "blur_gain", "crop_scale", "estimate_blur"]
