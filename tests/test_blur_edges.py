@@ -125,3 +125,37 @@ def test_settings_reach_matcher_alignment_and_verification():
     ea = EdgeAlignRefiner({1: cube}, crop_size=64, blur_reference=0.5)
     assert torch.equal(ea.edge_map(soft, torch.tensor([1.0])), image_edges(soft, blur_reference=0.5, scale=1.0))
     assert torch.equal(ea.edge_map(soft), image_edges(soft, min_brightness=0.7))  # no scale, no gain
+
+
+def test_the_learned_refiners_post_step_gets_the_crops_scale_where_it_takes_it():
+    import trimesh
+
+    from kspecpose.models import RefineNet
+    from kspecpose.objects import ObjectModel
+    from kspecpose.refine import Refiner
+    from kspecpose.refine.refiner import RefinerResult
+
+    cube = ObjectModel.from_trimesh(trimesh.creation.box((30.0, 30.0, 30.0)), obj_id=1)
+    seen = {}
+
+    class WithScale:
+        def refine_crop(self, crop, K_crop, obj_ids, R, t, valid=None, scale=None):
+            seen["scale"] = scale
+            return RefinerResult(R=R, t=t, R_iters=R[None], t_iters=t[None])
+
+    class Plain:  # a user's post-step of the documented form
+        def refine_crop(self, crop, K_crop, obj_ids, R, t, valid=None):
+            seen["plain"] = True
+            return RefinerResult(R=R, t=t, R_iters=R[None], t_iters=t[None])
+
+    K = torch.tensor([[300.0, 0.0, 63.5], [0.0, 300.0, 63.5], [0.0, 0.0, 1.0]])
+    image, R, t = torch.rand(1, 3, 128, 128), torch.eye(3)[None], torch.tensor([[0.0, 0.0, 300.0]])
+    for post in (WithScale(), Plain()):
+        res = Refiner(RefineNet(width=0.125).eval(), {1: cube}, n_iter=1, crop_size=32, post=post)(image, K, [1], R, t)
+        assert res.n_iter == 2
+    from kspecpose.geometry import refine_crop_box
+
+    # The post-step's crop is cut around the pose it is given (the last iteration's, which it returns unchanged).
+    box = refine_crop_box(res.t, K[None], torch.tensor([float(cube.diameter)]), 1.5, None)
+    assert seen["plain"] and seen["scale"] is not None
+    assert torch.allclose(seen["scale"], 32.0 / (box[:, 2] - box[:, 0]))

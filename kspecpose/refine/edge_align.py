@@ -409,6 +409,7 @@ class EdgeAlignRefiner:
         valid: torch.Tensor | None = None,
         dist: torch.Tensor | None = None,
         box: torch.Tensor | None = None,
+        scale: torch.Tensor | None = None,
     ) -> RefinerResult:
         """Refine poses on crops (e.g. the refine data's crops, or the learned refiner's last crop).
 
@@ -424,6 +425,7 @@ class EdgeAlignRefiner:
                 hypotheses through ``expand``); then ``crop``, ``edge_map`` and ``valid`` are not read.
             box: (B, 4) the parts' exact visible boxes in crop pixels (continuous, pixel centres at integers), for
                 ``box_weight``; ``None``: no box cost.
+            scale: (B,) crop px per image px, for ``blur_reference`` (``None``: no blur gain).
 
         Returns:
             :class:`RefinerResult` with one entry per outer iteration and ``cost`` (N + 1, B),
@@ -433,7 +435,7 @@ class EdgeAlignRefiner:
         B = R.shape[0]
         check_intrinsics(K_crop, B)
         if dist is None:
-            dist = self.distance_maps(crop, edge_map, valid)
+            dist = self.distance_maps(crop, edge_map, valid, scale)
         KORNIA_CHECK_SHAPE(dist, ["B", "C", "H", "W"])
         KORNIA_CHECK(dist.shape[0] == B, f"EdgeAlignRefiner: {dist.shape[0]} distance maps for {B} poses")
         S = float(max(dist.shape[-2:]))

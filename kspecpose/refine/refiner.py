@@ -7,6 +7,7 @@ predicted delta with :func:`~kspecpose.geometry.apply_pose_delta` (paper §III-D
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -14,6 +15,7 @@ from typing import Any
 import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
+from kspecpose.edges import crop_scale
 from kspecpose.geometry import CROP_BOXES, crop_and_resize, crop_intrinsics, refine_crop_box
 from kspecpose.geometry.camera import check_intrinsics, check_pose
 
@@ -192,7 +194,8 @@ class Refiner:
         edge_width, sharp_angle_deg: the renderer's edge settings (must match the training data).
         post: an optional post-step with a ``refine_crop(crop, K_crop, obj_ids, R, t, valid=None)`` method
             (e.g. :class:`~kspecpose.refine.EdgeAlignRefiner`; ``valid`` is where the crop lies inside the
-            image, given in full-image refinement), run once on the last crop; its pose is
+            image, given in full-image refinement, and so is ``scale``, the crop's px per image px, where the
+            method takes it), run once on the last crop; its pose is
             appended as one more entry of ``R_iters`` / ``t_iters``.
         keep_outputs: keep each iteration's :class:`~kspecpose.models.RefineOutput`.
         crop_box: ``'pose'`` (the crop around the current pose alone) or ``'observed'`` (grown to take in the box
@@ -377,7 +380,9 @@ class Refiner:
             crop = crop_and_resize(image, box, self.crop_size)
             K_crop = crop_intrinsics(K, box, self.crop_size)
             valid = crop_and_resize(torch.ones_like(image[:, :1]), box, self.crop_size)
-            p = self.post.refine_crop(crop, K_crop, ids, R, t, valid=valid)
+            # The crop's enlargement, for a post-step that reads it (EdgeAlign's blur gain); a user's post may not.
+            kw = {"scale": crop_scale(box, self.crop_size)} if "scale" in inspect.signature(self.post.refine_crop).parameters else {}
+            p = self.post.refine_crop(crop, K_crop, ids, R, t, valid=valid, **kw)
             R, t = p.R, p.t
             Rs.append(R)
             ts.append(t)
