@@ -81,12 +81,9 @@ def estimate_blur(image: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
     # R^2 = (b^2 + s1^2 + c) / (b^2 + s0^2 + c), solved for b^2; a ratio at or below 1 (a line, not a step, or noise)
     # is a very wide blur, and the median decides.
     b2 = (_S1**2 - r2 * _S0**2) / (r2 - 1.0).clamp_min(1e-3) - _SOBEL_VAR
-    b2 = b2.clamp(0.0, 100.0)
-    out = image.new_zeros(image.shape[0], dtype=torch.float32)
-    for i in range(image.shape[0]):
-        vals = b2[i, 0][on[i, 0]]
-        if vals.numel() >= _MIN_EDGE_PIXELS:
-            out[i] = vals.median().sqrt()
+    b2 = torch.where(on, b2.clamp(0.0, 100.0), torch.full_like(b2, float("nan"))).flatten(1)
+    enough = on.flatten(1).sum(1) >= _MIN_EDGE_PIXELS
+    out = torch.where(enough, b2.nanmedian(dim=1).values.nan_to_num(0.0).sqrt(), torch.zeros_like(b2[:, 0]))
     return out.to(image.dtype)
 
 
@@ -132,8 +129,21 @@ def blur_gain(
 
 
 def crop_scale(crop_box: torch.Tensor, size: int) -> torch.Tensor:
-    """(B,) crop px per image px of square crop boxes ``(B, 4)`` resized to ``size`` px."""
+    """Crop px per image px of square crop boxes resized to ``size`` px.
+
+    Args:
+        crop_box: (B, 4) ``x1, y1, x2, y2`` square boxes in image px.
+        size: the crops' side, px.
+
+    Returns:
+        (B,) the enlargement (above 1 where a small box is cut up to ``size``).
+
+    Example:
+        >>> crop_scale(torch.tensor([[10.0, 20.0, 50.0, 60.0], [0.0, 0.0, 320.0, 320.0]]), 160).tolist()
+        [4.0, 0.5]
+    """
     KORNIA_CHECK_SHAPE(crop_box, ["B", "4"])
+    KORNIA_CHECK(int(size) >= 1, f"size: expected a crop side >= 1 px, got {size}")
     side = (crop_box[:, 2] - crop_box[:, 0]).clamp_min(1e-6)
     return float(size) / side
 
