@@ -24,8 +24,8 @@ def main(argv: list[str] | None = None) -> None:
     from kspecpose.atomic import atomic_write
     from kspecpose.coarse.verify import VerifySettings
     from kspecpose.data.bop import BopDataset
-    from kspecpose.edges import blur_gain, crop_scale, estimate_blur, image_edges
-    from kspecpose.geometry import crop_and_resize, square_box
+    from kspecpose.edges import blur_gain, estimate_blur, image_edges
+    from kspecpose.geometry import crop_and_resize, crop_scale, square_box
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True)

@@ -6,7 +6,8 @@ import pytest
 import torch
 from kornia.filters import gaussian_blur2d
 
-from kspecpose.edges import MAX_BLUR_GAIN, MIN_BLUR_GAIN, binary_dilation, blur_gain, crop_scale, estimate_blur, image_edges
+from kspecpose.edges import MAX_BLUR_GAIN, MIN_BLUR_GAIN, binary_dilation, blur_gain, estimate_blur, image_edges
+from kspecpose.geometry import crop_scale
 
 
 def _blurred(img: torch.Tensor, sigma: float) -> torch.Tensor:

@@ -35,9 +35,8 @@ from kornia.core.check import KORNIA_CHECK
 from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, rod_axis, spin_angles, spin_poses, tilt_poses
 from kspecpose.coarse.cascade_settings import CascadeSettings
-from kspecpose.edges import crop_scale
 from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, keep_better
-from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, square_box
+from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, crop_scale, square_box
 
 
 @dataclass

@@ -20,10 +20,10 @@ import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from kspecpose.edges import crop_scale, edge_orientation, image_edges, oriented_distance_maps
+from kspecpose.edges import edge_orientation, image_edges, oriented_distance_maps
 from kspecpose.coarse.template_cache import load_or_build_templates
 from kspecpose.coarse.templates import EdgeTemplates, TemplateSettings, settings_from_dict
-from kspecpose.geometry import crop_and_resize, crop_intrinsics, square_box, translation_from_box
+from kspecpose.geometry import crop_and_resize, crop_intrinsics, crop_scale, square_box, translation_from_box
 from kspecpose.geometry.camera import check_intrinsics
 from kspecpose.geometry.crops import check_boxes
 

@@ -35,7 +35,6 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
 from kspecpose.coarse.templates import settings_from_dict
 from kspecpose.edges import (
-    crop_scale,
     binary_dilation,
     edge_orientation,
     image_edges,
@@ -44,7 +43,7 @@ from kspecpose.edges import (
     oriented_distance_maps,
     subpixel_edge_offsets,
 )
-from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, square_box
+from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, crop_scale, square_box
 from kspecpose.geometry.camera import check_intrinsics
 from kspecpose.geometry.crops import check_boxes
 

@@ -128,24 +128,4 @@ def blur_gain(
     return gain.clamp(1.0, float(max_gain)).reshape(-1, 1, 1, 1)
 
 
-def crop_scale(crop_box: torch.Tensor, size: int) -> torch.Tensor:
-    """Crop px per image px of square crop boxes resized to ``size`` px.
-
-    Args:
-        crop_box: (B, 4) ``x1, y1, x2, y2`` square boxes in image px.
-        size: the crops' side, px.
-
-    Returns:
-        (B,) the enlargement (above 1 where a small box is cut up to ``size``).
-
-    Example:
-        >>> crop_scale(torch.tensor([[10.0, 20.0, 50.0, 60.0], [0.0, 0.0, 320.0, 320.0]]), 160).tolist()
-        [4.0, 0.5]
-    """
-    KORNIA_CHECK_SHAPE(crop_box, ["B", "4"])
-    KORNIA_CHECK(int(size) >= 1, f"size: expected a crop side >= 1 px, got {size}")
-    side = (crop_box[:, 2] - crop_box[:, 0]).clamp_min(1e-6)
-    return float(size) / side
-
-
-__all__ = ["MAX_BLUR_GAIN", "MIN_BLUR_GAIN", "blur_gain", "crop_scale", "estimate_blur"]
+__all__ = ["MAX_BLUR_GAIN", "MIN_BLUR_GAIN", "blur_gain", "estimate_blur"]

@@ -22,7 +22,6 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.filters import spatial_gradient
 
 from kspecpose.edges import (
-    crop_scale,
     binary_dilation,
     edge_orientation,
     image_edges,
@@ -32,7 +31,7 @@ from kspecpose.edges import (
     sample_binned_grad,
     subpixel_edge_offsets,
 )
-from kspecpose.geometry import crop_and_resize, crop_box_from_pose, crop_intrinsics
+from kspecpose.geometry import crop_and_resize, crop_box_from_pose, crop_intrinsics, crop_scale
 from kspecpose.geometry.camera import check_intrinsics, project_points, transform_points
 from kspecpose.geometry.pose_update import _project_centre
 from kspecpose.refine.refiner import (
@@ -557,7 +556,7 @@ class EdgeAlignRefiner:
         box = crop_box_from_pose(t, K, model_diameters(self.models, ids, t), self.pad)
         crop = crop_and_resize(image.to(t), box, self.crop_size)
         valid = crop_and_resize(torch.ones_like(image[:, :1], dtype=t.dtype), box, self.crop_size)
-        dist = self.distance_maps(crop, valid=valid, scale=crop_scale(box, self.crop_size))
-        res = self.refine_crop(crop, crop_intrinsics(K, box, self.crop_size), ids, R, t, dist=dist)
+        res = self.refine_crop(crop, crop_intrinsics(K, box, self.crop_size), ids, R, t, valid=valid,
+                               scale=crop_scale(box, self.crop_size))
         res.boxes = box[None]
         return res

@@ -15,8 +15,7 @@ from typing import Any
 import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
-from kspecpose.edges import crop_scale
-from kspecpose.geometry import CROP_BOXES, crop_and_resize, crop_intrinsics, refine_crop_box
+from kspecpose.geometry import CROP_BOXES, crop_and_resize, crop_intrinsics, crop_scale, refine_crop_box
 from kspecpose.geometry.camera import check_intrinsics, check_pose
 
 
