@@ -62,16 +62,22 @@ def main() -> None:
     match = MatchSettings(**{k: yaml.safe_load(v) for k, _, v in (c.partition("=") for c in args.match)})
     with tempfile.TemporaryDirectory() as cache:
         matcher = TemplateMatcher(models, cache_dir=cache, match_settings=match)
-        print("| part | cold template build, s |\n|---|---|")
-        for oid in sorted(models):
-            t0 = time.perf_counter()
-            matcher.prepare([oid])
-            print(f"| {models[oid].name} | {time.perf_counter() - t0:.2f} |")
         settings = {k: yaml.safe_load(v) for k, _, v in (c.partition("=") for c in args.cascade)}
         verify = {k: yaml.safe_load(v) for k, _, v in (c.partition("=") for c in args.verify)}
         cascade = TemplateCascade(models, matcher, settings=settings, verify=verify)
-        for oid in sorted(models):  # the near-symmetry axes are found once per part, outside the timing
+        # Once per part and mesh, outside the per-object timing: built (cold), then read from the cache folder by a
+        # new cascade, as a process started later would.
+        print("| part | cold template build, s | cold near-symmetry search, s | both from the cache, s |\n|---|---|---|---|")
+        for oid in sorted(models):
+            t0 = time.perf_counter()
+            matcher.prepare([oid])
+            t1 = time.perf_counter()
             cascade.near_axis(oid)
+            t2 = time.perf_counter()
+            again = TemplateCascade(models, TemplateMatcher(models, cache_dir=cache, match_settings=match), settings=settings, verify=verify)
+            again.matcher.prepare([oid])
+            again.near_axis(oid)
+            print(f"| {models[oid].name} | {t1 - t0:.2f} | {t2 - t1:.2f} | {time.perf_counter() - t2:.2f} |")
         n_img = 3 if args.quick else args.images
         per_object, stage_sum, n_obj = [], defaultdict(float), 0
         for idx in range(min(n_img, len(ds))):

@@ -156,10 +156,16 @@ class TemplateCascade:
         """The model-frame near-symmetry axis and a point on it of ``obj_id`` (None if it has none)."""
         obj_id = int(obj_id)
         if obj_id not in self._axes:
-            from kspecpose.objects import near_symmetries
+            from kspecpose.coarse.template_cache import default_cache_dir
+            from kspecpose.objects.near_symmetry_cache import load_or_find_near_symmetries
 
-            ns = near_symmetries(self.models[obj_id], self.settings.max_spin_deviation, n_points=600, n_reference=6000,
-                                 orders=tuple(int(o) for o in self.settings.turn_orders))
+            # Searched once per part and mesh, then read from beside the edge templates: a process started per image
+            # would otherwise pay 0.5-1.5 s per part before its first pose.
+            cache_dir = getattr(self.matcher, "cache_dir", None)
+            ns = load_or_find_near_symmetries(
+                self.models[obj_id], cache_dir if cache_dir is not None else default_cache_dir(), bool(getattr(self.matcher, "use_cache", True)),
+                max_deviation=float(self.settings.max_spin_deviation), n_points=600, n_reference=6000,
+                orders=tuple(int(o) for o in self.settings.turn_orders))
             # An exact axis needs no spins or turns: every one is the same pose up to symmetry.
             cont = [n for n in ns if not n.exact and n.order == 0]
             self._axes[obj_id] = (torch.tensor(cont[0].axis), torch.tensor(cont[0].offset)) if cont else None
