@@ -24,6 +24,7 @@ cascade:
   align_color_edges: false  # true: EdgeAlign reads Canny edges of the colour gradient, not of the grey level
   align_min_brightness: 0.7  # as verify.min_brightness, for EdgeAlign
   align_blur_reference: 0.5  # as verify.blur_reference, for EdgeAlign
+  align_deblur_nsr: 0.0      # as verify.deblur_nsr, for EdgeAlign
   fine_guard: false      # true: a fine alignment that does not verify better than its start is undone (no gain measured)
   duel_top: 0            # e.g. 6: each choice re-ranks the best few hypotheses on the edges where they differ (no gain measured)
   identify_top: 2        # PoseEstimator.identify: objects per box given the whole cascade after a coarse screen (0: all)
@@ -60,6 +61,8 @@ verify:
                          # blur has its gradients raised to a sharp edge's peak before Canny (kspecpose.edges.blur_gain, at most 3x):
                          # defocus sigma 1 px ADD-S 68.8 -> 74.4 %, clean images and val2 within noise; docs/accuracy.md,
                          # session 31. 0: off
+  deblur_nsr: 0.0        # > 0: a crop whose blur is round (a defocus, not a motion; kspecpose.edges.deblur_round) is
+                         # deconvolved by the blur beyond blur_reference (Wiener, this noise-to-signal ratio) instead of gained. 0: off
   calibration: [4.34, 0.456]  # score = sigmoid(a (raw - b)): scripts/calibrate_verifier.py on a generated calib split
   working_range: auto    # [z_min, z_max] mm: the depths at which your camera sees the parts; a pose outside verifies 0,
                          # and a detector's box answered outside it is tried as the other parts. auto (kspecpose
@@ -69,6 +72,7 @@ match:
   color_edges: false     # as verify.color_edges, for the template match
   min_brightness: 0.7    # as verify.min_brightness, for the template match
   blur_reference: 0.5    # as verify.blur_reference, for the template match
+  deblur_nsr: 0.0        # as verify.deblur_nsr, for the template match
   search_shift: 0.04     # a detector's box: each template also tried 4 % of the box's side off its centre (3 x 3) ...
   search_scale: 0.08     # ... and at 1 +- 8 % of its size; boxes=gt (exact boxes) places them as given
                          # (scripts/box_errors.py on the L-bracket: ADD-S@0.1d 62.9 -> 69.0 % from the detector's boxes)

@@ -141,6 +141,7 @@ class TemplateCascade:
         kw.setdefault("color_edges", bool(st.align_color_edges))
         kw.setdefault("min_brightness", float(st.align_min_brightness))
         kw.setdefault("blur_reference", float(st.align_blur_reference))
+        kw.setdefault("deblur_nsr", float(st.align_deblur_nsr))
         self.coarse = EdgeAlignRefiner(self.models, render_backend=render_backend, crop_size=int(st.coarse_crop),
                                        n_outer=int(st.coarse_outer), n_steps=int(st.coarse_steps), **kw)
         self.fine = [

@@ -54,6 +54,8 @@ class CascadeSettings:
             (``EdgeAlignRefiner(min_brightness=...)``, as ``verify.min_brightness``); 0: off.
         align_blur_reference: EdgeAlign raises a blurred crop's gradients as ``verify.blur_reference`` does
             (``EdgeAlignRefiner(blur_reference=...)``); 0: off.
+        align_deblur_nsr: EdgeAlign deconvolves a crop with a round blur as ``verify.deblur_nsr`` does
+            (``EdgeAlignRefiner(deblur_nsr=...)``); 0: off.
         duel_top: at each choice (the hypotheses kept after a stage, and the answer), the best ``duel_top`` distinct
             hypotheses per box by verification are re-ranked by :func:`~kspecpose.coarse.duel.duel_scores`, on
             the edges where they differ (0, the default: by the verification alone; measured in docs/accuracy.md,
@@ -127,6 +129,7 @@ class CascadeSettings:
     align_color_edges: bool = False
     align_min_brightness: float = 0.7
     align_blur_reference: float = 0.5
+    align_deblur_nsr: float = 0.0
     duel_top: int = 0
     fine_guard: bool = False
     identify_top: int = 2

@@ -45,6 +45,7 @@ class MatchSettings:
         min_brightness: a crop darker than this at its bright end is brightened to it before Canny
             (:func:`~kspecpose.edges.exposure_gain`); 0: off.
         blur_reference: as ``VerifySettings.blur_reference``, for the template match; 0: off.
+        deblur_nsr: as ``VerifySettings.deblur_nsr``, for the template match; 0: off.
         aspect_weight: penalty per unit of ``|log|`` mismatch between the box's aspect ratio and the
             template's.
         ray_correction: tilt each rotation by the ray to the object centre (templates are rendered on
@@ -65,6 +66,7 @@ class MatchSettings:
     color_edges: bool = False
     min_brightness: float = 0.7
     blur_reference: float = 0.5
+    deblur_nsr: float = 0.0
     aspect_weight: float = 0.5
     ray_correction: bool = True
     search_shift: float = 0.04
@@ -78,6 +80,7 @@ class MatchSettings:
         KORNIA_CHECK(int(self.n_orientations) >= 1, f"MatchSettings.n_orientations must be >= 1, got {self.n_orientations}")
         KORNIA_CHECK(float(self.truncate) > 0, f"MatchSettings.truncate must be > 0, got {self.truncate}")
         KORNIA_CHECK(float(self.blur_reference) >= 0, f"MatchSettings.blur_reference must be >= 0 px (0: off), got {self.blur_reference}")
+        KORNIA_CHECK(float(self.deblur_nsr) >= 0, f"MatchSettings.deblur_nsr must be >= 0 (0: off), got {self.deblur_nsr}")
         KORNIA_CHECK(float(self.aspect_weight) >= 0, f"MatchSettings.aspect_weight must be >= 0, got {self.aspect_weight}")
 
     @classmethod
@@ -399,7 +402,8 @@ class TemplateMatcher:
         """
         ms = self.match_settings
         edges = image_edges(crops, ms.canny_low, ms.canny_high, ms.canny_sigma, color=bool(ms.color_edges),
-                            min_brightness=float(ms.min_brightness), blur_reference=float(ms.blur_reference), scale=scale)
+                            min_brightness=float(ms.min_brightness), blur_reference=float(ms.blur_reference), scale=scale,
+                            deblur_nsr=float(ms.deblur_nsr))
         return self.match_edges(edges, box, K_crop, obj_id, k, search)
 
     def match_edges(

@@ -70,6 +70,9 @@ class VerifySettings:
         blur_reference: a crop whose edges are blurrier than a sharp image's of this blur (px of the image) has its gradients
             raised to a sharp edge's peak before Canny (:func:`~kspecpose.edges.blur.blur_gain`): a soft photo keeps the
             inner edges a sharp render shows. 0: off.
+        deblur_nsr: with ``blur_reference``, a crop whose blur is round (a defocus, not a motion) is deconvolved by the blur
+            beyond the reference instead (:func:`~kspecpose.edges.blur.deblur_round`, a Wiener filter of this
+            noise-to-signal ratio): nearby edges that a wide blur merges part again. 0: the gain only.
         calibration: ``(a, b)`` of ``score = sigmoid(a * (raw - b))``; the default was fitted by
             ``python scripts/calibrate_verifier.py DATA --split calib`` on 106 poses of a generated split (seed 2000).
         box_tolerance: how far an exact box (ground truth, ``exact=True`` in :meth:`PoseVerifier.view`) may reach
@@ -103,6 +106,7 @@ class VerifySettings:
     color_edges: bool = False
     min_brightness: float = 0.7
     blur_reference: float = 0.5
+    deblur_nsr: float = 0.0
     calibration: tuple[float, float] = (4.34, 0.456)
     box_tolerance: float = 0.2
     found_box_tolerance: float = 0.0
@@ -113,6 +117,7 @@ class VerifySettings:
         KORNIA_CHECK(float(self.pad) >= 1.0, f"VerifySettings.pad must be >= 1, got {self.pad}")
         KORNIA_CHECK(float(self.tolerance) > 0, f"VerifySettings.tolerance must be > 0, got {self.tolerance}")
         KORNIA_CHECK(float(self.blur_reference) >= 0, f"VerifySettings.blur_reference must be >= 0 px (0: off), got {self.blur_reference}")
+        KORNIA_CHECK(float(self.deblur_nsr) >= 0, f"VerifySettings.deblur_nsr must be >= 0 (0: off), got {self.deblur_nsr}")
         w = (self.weight_forward, self.weight_backward, self.weight_silhouette)
         KORNIA_CHECK(min(w) >= 0 and sum(w) > 0, f"VerifySettings: weights must be >= 0 and not all 0, got {w}")
         KORNIA_CHECK(
@@ -313,7 +318,7 @@ class PoseVerifier:
         crop = crop_and_resize(image, crop_box, S)
         valid = crop_and_resize(torch.ones_like(image[:, :1]), crop_box, S) > 0.5
         edges = image_edges(crop, st.canny_low, st.canny_high, st.canny_sigma, color=bool(st.color_edges),
-                            min_brightness=float(st.min_brightness), blur_reference=float(st.blur_reference),
+                            min_brightness=float(st.min_brightness), blur_reference=float(st.blur_reference), deblur_nsr=float(st.deblur_nsr),
                             scale=crop_scale(crop_box, S))
         # Canny fires on the step into the zero padding of a crop that leaves the image: drop those edges.
         inside = ~binary_dilation(~valid, 2)

@@ -6,7 +6,15 @@ Convention:
     Pixel centres at integer coordinates, ``u`` right, ``v`` down; orientations are line normals modulo pi.
 """
 
-from kspecpose.edges.blur import MAX_BLUR_GAIN, MIN_BLUR_GAIN, blur_gain, estimate_blur
+from kspecpose.edges.blur import (
+    MAX_BLUR_GAIN,
+    MIN_BLUR_GAIN,
+    blur_gain,
+    deblur_round,
+    deconvolve_gaussian,
+    estimate_blur,
+    estimate_blur_covariance,
+)
 from kspecpose.edges.maps import (
     MAX_EXPOSURE_GAIN,
     binary_dilation,
@@ -22,4 +30,4 @@ from kspecpose.edges.maps import (
     subpixel_edge_offsets,
 )
 
-__all__ = ["MAX_BLUR_GAIN", "MAX_EXPOSURE_GAIN", "MIN_BLUR_GAIN", "binary_dilation", "blur_gain", "edge_orientation", "estimate_blur", "exposure_gain", "image_edges", "orientation_channel", "oriented_distance_at", "oriented_distance_maps", "sample_binned", "sample_binned_grad", "sample_map", "subpixel_edge_offsets"]
+__all__ = ["MAX_BLUR_GAIN", "MAX_EXPOSURE_GAIN", "MIN_BLUR_GAIN", "binary_dilation", "blur_gain", "deblur_round", "deconvolve_gaussian", "edge_orientation", "estimate_blur", "estimate_blur_covariance", "exposure_gain", "image_edges", "orientation_channel", "oriented_distance_at", "oriented_distance_maps", "sample_binned", "sample_binned_grad", "sample_map", "subpixel_edge_offsets"]

@@ -188,6 +188,7 @@ def image_edges(
     min_brightness: float = 0.0,
     blur_reference: float = 0.0,
     scale: torch.Tensor | float | None = None,
+    deblur_nsr: float = 0.0,
 ) -> torch.Tensor:
     """Binary Canny edges of an image (kornia), on its grey level or on its colour gradient.
 
@@ -205,6 +206,10 @@ def image_edges(
             (:func:`~kspecpose.edges.blur.blur_gain`) and its edges found again, so that a soft photo keeps the inner
             edges a sharp render shows; an image no blurrier keeps its first edges exactly. 0 (or ``scale`` None): off.
         scale: (B,) or a number, px of ``image`` per px of its source image (a crop enlarged k times: k).
+        deblur_nsr: with ``blur_reference``, an image whose blur is round (a defocus, not a motion:
+            :func:`~kspecpose.edges.blur.deblur_round`) is deconvolved by the blur beyond the reference (a Wiener filter
+            of this noise-to-signal ratio) instead of having its gradients raised, which separates the nearby edges that
+            a wide blur merges; a long blur keeps the gain. 0: the gain for every blurred image.
 
     Returns:
         (B, 1, H, W) float edge map in {0, 1}.
@@ -218,6 +223,7 @@ def image_edges(
     KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
     KORNIA_CHECK(image.shape[1] in (1, 3), f"image: expected 1 (grey) or 3 (RGB) channels, got {image.shape[1]}")
     KORNIA_CHECK(image.is_floating_point(), f"image: expected a float image in [0, 1], got {image.dtype}")
+    KORNIA_CHECK(float(deblur_nsr) >= 0.0, f"deblur_nsr: expected a noise-to-signal ratio >= 0 (0: off), got {deblur_nsr}")
     if float(min_brightness) > 0.0:
         image = image * exposure_gain(image, min_brightness)
     edges = _canny(image, low_threshold, high_threshold, sigma, color)
@@ -233,7 +239,17 @@ def image_edges(
         soft = gain.flatten() > 1.0
         if bool(soft.any()):
             edges = edges.clone()
-            edges[soft] = _canny(image[soft] * gain[soft], low_threshold, high_threshold, sigma, color)
+            idx = soft.nonzero().flatten()
+            if float(deblur_nsr) > 0.0:
+                from kspecpose.edges.blur import deblur_round
+
+                sharp, is_round = deblur_round(image[idx], edges[idx], blur[idx], torch.as_tensor(scale, dtype=blur.dtype, device=blur.device).expand_as(blur)[idx],
+                                               float(blur_reference), float(deblur_nsr))
+                if bool(is_round.any()):
+                    edges[idx[is_round]] = _canny(sharp[is_round], low_threshold, high_threshold, sigma, color)
+                idx = idx[~is_round]
+            if len(idx):
+                edges[idx] = _canny(image[idx] * gain[idx], low_threshold, high_threshold, sigma, color)
     return edges
 
 

@@ -145,6 +145,7 @@ class EdgeAlignRefiner:
             (:func:`~kspecpose.edges.exposure_gain`: an underexposed photo aligns as a well-exposed one); 0: off.
         blur_reference: as ``VerifySettings.blur_reference``, for the crops whose scale is known (:meth:`distance_maps`'s
             ``scale``); 0: off.
+        deblur_nsr: as ``VerifySettings.deblur_nsr`` (a crop with a round blur deconvolved instead of gained); 0: off.
         symmetric: ``True`` freezes the rotation about a model's continuous symmetry axis
             (it cannot be seen, so Adam would only drift along it); ``None`` does so for the models
             whose ``symmetries`` list a continuous axis; ``False`` never.
@@ -198,6 +199,7 @@ class EdgeAlignRefiner:
         color_edges: bool = False,
         min_brightness: float = 0.7,
         blur_reference: float = 0.5,
+        deblur_nsr: float = 0.0,
         symmetric: bool | None = None,
         visibility_tol: float = 0.02,
         orientation_bins: int = 8,
@@ -222,6 +224,8 @@ class EdgeAlignRefiner:
         self.min_brightness = float(min_brightness)
         KORNIA_CHECK(float(blur_reference) >= 0.0, f"EdgeAlignRefiner: blur_reference must be >= 0 px (0: off), got {blur_reference}")
         self.blur_reference = float(blur_reference)
+        KORNIA_CHECK(float(deblur_nsr) >= 0.0, f"EdgeAlignRefiner: deblur_nsr must be >= 0 (0: off), got {deblur_nsr}")
+        self.deblur_nsr = float(deblur_nsr)
         self.symmetric = symmetric
         self.visibility_tol = float(visibility_tol)
         KORNIA_CHECK(int(orientation_bins) >= 1, f"EdgeAlignRefiner: orientation_bins must be >= 1, got {orientation_bins}")
@@ -238,7 +242,7 @@ class EdgeAlignRefiner:
         KORNIA_CHECK_SHAPE(crop, ["B", "C", "H", "W"])
         return image_edges(crop if crop.shape[1] == 3 else crop[:, :1], self.canny_low, self.canny_high, self.canny_sigma,
                            color=self.color_edges and crop.shape[1] == 3, min_brightness=self.min_brightness,
-                           blur_reference=self.blur_reference, scale=scale)
+                           blur_reference=self.blur_reference, scale=scale, deblur_nsr=self.deblur_nsr)
 
     def distance_maps(
         self, crop: torch.Tensor | None, edge_map: torch.Tensor | None = None, valid: torch.Tensor | None = None,
