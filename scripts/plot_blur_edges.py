@@ -1,5 +1,6 @@
 """What the blur gain gives back: a part's verification crop from a sharp split and from its blurred copy, with the
-Canny edges of each, and those of the blurred crop with the gain (``blur_reference``).
+Canny edges of each, and those of the blurred crop with the gain (``blur_reference``) and, with ``--deblur-nsr``, with a
+round blur deconvolved instead (``deblur_nsr``).
 
     python scripts/plot_blur_edges.py --data /work/data/acc --split test --blurred test_defocus1 \
         --instances 000003/000001/0 000010/000002/1 --reference 0.5 --out docs/images/accuracy/blur_edges_s31.png
@@ -7,6 +8,9 @@ Canny edges of each, and those of the blurred crop with the gain (``blur_referen
 An instance is SCENE/IMAGE/INDEX (INDEX: the instance's place among the image's loaded instances). Each row: the sharp
 crop, its edges, the blurred crop, its edges as before, its edges with the gain; the titles give the crop's measured
 blur in image px and the gain.
+
+    python scripts/plot_blur_edges.py --data /work/data/acc --split test --blurred test_defocus --deblur-nsr 0.001 \
+        --instances 000003/000001/0 --out docs/images/accuracy/deblur_edges_s32.png
 """
 
 from __future__ import annotations
@@ -33,13 +37,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--blurred", required=True, help="the blurred copy of --split (scripts/degrade_split.py)")
     p.add_argument("--instances", nargs="+", required=True, help="SCENE/IMAGE/INDEX")
     p.add_argument("--reference", type=float, default=0.5, help="blur_reference, px")
+    p.add_argument("--deblur-nsr", type=float, default=0.0, help="deblur_nsr: a sixth column with a round blur deconvolved (0: none)")
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
+    cols = 6 if a.deblur_nsr > 0 else 5
     st = VerifySettings()
     S = int(st.crop_size)
     sharp_ds, soft_ds = BopDataset(a.data, a.split), BopDataset(a.data, a.blurred)
     index = {(int(s), int(i)): k for k, (s, i) in enumerate(sharp_ds.items)}
-    fig, axes = plt.subplots(len(a.instances), 5, figsize=(12.5, 2.6 * len(a.instances)), squeeze=False)
+    fig, axes = plt.subplots(len(a.instances), cols, figsize=(2.5 * cols, 2.6 * len(a.instances)), squeeze=False)
     for row, spec in enumerate(a.instances):
         try:
             scene, im, g = (int(x) for x in spec.split("/"))
@@ -61,6 +67,10 @@ def main(argv: list[str] | None = None) -> None:
         gain = float(blur_gain(torch.tensor([blur[1] * float(scale[0])]), scale, a.reference))
         titles = [f"{a.split}: blur {blur[0]:.2f} px", "its edges", f"{a.blurred}: blur {blur[1]:.2f} px",
                   "its edges", f"with the gain x{gain:.2f}"]
+        if a.deblur_nsr > 0:
+            shown.append(image_edges(crops[1], min_brightness=st.min_brightness, blur_reference=a.reference, scale=scale,
+                                     deblur_nsr=a.deblur_nsr))
+            titles.append(f"deblurred (nsr {a.deblur_nsr:g})")
         for ax, img, title in zip(axes[row], shown, titles):
             ax.imshow(img[0].permute(1, 2, 0).squeeze(-1).clamp(0, 1).numpy(), cmap="gray", vmin=0, vmax=1)
             ax.set_title(title, fontsize=9)
