@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from kspecpose.atomic import atomic_write
+from kspecpose.objects.object_set import hash_mesh_bytes
 from kspecpose.coarse.templates import (
     TEMPLATE_FORMAT_VERSION,
     EdgeTemplates,
@@ -57,11 +58,7 @@ def template_cache_key(model: Any, settings: TemplateSettings) -> str:
     """
     h = hashlib.sha256()
     h.update(f"kspecpose-edge-templates-v{TEMPLATE_FORMAT_VERSION}".encode())
-    v = np.ascontiguousarray(np.asarray(model.vertices, dtype=np.float64))
-    f = np.ascontiguousarray(np.asarray(model.faces, dtype=np.int64))
-    for arr in (v, f):
-        h.update(str(arr.shape).encode())
-        h.update(arr.tobytes())
+    hash_mesh_bytes(h, model)
     h.update(json.dumps(getattr(model, "symmetries", None) or {}, sort_keys=True, default=float).encode())
     h.update(json.dumps(settings.to_dict(), sort_keys=True).encode())
     return h.hexdigest()

@@ -210,7 +210,7 @@ def blur_gain(
 
 
 def deconvolve_gaussian(image: torch.Tensor, sigma: torch.Tensor | float, nsr: float) -> torch.Tensor:
-    """Wiener deconvolution of images blurred by Gaussians of known standard deviation.
+    """Wiener deconvolution of images blurred by Gaussians of known standard deviation (or covariance).
 
     ``X = conj(H) Y / (|H|^2 + nsr)`` per image with the Gaussian's transfer function ``H`` (real, so
     ``conj(H) = H``), the image reflected past its borders by ``4 sigma + 4`` px first so that the periodic transform
@@ -218,7 +218,8 @@ def deconvolve_gaussian(image: torch.Tensor, sigma: torch.Tensor | float, nsr: f
 
     Args:
         image: (B, C, H, W) in [0, 1].
-        sigma: (B,) or a number, px; an image with sigma 0 comes back unchanged.
+        sigma: (B,) or a number, px, a round blur; or (B, 2, 2) covariances in px^2, axes ``(u, v)``, a long one
+            (:func:`estimate_blur_covariance`). An image with no blur comes back unchanged.
         nsr: the noise-to-signal power ratio the filter assumes (> 0): smaller restores more of the detail and
             raises more of the noise.
 

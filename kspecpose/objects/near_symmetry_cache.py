@@ -17,10 +17,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from kspecpose.atomic import atomic_write_text
 from kspecpose.objects.near_symmetry import NearSymmetry, near_symmetries
+from kspecpose.objects.object_set import hash_mesh_bytes
 
 log = logging.getLogger(__name__)
 
@@ -45,10 +44,7 @@ def near_symmetry_cache_key(model: Any, **settings: Any) -> str:
     """
     h = hashlib.sha256()
     h.update(f"kspecpose-near-symmetries-v{NEAR_SYMMETRY_FORMAT_VERSION}".encode())
-    for arr in (np.asarray(model.vertices, dtype=np.float64), np.asarray(model.faces, dtype=np.int64)):
-        arr = np.ascontiguousarray(arr)
-        h.update(str(arr.shape).encode())
-        h.update(arr.tobytes())
+    hash_mesh_bytes(h, model)
     h.update(json.dumps(settings, sort_keys=True, default=list).encode())
     return h.hexdigest()
 

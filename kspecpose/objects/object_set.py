@@ -27,6 +27,26 @@ class ObjectSetMismatchError(ValueError):
     """The objects given do not match those a checkpoint (or dataset) was made with; the message says which differ."""
 
 
+def hash_mesh_bytes(h: Any, model: Any) -> None:
+    """Feed a mesh's exact vertex (float64) and face (int64) bytes, each after its shape, into the hash ``h``.
+
+    The key of caches whose content depends on the mesh as indexed (a sampling seeded over its faces), where
+    :func:`mesh_hash`'s order-independent float32 hash would be too forgiving.
+
+    Example:
+        >>> import hashlib, trimesh
+        >>> a, b = hashlib.sha256(), hashlib.sha256()
+        >>> box = ObjectModel.from_trimesh(trimesh.creation.box((20., 20., 20.)))
+        >>> hash_mesh_bytes(a, box); hash_mesh_bytes(b, box)
+        >>> a.hexdigest() == b.hexdigest()
+        True
+    """
+    for arr in (np.asarray(model.vertices, dtype=np.float64), np.asarray(model.faces, dtype=np.int64)):
+        arr = np.ascontiguousarray(arr)
+        h.update(str(arr.shape).encode())
+        h.update(arr.tobytes())
+
+
 def mesh_hash(model: Any) -> str:
     """SHA-256 of a mesh's triangles, at float32 precision and independent of vertex and face order.
 
