@@ -62,7 +62,8 @@ def test_jpeg_roundtrip_loses_detail_at_low_quality():
 @pytest.mark.parametrize(
     "kwargs, field",
     [({"gain": 0.0}, "gain"), ({"gamma": -1.0}, "gamma"), ({"blur_sigma": -1.0}, "blur_sigma"),
-     ({"motion_px": 4}, "motion_px"), ({"noise_std": -0.1}, "noise_std"), ({"jpeg_quality": 100}, "jpeg_quality")],
+     ({"motion_px": 4}, "motion_px"), ({"noise_std": -0.1}, "noise_std"), ({"jpeg_quality": 100}, "jpeg_quality"),
+     ({"clutter": 1.5}, "clutter")],
 )
 def test_bad_settings_name_the_field(kwargs, field):
     with pytest.raises(Exception, match=field):
@@ -106,6 +107,55 @@ def test_degrade_split_errors(tmp_path):
     (tmp_path / "test_y").mkdir()
     with pytest.raises(Exception, match="not a finished degraded split"):
         degrade_split(tmp_path, "test", "test_y", Degradation(), progress=False)
+
+
+def _edge_share(img: torch.Tensor) -> float:
+    from kornia.filters import canny
+
+    return float(canny(img.mean(1, keepdim=True), 0.1, 0.2)[1].mean())
+
+
+def test_clutter_keeps_the_parts_and_fills_the_rest_with_sharp_edges():
+    x = torch.full((2, 3, 96, 128), 0.5)
+    fg = torch.zeros(2, 1, 96, 128)
+    fg[..., 30:60, 40:90] = 1.0
+    y = degrade_image(x, Degradation(clutter=1.0), torch.Generator().manual_seed(1), foreground=fg)
+    inside = fg.expand_as(x) > 0.5
+    assert torch.equal(y[inside], x[inside])  # the parts' visible pixels are untouched
+    assert float((y - x).abs()[~inside].mean()) > 0.05
+    assert _edge_share(y) > 0.03 > _edge_share(x)  # a flat image has no edges; the clutter has many
+    assert not torch.equal(y[0], y[1])  # each image draws its own clutter
+    again = degrade_image(x, Degradation(clutter=1.0), torch.Generator().manual_seed(1), foreground=fg)
+    assert torch.equal(y, again)
+    half = degrade_image(x, Degradation(clutter=0.5), torch.Generator().manual_seed(1), foreground=fg)
+    assert torch.allclose(half, 0.5 * (x + y), atol=1e-6)  # opacity blends the clutter over the render
+
+
+def test_clutter_needs_the_masks():
+    x = torch.full((1, 3, 32, 32), 0.5)
+    with pytest.raises(Exception, match="visible masks"):
+        degrade_image(x, Degradation(clutter=1.0))
+    with pytest.raises(Exception, match="does not match"):
+        degrade_image(x, Degradation(clutter=1.0), foreground=torch.zeros(1, 1, 16, 16))
+
+
+def test_degrade_split_lays_clutter_outside_the_visible_masks(tmp_path):
+    _tiny_split(tmp_path)
+    mask = np.zeros((24, 32), np.uint8)
+    mask[4:12, 6:20] = 255
+    Image.fromarray(mask).save(tmp_path / "test/000000/mask_visib/000001_000001.png")
+    out = degrade_split(tmp_path, "test", "test_clutter", DEGRADATIONS["clutter"], progress=False)
+    src = np.asarray(Image.open(tmp_path / "test/000000/rgb/000001.png")).astype(int)
+    dst = np.asarray(Image.open(out / "000000/rgb/000001.png")).astype(int)
+    part = mask > 0
+    assert np.array_equal(dst[part], src[part])
+    assert np.abs(dst[~part] - src[~part]).mean() > 10
+    # A split without visible masks is refused by name, and nothing half-written is left.
+    (tmp_path / "other" / "000000" / "rgb").mkdir(parents=True)
+    Image.fromarray(np.full((24, 32, 3), 90, np.uint8)).save(tmp_path / "other/000000/rgb/000000.png")
+    with pytest.raises(Exception, match="no mask_visib folder"):
+        degrade_split(tmp_path, "other", "other_clutter", DEGRADATIONS["clutter"], progress=False)
+    assert not (tmp_path / "other_clutter").exists() and not (tmp_path / ".other_clutter.partial").exists()
 
 
 def _script(name):

@@ -21,12 +21,13 @@ import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.filters import gaussian_blur2d, motion_blur
 
-__all__ = ["DEGRADATIONS", "Degradation", "degrade_image", "degrade_split", "jpeg_roundtrip"]
+__all__ = ["DEGRADATIONS", "Degradation", "degrade_image", "degrade_split", "jpeg_roundtrip", "visible_foreground"]
 
 
 @dataclass(frozen=True)
 class Degradation:
-    """One camera degradation, applied in this order: exposure, defocus, motion, sensor noise, JPEG.
+    """One camera degradation, applied in this order: background clutter, exposure, defocus, motion, sensor noise,
+    JPEG.
 
     Convention:
         Intensities are linear-ish display values in [0, 1]; ``gain`` multiplies them and ``gamma`` is applied
@@ -40,6 +41,10 @@ class Degradation:
         motion_px: length of a linear motion blur, px (odd, >= 3; 0: none), at a random angle per image.
         noise_std: additive Gaussian sensor noise (0: none).
         jpeg_quality: JPEG quality 1-95 of a compression round trip (0: none).
+        clutter: opacity in [0, 1] of a background dense in sharp edges
+            (:func:`~kspecpose.render.environment.clutter_background`) laid over everything but the annotated
+            parts' visible pixels (0: none). It is the scene, not the camera, so it comes first; it needs the
+            split's ``mask_visib`` (``degrade_image``'s ``foreground``).
     """
 
     gain: float = 1.0
@@ -48,6 +53,7 @@ class Degradation:
     motion_px: int = 0
     noise_std: float = 0.0
     jpeg_quality: int = 0
+    clutter: float = 0.0
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(self.gain > 0 and math.isfinite(self.gain), f"Degradation.gain: expected > 0, got {self.gain}")
@@ -58,6 +64,7 @@ class Degradation:
             f"Degradation.motion_px: expected 0 or an odd length >= 3 px, got {self.motion_px}",
         )
         KORNIA_CHECK(self.noise_std >= 0, f"Degradation.noise_std: expected >= 0, got {self.noise_std}")
+        KORNIA_CHECK(0.0 <= self.clutter <= 1.0, f"Degradation.clutter: expected an opacity in [0, 1], got {self.clutter}")
         KORNIA_CHECK(0 <= self.jpeg_quality <= 95, f"Degradation.jpeg_quality: expected 0 (off) or 1-95, got {self.jpeg_quality}")
 
 
@@ -72,16 +79,26 @@ DEGRADATIONS: dict[str, Degradation] = {
     "motion": Degradation(motion_px=9),
     "jpeg": Degradation(jpeg_quality=30),
     "photo": Degradation(gain=0.6, gamma=1.1, blur_sigma=1.0, noise_std=0.03, jpeg_quality=60),
+    # The renders' backgrounds are soft (1-2 % of a crop's off-part pixels are edges); a bench, a tray or a conveyor
+    # in a photo is not. It reads the split's visible masks.
+    "clutter": Degradation(clutter=1.0),
 }
 
 
-def degrade_image(image: torch.Tensor, degradation: Degradation, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Apply a degradation's exposure, blur and noise to a batch of images (JPEG is :func:`jpeg_roundtrip`'s).
+def degrade_image(
+    image: torch.Tensor,
+    degradation: Degradation,
+    generator: torch.Generator | None = None,
+    foreground: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Apply a degradation's clutter, exposure, blur and noise to a batch of images (JPEG is :func:`jpeg_roundtrip`'s).
 
     Args:
         image: (B, C, H, W) float in [0, 1].
         degradation: what to apply.
-        generator: the random stream of the noise and the motion's angle (reproducible runs).
+        generator: the random stream of the noise, the motion's angle and the clutter (reproducible runs).
+        foreground: (B, 1, H, W) in [0, 1], where the annotated parts are visible (kept as they are); needed when
+            ``degradation.clutter > 0``.
 
     Returns:
         (B, C, H, W) float in [0, 1].
@@ -95,7 +112,22 @@ def degrade_image(image: torch.Tensor, degradation: Degradation, generator: torc
     KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
     KORNIA_CHECK(image.is_floating_point(), f"image: expected a float image in [0, 1], got {image.dtype}")
     d = degradation
-    out = (image * d.gain).clamp(0.0, 1.0)
+    out = image
+    if d.clutter > 0:
+        KORNIA_CHECK(foreground is not None, "degrade_image: Degradation.clutter needs the parts' visible masks (foreground=)")
+        KORNIA_CHECK_SHAPE(foreground, ["B", "1", "H", "W"])
+        KORNIA_CHECK(foreground.shape[0] == image.shape[0] and foreground.shape[-2:] == image.shape[-2:],
+                     f"degrade_image: foreground {tuple(foreground.shape)} does not match the image {tuple(image.shape)}")
+        from kspecpose.render.environment import clutter_background
+
+        H, W = image.shape[-2:]
+        seeds = torch.randint(0, 2**31 - 1, (image.shape[0],), generator=generator)
+        bg = torch.stack([clutter_background(H, W, seed=int(s)) for s in seeds]).to(image)
+        if image.shape[1] == 1:
+            bg = bg.mean(1, keepdim=True)
+        keep = foreground.to(image).clamp(0.0, 1.0)
+        out = keep * image + (1.0 - keep) * torch.lerp(image, bg, d.clutter)
+    out = (out * d.gain).clamp(0.0, 1.0)
     if d.gamma != 1.0:
         out = out.pow(d.gamma)
     if d.blur_sigma > 0:
@@ -122,13 +154,31 @@ def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
     return np.asarray(Image.open(buf).convert("RGB"))
 
 
+def visible_foreground(image_path: Path) -> torch.Tensor:
+    """(1, 1, H, W) the union of a BOP image's ``mask_visib/<image>_*.png`` (where its annotated parts are seen)."""
+    from PIL import Image
+
+    folder = image_path.parent.parent / "mask_visib"
+    KORNIA_CHECK(folder.is_dir(), f"{folder}: no mask_visib folder; Degradation.clutter needs the parts' visible masks")
+    masks = sorted(folder.glob(f"{image_path.stem}_*.png"))
+    with Image.open(image_path) as im:
+        W, H = im.size
+    union = np.zeros((H, W), dtype=bool)
+    for m in masks:
+        a = np.asarray(Image.open(m)) > 127
+        KORNIA_CHECK(a.shape == (H, W), f"{m}: mask of {a.shape[1]} x {a.shape[0]} px for an image of {W} x {H}")
+        union |= a
+    return torch.from_numpy(union)[None, None].float()
+
+
 def _degrade_file(src: Path, dst: Path, degradation: Degradation, seed: int) -> None:
     from PIL import Image
 
     rgb = np.asarray(Image.open(src).convert("RGB"))
     x = torch.from_numpy(rgb.copy()).permute(2, 0, 1)[None].float() / 255.0
     g = torch.Generator().manual_seed(seed)
-    y = degrade_image(x, degradation, g)
+    fg = visible_foreground(src) if degradation.clutter > 0 else None
+    y = degrade_image(x, degradation, g, foreground=fg)
     out = (y[0].permute(1, 2, 0).numpy() * 255.0 + 0.5).astype(np.uint8)
     if degradation.jpeg_quality:
         out = jpeg_roundtrip(out, degradation.jpeg_quality)
@@ -177,6 +227,9 @@ def degrade_split(
         shutil.rmtree(tmp)
     images = sorted(p for p in src.glob("*/rgb/*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
     KORNIA_CHECK(len(images) > 0, f"degrade_split: no images under {src}/*/rgb/")
+    if degradation.clutter > 0:  # checked before anything is written
+        for folder in sorted({p.parent.parent / "mask_visib" for p in images}):
+            KORNIA_CHECK(folder.is_dir(), f"{folder}: no mask_visib folder; Degradation.clutter needs the parts' visible masks")
     # Everything but the RGB images is copied (hard links where the file system allows them: they are not changed).
     shutil.copytree(src, tmp, ignore=lambda d, names: names if Path(d).name == "rgb" else [], copy_function=_link_or_copy)
     iterator = images

@@ -180,6 +180,93 @@ def procedural_background(height: int, width: int, seed: int = 0) -> torch.Tenso
     return torch.from_numpy(np.ascontiguousarray(np.clip(img, 0, 1).transpose(2, 0, 1), dtype=np.float32))
 
 
+def clutter_background(height: int, width: int, seed: int = 0) -> torch.Tensor:
+    """A random background dense in sharp edges, as a workbench, a tray or a conveyor is in a photo.
+
+    :func:`procedural_background` (what the generator renders behind its scenes) is soft: after Canny only 1-2 % of
+    a verification crop's pixels off the part are edges. A photo's bench holds other objects, a perforated sheet,
+    cables, scratches and wood grain, with crisp outlines at every orientation and arcs as round as the parts'
+    own. This draws such clutter: filled and outlined boxes at any angle, discs and rings, lines of 1-4 px, and
+    sometimes a grid of holes or a grain, all of it a size relative to the image, lightly blurred as a lens would.
+
+    Returns:
+        (3, height, width) float32 in [0, 1].
+
+    Example:
+        >>> bg = clutter_background(48, 64, seed=1)
+        >>> bg.shape, bool(bg.min() >= 0 and bg.max() <= 1)
+        (torch.Size([3, 48, 64]), True)
+    """
+    from skimage.draw import disk, ellipse_perimeter, line_aa, polygon
+
+    KORNIA_CHECK(height >= 8 and width >= 8, f"clutter_background: expected an image of at least 8 x 8 px, got {height} x {width}")
+    rng = np.random.default_rng(seed)
+    h, w = int(height), int(width)
+    side = min(h, w)
+    img = procedural_background(h, w, seed=int(rng.integers(2**31))).numpy().transpose(1, 2, 0).copy()
+    if rng.random() < 0.35:  # wood grain or a brushed sheet: long, wavy stripes at one angle
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+        a = rng.uniform(0, np.pi)
+        along, across = np.cos(a) * xx + np.sin(a) * yy, -np.sin(a) * xx + np.cos(a) * yy
+        period = rng.uniform(0.02, 0.05) * side
+        wave = np.sin(2 * np.pi * (across + 0.04 * side * np.sin(along / (0.2 * side))) / period)
+        img *= (1.0 + rng.uniform(0.1, 0.35) * np.sign(wave))[..., None]
+    if rng.random() < 0.3:  # a perforated sheet: a grid of holes over part of the image
+        pitch = rng.uniform(0.03, 0.08) * side
+        radius = pitch * rng.uniform(0.2, 0.4)
+        y0, x0 = rng.uniform(0, h / 2), rng.uniform(0, w / 2)
+        y1, x1 = y0 + rng.uniform(0.3, 0.8) * h, x0 + rng.uniform(0.3, 0.8) * w
+        hole = _muted_colour(rng) * 0.3
+        for cy in np.arange(y0, min(y1, h), pitch):
+            for cx in np.arange(x0, min(x1, w), pitch):
+                rr, cc = disk((cy, cx), radius, shape=(h, w))
+                img[rr, cc] = hole
+    for _ in range(int(rng.integers(10, 30))):  # boxes at any angle, filled or outlined
+        cy, cx = rng.uniform(0, h), rng.uniform(0, w)
+        hh, ww = rng.uniform(0.02, 0.25, 2) * side
+        a = rng.uniform(0, np.pi)
+        c, s = np.cos(a), np.sin(a)
+        corners = np.array([[-ww, -hh], [ww, -hh], [ww, hh], [-ww, hh]]) / 2
+        xs, ys = cx + corners[:, 0] * c - corners[:, 1] * s, cy + corners[:, 0] * s + corners[:, 1] * c
+        rr, cc = polygon(ys, xs, shape=(h, w))
+        colour = _muted_colour(rng, 0.6)
+        if rng.random() < 0.7:
+            img[rr, cc] = colour
+        else:
+            for k in range(4):
+                _draw_line(img, ys[k], xs[k], ys[(k + 1) % 4], xs[(k + 1) % 4], colour, line_aa)
+    for _ in range(int(rng.integers(5, 16))):  # discs, washers and rings: arcs as round as a pulley's
+        cy, cx = rng.uniform(0, h), rng.uniform(0, w)
+        ry = rng.uniform(0.01, 0.12) * side
+        rx = ry * rng.uniform(0.4, 1.0)
+        colour = _muted_colour(rng, 0.6)
+        if rng.random() < 0.6:
+            rr, cc = disk((cy, cx), ry, shape=(h, w))
+            img[rr, cc] = colour
+            if rng.random() < 0.5:
+                rr, cc = disk((cy, cx), ry * rng.uniform(0.3, 0.6), shape=(h, w))
+                img[rr, cc] = _muted_colour(rng, 0.6)
+        else:
+            rr, cc = ellipse_perimeter(int(cy), int(cx), max(1, int(ry)), max(1, int(rx)), rng.uniform(0, np.pi), shape=(h, w))
+            img[rr, cc] = colour
+    for _ in range(int(rng.integers(4, 12))):  # cables and scratches
+        y0, x0, y1, x1 = rng.uniform(0, 1, 4) * [h, w, h, w]
+        colour = _muted_colour(rng, 0.6)
+        for k in range(int(rng.integers(1, 5))):
+            _draw_line(img, y0 + k, x0, y1 + k, x1, colour, line_aa)
+    img = gaussian_filter(img, sigma=(rng.uniform(0.4, 1.0), rng.uniform(0.4, 1.0), 0))
+    img += rng.normal(0.0, rng.uniform(0.005, 0.02), img.shape)
+    return torch.from_numpy(np.ascontiguousarray(np.clip(img, 0, 1).transpose(2, 0, 1), dtype=np.float32))
+
+
+def _draw_line(img: np.ndarray, y0: float, x0: float, y1: float, x1: float, colour: np.ndarray, line_aa) -> None:
+    h, w = img.shape[:2]
+    rr, cc, val = line_aa(int(round(y0)), int(round(x0)), int(round(y1)), int(round(x1)))
+    keep = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+    rr, cc, val = rr[keep], cc[keep], val[keep, None]
+    img[rr, cc] = img[rr, cc] * (1 - val) + colour * val
+
+
 def as_background(background: object, height: int, width: int, seed: int) -> torch.Tensor:
     """Normalise ``render_rgb``'s ``background``: None (procedural), a path, or a (3, H, W) tensor (resized)."""
     if background is None:
