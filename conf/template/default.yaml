@@ -53,7 +53,6 @@ verify:
   box_tolerance: 0.2     # an exact box (boxes=gt) reaching past a pose's silhouette by 20 % of its side costs raw x 1/e:
                          # the box holds the outline a lit side hides from the edges (0: off; docs/accuracy.md, session 27)
   found_box_tolerance: 0.0  # the same for a detector's boxes (0: off)
-  chance_correction: false  # forward and silhouette terms less the share that background edges explain by chance (kappa)
   color_edges: false     # true: Canny on the crop's colour gradient (an outline that differs in hue, not brightness)
   min_brightness: 0.7    # a crop whose 99th-percentile grey level is below this is brightened to it before Canny (at most 4x):
                          # an underexposed photo gives a well-exposed one's edges (a third of the exposure: ADD-S 67.1 -> 79.8 %,

@@ -83,12 +83,6 @@ class VerifySettings:
             turned, that fits the edges it can see, falls short of it. One-sided, so occlusion and truncation (a
             box smaller than the whole silhouette) cost nothing. 0: no box term.
         found_box_tolerance: the same for boxes that are not exact (a detector's); 0: no box term.
-        chance_correction: correct the forward and silhouette terms for the edges that explain a model edge by
-            chance: with ``p`` the share of background pixels (in the crop, outside the box) that an edge of a given
-            orientation would count at, a term ``f`` becomes ``(f - p) / (1 - p)`` (per orientation, as Cohen's kappa
-            corrects an agreement). On a bench dense in edges every pose explains much of its outline, and the
-            terms of the right and the wrong poses draw together; the correction spreads them again. Off: the terms
-            as counted.
         working_range: ``(z_min, z_max)`` in mm, the depths at which the camera can see the parts (the working
             distance of the cell), or ``None``. A pose whose depth lies outside verifies 0 (``raw`` and ``score``):
             the box of a small part far away is filled as well by a larger part farther still, and nothing in the
@@ -116,7 +110,6 @@ class VerifySettings:
     calibration: tuple[float, float] = (4.34, 0.456)
     box_tolerance: float = 0.2
     found_box_tolerance: float = 0.0
-    chance_correction: bool = False
     working_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
@@ -157,8 +150,6 @@ class VerifyView:
         crop_box: (B, 4) the crops in the image.
         box_crop: (B, 4) the boxes in crop pixels (continuous, pixel centres at integers).
         box_tolerance: (B,) the box term's tolerance of each box (:class:`VerifySettings`), 0 where it has none.
-        chance: (B, O) per orientation channel, the mean edge count (:func:`edge_weight`) of the crop's background
-            pixels (inside the image, outside the box): how often a model edge is explained by chance.
     """
 
     K_crop: torch.Tensor
@@ -169,7 +160,6 @@ class VerifyView:
     crop_box: torch.Tensor
     box_crop: torch.Tensor
     box_tolerance: torch.Tensor
-    chance: torch.Tensor
 
     def __len__(self) -> int:
         return int(self.K_crop.shape[0])
@@ -338,7 +328,7 @@ class PoseVerifier:
         box_crop = box_in_crop(box, crop_box, S)
         tol = float(st.box_tolerance if exact else st.found_box_tolerance)
         return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box, box_crop,
-                          torch.full((B,), tol, dtype=box.dtype, device=box.device), chance_rate(dist, valid, box_crop, float(st.tolerance)))
+                          torch.full((B,), tol, dtype=box.dtype, device=box.device))
 
     @torch.no_grad()
     def __call__(self, view: VerifyView, index: torch.Tensor, obj_ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> Verification:
@@ -377,14 +367,9 @@ class PoseVerifier:
         # Forward: model edge pixels explained by image edges of their orientation (inside the image only).
         fwd_where = m_edges[:, 0] & valid
         w = edge_weight(_read_oriented(view.dist, index, m_theta, fwd_where), tol)
+        forward = _masked_mean(w, fwd_where, min_count)
         sil_where = contour[:, 0] & valid
-        w_sil = edge_weight(_read_oriented(view.dist, index, m_theta, sil_where), tol)
-        if st.chance_correction:
-            p = view.chance[index]
-            p_px = p.gather(1, orientation_channel(m_theta[:, 0], p.shape[1]).flatten(1)).view_as(w)
-            w, w_sil = (w - p_px) / (1.0 - p_px), (w_sil - p_px) / (1.0 - p_px)
-        forward = _masked_mean(w, fwd_where, min_count).clamp_min(0.0)
-        silhouette = _masked_mean(w_sil, sil_where, min_count).clamp_min(0.0)
+        silhouette = _masked_mean(edge_weight(_read_oriented(view.dist, index, m_theta, sil_where), tol), sil_where, min_count)
         # Backward: image edge pixels inside the grown silhouette explained by model edges of their orientation.
         g = int(st.grow)
         grown = binary_dilation(inner, g)
@@ -404,34 +389,6 @@ class PoseVerifier:
         raw = torch.where(ok, log_raw.exp() * box_term(inner[:, 0], view.box_crop[index], view.box_tolerance[index]), empty)
         score = torch.where(ok, calibrated(raw, st.calibration), empty)
         return Verification(score, raw, forward * finite, backward * finite, silhouette * finite)
-
-
-def chance_rate(dist: torch.Tensor, valid: torch.Tensor, box: torch.Tensor, tolerance: float, margin: float = 2.0) -> torch.Tensor:
-    """How often an edge of each orientation is explained by chance: the mean :func:`edge_weight` of the oriented
-    distance maps over the background pixels (inside the image, more than ``margin`` px outside the box).
-
-    Args:
-        dist: (B, O, S, S) oriented distance maps, px; valid: (B, 1, S, S) bool; box: (B, 4) in crop pixels.
-
-    Returns:
-        (B, O) in [0, 1); 0 where fewer than 16 background pixels remain (no estimate, no correction).
-
-    Example:
-        >>> d = torch.full((1, 2, 32, 32), 9.0); d[0, 0, :, ::4] = 0.0       # channel 0: a line every 4 px
-        >>> p = chance_rate(d, torch.ones(1, 1, 32, 32, dtype=torch.bool), torch.tensor([[12., 12., 20., 20.]]), 1.5)
-        >>> [round(x, 2) for x in p[0].tolist()]
-        [0.25, 0.0]
-    """
-    B, O, H, W = dist.shape
-    iv = torch.arange(H, device=dist.device, dtype=box.dtype)[None, :, None]
-    iu = torch.arange(W, device=dist.device, dtype=box.dtype)[None, None, :]
-    b = box[:, :, None, None]
-    inside = (iu >= b[:, 0] - margin) & (iu <= b[:, 2] + margin) & (iv >= b[:, 1] - margin) & (iv <= b[:, 3] + margin)
-    bg = (valid[:, 0] & ~inside).to(dist.dtype)  # (B, H, W)
-    n = bg.flatten(1).sum(1)
-    s = (edge_weight(dist, tolerance) * bg[:, None]).flatten(2).sum(2)
-    p = s / n.clamp_min(1.0)[:, None]
-    return torch.where(n[:, None] >= 16, p, torch.zeros_like(p)).clamp(0.0, 0.95)
 
 
 def box_term(mask: torch.Tensor, box: torch.Tensor, tolerance: torch.Tensor, slack: float = 1.0) -> torch.Tensor:
