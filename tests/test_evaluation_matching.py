@@ -182,3 +182,24 @@ def test_unmatched_instances_script_says_why(split, tmp_path):
     # every instance of the image); the stray takes one slot and no instance, so exactly one right pose per image is
     # left outside.
     assert counts == {"outside the n best-scored, right at 0.1 d": len(ds)}
+
+
+def test_plot_paired_poses_script_draws_the_instances_a_run_lost(split, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ds = BopDataset(split, "train")
+    right, junk = tmp_path / "right.csv", tmp_path / "junk_first.csv"
+    _write_results(right, ds)
+    _write_results(junk, ds, junk_score=0.99)  # the stray outranks the right poses: each image loses one instance
+    script = Path(__file__).resolve().parents[1] / "scripts" / "plot_paired_poses.py"
+    out = tmp_path / "pairs.png"
+    run = subprocess.run([sys.executable, str(script), str(split), "--splits", "train", "train", "--results", str(right), str(junk),
+                          "--object", "nut", "--rows", "3", "--out", str(out)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert out.is_file() and "rows" in run.stdout
+    # Nothing was lost from the right run to itself: a clear message, no picture.
+    run = subprocess.run([sys.executable, str(script), str(split), "--splits", "train", "train", "--results", str(right), str(right),
+                          "--out", str(tmp_path / "none.png")], capture_output=True, text=True)
+    assert run.returncode != 0 and "no instance is 'lost'" in run.stderr
