@@ -49,6 +49,9 @@ class CompositeParams:
         out_of_frame: a sprite's centre may lie this fraction of its size outside the image.
         texture_prob: probability of a procedural texture background instead of a workshop background.
         n_backgrounds: workshop backgrounds rendered once per process (then re-cropped and re-tinted).
+        clutter_prob: the share of those backgrounds drawn dense in sharp edges
+            (:func:`~kspecpose.render.environment.clutter_background`: a bench with other objects, cables, grain),
+            as a photo's are and the soft workshop backgrounds are not.
         shadow_prob: probability of a soft shadow under a pasted sprite.
         gain: per-sprite brightness factor range; tint: per-channel std of its colour.
         blur_p, blur_sigma: probability and sigma range of a Gaussian blur of the whole image.
@@ -63,6 +66,7 @@ class CompositeParams:
     out_of_frame: float = 0.3
     texture_prob: float = 0.35
     n_backgrounds: int = 48
+    clutter_prob: float = 0.0
     shadow_prob: float = 0.5
     gain: tuple[float, float] = (0.6, 1.4)
     tint: float = 0.06
@@ -79,6 +83,7 @@ class CompositeParams:
             object.__setattr__(self, name, v)
         KORNIA_CHECK(self.num_parts[1] >= 1, f"CompositeParams.num_parts: at least one part per image, got {self.num_parts}")
         KORNIA_CHECK(self.size_range[0] >= 4, f"CompositeParams.size_range: parts must be >= 4 px, got {self.size_range}")
+        KORNIA_CHECK(0.0 <= self.clutter_prob <= 1.0, f"CompositeParams.clutter_prob: expected a probability in [0, 1], got {self.clutter_prob}")
         KORNIA_CHECK(self.n_backgrounds >= 1, f"CompositeParams.n_backgrounds must be >= 1, got {self.n_backgrounds}")
 
 
@@ -200,7 +205,7 @@ class CompositeDetectionDataset(Dataset):
 
     # ------------------------------------------------------------------ pieces
     def _background(self, rng: np.random.Generator) -> torch.Tensor:
-        from kspecpose.render.environment import procedural_background
+        from kspecpose.render.environment import clutter_background, procedural_background
 
         H, W = self.image_size
         p: CompositeParams = self.params  # type: ignore[assignment]
@@ -210,7 +215,10 @@ class CompositeDetectionDataset(Dataset):
         while len(self._backgrounds) <= k:
             # 1.25x the image, so random crops differ; seeded by (seed, k): the same in every worker.
             j = len(self._backgrounds)
-            self._backgrounds.append(procedural_background(int(H * 1.25), int(W * 1.25), seed=int(self.seed) * 7919 + j))
+            seed = int(self.seed) * 7919 + j
+            # Which backgrounds are clutter is fixed by (seed, k) as well: the same set in every worker.
+            make = clutter_background if np.random.default_rng(seed).random() < p.clutter_prob else procedural_background
+            self._backgrounds.append(make(int(H * 1.25), int(W * 1.25), seed=seed))
         bg = self._backgrounds[k]
         y0, x0 = int(rng.integers(bg.shape[1] - H + 1)), int(rng.integers(bg.shape[2] - W + 1))
         out = bg[:, y0 : y0 + H, x0 : x0 + W]
