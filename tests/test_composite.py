@@ -116,3 +116,18 @@ def test_bad_settings_are_refused(bank):
         CompositeDetectionDataset(bank, 4, (96, 128), params={"size_range": (30, 10)})
     with pytest.raises(Exception, match="n_views"):
         SpriteBank(_models(), {"n_views": 0})
+    with pytest.raises(Exception, match="clutter_prob"):
+        CompositeDetectionDataset(bank, 4, (96, 128), params={"clutter_prob": 2.0})
+
+
+def test_clutter_backgrounds_carry_more_edges(bank):
+    from kornia.filters import canny
+
+    def edge_share(prob: float) -> float:
+        params = {"num_parts": (1, 1), "num_distractors": (0, 0), "num_occluders": (0, 0), "texture_prob": 0.0, "clutter_prob": prob,
+                  "n_backgrounds": 4, "blur_p": 0.0, "noise_p": 0.0, "size_range": (20, 24)}
+        ds = CompositeDetectionDataset(bank, 6, (96, 128), seed=3, params=params)
+        imgs = torch.stack([ds[i].images[0] for i in range(6)])
+        return float(canny(imgs.mean(1, keepdim=True), 0.1, 0.2)[1].mean())
+
+    assert edge_share(1.0) > 2.0 * edge_share(0.0)
