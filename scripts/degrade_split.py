@@ -4,6 +4,7 @@ strength, as a new split ``<split>_<name>`` beside it, with the same GT.
     python scripts/degrade_split.py /work/data/acc --split test                 # all of them
     python scripts/degrade_split.py /work/data/acc --split test dark defocus    # some
     python scripts/degrade_split.py /work/data/acc --split test --as defocus1 blur_sigma=1.0   # your own, as test_defocus1
+    python scripts/degrade_split.py /work/data/acc --split test clutter         # a bench dense in edges around the parts
     kspecpose evaluate mode=template boxes=gt data_root=/work/data/acc split=test_dark
     python scripts/robustness_table.py --ref clean=EVAL/test dark=EVAL/test_dark ...
 
