@@ -33,7 +33,8 @@ detect_images: render
 # One "part" class for every object (with model.class_agnostic=true model.net.num_classes=2); the pipeline identifies
 # each box by template verification.
 detect_class_agnostic: false
-composite: {}            # CompositeParams overrides, e.g. {size_range: [20, 200], num_parts: [1, 6]}
+composite:               # CompositeParams overrides, e.g. +data.composite.size_range=[20,200]
+  clutter_prob: 0.0      # share of the backgrounds dense in sharp edges; 0.5 for a busy bench (docs/accuracy.md, session 33)
 sprites: {}              # SpriteSettings overrides, e.g. {n_views: 128}, and cache_dir
 augment: true
 augment_params: {}
