@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> None:
             ax.axis("off")
             label = "not posed" if g not in m else f"ADD-S {err:.2f} d"
             ax.set_title(f"{a.splits[c]}: {label}", fontsize=8, color="tab:green" if err < 0.1 else "tab:red")
-    fig.suptitle(f"{ds0.models[int(rows[0][0][0].obj_ids[rows[0][2]])].name if a.object else 'instances'}: {a.pick}", fontsize=9)
+    what = ", ".join(ds0.models[o].name for o in sorted(want)) if want is not None else "instances"
+    fig.suptitle(f"{what}: {a.pick}", fontsize=9)
     fig.tight_layout()
     fig.savefig(a.out, dpi=110)
     print(f"wrote {a.out} ({len(rows)} rows)")

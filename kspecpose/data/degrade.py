@@ -154,12 +154,18 @@ def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
     return np.asarray(Image.open(buf).convert("RGB"))
 
 
+def _mask_visib_folder(rgb_dir: Path) -> Path:
+    """The ``mask_visib`` folder beside a BOP scene's ``rgb`` folder; an error naming it where there is none."""
+    folder = rgb_dir.parent / "mask_visib"
+    KORNIA_CHECK(folder.is_dir(), f"{folder}: no mask_visib folder; Degradation.clutter needs the parts' visible masks")
+    return folder
+
+
 def visible_foreground(image_path: Path) -> torch.Tensor:
     """(1, 1, H, W) the union of a BOP image's ``mask_visib/<image>_*.png`` (where its annotated parts are seen)."""
     from PIL import Image
 
-    folder = image_path.parent.parent / "mask_visib"
-    KORNIA_CHECK(folder.is_dir(), f"{folder}: no mask_visib folder; Degradation.clutter needs the parts' visible masks")
+    folder = _mask_visib_folder(image_path.parent)
     masks = sorted(folder.glob(f"{image_path.stem}_*.png"))
     with Image.open(image_path) as im:
         W, H = im.size
@@ -227,9 +233,9 @@ def degrade_split(
         shutil.rmtree(tmp)
     images = sorted(p for p in src.glob("*/rgb/*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
     KORNIA_CHECK(len(images) > 0, f"degrade_split: no images under {src}/*/rgb/")
-    if degradation.clutter > 0:  # checked before anything is written
-        for folder in sorted({p.parent.parent / "mask_visib" for p in images}):
-            KORNIA_CHECK(folder.is_dir(), f"{folder}: no mask_visib folder; Degradation.clutter needs the parts' visible masks")
+    if degradation.clutter > 0:  # checked before anything is written, once per scene folder
+        for rgb_dir in sorted({p.parent for p in images}):
+            _mask_visib_folder(rgb_dir)
     # Everything but the RGB images is copied (hard links where the file system allows them: they are not changed).
     shutil.copytree(src, tmp, ignore=lambda d, names: names if Path(d).name == "rgb" else [], copy_function=_link_or_copy)
     iterator = images
