@@ -13,7 +13,7 @@ from kornia.core.check import KORNIA_CHECK
 
 from kspecpose.box_identity import BoxIdentity
 from kspecpose.estimates import Identity, PoseEstimate, known_label_probs
-from kspecpose.estimator_inputs import PoseEstimatorInputError, image_to_tensor, intrinsics_to_tensor
+from kspecpose.estimator_inputs import PoseEstimatorInputError, distortion_to_tensor, image_to_tensor, intrinsics_to_tensor
 from kspecpose.occlusion import HIDDEN_BELOW, OcclusionCheck
 from kspecpose.geometry import crop_and_resize, square_box
 from kspecpose.refine.refiner import refine_in_boxes
@@ -305,6 +305,7 @@ class PoseEstimator(BoxIdentity):
         obj_ids: Sequence[int] | torch.Tensor | None = None,
         scores: Sequence[float] | torch.Tensor | None = None,
         exact_boxes: bool = False,
+        dist: Sequence[float] | torch.Tensor | None = None,
     ) -> list[PoseEstimate]:
         """Poses of the objects in one image.
 
@@ -317,6 +318,11 @@ class PoseEstimator(BoxIdentity):
             exact_boxes: the external boxes are the parts' exact visible boxes (ground truth, as ``kspecpose evaluate
                 boxes=gt``): the template stage places its templates in them as given. False (the default, and always
                 for the detector's own boxes): it also searches a few % of shift and scale around each box.
+            dist: the lens's OpenCV distortion coefficients ``(k1, k2, p1, p2[, k3, ...])`` (4, 5, 8, 12 or 14, as
+                ``cv2.calibrateCamera`` gives them), or ``None`` for an undistorted image. The image is undistorted with
+                ``K`` kept before anything else (:func:`kspecpose.geometry.distortion.undistort_image`), and external
+                ``boxes`` (in the photo's pixels) with it; the poses are the camera's, and the estimates' boxes are
+                those of the undistorted image, where the poses project with ``K`` alone.
 
         Returns:
             one :class:`PoseEstimate` per detection (empty when nothing is detected).
@@ -344,7 +350,14 @@ class PoseEstimator(BoxIdentity):
             s = torch.ones(b.shape[0]) if scores is None else torch.as_tensor(scores, dtype=torch.float32).reshape(-1)
             probs = None
             exact = bool(exact_boxes)
-        else:
+        if dist is not None:
+            from kspecpose.geometry.distortion import undistort_boxes, undistort_image
+
+            d = distortion_to_tensor(dist)[None]
+            x = undistort_image(x[None], Km[None], d)[0].clamp(0.0, 1.0)
+            if boxes is not None:
+                b = undistort_boxes(b, Km[None].expand(b.shape[0], 3, 3), d.expand(b.shape[0], -1))
+        if boxes is None:
             b, s, ids, probs = self._detections(x)
             exact = False
         if b.shape[0] == 0:

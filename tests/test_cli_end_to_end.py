@@ -102,6 +102,8 @@ def test_predict_cli_writes_json_and_overlay(trained, tmp_path):
         (["GOOD", "--K", "600,600,64,48", "--working-range", "700,100"], "--working-range: expected ZMIN,ZMAX"),
         (["GOOD", "--K", "600,600,64,48", "--working-range", "near,far"], "--working-range: expected ZMIN,ZMAX"),
         (["GOOD", "--K", "600,600,64,48", "--hidden-below", "1.5"], "--hidden-below: expected a share in [0, 1]"),
+        (["GOOD", "--K", "600,600,64,48", "--dist", "0.1,0.2"], "--dist: dist: expected 4, 5, 8, 12, 14 coefficients"),
+        (["GOOD", "--K", "600,600,64,48", "--dist", "k1,k2,p1,p2"], "--dist: expected comma-separated numbers"),
     ],
 )
 def test_predict_cli_bad_input_is_one_line(args, message, tmp_path, trained):
@@ -131,12 +133,14 @@ def test_predict_training_free_with_a_box(trained, tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "kspecpose.cli.main", "predict", str(img), "--K", f"{cam}:0", "--rough", "template",
          "--box", box, "--obj-id", str(int(scene.obj_ids[g])), "--objects", "nut,shaft", "--checkpoint-dir", str(tmp_path / "none"),
-         "--out", str(tmp_path / "o.png")],
+         "--out", str(tmp_path / "o.png"), "--dist", "0,0,0,0"],  # the undistortion path, a lens without distortion
         capture_output=True, text=True, timeout=600, env={**os.environ, "KSPECPOSE_CACHE_DIR": str(tmp_path / "cache")},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    poses = json.loads(proc.stdout)["poses"]
+    out = json.loads(proc.stdout)
+    poses = out["poses"]
     assert len(poses) == 1 and poses[0]["obj_id"] == int(scene.obj_ids[g]) and poses[0]["cam_t_m2c"][2] > 0
+    assert out["undistorted"] is True and (tmp_path / "o.png").is_file()
 
 
 def test_checkpoints_record_their_objects(trained):

@@ -150,6 +150,34 @@ def test_training_free_path_with_templates(models, tmp_path):
     assert torch.allclose(out[0].R @ out[0].R.T, torch.eye(3), atol=1e-4) and float(out[0].t[2]) > 0
 
 
+def test_dist_undistorts_the_image_and_the_boxes_before_the_poses(models, tmp_path, monkeypatch):
+    from kspecpose.coarse import TemplateMatcher
+    from kspecpose.geometry.distortion import undistort_boxes, undistort_image
+
+    matcher = TemplateMatcher(models, settings={"n_viewpoints": 8, "n_inplane": 6, "template_size": 64}, cache_dir=tmp_path)
+    est = PoseEstimator(models, rough=matcher, device="cpu")
+    seen = {}
+    match = matcher.match
+
+    def spy(imgs, boxes, K_, ids, **kw):
+        seen["image"], seen["box"] = imgs[0].clone(), boxes.clone()
+        return match(imgs, boxes, K_, ids, **kw)
+
+    monkeypatch.setattr(matcher, "match", spy)
+    box, d = torch.tensor([[70.0, 50.0, 120.0, 90.0]]), [-0.3, 0.1, 0.0, 0.0]
+    out = est.estimate(_image(), K, boxes=box, obj_ids=[2], dist=d)
+    assert len(out) == 1 and torch.isfinite(out[0].t).all()
+    want = undistort_image(image_to_tensor(_image())[None], K[None], torch.tensor([d]))[0].clamp(0, 1)
+    assert torch.allclose(seen["image"], want, atol=1e-6)
+    assert torch.allclose(seen["box"], undistort_boxes(box, K[None], torch.tensor([d])), atol=1e-4)
+    assert (seen["box"] - box).abs().max() > 0.5  # a box near the corner moves (1 px at this focal length)
+    est.estimate(_image(), K, boxes=box, obj_ids=[2], dist=[0.0] * 5)
+    assert torch.allclose(seen["box"], box, atol=1e-4)  # no distortion: the box as given
+    for bad, match_ in (([0.1, 0.0, 0.0], "3"), ([0.1, float("nan"), 0.0, 0.0], "NaN")):
+        with pytest.raises(PoseEstimatorInputError, match=match_):
+            est.estimate(_image(), K, boxes=box, obj_ids=[2], dist=bad)
+
+
 class AgnosticDetector(FixedDetector):
     """A class-agnostic detector: every box is labelled 1 ("part")."""
 

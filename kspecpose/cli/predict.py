@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default=None, help="overlay PNG to write")
     ap.add_argument("--objects", default=None, help="comma-separated built-in names/ids or mesh files, or a BOP models folder (default: the objects the checkpoints were trained on)")
     ap.add_argument("--rough", default=None, choices=["net", "template"], help="rough stage: the trained net (default) or edge templates")
+    ap.add_argument("--dist", default=None, metavar="K1,K2,P1,P2[,K3,...]",
+                    help="the lens's OpenCV distortion coefficients (4, 5, 8, 12 or 14): the image is undistorted with K kept "
+                         "before the poses are found, --box is read in the photo's pixels, and the overlay is drawn on the undistorted image")
     ap.add_argument("--box", default=None, help="x1,y1,x2,y2 of one object (skips the detector); needs --obj-id")
     ap.add_argument("--obj-id", type=int, default=None, help="object id of --box")
     ap.add_argument("--n-iter", type=int, default=None, help="refiner iterations")
@@ -120,6 +123,18 @@ def _run(args: argparse.Namespace) -> int:
         obj_ids = [args.obj_id]
     elif not det.is_file():
         raise PredictError(f"{det} not found: train the detector (python train.py stage=detect checkpoint_dir={ckpt}) or pass --box/--obj-id")
+    dist = None
+    if args.dist:
+        try:
+            dist = [float(v) for v in args.dist.split(",")]
+        except ValueError as exc:
+            raise PredictError(f"--dist: expected comma-separated numbers k1,k2,p1,p2[,k3,...], got {args.dist!r}") from exc
+        from kspecpose.estimator_inputs import PoseEstimatorInputError, distortion_to_tensor
+
+        try:
+            distortion_to_tensor(dist)
+        except PoseEstimatorInputError as exc:
+            raise PredictError(f"--dist: {exc}") from exc
     template = None
     if args.working_range:
         from kornia.core.exceptions import BaseError
@@ -155,11 +170,18 @@ def _run(args: argparse.Namespace) -> int:
         template=template,
         hidden_below=hidden_below,
     )
-    poses = est.estimate(image, K, boxes=boxes, obj_ids=obj_ids)
-    print(json.dumps({"image": str(args.image), "poses": [p.to_json() for p in poses]}, indent=2))
+    poses = est.estimate(image, K, boxes=boxes, obj_ids=obj_ids, dist=dist)
+    print(json.dumps({"image": str(args.image), "undistorted": dist is not None, "poses": [p.to_json() for p in poses]}, indent=2))
     if args.out:
         from kspecpose.viz import draw_pose_overlay
 
+        if dist is not None:
+            # The poses project with K alone onto the undistorted image: the overlay is drawn there.
+            from kspecpose.geometry.distortion import undistort_image
+
+            x = torch.from_numpy(np.array(image)).permute(2, 0, 1)[None].float() / 255.0
+            und = undistort_image(x, K[None], torch.tensor([dist]))[0].clamp(0, 1)
+            image = (und.permute(1, 2, 0) * 255.0).round().to(torch.uint8).numpy()
         pic = draw_pose_overlay(image, K, poses, est.objects)
         out = Path(args.out)
         atomic_write(out, lambda tmp: Image.fromarray(pic).save(tmp), suffix=".png")

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from kspecpose.data.bop import IMAGE_EXTS
-from kspecpose.label.board import BoardSpec, import_cv2
+from kspecpose.label.board import BoardSpec
 from kspecpose.label.board_pose import BoardPose, board_detector, check_intrinsics_for_image, estimate_board_pose
 
 
@@ -66,10 +66,27 @@ def load_photos(images_dir: str | Path, K: np.ndarray, dist: Sequence[float] | N
             check_intrinsics_for_image(K, img.shape[1], img.shape[0], str(p))
         undistorted = False
         if dist is not None and np.any(np.asarray(dist, np.float64) != 0):
-            img = import_cv2().undistort(img, K, np.asarray(dist, np.float64).reshape(-1))
+            img = _undistort_uint8(img, K, dist)
             undistorted = True
         out.append(Photo(name=p.name, path=p, image=img, undistorted=undistorted))
     return out
+
+
+def _undistort_uint8(img: np.ndarray, K: np.ndarray, dist: Sequence[float]) -> np.ndarray:
+    # The package's one undistortion (kspecpose.geometry.distortion, as PoseEstimator.estimate(dist=) uses), on uint8.
+    import torch
+    from kornia.core.exceptions import BaseError
+
+    from kspecpose.geometry.distortion import undistort_image
+
+    x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255.0
+    K_t = torch.as_tensor(np.asarray(K, np.float64), dtype=torch.float32)[None]
+    d = torch.as_tensor(np.asarray(dist, np.float64).reshape(1, -1), dtype=torch.float32)
+    try:
+        out = undistort_image(x, K_t, d)[0]
+    except BaseError as exc:
+        raise LabelError(f"dist: {exc}") from None
+    return (out.clamp(0, 1) * 255.0).round().to(torch.uint8).permute(1, 2, 0).numpy()
 
 
 def detect_boards(

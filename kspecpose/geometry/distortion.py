@@ -1,0 +1,128 @@
+"""Lens distortion: a real camera's photo brought to the pinhole the rest of kspecpose assumes.
+
+Every stage projects with ``K`` alone (the package convention), as BOP's distortion-free ``cam_K`` does. A photo from
+a lens with distortion (OpenCV's Brown-Conrady coefficients from ``cv2.calibrateCamera``) has its outlines bent away
+from where ``K`` puts them, by several pixels near the corners of a wide lens: more than the template verification's
+tolerance. These functions undistort the image (and the boxes found in it) with ``K`` kept, so the poses found on the
+result are the camera's true poses.
+
+Convention:
+    ``dist`` is OpenCV's coefficient vector ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, tx, ty]]]])``:
+    4, 5, 8, 12 or 14 numbers, for pixel coordinates of the package convention (integer pixel centres). The
+    undistorted image keeps the photo's size and ``K`` (``cv2.undistort`` without ``newCameraMatrix``); where no photo
+    pixel maps, it is black.
+"""
+
+from __future__ import annotations
+
+import torch
+from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+from kornia.geometry.calibration import undistort_image as _kornia_undistort_image
+from kornia.geometry.calibration import undistort_points
+from kornia.geometry.transform import remap
+from kornia.utils import create_meshgrid
+
+from kspecpose.geometry.camera import check_intrinsics
+
+#: The coefficient counts of OpenCV's distortion models.
+DIST_COEFF_COUNTS = (4, 5, 8, 12, 14)
+
+
+def check_distortion(dist: torch.Tensor, batch: int | None = None, name: str = "dist") -> None:
+    """Validate OpenCV distortion coefficients ``dist: (B, n)``, ``n`` in :data:`DIST_COEFF_COUNTS`, finite."""
+    KORNIA_CHECK_SHAPE(dist, ["B", "N"])
+    KORNIA_CHECK(dist.shape[-1] in DIST_COEFF_COUNTS,
+                 f"{name}: expected OpenCV's {', '.join(map(str, DIST_COEFF_COUNTS))} coefficients (k1, k2, p1, p2[, k3, ...]), got {dist.shape[-1]}")
+    KORNIA_CHECK(bool(torch.isfinite(dist).all()), f"{name}: the coefficients must be finite, got {dist.tolist()}")
+    if batch is not None:
+        KORNIA_CHECK(dist.shape[0] == batch, f"{name}: {dist.shape[0]} coefficient sets for {batch} images")
+
+
+def undistort_image(image: torch.Tensor, K: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+    """The photo a distortion-free camera with the same ``K`` would take (kornia's ``undistort_image``, checked).
+
+    Args:
+        image: (B, C, H, W) float image.
+        K: (B, 3, 3) intrinsics of the photo (kept).
+        dist: (B, n) OpenCV coefficients (see the module's convention).
+
+    Returns:
+        (B, C, H, W): each pixel read bilinearly at its distorted position in ``image``, zero where that lies off it.
+
+    Example:
+        >>> img = torch.rand(1, 3, 6, 8); K = torch.tensor([[[10., 0., 3.5], [0., 10., 2.5], [0., 0., 1.]]])
+        >>> torch.allclose(undistort_image(img, K, torch.zeros(1, 5)), img, atol=1e-5)  # no distortion: the same photo
+        True
+    """
+    KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
+    KORNIA_CHECK(image.is_floating_point(), f"undistort_image: expected a float image, got {image.dtype}")
+    check_intrinsics(K, image.shape[0])
+    check_distortion(dist, image.shape[0])
+    return _kornia_undistort_image(image, K.to(image.dtype), dist.to(image.dtype))
+
+
+def distort_image(image: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+    """The photo a lens with ``dist`` takes of a scene whose distortion-free image is ``image``: the inverse of
+    :func:`undistort_image` (for synthesising distorted photos from renders, and for checking the round trip).
+
+    Args:
+        image: (B, C, H, W) float distortion-free image (e.g. a render, or its masks with ``mode="nearest"``).
+        K: (B, 3, 3) intrinsics; dist: (B, n) OpenCV coefficients.
+        mode: ``"bilinear"`` or ``"nearest"`` sampling.
+
+    Returns:
+        (B, C, H, W): each pixel read at its undistorted position (kornia's ``undistort_points``, fixed-point
+        iterations), zero off ``image``.
+
+    Example:
+        >>> K = torch.tensor([[[40., 0., 15.5], [0., 40., 11.5], [0., 0., 1.]]]); d = torch.tensor([[-0.2, 0.05, 0., 0.]])
+        >>> v, u = torch.meshgrid(torch.arange(24.), torch.arange(32.), indexing="ij")
+        >>> img = (0.5 + 0.5 * torch.sin(u / 3) * torch.cos(v / 4))[None, None]
+        >>> bent = distort_image(img, K, d); back = undistort_image(bent, K, d)
+        >>> err = lambda x: float((x - img)[..., 4:-4, 4:-4].abs().mean())  # away from the black rim
+        >>> err(back) < err(bent) / 3  # the round trip undoes the distortion
+        True
+    """
+    KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
+    KORNIA_CHECK(image.is_floating_point(), f"distort_image: expected a float image, got {image.dtype}")
+    KORNIA_CHECK(mode in ("bilinear", "nearest"), f"distort_image: mode must be 'bilinear' or 'nearest', got {mode!r}")
+    B, _, H, W = image.shape
+    check_intrinsics(K, B)
+    check_distortion(dist, B)
+    grid = create_meshgrid(H, W, False, image.device, image.dtype).reshape(1, -1, 2).expand(B, -1, -1)
+    ideal = undistort_points(grid, K.to(image.dtype), dist.to(image.dtype), num_iters=20)
+    return remap(image, ideal[..., 0].reshape(B, H, W), ideal[..., 1].reshape(B, H, W), mode=mode, align_corners=True)
+
+
+def undistort_boxes(boxes: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, per_side: int = 16) -> torch.Tensor:
+    """Boxes found in a distorted photo, as boxes of its :func:`undistort_image`: the box of each outline undistorted.
+
+    Args:
+        boxes: (B, 4) ``(x1, y1, x2, y2)`` in the photo's pixels; K: (B, 3, 3); dist: (B, n).
+        per_side: points along each side of a box (distortion bends its sides, so the corners alone are not enough).
+
+    Returns:
+        (B, 4) the boxes of the undistorted outlines.
+
+    Example:
+        >>> K = torch.tensor([[[100., 0., 50.], [0., 100., 40.], [0., 0., 1.]]]); b = torch.tensor([[10., 5., 30., 20.]])
+        >>> torch.allclose(undistort_boxes(b, K, torch.zeros(1, 4)), b, atol=1e-4)
+        True
+    """
+    KORNIA_CHECK_SHAPE(boxes, ["B", "4"])
+    B = boxes.shape[0]
+    check_intrinsics(K, B)
+    check_distortion(dist, B)
+    KORNIA_CHECK(per_side >= 2, f"undistort_boxes: per_side must be >= 2, got {per_side}")
+    s = torch.linspace(0.0, 1.0, per_side, dtype=boxes.dtype, device=boxes.device)[None]
+    x1, y1, x2, y2 = (boxes[:, i : i + 1] for i in range(4))
+    xs, ys = x1 + (x2 - x1) * s, y1 + (y2 - y1) * s
+    outline = torch.cat([
+        torch.stack([xs, y1.expand_as(xs)], -1), torch.stack([xs, y2.expand_as(xs)], -1),
+        torch.stack([x1.expand_as(ys), ys], -1), torch.stack([x2.expand_as(ys), ys], -1),
+    ], 1)  # (B, 4 per_side, 2)
+    ideal = undistort_points(outline, K.to(boxes.dtype), dist.to(boxes.dtype), num_iters=20)
+    return torch.cat([ideal.amin(1), ideal.amax(1)], 1)
+
+
+__all__ = ["DIST_COEFF_COUNTS", "check_distortion", "distort_image", "undistort_boxes", "undistort_image"]
