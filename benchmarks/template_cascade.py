@@ -3,6 +3,7 @@ template cache, the cold template build per part, and where the time goes per st
 
     python benchmarks/template_cascade.py --data-root data/builtin            # the demo's test split
     python benchmarks/template_cascade.py --data-root DIR --images 20 --threads 2
+    python benchmarks/template_cascade.py --data-root DIR --images 20 --threads 2 --per-image   # as PoseEstimator calls it
 
 The input is a BOP split's images with their GT visible boxes (instances at least 30 % visible), so the figure is
 the pose work alone; the detector is timed in ``benchmarks/cascade.py``. Without the split, 3 scenes of the built-in
@@ -31,6 +32,8 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=10)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--quick", action="store_true", help="3 images")
+    ap.add_argument("--per-image", action="store_true",
+                    help="each image's objects in one call, as PoseEstimator.estimate passes them (s per object = the call / its objects)")
     ap.add_argument("--cascade", nargs="*", default=[], metavar="KEY=VALUE",
                     help="CascadeSettings fields as YAML values, e.g. turn_orders=[] n_hypotheses=8")
     ap.add_argument("--verify", nargs="*", default=[], metavar="KEY=VALUE",
@@ -85,20 +88,23 @@ def main() -> None:
             keep = [g for g in range(sc.num_instances) if int(sc.obj_ids[g]) in models and float(sc.visib_fract[g]) >= 0.3]
             if not keep:
                 continue
-            for g in keep:  # one object per call: the figure a robot sees per part
-                x = sc.image[None]
+            calls = [keep] if args.per_image else [[g] for g in keep]  # default: one object per call, the figure a robot sees per part
+            for group in calls:
+                n = len(group)
+                x = sc.image[None].expand(n, -1, -1, -1)
                 t0 = time.perf_counter()
-                res = cascade(x, sc.K[None], sc.bbox_visib[g : g + 1], sc.obj_ids[g : g + 1], exact_boxes=True)
-                per_object.append(time.perf_counter() - t0)
+                res = cascade(x, sc.K[None].expand(n, 3, 3), sc.bbox_visib[group], sc.obj_ids[group], exact_boxes=True)
+                per_object += [(time.perf_counter() - t0) / n] * n
                 for name, s in zip(res.stages, res.stage_s):
                     stage_sum[name] += s
-                n_obj += 1
+                n_obj += n
     if not per_object:
         sys.exit("template_cascade.py: no instance at least 30 % visible in the images read")
     if tmp is not None:
         tmp.cleanup()
     t = torch.tensor(per_object)
-    print(f"\n{n_obj} objects in {min(n_img, len(ds))} images, warm cache: mean {t.mean():.3f} s, median {t.median():.3f} s, "
+    how = "each image's objects in one call" if args.per_image else "one object per call"
+    print(f"\n{n_obj} objects in {min(n_img, len(ds))} images ({how}), warm cache: mean {t.mean():.3f} s, median {t.median():.3f} s, "
           f"max {t.max():.3f} s per object (target <= 1.0 s on the 2-core CPU)")
     print("\n| stage | s per object | share |\n|---|---|---|")
     total = sum(stage_sum.values())
