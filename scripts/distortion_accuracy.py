@@ -12,7 +12,9 @@ runs three times per image:
 - ``clean``: the render and its own boxes (the reference);
 - ``distorted``: the bent photo with K alone (a user who does not pass the lens's coefficients);
 - ``dist given``: the bent photo with ``estimate(..., dist=)`` (``kspecpose predict --dist``): undistorted with K
-  kept, the boxes with it.
+  kept, the boxes with it;
+- ``round trip``: the render bent and undistorted again, with its own boxes: what the two resamplings of this
+  synthetic test cost by themselves (a real photo is resampled once, by the undistortion).
 
 Printed: ADD@0.1d, ADD-S@0.1d (BOP ADI), MSSD@0.1d and the median translation error per mode, over the instances at
 least ``--min-visib`` visible in the render whose bent mask is not empty, and per object; how far the lens moved
@@ -29,11 +31,11 @@ from tqdm.auto import tqdm
 
 from kspecpose.data.bop import BopDataset
 from kspecpose.geometry import symmetry_transforms
-from kspecpose.geometry.distortion import distort_image
+from kspecpose.geometry.distortion import distort_image, undistort_image
 from kspecpose.metrics import add, add_s, mssd, translation_error
 from kspecpose.pipeline import PoseEstimator
 
-MODES = ("clean", "distorted", "dist given")
+MODES = ("clean", "round trip", "distorted", "dist given")
 
 
 def mask_box(mask: torch.Tensor) -> torch.Tensor | None:
@@ -52,7 +54,7 @@ def main() -> None:
     ap.add_argument("--max-images", type=int, default=20)
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--working-range", default="133.33,900", help="ZMIN,ZMAX in mm, as `kspecpose evaluate` sets it for the split, or 'none'")
-    ap.add_argument("--overlay", default=None, help="PNG: the first image bent, posed without and with the coefficients")
+    ap.add_argument("--overlay", default=None, help="PNG: the image where undistorting first gained most, posed without and with the coefficients")
     a = ap.parse_args()
     dist = torch.tensor([[float(v) for v in a.dist.split(",")]])
     ds = BopDataset(a.data_root, a.split, load_masks=True)
@@ -86,11 +88,11 @@ def main() -> None:
         moved += ((b_bent[:, :2] + b_bent[:, 2:]) / 2 - (b_clean[:, :2] + b_clean[:, 2:]) / 2).norm(dim=1).tolist()
         runs = {
             "clean": est.estimate(sc.image, K, boxes=b_clean, obj_ids=ids, exact_boxes=True),
+            "round trip": est.estimate(undistort_image(bent[None], K[None], dist)[0].clamp(0, 1), K, boxes=b_clean, obj_ids=ids, exact_boxes=True),
             "distorted": est.estimate(bent, K, boxes=b_bent, obj_ids=ids, exact_boxes=True),
             "dist given": est.estimate(bent, K, boxes=b_bent, obj_ids=ids, exact_boxes=True, dist=dist[0]),
         }
-        if a.overlay and overlay is None:
-            overlay = (sc, bent, K, runs)
+        gained = 0
         for mode, poses in runs.items():
             for j, g in enumerate(keep):
                 oid = int(ids[j])
@@ -105,6 +107,10 @@ def main() -> None:
                 row["mssd"].append(float(mssd(R, t, Rg, tg, points[oid], sR, st) < 0.1 * d))
                 row["te"].append(float(translation_error(t, tg)))
                 per_obj[(mode, m.name)].append(row["adds"][-1])
+                gained += {"dist given": 1, "distorted": -1}.get(mode, 0) * int(row["adds"][-1])
+        # The picture: the image where undistorting first gained the most poses (ADD-S), the first one on a tie.
+        if a.overlay and (overlay is None or gained > overlay[0]):
+            overlay = (gained, sc, bent, K, runs)
     n = len(hits["clean"]["adds"])
     if n == 0:
         raise SystemExit("distortion_accuracy.py: no instance to score")
@@ -122,7 +128,7 @@ def main() -> None:
         cells = [per_obj[(mode, name)] for mode in MODES]
         print(f"| {name} ({len(cells[0])}) | " + " | ".join(f"{100.0 * sum(c) / len(c):.1f}" for c in cells) + " |")
     if overlay is not None:
-        write_overlay(a.overlay, *overlay, dist, models)
+        write_overlay(a.overlay, *overlay[1:], dist, models)
 
 
 def write_overlay(path: str, sc, bent: torch.Tensor, K: torch.Tensor, runs, dist: torch.Tensor, models) -> None:
@@ -130,7 +136,6 @@ def write_overlay(path: str, sc, bent: torch.Tensor, K: torch.Tensor, runs, dist
     from PIL import Image
 
     from kspecpose.atomic import atomic_write
-    from kspecpose.geometry.distortion import undistort_image
     from kspecpose.viz import draw_pose_overlay
 
     def u8(x: torch.Tensor) -> np.ndarray:

@@ -151,22 +151,3 @@ def test_box_in_crop_maps_like_the_crop_intrinsics():
         torch.testing.assert_close(got[:, corner], want, atol=1e-4, rtol=0.0)
     # The crop box itself spans the whole crop, pixel edges at -0.5 and side - 0.5.
     torch.testing.assert_close(box_in_crop(crop, crop, (60, 70)), torch.tensor([[-0.5, -0.5, 69.5, 59.5]] * 2), atol=1e-5, rtol=0.0)
-
-
-def test_antialiased_crops_average_fine_detail_and_keep_the_mapping():
-    # 1 px stripes reduced 3x: plain bilinear picks stripes (aliasing), the antialiased crop averages them.
-    stripes = (torch.arange(63.0) % 2).expand(1, 3, 63, 63).contiguous()
-    box = torch.tensor([[-0.5, -0.5, 62.5, 62.5]])
-    plain, smooth = crop_and_resize(stripes, box, 21), crop_and_resize(stripes, box, 21, antialias=True)
-    assert float(plain[..., 2:-2, 2:-2].std()) > 0.4 and float(smooth[..., 2:-2, 2:-2].std()) < 0.1
-    # A smooth image maps the same way with and without (crop_intrinsics holds for both), boxes of any size in one batch.
-    v, u = torch.meshgrid(torch.arange(200.0), torch.arange(240.0), indexing="ij")
-    img = (0.5 + 0.3 * torch.sin(u / 23.0) * torch.cos(v / 19.0)).expand(3, 3, 200, 240).contiguous()
-    boxes = torch.tensor([[10.3, 20.0, 150.3, 160.0], [30.0, 40.0, 70.0, 80.0], [0.0, 0.0, 230.0, 190.0]])  # 4.4x, 1.3x, 7.2x
-    a, b = crop_and_resize(img, boxes, 32, antialias=True), crop_and_resize(img, boxes, 32)
-    assert torch.allclose(a[..., 2:-2, 2:-2], b[..., 2:-2, 2:-2], atol=0.02)
-    # A box no larger than the crop is cut exactly as without antialiasing.
-    small = torch.tensor([[30.0, 40.0, 55.0, 65.0]])
-    assert torch.equal(crop_and_resize(img[:1], small, 32, antialias=True), crop_and_resize(img[:1], small, 32))
-    # Masks (nearest) are never filtered.
-    assert torch.equal(crop_and_resize(stripes, box, 21, mode="nearest", antialias=True), crop_and_resize(stripes, box, 21, mode="nearest"))

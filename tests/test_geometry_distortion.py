@@ -59,16 +59,17 @@ def test_matches_opencv():
     assert np.abs(ours - ref)[4:-4, 4:-4].mean() < 2.0 / 255
 
 
-def test_undistort_boxes_hold_the_undistorted_outline():
-    # A filled rectangle seen through the lens: its box in the photo, undistorted, is the box of the undistorted mask.
-    mask = torch.zeros(1, 1, 72, 96)
-    mask[..., 40:66, 60:90] = 1.0
-    seen = distort_image(mask, K, BARREL, mode="nearest")
+def test_undistort_boxes_give_the_undistorted_parts_box():
+    # A disc near a corner seen through the lens: its box in the photo, undistorted, is the box of the disc.
+    v, u = torch.meshgrid(torch.arange(72.0), torch.arange(96.0), indexing="ij")
+    disc = (((u - 78.0) ** 2 + (v - 56.0) ** 2) < 11.0**2).float()[None, None]
+    ys, xs = torch.nonzero(disc[0, 0] > 0.5, as_tuple=True)
+    truth = torch.tensor([[xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5]])
+    seen = distort_image(disc, K, BARREL, mode="nearest")
     ys, xs = torch.nonzero(seen[0, 0] > 0.5, as_tuple=True)
     box = torch.tensor([[xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5]])
-    out = undistort_boxes(box, K, BARREL)
-    assert torch.allclose(out, torch.tensor([[59.5, 39.5, 89.5, 65.5]]), atol=1.5)
-    assert (out - box).abs().max() > 1.0  # the lens had moved it
+    assert (box - truth).abs().max() >= 1.5  # the lens had moved it
+    assert torch.allclose(undistort_boxes(box, K, BARREL), truth, atol=1.0)
 
 
 def test_gradcheck():

@@ -265,17 +265,11 @@ def crop_scale(crop_box: torch.Tensor, size: int) -> torch.Tensor:
     return float(size) / side
 
 
-# The largest reduction that antialiased crops filter for: a box more than this many times the crop's side is first
-# cut at this multiple (bilinear, lightly aliased) and then reduced, which bounds the intermediate crop's size.
-MAX_ANTIALIAS_FACTOR = 4
-
-
 def crop_and_resize(
     image: torch.Tensor,
     box: torch.Tensor,
     size: int | tuple[int, int] = 240,
     mode: str = "bilinear",
-    antialias: bool = False,
 ) -> torch.Tensor:
     """Crop boxes out of images and resize them, through kornia.
 
@@ -287,48 +281,19 @@ def crop_and_resize(
         box: (B, 4) ``(x1, y1, x2, y2)`` boxes, one per image.
         size: output side ``S`` or ``(H, W)``.
         mode: ``'bilinear'`` or ``'nearest'`` (for masks).
-        antialias: with ``mode='bilinear'``, a box larger than the crop is reduced through a low-pass (cut at an
-            integer multiple of the crop's size, up to :data:`MAX_ANTIALIAS_FACTOR`, then reduced with torch's
-            antialiased bilinear filter), so that detail finer than a crop pixel averages out instead of aliasing into
-            steps; boxes at most the crop's size are cut as without it.
 
     Returns:
         (B, C, S, S) crops.
-
-    Convention:
-        Both paths map the box onto the crop the same way (pixel centres at integers: output pixel ``i`` samples
-        ``x1 + (i + 0.5) * side / S``), so ``crop_intrinsics`` holds for either.
 
     Example:
         >>> img = torch.arange(16.).reshape(1, 1, 4, 4)
         >>> torch.allclose(crop_and_resize(img, torch.tensor([[-0.5, -0.5, 3.5, 3.5]]), 4), img, atol=1e-4)
         True
-        >>> stripes = (torch.arange(63.) % 2).expand(1, 1, 63, 63)  # 1 px stripes, cut to a third of their size
-        >>> box = torch.tensor([[-0.5, -0.5, 62.5, 62.5]])
-        >>> plain, smooth = crop_and_resize(stripes, box, 21), crop_and_resize(stripes, box, 21, antialias=True)
-        >>> round(float(plain[0, 0, 5, 1:-1].std()), 2), round(float(smooth[0, 0, 5, 1:-1].std()), 2)  # aliased / averaged
-        (0.51, 0.06)
     """
     KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
     check_boxes(box)
     KORNIA_CHECK(image.shape[0] == box.shape[0], f"crop_and_resize: {image.shape[0]} images but {box.shape[0]} boxes")
     h, w = _size_hw(size)
-    if antialias and mode == "bilinear" and image.is_floating_point():
-        import torch.nn.functional as F
-
-        factor = torch.maximum((box[:, 2] - box[:, 0]) / w, (box[:, 3] - box[:, 1]) / h)
-        level = factor.detach().ceil().clamp(1, MAX_ANTIALIAS_FACTOR).long()
-        level = torch.where(factor > 1.0 + 1e-3, level, torch.ones_like(level))
-        if bool((level > 1).any()):
-            out = image.new_zeros(image.shape[0], image.shape[1], h, w)
-            for f in sorted(set(level.tolist())):
-                sel = (level == f).nonzero().flatten()
-                if f == 1:
-                    out[sel] = crop_and_resize(image[sel], box[sel], (h, w), mode)
-                    continue
-                big = crop_and_resize(image[sel], box[sel], (h * f, w * f), mode)
-                out[sel] = F.interpolate(big, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
-            return out
     sx = (box[:, 2] - box[:, 0]) / w
     sy = (box[:, 3] - box[:, 1]) / h
     # kornia maps the centres of the corner output pixels onto these source points.

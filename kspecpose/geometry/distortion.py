@@ -94,15 +94,20 @@ def distort_image(image: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, mode
     return remap(image, ideal[..., 0].reshape(B, H, W), ideal[..., 1].reshape(B, H, W), mode=mode, align_corners=True)
 
 
-def undistort_boxes(boxes: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, per_side: int = 16) -> torch.Tensor:
-    """Boxes found in a distorted photo, as boxes of its :func:`undistort_image`: the box of each outline undistorted.
+def undistort_boxes(boxes: torch.Tensor, K: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+    """Boxes found in a distorted photo, as the parts' boxes in its :func:`undistort_image`.
+
+    A part touches each side of its tight box at one point, which the box alone does not give. Each side is moved as
+    its middle point moves (undistorted), the point a round or convex part touches it at. The box of the whole
+    undistorted outline would be looser: the lens bends the sides, and the corners (which a part rarely fills) move
+    farthest; from exact boxes that looseness cost the training-free poses about 4 points of ADD-S@0.1d under a wide
+    lens (``scripts/distortion_accuracy.py``, docs/accuracy.md session 34).
 
     Args:
         boxes: (B, 4) ``(x1, y1, x2, y2)`` in the photo's pixels; K: (B, 3, 3); dist: (B, n).
-        per_side: points along each side of a box (distortion bends its sides, so the corners alone are not enough).
 
     Returns:
-        (B, 4) the boxes of the undistorted outlines.
+        (B, 4) the boxes in the undistorted image's pixels.
 
     Example:
         >>> K = torch.tensor([[[100., 0., 50.], [0., 100., 40.], [0., 0., 1.]]]); b = torch.tensor([[10., 5., 30., 20.]])
@@ -113,16 +118,11 @@ def undistort_boxes(boxes: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, pe
     B = boxes.shape[0]
     check_intrinsics(K, B)
     check_distortion(dist, B)
-    KORNIA_CHECK(per_side >= 2, f"undistort_boxes: per_side must be >= 2, got {per_side}")
-    s = torch.linspace(0.0, 1.0, per_side, dtype=boxes.dtype, device=boxes.device)[None]
-    x1, y1, x2, y2 = (boxes[:, i : i + 1] for i in range(4))
-    xs, ys = x1 + (x2 - x1) * s, y1 + (y2 - y1) * s
-    outline = torch.cat([
-        torch.stack([xs, y1.expand_as(xs)], -1), torch.stack([xs, y2.expand_as(xs)], -1),
-        torch.stack([x1.expand_as(ys), ys], -1), torch.stack([x2.expand_as(ys), ys], -1),
-    ], 1)  # (B, 4 per_side, 2)
-    ideal = undistort_points(outline, K.to(boxes.dtype), dist.to(boxes.dtype), num_iters=20)
-    return torch.cat([ideal.amin(1), ideal.amax(1)], 1)
+    x1, y1, x2, y2 = boxes.unbind(-1)
+    xc, yc = 0.5 * (x1 + x2), 0.5 * (y1 + y2)
+    mids = torch.stack([torch.stack([x1, yc], -1), torch.stack([xc, y1], -1), torch.stack([x2, yc], -1), torch.stack([xc, y2], -1)], 1)
+    ideal = undistort_points(mids, K.to(boxes.dtype), dist.to(boxes.dtype), num_iters=20)  # (B, 4, 2)
+    return torch.stack([ideal[:, 0, 0], ideal[:, 1, 1], ideal[:, 2, 0], ideal[:, 3, 1]], -1)
 
 
 __all__ = ["DIST_COEFF_COUNTS", "check_distortion", "distort_image", "undistort_boxes", "undistort_image"]
