@@ -100,8 +100,8 @@ def undistort_boxes(boxes: torch.Tensor, K: torch.Tensor, dist: torch.Tensor) ->
     A part touches each side of its tight box at one point, which the box alone does not give. Each side is moved as
     its middle point moves (undistorted), the point a round or convex part touches it at. The box of the whole
     undistorted outline would be looser: the lens bends the sides, and the corners (which a part rarely fills) move
-    farthest; from exact boxes that looseness cost the training-free poses about 4 points of ADD-S@0.1d under a wide
-    lens (``scripts/distortion_accuracy.py``, docs/accuracy.md session 34).
+    farthest; from exact boxes that looseness cost the training-free poses 1.5 points of ADD-S@0.1d and 4 of ADD@0.1d
+    under a wide lens (``scripts/distortion_accuracy.py``, docs/accuracy.md session 34).
 
     Args:
         boxes: (B, 4) ``(x1, y1, x2, y2)`` in the photo's pixels; K: (B, 3, 3); dist: (B, n).
