@@ -96,3 +96,23 @@ def test_bad_images_are_refused():
         distort_image(_smooth(), K, torch.zeros(1, 4), mode="cubic")
     with pytest.raises(BaseError):
         check_distortion(torch.zeros(4))  # unbatched
+
+
+def test_distortion_accuracy_script_scores_the_four_ways(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from kspecpose.data.generate import generate_dataset
+
+    generate_dataset(tmp_path / "d", ["nut"], num_scenes=1, images_per_scene=1, params={"width": 96, "height": 72, "num_objects": [2, 2]}, progress=False)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "distortion_accuracy.py"
+    out = tmp_path / "pair.png"
+    run = subprocess.run([sys.executable, str(script), str(tmp_path / "d"), "--split", "train", "--max-images", "1", "--min-visib", "0",
+                          "--working-range", "none", "--dist=-0.3,0.1,0,0", "--overlay", str(out)], capture_output=True, text=True,
+                         timeout=600, env={**os.environ, "KSPECPOSE_CACHE_DIR": str(tmp_path / "cache")})
+    assert run.returncode == 0, run.stderr[-2000:]
+    for mode in ("| clean |", "| round trip |", "| distorted |", "| dist given |"):
+        assert mode in run.stdout
+    assert out.is_file()
