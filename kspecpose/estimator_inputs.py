@@ -77,16 +77,18 @@ def intrinsics_to_tensor(K: Any, height: int | None = None, width: int | None = 
 
 def distortion_to_tensor(dist: Any) -> torch.Tensor:
     """A user's OpenCV distortion coefficients as a validated (n,) float32 tensor, ``n`` in 4, 5, 8, 12, 14
-    (``(k1, k2, p1, p2[, k3, ...])`` as ``cv2.calibrateCamera`` returns them; see :mod:`kspecpose.geometry.distortion`)."""
-    from kspecpose.geometry.distortion import DIST_COEFF_COUNTS
+    (``(k1, k2, p1, p2[, k3, ...])`` as ``cv2.calibrateCamera`` returns them; checked by
+    :func:`kspecpose.geometry.distortion.check_distortion`)."""
+    from kornia.core.exceptions import BaseError
+
+    from kspecpose.geometry.distortion import check_distortion
 
     try:
         d = torch.as_tensor(np.asarray(dist, dtype=np.float64) if not torch.is_tensor(dist) else dist, dtype=torch.float32).reshape(-1)
     except (TypeError, ValueError) as exc:
         raise PoseEstimatorInputError(f"dist: expected OpenCV's distortion coefficients, could not convert ({exc})") from exc
-    if d.numel() not in DIST_COEFF_COUNTS:
-        raise PoseEstimatorInputError(
-            f"dist: expected {', '.join(map(str, DIST_COEFF_COUNTS))} coefficients (k1, k2, p1, p2[, k3, ...]), got {d.numel()}")
-    if not bool(torch.isfinite(d).all()):
-        raise PoseEstimatorInputError(f"dist: has NaN or infinite values ({d.tolist()})")
+    try:
+        check_distortion(d[None])
+    except BaseError as exc:
+        raise PoseEstimatorInputError(str(exc)) from None
     return d

@@ -29,21 +29,13 @@ from collections import defaultdict
 import torch
 from tqdm.auto import tqdm
 
-from kspecpose.data.bop import BopDataset
-from kspecpose.geometry import symmetry_transforms
+from kspecpose.data.bop import BopDataset, mask_bbox_xywh
+from kspecpose.geometry import bop_bbox_to_box, symmetry_transforms
 from kspecpose.geometry.distortion import distort_image, undistort_image
 from kspecpose.metrics import add, add_s, mssd, translation_error
 from kspecpose.pipeline import PoseEstimator
 
 MODES = ("clean", "round trip", "distorted", "dist given")
-
-
-def mask_box(mask: torch.Tensor) -> torch.Tensor | None:
-    """(4,) the continuous box of a (H, W) bool mask (pixel centres at integers), None if empty."""
-    ys, xs = torch.nonzero(mask, as_tuple=True)
-    if ys.numel() == 0:
-        return None
-    return torch.stack([xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5]).float()
 
 
 def main() -> None:
@@ -76,19 +68,21 @@ def main() -> None:
         for g in range(sc.num_instances):
             if int(sc.obj_ids[g]) not in models or float(sc.visib_fract[g]) < a.min_visib:
                 continue
-            bb = mask_box(bent_masks[g])
-            if bb is None:
+            bbox = mask_bbox_xywh(bent_masks[g].numpy())
+            if bbox[2] < 0:  # nothing of it left in the photo
                 continue
             keep.append(g)
-            bent_boxes.append(bb)
+            bent_boxes.append(bop_bbox_to_box(torch.tensor(bbox, dtype=torch.float32)))
         if not keep:
             continue
         ids = sc.obj_ids[keep]
         b_clean, b_bent = sc.bbox_visib[keep].float(), torch.stack(bent_boxes)
         moved += ((b_bent[:, :2] + b_bent[:, 2:]) / 2 - (b_clean[:, :2] + b_clean[:, 2:]) / 2).norm(dim=1).tolist()
+        # The bent photo undistorted again: what estimate(dist=) computes inside, posed here from the render's boxes.
+        round_trip = undistort_image(bent[None], K[None], dist)[0].clamp(0, 1)
         runs = {
             "clean": est.estimate(sc.image, K, boxes=b_clean, obj_ids=ids, exact_boxes=True),
-            "round trip": est.estimate(undistort_image(bent[None], K[None], dist)[0].clamp(0, 1), K, boxes=b_clean, obj_ids=ids, exact_boxes=True),
+            "round trip": est.estimate(round_trip, K, boxes=b_clean, obj_ids=ids, exact_boxes=True),
             "distorted": est.estimate(bent, K, boxes=b_bent, obj_ids=ids, exact_boxes=True),
             "dist given": est.estimate(bent, K, boxes=b_bent, obj_ids=ids, exact_boxes=True, dist=dist[0]),
         }
@@ -110,7 +104,7 @@ def main() -> None:
                 gained += {"dist given": 1, "distorted": -1}.get(mode, 0) * int(row["adds"][-1])
         # The picture: the image where undistorting first gained the most poses (ADD-S), the first one on a tie.
         if a.overlay and (overlay is None or gained > overlay[0]):
-            overlay = (gained, sc, bent, K, runs)
+            overlay = (gained, bent, round_trip, K, runs)
     n = len(hits["clean"]["adds"])
     if n == 0:
         raise SystemExit("distortion_accuracy.py: no instance to score")
@@ -128,10 +122,10 @@ def main() -> None:
         cells = [per_obj[(mode, name)] for mode in MODES]
         print(f"| {name} ({len(cells[0])}) | " + " | ".join(f"{100.0 * sum(c) / len(c):.1f}" for c in cells) + " |")
     if overlay is not None:
-        write_overlay(a.overlay, *overlay[1:], dist, models)
+        write_overlay(a.overlay, *overlay[1:], models)
 
 
-def write_overlay(path: str, sc, bent: torch.Tensor, K: torch.Tensor, runs, dist: torch.Tensor, models) -> None:
+def write_overlay(path: str, bent: torch.Tensor, und: torch.Tensor, K: torch.Tensor, runs, models) -> None:
     import numpy as np
     from PIL import Image
 
@@ -141,7 +135,6 @@ def write_overlay(path: str, sc, bent: torch.Tensor, K: torch.Tensor, runs, dist
     def u8(x: torch.Tensor) -> np.ndarray:
         return (x.clamp(0, 1).permute(1, 2, 0) * 255).round().to(torch.uint8).numpy()
 
-    und = undistort_image(bent[None], K[None], dist)[0]
     left = draw_pose_overlay(u8(bent), K, runs["distorted"], models)
     right = draw_pose_overlay(u8(und), K, runs["dist given"], models)
     pic = np.concatenate([left, np.full((left.shape[0], 8, 3), 255, np.uint8), right], axis=1)

@@ -177,11 +177,9 @@ def _run(args: argparse.Namespace) -> int:
 
         if dist is not None:
             # The poses project with K alone onto the undistorted image: the overlay is drawn there.
-            from kspecpose.geometry.distortion import undistort_image
+            from kspecpose.geometry.distortion import undistort_photo
 
-            x = torch.from_numpy(np.array(image)).permute(2, 0, 1)[None].float() / 255.0
-            und = undistort_image(x, K[None], torch.tensor([dist]))[0].clamp(0, 1)
-            image = (und.permute(1, 2, 0) * 255.0).round().to(torch.uint8).numpy()
+            image = undistort_photo(image, K, dist)
         pic = draw_pose_overlay(image, K, poses, est.objects)
         out = Path(args.out)
         atomic_write(out, lambda tmp: Image.fromarray(pic).save(tmp), suffix=".png")

@@ -15,6 +15,9 @@ Convention:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import numpy as np
 import torch
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.geometry.calibration import undistort_image as _kornia_undistort_image
@@ -32,8 +35,8 @@ def check_distortion(dist: torch.Tensor, batch: int | None = None, name: str = "
     """Validate OpenCV distortion coefficients ``dist: (B, n)``, ``n`` in :data:`DIST_COEFF_COUNTS`, finite."""
     KORNIA_CHECK_SHAPE(dist, ["B", "N"])
     KORNIA_CHECK(dist.shape[-1] in DIST_COEFF_COUNTS,
-                 f"{name}: expected OpenCV's {', '.join(map(str, DIST_COEFF_COUNTS))} coefficients (k1, k2, p1, p2[, k3, ...]), got {dist.shape[-1]}")
-    KORNIA_CHECK(bool(torch.isfinite(dist).all()), f"{name}: the coefficients must be finite, got {dist.tolist()}")
+                 f"{name}: expected {', '.join(map(str, DIST_COEFF_COUNTS))} coefficients (k1, k2, p1, p2[, k3, ...]), got {dist.shape[-1]}")
+    KORNIA_CHECK(bool(torch.isfinite(dist).all()), f"{name}: has NaN or infinite values ({dist.tolist()})")
     if batch is not None:
         KORNIA_CHECK(dist.shape[0] == batch, f"{name}: {dist.shape[0]} coefficient sets for {batch} images")
 
@@ -59,6 +62,26 @@ def undistort_image(image: torch.Tensor, K: torch.Tensor, dist: torch.Tensor) ->
     check_intrinsics(K, image.shape[0])
     check_distortion(dist, image.shape[0])
     return _kornia_undistort_image(image, K.to(image.dtype), dist.to(image.dtype))
+
+
+def undistort_photo(image: np.ndarray, K: torch.Tensor | np.ndarray, dist: Sequence[float] | torch.Tensor) -> np.ndarray:
+    """:func:`undistort_image` of one ``H x W x 3`` uint8 photo (as read from a file), back to uint8.
+
+    Args:
+        image: (H, W, 3) uint8; K: (3, 3); dist: (n,) OpenCV coefficients.
+
+    Example:
+        >>> photo = np.full((6, 8, 3), 200, np.uint8); K = np.array([[10., 0., 3.5], [0., 10., 2.5], [0., 0., 1.]])
+        >>> bool((undistort_photo(photo, K, [0.0] * 4) == photo).all())
+        True
+    """
+    # A read-only array (PIL's) is copied: torch warns on wrapping memory it may not write.
+    arr = np.ascontiguousarray(image) if image.flags.writeable else np.array(image)
+    x = torch.from_numpy(arr).permute(2, 0, 1)[None].float() / 255.0
+    K_t = torch.as_tensor(np.asarray(K, np.float64), dtype=torch.float32).reshape(1, 3, 3)
+    d = torch.as_tensor(np.asarray(dist, np.float64), dtype=torch.float32).reshape(1, -1)
+    out = undistort_image(x, K_t, d)[0]
+    return (out.clamp(0, 1) * 255.0).round().to(torch.uint8).permute(1, 2, 0).numpy()
 
 
 def distort_image(image: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
@@ -125,4 +148,4 @@ def undistort_boxes(boxes: torch.Tensor, K: torch.Tensor, dist: torch.Tensor) ->
     return torch.stack([ideal[:, 0, 0], ideal[:, 1, 1], ideal[:, 2, 0], ideal[:, 3, 1]], -1)
 
 
-__all__ = ["DIST_COEFF_COUNTS", "check_distortion", "distort_image", "undistort_boxes", "undistort_image"]
+__all__ = ["DIST_COEFF_COUNTS", "check_distortion", "distort_image", "undistort_boxes", "undistort_image", "undistort_photo"]

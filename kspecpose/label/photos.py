@@ -73,20 +73,15 @@ def load_photos(images_dir: str | Path, K: np.ndarray, dist: Sequence[float] | N
 
 
 def _undistort_uint8(img: np.ndarray, K: np.ndarray, dist: Sequence[float]) -> np.ndarray:
-    # The package's one undistortion (kspecpose.geometry.distortion, as PoseEstimator.estimate(dist=) uses), on uint8.
-    import torch
+    # The package's one undistortion (kspecpose.geometry.distortion, as PoseEstimator.estimate(dist=) uses).
     from kornia.core.exceptions import BaseError
 
-    from kspecpose.geometry.distortion import undistort_image
+    from kspecpose.geometry.distortion import undistort_photo
 
-    x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255.0
-    K_t = torch.as_tensor(np.asarray(K, np.float64), dtype=torch.float32)[None]
-    d = torch.as_tensor(np.asarray(dist, np.float64).reshape(1, -1), dtype=torch.float32)
     try:
-        out = undistort_image(x, K_t, d)[0]
+        return undistort_photo(img, K, dist)
     except BaseError as exc:
         raise LabelError(f"dist: {exc}") from None
-    return (out.clamp(0, 1) * 255.0).round().to(torch.uint8).permute(1, 2, 0).numpy()
 
 
 def detect_boards(
