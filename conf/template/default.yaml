@@ -14,8 +14,6 @@ cascade:
                          # depth that keeps its projected length ([]: none; GT boxes, the shaft's ADD-S@0.1d +3 / -0
                          # and +5 / -3 on two splits; docs/accuracy.md, session 28)
   tilt_top: 2            # the best this many kept hypotheses of each box are tilted
-  fine_spin_deg: [10]    # after the last fine crop, each box's best answer also spun +-each angle about the near-symmetry
-                         # axis, aligned and verified ([]: none; GT boxes, the housing's MSSD@0.1d +4 / -0; docs/accuracy.md, session 35)
   tilt_elongation: 2.0   # rod-like: extent along the main axis >= this x the extent across
   verify_templates: false  # true: the template matches ranked by the verification before the pose NMS (a gain on the
                          # L-bracket, a loss on the built-in parts, 1.5x the time; docs/accuracy.md)

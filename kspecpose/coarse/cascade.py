@@ -266,20 +266,6 @@ class TemplateCascade:
 
         return self._each(R, t, owner, ids, spins)
 
-    def _fine_spun(self, R: torch.Tensor, t: torch.Tensor, ver: Verification, owner: torch.Tensor, ids: torch.Tensor, st: CascadeSettings):
-        # (owner, R, t) of each box's best hypothesis spun by +-each fine_spin_deg about its part's near-symmetry axis.
-        if not st.fine_spin_deg:
-            return None
-        angles = torch.tensor([s * math.radians(float(a)) for a in st.fine_spin_deg for s in (1.0, -1.0)], dtype=torch.float64)
-        best = self._best(ver, owner, len(ids))
-        best = best[best >= 0]
-
-        def spins(obj_id: int, R1: torch.Tensor, t1: torch.Tensor):
-            ax = self.near_axis(obj_id)
-            return None if ax is None else tuple(x[0] for x in spin_poses(R1, t1, ax[0], ax[1], angles))
-
-        return self._each(R[best], t[best], owner[best], ids, spins)
-
     def _select(self, ver: Verification, owner: torch.Tensor, B: int, n: int, R: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         # Per box, the best n hypotheses by verification that are distinct up to symmetry.
         keep = []
@@ -532,13 +518,6 @@ class TemplateCascade:
             else:
                 R, t, ver = R_new, t_new, ver_new
             self._record(s, f"edge_align@{size}", ver, R, t, owner)
-        # Small spins of each box's best answer, aligned at the finest crop and verified beside the kept ones.
-        spun = self._fine_spun(R, t, ver, owner, ids, st)
-        if spun is not None:
-            n_R, n_t = align(self.fine[-1] if self.fine else self.coarse, spun[1], spun[2], spun[0])
-            ver = Verification.cat([ver, self._verify(s, n_R, n_t, spun[0])])
-            owner, R, t = torch.cat([owner, spun[0]]), torch.cat([R, n_R]), torch.cat([t, n_t])
-            self._record(s, "fine_spins", ver, R, t, owner)
         best = self._choose(ver, owner, B, 1, R, t, ids[owner], view) if int(st.duel_top) >= 2 else self._best(ver, owner, B)
         final = ver.select(best)
         return CascadeResult(

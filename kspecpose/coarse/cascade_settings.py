@@ -35,12 +35,6 @@ class CascadeSettings:
             docs/accuracy.md ("Session 28"): (15, 35) against (), GT boxes, the shaft's ADD-S@0.1d +3 / -0 on the
             built-in test split and +5 / -3 on a held-out one; (25,) +2 / -1, (15, 30, 45) +4 / -1.
         tilt_top: the best this many of each box's kept hypotheses are tilted.
-        fine_spin_deg: after the last fine crop, each box's best answer is also tried spun by +-each of these angles
-            about its part's near-symmetry axis, aligned at the last crop and verified beside it (() = none). The
-            spins of ``spin_step_deg`` are verified as they are, on a coarse grid, at a coarse pose; a feature a
-            few px wide (a flange's bolt holes) then decides only once the pose is fine, and a spin off by half a step
-            is then outside the alignment's reach. Measured in docs/accuracy.md ("Session 35"): (10,) against (), GT
-            boxes, the housing's MSSD@0.1d +4 / -0 on the built-in test split.
         tilt_elongation: a part counts as rod-like when its extent along its main axis (the points' principal
             direction) is at least this many times its extent across.
         verify_templates: rank the ``n_templates`` matches by the verification instead of the matcher's chamfer score
@@ -121,7 +115,6 @@ class CascadeSettings:
     turn_orders: tuple[int, ...] = (2, 3, 4, 6)
     tilt_deg: tuple[float, ...] = (15.0, 35.0)
     tilt_top: int = 2
-    fine_spin_deg: tuple[float, ...] = (10.0,)
     tilt_elongation: float = 2.0
     verify_templates: bool = False
     coarse_crop: int = 96
@@ -169,8 +162,6 @@ class CascadeSettings:
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
         KORNIA_CHECK(all(0.0 < float(a) < 90.0 for a in self.tilt_deg),
                      f"CascadeSettings.tilt_deg must be angles in (0, 90) deg, got {self.tilt_deg}")
-        KORNIA_CHECK(all(0.0 < float(a) < 180.0 for a in self.fine_spin_deg),
-                     f"CascadeSettings.fine_spin_deg must be angles in (0, 180) deg, got {self.fine_spin_deg}")
         KORNIA_CHECK(int(self.tilt_top) >= 1, f"CascadeSettings.tilt_top must be >= 1, got {self.tilt_top}")
         KORNIA_CHECK(float(self.tilt_elongation) >= 1.0, f"CascadeSettings.tilt_elongation must be >= 1, got {self.tilt_elongation}")
         KORNIA_CHECK(all(int(s) >= 16 for s in self.crop_sizes) and int(self.coarse_crop) >= 16,
