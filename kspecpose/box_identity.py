@@ -60,6 +60,14 @@ class BoxIdentity:
         N, M = boxes.shape[0], ids.numel()
         KORNIA_CHECK(N >= 1, "identify: no boxes")
         img, Kd, bx = image.to(self.device), K.to(self.device), boxes.to(self.device)
+        with self._identifier.memo.active():
+            # Every candidate of a box reads the same crops: their edges are computed once for the screen and the cascade.
+            return self._identify(img, Kd, bx, ids, candidates, exact_boxes)
+
+    def _identify(
+        self, img: torch.Tensor, Kd: torch.Tensor, bx: torch.Tensor, ids: torch.Tensor, candidates: torch.Tensor | None, exact_boxes: bool
+    ) -> Identity:
+        N, M = bx.shape[0], ids.numel()
         # Candidates per box, (N, C) indices into ids (-1: none): every object, or the best few by the cheap coarse
         # stage, or the given ones.
         top = int(self._identifier.settings.identify_top)

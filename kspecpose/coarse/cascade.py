@@ -35,6 +35,7 @@ from kornia.core.check import KORNIA_CHECK
 from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, rod_axis, spin_angles, spin_poses, tilt_poses
 from kspecpose.coarse.cascade_settings import CascadeSettings
+from kspecpose.coarse.crop_memo import CropMemo
 from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, keep_better
 from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, crop_scale, square_box
 
@@ -149,6 +150,9 @@ class TemplateCascade:
                              n_steps=int(st.fine_steps), **kw)
             for s in st.crop_sizes
         ]
+        # The image side of each crop (edges, distance maps), kept for one call: the turns, the tilts and the wider
+        # look crop the same boxes again.
+        self.memo = CropMemo()
         self._axes: dict[int, tuple[torch.Tensor, torch.Tensor] | None] = {}
         self._turns: dict[int, list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]] = {}
         self._rods: dict[int, tuple[torch.Tensor, torch.Tensor] | None] = {}
@@ -363,7 +367,10 @@ class TemplateCascade:
             return R, t
         crop = crop_and_resize(image, cb, S)
         valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
-        dist = refiner.distance_maps(crop, valid=valid, scale=crop_scale(cb, S))
+        scale = crop_scale(cb, S)
+        where = [(*image.shape[-2:], *b) for b in cb.tolist()]
+        (dist,) = self.memo.rows(("align", id(refiner), S), crop,
+                                 lambda r: (refiner.distance_maps(crop[r], valid=valid[r], scale=scale[r]),), where)
         K_crop = crop_intrinsics(K.to(cb), cb, S)
         o = owner[rows]
         box_crop = box_in_crop(box.to(cb), cb, S)[o] if exact else None
@@ -398,7 +405,8 @@ class TemplateCascade:
         Returns:
             (B,) score in [0, 1].
         """
-        return self._start(image, K, box, obj_ids, exact_boxes, self.settings).best_scores()
+        with self.memo.active():
+            return self._start(image, K, box, obj_ids, exact_boxes, self.settings).best_scores()
 
     @torch.no_grad()
     def __call__(
@@ -416,8 +424,9 @@ class TemplateCascade:
             second_look: False leaves :meth:`second_look` out (the identity compares parts on the box as given: a
                 second search from each candidate's own box would let a wrong part fit the box to itself).
         """
-        res = self._run(image, K, box, obj_ids, exact_boxes)
-        return self.look_again(res, image, K, box, obj_ids, exact_boxes) if second_look else res
+        with self.memo.active():
+            res = self._run(image, K, box, obj_ids, exact_boxes)
+            return self.look_again(res, image, K, box, obj_ids, exact_boxes) if second_look else res
 
     def look_again(
         self, res: CascadeResult, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool
@@ -454,7 +463,7 @@ class TemplateCascade:
         B = box.shape[0]
         ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         KORNIA_CHECK(ids.numel() == B, f"TemplateCascade: {ids.numel()} ids for {B} boxes")
-        view = self.verifier.view(image, K, box, exact=exact_boxes)
+        view = self.verifier.view(image, K, box, exact=exact_boxes, memo=self.memo)
         owner, R, t = self._hypotheses(image, K, box, ids, view, exact_boxes, st, novel)
         first = torch.tensor([int((owner == b).nonzero()[0]) for b in range(B)])
         s = _Search(ids, view, owner, R, t, None, ["template"], [time.perf_counter() - clock], [R[first]], [t[first]],

@@ -127,7 +127,7 @@ def second_look(cascade: Any, res: Any, image: torch.Tensor, K: torch.Tensor, bo
     boxes2 = answer_boxes(cascade.models, res.R[rows], res.t[rows], K[r], ids, image.shape[-2], image.shape[-1], fallback=box[r])
     again = cascade._run(image[r], K[r], boxes2.to(box), ids, False)
     # Both answers verified in the view of the given box: the second run's own scores are of another crop.
-    ver2 = cascade.verifier(cascade.verifier.view(image[r], K[r], box[r]), torch.arange(len(rows)), ids, again.R, again.t)
+    ver2 = cascade.verifier(cascade.verifier.view(image[r], K[r], box[r], memo=cascade.memo), torch.arange(len(rows)), ids, again.R, again.t)
     return keep_better_answers(res, rows, again, ver2)
 
 

@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
+from kspecpose.coarse.crop_memo import CropMemo
 from kspecpose.coarse.templates import settings_from_dict
 from kspecpose.edges import (
     binary_dilation,
@@ -296,7 +297,9 @@ class PoseVerifier:
         S = int(self.settings.crop_size)
         self.renderer = LazyRenderer(S, S, render_backend, 1.0, 40.0, renderer)
 
-    def view(self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, exact: bool = False) -> VerifyView:
+    def view(
+        self, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, exact: bool = False, memo: CropMemo | None = None
+    ) -> VerifyView:
         """Image edges and their distance maps in the verification crop of each box.
 
         Args:
@@ -305,6 +308,8 @@ class PoseVerifier:
             box: (B, 4) object boxes in image pixels.
             exact: the boxes are the parts' exact visible boxes (ground truth): their box term uses
                 ``box_tolerance``, else ``found_box_tolerance``.
+            memo: an active :class:`~kspecpose.coarse.crop_memo.CropMemo` reads back the edges of crops it has seen
+                (the cascade's, for one call); ``None``: computed.
         """
         KORNIA_CHECK_SHAPE(image, ["B", "C", "H", "W"])
         check_boxes(box)
@@ -317,14 +322,22 @@ class PoseVerifier:
         crop_box = square_box(box, st.pad)
         crop = crop_and_resize(image, crop_box, S)
         valid = crop_and_resize(torch.ones_like(image[:, :1]), crop_box, S) > 0.5
-        edges = image_edges(crop, st.canny_low, st.canny_high, st.canny_sigma, color=bool(st.color_edges),
-                            min_brightness=float(st.min_brightness), blur_reference=float(st.blur_reference), deblur_nsr=float(st.deblur_nsr),
-                            scale=crop_scale(crop_box, S))
-        # Canny fires on the step into the zero padding of a crop that leaves the image: drop those edges.
-        inside = ~binary_dilation(~valid, 2)
-        edges = edges * inside
-        theta = edge_orientation(edges, where=edges > 0.5)
-        dist = oriented_distance_maps(edges, theta, st.n_orientations, offsets=subpixel_edge_offsets(crop, edges, st.canny_sigma, bool(st.color_edges)))
+        scale = crop_scale(crop_box, S)
+
+        def image_side(r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            c = crop[r]
+            edges = image_edges(c, st.canny_low, st.canny_high, st.canny_sigma, color=bool(st.color_edges),
+                                min_brightness=float(st.min_brightness), blur_reference=float(st.blur_reference),
+                                deblur_nsr=float(st.deblur_nsr), scale=scale[r])
+            # Canny fires on the step into the zero padding of a crop that leaves the image: drop those edges.
+            edges = edges * ~binary_dilation(~valid[r], 2)
+            theta = edge_orientation(edges, where=edges > 0.5)
+            offsets = subpixel_edge_offsets(c, edges, st.canny_sigma, bool(st.color_edges))
+            return edges, theta, oriented_distance_maps(edges, theta, st.n_orientations, offsets=offsets)
+
+        # The crop's pixels and where it lies in its image (the valid mask, the blur gain's scale) decide the edges.
+        where = [(*image.shape[-2:], *b) for b in crop_box.tolist()]
+        edges, theta, dist = (memo or CropMemo()).rows(("verify", id(self), S), crop, image_side, where)
         box_crop = box_in_crop(box, crop_box, S)
         tol = float(st.box_tolerance if exact else st.found_box_tolerance)
         return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box, box_crop,
