@@ -328,7 +328,7 @@ class TemplateCascade:
         nms, n_first_matches = float(st.nms_deg), int(first_st.n_templates)
         picks = []  # (matches, the selected rows of each box) of each kind
         for search, n, n_first in kinds:
-            m = self.matcher.match(image, box, K, ids, k=int(st.n_templates), search=search)
+            m = self.matcher.match(image, box, K, ids, k=int(st.n_templates), search=search, memo=self.memo)
             scores = m.scores
             if st.verify_templates:
                 rows = torch.arange(B).repeat_interleave(m.R.shape[1])

@@ -21,6 +21,7 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from kspecpose.edges import edge_orientation, image_edges, oriented_distance_maps
+from kspecpose.coarse.crop_memo import CropMemo
 from kspecpose.coarse.template_cache import load_or_build_templates
 from kspecpose.coarse.templates import EdgeTemplates, TemplateSettings, settings_from_dict
 from kspecpose.geometry import crop_and_resize, crop_intrinsics, crop_scale, square_box, translation_from_box
@@ -344,7 +345,10 @@ class TemplateMatcher:
             self.templates(i)
 
     # ------------------------------------------------------------------ matching
-    def match(self, image: torch.Tensor, box: torch.Tensor, K: torch.Tensor, obj_id: Any, k: int = 5, search: bool = True) -> TemplateMatch:
+    def match(
+        self, image: torch.Tensor, box: torch.Tensor, K: torch.Tensor, obj_id: Any, k: int = 5, search: bool = True,
+        memo: CropMemo | None = None,
+    ) -> TemplateMatch:
         """Match objects given their boxes in full images.
 
         Args:
@@ -356,6 +360,8 @@ class TemplateMatcher:
             k: number of matches per box (at most the number of templates).
             search: try each template at the shifted and scaled placements of ``MatchSettings.search_shift`` /
                 ``search_scale`` too (False: the boxes are exact, e.g. ground truth).
+            memo: an active :class:`~kspecpose.coarse.crop_memo.CropMemo` reads back the edges of crops it has seen
+                (the cascade's, for one call: the wider look and every candidate part of a box match the same crop).
 
         Returns:
             :class:`TemplateMatch` with (B, k, ...) fields, or (k, ...) for a single box.
@@ -380,7 +386,10 @@ class TemplateMatcher:
         side = (crop_box[:, 2] - crop_box[:, 0])[:, None] / S
         # Continuous coordinates map as X' = (X - x1) / s - 0.5 (crop_intrinsics' convention).
         box_crop = (box - crop_box[:, [0, 1, 0, 1]]) / side - 0.5
-        res = self.match_crops(crops, box_crop, K_crop, obj_id, k, search, scale=crop_scale(crop_box, S))
+        scale = crop_scale(crop_box, S)
+        where = [(*image.shape[-2:], *b) for b in crop_box.tolist()]
+        (dist,) = (memo or CropMemo()).rows(("match", id(self), S), crops, lambda r: (self._crop_distance_maps(crops[r], scale[r]),), where)
+        res = self._match_distance_maps(dist, box_crop, K_crop, obj_id, k, search)
         return res[0] if single else res
 
     def match_crops(
@@ -400,11 +409,19 @@ class TemplateMatcher:
         Returns:
             Batched :class:`TemplateMatch`, (B, k, ...).
         """
+        return self._match_distance_maps(self._crop_distance_maps(crops, scale), box, K_crop, obj_id, k, search)
+
+    def _crop_distance_maps(self, crops: torch.Tensor, scale: torch.Tensor | None) -> torch.Tensor:
+        # (B, O, S, S) oriented distance maps of the crops' Canny edges.
         ms = self.match_settings
         edges = image_edges(crops, ms.canny_low, ms.canny_high, ms.canny_sigma, color=bool(ms.color_edges),
                             min_brightness=float(ms.min_brightness), blur_reference=float(ms.blur_reference), scale=scale,
                             deblur_nsr=float(ms.deblur_nsr))
-        return self.match_edges(edges, box, K_crop, obj_id, k, search)
+        return self._edge_distance_maps(edges)
+
+    def _edge_distance_maps(self, edges: torch.Tensor) -> torch.Tensor:
+        edges = edges.float()
+        return oriented_distance_maps(edges, edge_orientation(edges, where=edges > 0.5), self.match_settings.n_orientations)
 
     def match_edges(
         self, edges: torch.Tensor, box: torch.Tensor, K_crop: torch.Tensor, obj_id: Any, k: int = 5, search: bool = True
@@ -422,18 +439,22 @@ class TemplateMatcher:
             Batched :class:`TemplateMatch`, (B, k, ...).
         """
         KORNIA_CHECK_SHAPE(edges, ["B", "1", "H", "W"])
+        return self._match_distance_maps(self._edge_distance_maps(edges), box, K_crop, obj_id, k, search)
+
+    def _match_distance_maps(
+        self, dist: torch.Tensor, box: torch.Tensor, K_crop: torch.Tensor, obj_id: Any, k: int, search: bool
+    ) -> TemplateMatch:
+        # match_edges on the edges' (B, O, H, W) oriented distance maps.
         check_boxes(box)
-        B = edges.shape[0]
+        B = dist.shape[0]
         KORNIA_CHECK(box.shape[0] == B, f"box: {box.shape[0]} boxes for {B} edge maps")
         KORNIA_CHECK(isinstance(k, int) and k >= 1, f"k must be a positive int, got {k!r}")
-        K_crop = K_crop.to(edges.device, torch.float32)
+        K_crop = K_crop.to(dist.device, torch.float32)
         if K_crop.dim() == 2:
             K_crop = K_crop[None].expand(B, 3, 3)
         check_intrinsics(K_crop, B)
         ids = _as_id_list(obj_id, B)
-        dev = edges.device
-        edges = edges.float()
-        dist = oriented_distance_maps(edges, edge_orientation(edges, where=edges > 0.5), self.match_settings.n_orientations)
+        dev = dist.device
         box = box.to(dist)
         groups: dict[int, list[int]] = {}
         for b, i in enumerate(ids):
