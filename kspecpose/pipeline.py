@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import logging
 from collections.abc import Mapping, Sequence
@@ -368,12 +369,17 @@ class PoseEstimator(BoxIdentity):
         Kb = Km[None].expand(N, 3, 3).to(self.device)
         imgs = x[None].expand(N, -1, -1, -1).to(self.device)
         start_ver = None
-        identity = self._identify_detections(x, Km, b, ids, probs)
+        # The identity's crops, kept for the second looks at the same boxes (the cascade's memo, for this image).
+        memo = self.rough.memo.active() if isinstance(self.rough, TemplateCascade) else contextlib.nullcontext()
+        with memo:
+            identity = self._identify_detections(x, Km, b, ids, probs)
+            if identity is not None and identity.result is not None and isinstance(self.rough, TemplateCascade):
+                # The identity already ran this cascade for the winning object: its pose, given its second looks, is the answer.
+                looked = self.rough.look_again(identity.result, imgs, Kb, b.to(self.device), identity.obj_ids.to(self.device), exact)
         if identity is not None:
             ids = identity.obj_ids
         if identity is not None and identity.result is not None and isinstance(self.rough, TemplateCascade):
-            # The identity already ran this cascade for the winning object: its pose, given its second looks, is the answer.
-            res = self.rough.look_again(identity.result, imgs, Kb, b.to(self.device), ids.to(self.device), exact)
+            res = looked
             R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
             start_ver = res.verification
         elif isinstance(self.rough, TemplateCascade):

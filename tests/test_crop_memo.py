@@ -129,6 +129,50 @@ def test_the_cascade_gives_the_same_poses_with_and_without_its_memo(tmp_path, mo
     a = cascade(img, Kc[None], box, ids, exact_boxes=True)
     assert seen and all(seen) and not cascade.memo.is_active
     assert 0 < computed[0] < asked[0]  # the wider look's crops were read back
+    # The second looks after an identity's cascade (PoseEstimator's detector path) open the memo themselves.
+    seen.clear()
+    cascade.look_again(a, img, Kc[None], box, ids, True)
+    assert seen and all(seen) and not cascade.memo.is_active
     monkeypatch.setattr(CropMemo, "active", lambda self: contextlib.nullcontext(self))
     b = cascade(img, Kc[None], box, ids, exact_boxes=True)
     assert torch.equal(a.R, b.R) and torch.equal(a.t, b.t) and torch.equal(a.score, b.score)
+
+
+def test_an_exception_inside_resets_the_memo_and_stores_nothing_half_done():
+    crops = torch.rand(2, 1, 4, 4)
+    memo = CropMemo()
+
+    def broken(rows):
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        with memo.active():
+            memo.rows("t", crops, broken)
+    assert not memo.is_active
+    with memo.active():
+        calls, compute = counting(crops)
+        memo.rows("t", crops, compute)
+    assert calls == [[0, 1]]
+    with pytest.raises(Exception, match="compute gave"):
+        with memo.active():
+            memo.rows("t", crops, lambda r: (crops[:1],))
+
+
+def test_a_verifier_with_other_settings_misses_the_memo():
+    """The tag holds the settings the edges are computed with: the same crop under other Canny thresholds is new."""
+    from kspecpose.coarse import PoseVerifier, VerifySettings
+
+    model = builtin("housing")
+    models = {model.obj_id: model}
+    img = torch.rand(1, 3, 96, 96)
+    K = torch.tensor([[[300.0, 0.0, 47.5], [0.0, 300.0, 47.5], [0.0, 0.0, 1.0]]])
+    box = torch.tensor([[20.0, 20.0, 70.0, 70.0]])
+    ver = PoseVerifier(models, VerifySettings(crop_size=64))
+    memo = CropMemo()
+    with memo.active():
+        a = ver.view(img, K, box, memo=memo)
+        ver.settings = VerifySettings(crop_size=64, canny_low=0.3, canny_high=0.5)
+        b = ver.view(img, K, box, memo=memo)
+    fresh = ver.view(img, K, box)
+    assert torch.equal(b.edges, fresh.edges) and not torch.equal(a.edges, b.edges)
+

@@ -36,6 +36,7 @@ from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, rod_axis, spin_angles, spin_poses, tilt_poses
 from kspecpose.coarse.cascade_settings import CascadeSettings
 from kspecpose.coarse.crop_memo import CropMemo
+from kspecpose.coarse.matcher import TemplateMatcher
 from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, keep_better
 from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, crop_scale, square_box
 
@@ -328,7 +329,9 @@ class TemplateCascade:
         nms, n_first_matches = float(st.nms_deg), int(first_st.n_templates)
         picks = []  # (matches, the selected rows of each box) of each kind
         for search, n, n_first in kinds:
-            m = self.matcher.match(image, box, K, ids, k=int(st.n_templates), search=search, memo=self.memo)
+            # A matcher of another kind (a user's) may not take the memo.
+            memo = {"memo": self.memo} if isinstance(self.matcher, TemplateMatcher) else {}
+            m = self.matcher.match(image, box, K, ids, k=int(st.n_templates), search=search, **memo)
             scores = m.scores
             if st.verify_templates:
                 rows = torch.arange(B).repeat_interleave(m.R.shape[1])
@@ -369,7 +372,7 @@ class TemplateCascade:
         valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
         scale = crop_scale(cb, S)
         where = [(*image.shape[-2:], *b) for b in cb.tolist()]
-        (dist,) = self.memo.rows(("align", id(refiner), S), crop,
+        (dist,) = self.memo.rows(("align", id(refiner), refiner.edge_settings(), S), crop,
                                  lambda r: (refiner.distance_maps(crop[r], valid=valid[r], scale=scale[r]),), where)
         K_crop = crop_intrinsics(K.to(cb), cb, S)
         o = owner[rows]
@@ -436,9 +439,10 @@ class TemplateCascade:
         :func:`kspecpose.coarse.second_look.wider_look`); ``res`` is updated and returned."""
         from kspecpose.coarse.second_look import wider_look
 
-        if not exact_boxes:
-            res = self.second_look(res, image, K, box, obj_ids)
-        return wider_look(self, res, image, K, box, obj_ids, exact_boxes)
+        with self.memo.active():  # called after an identity's cascade too, whose crops these are
+            if not exact_boxes:
+                res = self.second_look(res, image, K, box, obj_ids)
+            return wider_look(self, res, image, K, box, obj_ids, exact_boxes)
 
     def second_look(self, res: CascadeResult, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> CascadeResult:
         """Answers scored below ``CascadeSettings.rebox_below``, searched for again from the box of their projection, the

@@ -4,8 +4,9 @@ One call of the training-free cascade crops each box at a few sizes and computes
 maps. The look-alike turns and a rod's tilts align at the coarse crop again, and the wider look (a second search in
 the same box) crops every size again: about a third of those crops are ones the call has already seen
 (``benchmarks/template_cascade.py``, BENCHMARKS.md). A memo keyed by the crop's own pixels reads them back; a
-different image, box, size or setting misses it and is computed afresh, so nothing a caller changes between two
-crops can be served stale. It holds nothing between calls.
+different image, box, size or device misses it and is computed afresh, so nothing a caller changes between two
+crops can be served stale. Its callers put the settings the computation reads into the tag (the settings dataclass,
+or the refiner's edge settings), so a changed setting misses too. It holds nothing between calls.
 """
 
 from __future__ import annotations
@@ -40,8 +41,10 @@ class CropMemo:
     """Per-row results of a function of a batch of crops, kept while :meth:`active`.
 
     Outside :meth:`active` it computes every row (no memory is kept). Rows are computed in one batch of the rows it
-    has not seen, so a row's result is what a batch without the others gives (the image-side functions work per row;
-    convolutions of a smaller batch may round differently in the last bits).
+    has not seen, so a row's result is what a batch without the others gives: the image-side functions work per row
+    (convolutions of a smaller batch may round differently in the last bits), except the opt-in deconvolution
+    (``deblur_nsr > 0``), which pads a batch by its widest blur. While active it holds every row's results until the
+    outermost ``with`` ends: a few MB per box at the cascade's default sizes.
 
     Example:
         >>> memo, calls = CropMemo(), []
@@ -99,18 +102,23 @@ class CropMemo:
         B = crops.shape[0]
         if keys is not None:
             KORNIA_CHECK(len(keys) == B, f"CropMemo.rows: {len(keys)} keys for {B} crops")
-        if self._store is None:
+        store = self._store
+        if store is None:
             return tuple(compute(torch.arange(B)))
-        row_keys = [(tag, crop_digest(crops[b]), *(tuple(keys[b]) if keys is not None else ())) for b in range(B)]
-        missing = [b for b in range(B) if row_keys[b] not in self._store]
+        host = crops.detach().to("cpu")  # one copy for the batch, not one per row
+        device = str(crops.device)
+        row_keys = [(tag, device, crop_digest(host[b]), *(tuple(keys[b]) if keys is not None else ())) for b in range(B)]
+        missing = [b for b in range(B) if row_keys[b] not in store]
         # A batch that holds the same crop twice computes it once.
         first = list(dict.fromkeys(row_keys[b] for b in missing))
         if first:
             rows = torch.tensor([row_keys.index(k) for k in first], dtype=torch.long)
             out = tuple(compute(rows))
+            KORNIA_CHECK(all(o.shape[0] == len(rows) for o in out),
+                         f"CropMemo.rows: compute gave {[tuple(o.shape) for o in out]} for {len(rows)} rows")
             for j, k in enumerate(first):
-                self._store[k] = tuple(o[j : j + 1] for o in out)
-        parts = [self._store[k] for k in row_keys]
+                store[k] = tuple(o[j : j + 1] for o in out)
+        parts = [store[k] for k in row_keys]
         return tuple(torch.cat([p[i] for p in parts]) for i in range(len(parts[0])))
 
 

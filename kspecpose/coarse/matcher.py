@@ -388,7 +388,7 @@ class TemplateMatcher:
         box_crop = (box - crop_box[:, [0, 1, 0, 1]]) / side - 0.5
         scale = crop_scale(crop_box, S)
         where = [(*image.shape[-2:], *b) for b in crop_box.tolist()]
-        (dist,) = (memo or CropMemo()).rows(("match", id(self), S), crops, lambda r: (self._crop_distance_maps(crops[r], scale[r]),), where)
+        (dist,) = (memo or CropMemo()).rows(("match", id(self), self.match_settings, S), crops, lambda r: (self._crop_distance_maps(crops[r], scale[r]),), where)
         res = self._match_distance_maps(dist, box_crop, K_crop, obj_id, k, search)
         return res[0] if single else res
 

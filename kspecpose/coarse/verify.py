@@ -337,7 +337,7 @@ class PoseVerifier:
 
         # The crop's pixels and where it lies in its image (the valid mask, the blur gain's scale) decide the edges.
         where = [(*image.shape[-2:], *b) for b in crop_box.tolist()]
-        edges, theta, dist = (memo or CropMemo()).rows(("verify", id(self), S), crop, image_side, where)
+        edges, theta, dist = (memo or CropMemo()).rows(("verify", id(self), st, S), crop, image_side, where)
         box_crop = box_in_crop(box, crop_box, S)
         tol = float(st.box_tolerance if exact else st.found_box_tolerance)
         return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box, box_crop,

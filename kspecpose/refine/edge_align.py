@@ -244,6 +244,11 @@ class EdgeAlignRefiner:
                            color=self.color_edges and crop.shape[1] == 3, min_brightness=self.min_brightness,
                            blur_reference=self.blur_reference, scale=scale, deblur_nsr=self.deblur_nsr)
 
+    def edge_settings(self) -> tuple:
+        """What :meth:`distance_maps` of a crop depends on besides the crop (e.g. a memo's key)."""
+        return (self.canny_low, self.canny_high, self.canny_sigma, self.color_edges, self.min_brightness,
+                self.blur_reference, self.deblur_nsr, self.subpixel, self.orientation_bins)
+
     def distance_maps(
         self, crop: torch.Tensor | None, edge_map: torch.Tensor | None = None, valid: torch.Tensor | None = None,
         scale: torch.Tensor | None = None,
