@@ -57,8 +57,7 @@ class BoxIdentity:
             matcher = TemplateMatcher(self.objects, settings=tc.get("templates"), match_settings=tc.get("match"))
             self._identifier = TemplateCascade(self.objects, matcher, settings=tc.get("cascade"), verify=tc.get("verify"))
         ids = torch.tensor(sorted(self.objects), dtype=torch.long)
-        N, M = boxes.shape[0], ids.numel()
-        KORNIA_CHECK(N >= 1, "identify: no boxes")
+        KORNIA_CHECK(boxes.shape[0] >= 1, "identify: no boxes")
         img, Kd, bx = image.to(self.device), K.to(self.device), boxes.to(self.device)
         with self._identifier.memo.active():
             # Every candidate of a box reads the same crops: their edges are computed once for the screen and the cascade.

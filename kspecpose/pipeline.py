@@ -369,28 +369,25 @@ class PoseEstimator(BoxIdentity):
         Kb = Km[None].expand(N, 3, 3).to(self.device)
         imgs = x[None].expand(N, -1, -1, -1).to(self.device)
         start_ver = None
-        # The identity's crops, kept for the second looks at the same boxes (the cascade's memo, for this image).
-        memo = self.rough.memo.active() if isinstance(self.rough, TemplateCascade) else contextlib.nullcontext()
-        with memo:
+        # The cascade's memo, open for this image: the identity's crops are the second looks' and the guard view's.
+        memo = self.rough.memo if isinstance(self.rough, TemplateCascade) else None
+        with memo.active() if memo is not None else contextlib.nullcontext():
             identity = self._identify_detections(x, Km, b, ids, probs)
-            if identity is not None and identity.result is not None and isinstance(self.rough, TemplateCascade):
+            if identity is not None:
+                ids = identity.obj_ids
+            if identity is not None and identity.result is not None and memo is not None:
                 # The identity already ran this cascade for the winning object: its pose, given its second looks, is the answer.
-                looked = self.rough.look_again(identity.result, imgs, Kb, b.to(self.device), identity.obj_ids.to(self.device), exact)
-        if identity is not None:
-            ids = identity.obj_ids
-        if identity is not None and identity.result is not None and isinstance(self.rough, TemplateCascade):
-            res = looked
-            R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
-            start_ver = res.verification
-        elif isinstance(self.rough, TemplateCascade):
-            res = self.rough(imgs, Kb, b.to(self.device), ids.to(self.device), exact_boxes=exact)
-            R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
-            start_ver = res.verification
-        else:
-            R, t = self.rough_poses(x, Km, b, ids, exact)
-            R_iters, t_iters = R[None], t[None]
-        refining = self.refiner is not None or self.edge_refiner is not None
-        view = self.verifier.view(imgs, Kb, b.to(self.device)) if refining or start_ver is None else None
+                res = self.rough.look_again(identity.result, imgs, Kb, b.to(self.device), ids.to(self.device), exact)
+            elif memo is not None:
+                res = self.rough(imgs, Kb, b.to(self.device), ids.to(self.device), exact_boxes=exact)
+            if memo is not None:
+                R, t, R_iters, t_iters = res.R, res.t, res.R_iters, res.t_iters
+                start_ver = res.verification
+            else:
+                R, t = self.rough_poses(x, Km, b, ids, exact)
+                R_iters, t_iters = R[None], t[None]
+            refining = self.refiner is not None or self.edge_refiner is not None
+            view = self.verifier.view(imgs, Kb, b.to(self.device), memo=memo) if refining or start_ver is None else None
         if start_ver is None and (self.guard or not refining):
             # The cascade has verified its own poses; other starts are verified here (score, and the guard's base).
             start_ver = self.verifier(view, torch.arange(N), ids, R, t)

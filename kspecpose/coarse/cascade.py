@@ -35,7 +35,7 @@ from kornia.core.check import KORNIA_CHECK
 from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, rod_axis, spin_angles, spin_poses, tilt_poses
 from kspecpose.coarse.cascade_settings import CascadeSettings
-from kspecpose.coarse.crop_memo import CropMemo
+from kspecpose.coarse.crop_memo import CropMemo, crop_keys
 from kspecpose.coarse.matcher import TemplateMatcher
 from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, keep_better
 from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, crop_scale, square_box
@@ -369,11 +369,14 @@ class TemplateCascade:
         if rows.numel() == 0:
             return R, t
         crop = crop_and_resize(image, cb, S)
-        valid = crop_and_resize(torch.ones_like(image[:, :1]), cb, S)
         scale = crop_scale(cb, S)
-        where = [(*image.shape[-2:], *b) for b in cb.tolist()]
-        (dist,) = self.memo.rows(("align", id(refiner), refiner.edge_settings(), S), crop,
-                                 lambda r: (refiner.distance_maps(crop[r], valid=valid[r], scale=scale[r]),), where)
+
+        def maps(r: torch.Tensor) -> tuple[torch.Tensor]:
+            # Only the crops not read back need their valid mask (a full-image pass per crop).
+            valid = crop_and_resize(torch.ones_like(image[r, :1]), cb[r], S)
+            return (refiner.distance_maps(crop[r], valid=valid, scale=scale[r]),)
+
+        (dist,) = self.memo.rows(("align", id(refiner), refiner.edge_settings(), S), crop, maps, crop_keys(image, cb))
         K_crop = crop_intrinsics(K.to(cb), cb, S)
         o = owner[rows]
         box_crop = box_in_crop(box.to(cb), cb, S)[o] if exact else None

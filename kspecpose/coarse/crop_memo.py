@@ -37,6 +37,20 @@ def crop_digest(crop: torch.Tensor) -> str:
     return h.hexdigest()
 
 
+def crop_keys(image: torch.Tensor, crop_box: torch.Tensor) -> list[tuple[float, ...]]:
+    """Per crop, where it was cut (the image's height and width, the crop's box): with the crop's pixels, what its
+    valid mask and blur scale follow from, the ``keys`` of :meth:`CropMemo.rows`.
+
+    Args:
+        image: (B, C, H, W) the images cut; crop_box: (B, 4) the crops' boxes in them.
+
+    Example:
+        >>> crop_keys(torch.zeros(1, 3, 4, 6), torch.tensor([[0., 1., 2., 3.]]))
+        [(4, 6, 0.0, 1.0, 2.0, 3.0)]
+    """
+    return [(*image.shape[-2:], *b) for b in crop_box.tolist()]
+
+
 class CropMemo:
     """Per-row results of a function of a batch of crops, kept while :meth:`active`.
 
@@ -122,4 +136,4 @@ class CropMemo:
         return tuple(torch.cat([p[i] for p in parts]) for i in range(len(parts[0])))
 
 
-__all__ = ["CropMemo", "crop_digest"]
+__all__ = ["CropMemo", "crop_digest", "crop_keys"]

@@ -21,7 +21,7 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from kspecpose.edges import edge_orientation, image_edges, oriented_distance_maps
-from kspecpose.coarse.crop_memo import CropMemo
+from kspecpose.coarse.crop_memo import CropMemo, crop_keys
 from kspecpose.coarse.template_cache import load_or_build_templates
 from kspecpose.coarse.templates import EdgeTemplates, TemplateSettings, settings_from_dict
 from kspecpose.geometry import crop_and_resize, crop_intrinsics, crop_scale, square_box, translation_from_box
@@ -387,8 +387,8 @@ class TemplateMatcher:
         # Continuous coordinates map as X' = (X - x1) / s - 0.5 (crop_intrinsics' convention).
         box_crop = (box - crop_box[:, [0, 1, 0, 1]]) / side - 0.5
         scale = crop_scale(crop_box, S)
-        where = [(*image.shape[-2:], *b) for b in crop_box.tolist()]
-        (dist,) = (memo or CropMemo()).rows(("match", id(self), self.match_settings, S), crops, lambda r: (self._crop_distance_maps(crops[r], scale[r]),), where)
+        (dist,) = (memo or CropMemo()).rows(("match", id(self), self.match_settings, S), crops,
+                                            lambda r: (self._crop_distance_maps(crops[r], scale[r]),), crop_keys(image, crop_box))
         res = self._match_distance_maps(dist, box_crop, K_crop, obj_id, k, search)
         return res[0] if single else res
 

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 
-from kspecpose.coarse.crop_memo import CropMemo
+from kspecpose.coarse.crop_memo import CropMemo, crop_keys
 from kspecpose.coarse.templates import settings_from_dict
 from kspecpose.edges import (
     binary_dilation,
@@ -336,8 +336,7 @@ class PoseVerifier:
             return edges, theta, oriented_distance_maps(edges, theta, st.n_orientations, offsets=offsets)
 
         # The crop's pixels and where it lies in its image (the valid mask, the blur gain's scale) decide the edges.
-        where = [(*image.shape[-2:], *b) for b in crop_box.tolist()]
-        edges, theta, dist = (memo or CropMemo()).rows(("verify", id(self), st, S), crop, image_side, where)
+        edges, theta, dist = (memo or CropMemo()).rows(("verify", id(self), st, S), crop, image_side, crop_keys(image, crop_box))
         box_crop = box_in_crop(box, crop_box, S)
         tol = float(st.box_tolerance if exact else st.found_box_tolerance)
         return VerifyView(crop_intrinsics(K.to(crop_box), crop_box, S), edges, theta, dist, valid, crop_box, box_crop,
