@@ -14,6 +14,7 @@ from typing import Any
 import torch
 from kornia.core.check import KORNIA_CHECK
 
+from kspecpose.coarse.cascade_result import select_results
 from kspecpose.estimates import Identity
 
 
@@ -118,7 +119,7 @@ class BoxIdentity:
             scores=score[n, best],
             runner_up_ids=runner_ids,
             runner_up_scores=runner_scores,
-            result=_select_result(res, pos[n, best].to(res.R.device)),
+            result=select_results(res, pos[n, best].to(res.R.device)),
         )
 
     def _identify_detections(self, x: torch.Tensor, K: torch.Tensor, b: torch.Tensor, ids: torch.Tensor, probs: torch.Tensor | None) -> Identity | None:
@@ -189,17 +190,6 @@ class BoxIdentity:
             return identity
         again = self.identify(x, K, b[rows.to(b.device)], candidates=others)
         return merge_identity(identity, rows, again)
-
-
-def _select_result(res: Any, rows: torch.Tensor) -> Any:
-    """The rows ``rows`` of a :class:`~kspecpose.coarse.CascadeResult` (batch dim 0, or 1 for the per-stage poses)."""
-    from dataclasses import replace
-
-    return replace(
-        res, R=res.R[rows], t=res.t[rows], score=res.score[rows], verification=res.verification.select(rows),
-        R_iters=res.R_iters[:, rows], t_iters=res.t_iters[:, rows],
-        n_hypotheses=None if res.n_hypotheses is None else res.n_hypotheses[rows.cpu()],
-    )
 
 
 __all__ = ["BoxIdentity"]

@@ -44,6 +44,7 @@ cascade:
                          # (calib split, benchmarks/detector_curve.py --trust-sweep: 71.1 % right at 0.6-0.9, 65.9 % labels alone)
   reidentify_below: 0.0  # a detector's box whose answer under its label(s) verifies below this is also run as the
                          # other parts (the best identify_top by the coarse stage), the better kept (0: never; docs/accuracy.md)
+  max_boxes: 8           # boxes posed at a time: memory grows ~60 MB per box, speed hardly (0: all at once; BENCHMARKS.md)
 verify:
   crop_size: 160         # verification crop, px: small features are several px wide
   tolerance: 1.5         # px of the crop

@@ -26,7 +26,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -34,37 +34,12 @@ from kornia.core.check import KORNIA_CHECK
 
 from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, rod_axis, spin_angles, spin_poses, tilt_poses
+from kspecpose.coarse.cascade_result import CascadeResult, concat_results, select_results
 from kspecpose.coarse.cascade_settings import CascadeSettings
 from kspecpose.coarse.crop_memo import CropMemo, crop_keys
 from kspecpose.coarse.matcher import TemplateMatcher
 from kspecpose.coarse.verify import PoseVerifier, Verification, VerifySettings, VerifyView, keep_better
 from kspecpose.geometry import box_in_crop, crop_and_resize, crop_intrinsics, crop_scale, square_box
-
-
-@dataclass
-class CascadeResult:
-    """The verified pose of each of B boxes.
-
-    Attributes:
-        R: (B, 3, 3), t: (B, 3) object-to-camera, mm.
-        score: (B,) calibrated verification score in [0, 1]; verification: all its terms.
-        R_iters: (T, B, 3, 3), t_iters: (T, B, 3): the best hypothesis after each stage (0: the top
-            template, then the coarse alignment, the look-alike turns, the tilts, the spins, and each fine crop size).
-        stages: the T stage names.
-        stage_s: (T,) wall seconds each stage took for the whole batch (the template match, each alignment with
-            its verification, the spins' verification).
-        n_hypotheses: (B,) long, hypotheses verified per box in all.
-    """
-
-    R: torch.Tensor
-    t: torch.Tensor
-    score: torch.Tensor
-    verification: Verification
-    R_iters: torch.Tensor
-    t_iters: torch.Tensor
-    stages: list[str] = field(default_factory=list)
-    stage_s: list[float] = field(default_factory=list)
-    n_hypotheses: torch.Tensor | None = None
 
 
 @dataclass
@@ -411,8 +386,10 @@ class TemplateCascade:
         Returns:
             (B,) score in [0, 1].
         """
+        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
         with self.memo.active():
-            return self._start(image, K, box, obj_ids, exact_boxes, self.settings).best_scores()
+            return torch.cat([self._start(*self._rows(c, image, K, box), ids[c], exact_boxes, self.settings).best_scores()
+                              for c in self._chunks(box.shape[0])])
 
     @torch.no_grad()
     def __call__(
@@ -430,9 +407,35 @@ class TemplateCascade:
             second_look: False leaves :meth:`second_look` out (the identity compares parts on the box as given: a
                 second search from each candidate's own box would let a wrong part fit the box to itself).
         """
+        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
+        KORNIA_CHECK(ids.numel() == box.shape[0], f"TemplateCascade: {ids.numel()} ids for {box.shape[0]} boxes")
+        parts = []
         with self.memo.active():
-            res = self._run(image, K, box, obj_ids, exact_boxes)
-            return self.look_again(res, image, K, box, obj_ids, exact_boxes) if second_look else res
+            # At most max_boxes boxes at a time: the cascade's memory grows with its batch, its speed hardly does.
+            for c in self._chunks(box.shape[0]):
+                rows = self._rows(c, image, K, box)
+                res = self._run(*rows, ids[c], exact_boxes)
+                parts.append(self._look_again(res, *rows, ids[c], exact_boxes) if second_look else res)
+        if len(parts) == 1:
+            return parts[0]
+        return concat_results(parts, [n for n in self.stage_names() if any(n in p.stages for p in parts)])
+
+    def stage_names(self) -> list[str]:
+        """Every stage a run can record, in order (a batch skips the turns, tilts or spins where no part of it has them)."""
+        st = self.settings
+        return ["template", f"edge_align@{st.coarse_crop}", "turns", "tilts", "spins", *(f"edge_align@{s}" for s in st.crop_sizes)]
+
+    def _chunks(self, B: int) -> list[torch.Tensor]:
+        # Box indices (CPU) of each batch the cascade runs: B split evenly into batches of at most max_boxes.
+        n = int(self.settings.max_boxes)
+        return [torch.arange(B)] if n <= 0 or B <= n else list(torch.arange(B).tensor_split(-(-B // n)))
+
+    @staticmethod
+    def _rows(c: torch.Tensor, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        # The image, K and box rows of one batch; the whole batch as given (no copy) where it is one.
+        if c.numel() == box.shape[0]:
+            return image, K, box
+        return image[c.to(image.device)], K[c.to(K.device)], box[c.to(box.device)]
 
     def look_again(
         self, res: CascadeResult, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool
@@ -440,12 +443,36 @@ class TemplateCascade:
         """The doubtful answers of a first run searched for again: from their own box (a detector's box only,
         :meth:`second_look`), then with a wider hypothesis set (``CascadeSettings.retry_below``,
         :func:`kspecpose.coarse.second_look.wider_look`); ``res`` is updated and returned."""
+        ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1).cpu()
+        chunks = self._chunks(box.shape[0])
+        with self.memo.active():  # called after an identity's cascade too, whose crops these are
+            if len(chunks) == 1:
+                return self._look_again(res, image, K, box, ids, exact_boxes)
+            for c in chunks:
+                # Each batch's looks on a copy of its rows (its stage times from 0), written back into res.
+                cr = c.to(res.R.device)
+                sub = select_results(res, cr)
+                sub.stage_s = [0.0] * len(res.stages)
+                sub = self._look_again(sub, *self._rows(c, image, K, box), ids[c], exact_boxes)
+                res.R[cr], res.t[cr] = sub.R, sub.t
+                res.R_iters[:, cr], res.t_iters[:, cr] = sub.R_iters, sub.t_iters
+                for f in dataclasses.fields(Verification):
+                    getattr(res.verification, f.name)[cr] = getattr(sub.verification, f.name)
+                if res.n_hypotheses is not None:
+                    res.n_hypotheses[c] = sub.n_hypotheses
+                res.stage_s = [a + b for a, b in zip(res.stage_s, sub.stage_s)]
+            res.score = res.verification.score
+            return res
+
+    def _look_again(
+        self, res: CascadeResult, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool
+    ) -> CascadeResult:
+        # look_again over one batch.
         from kspecpose.coarse.second_look import wider_look
 
-        with self.memo.active():  # called after an identity's cascade too, whose crops these are
-            if not exact_boxes:
-                res = self.second_look(res, image, K, box, obj_ids)
-            return wider_look(self, res, image, K, box, obj_ids, exact_boxes)
+        if not exact_boxes:
+            res = self.second_look(res, image, K, box, obj_ids)
+        return wider_look(self, res, image, K, box, obj_ids, exact_boxes)
 
     def second_look(self, res: CascadeResult, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor) -> CascadeResult:
         """Answers scored below ``CascadeSettings.rebox_below``, searched for again from the box of their projection, the

@@ -104,6 +104,9 @@ class CascadeSettings:
             below this is also run as the other known objects (the best ``identify_top`` by the coarse stage), and
             the better-verified answer is kept (:mod:`kspecpose.reidentify`; 0: never). A detector sure of a wrong
             label otherwise poses the part as another part.
+        max_boxes: the cascade poses at most this many boxes at a time (0: all at once). Its memory grows by about
+            60 MB per box and its speed hardly with the batch (BENCHMARKS.md, "Session 36"); the identity runs each
+            box as two parts, so a busy bench of 99 detector boxes took 13 GB at once.
     """
 
     n_templates: int = 40
@@ -142,6 +145,7 @@ class CascadeSettings:
     retry_margin: float = 0.05
     retry_taken_deg: float = 10.0
     reidentify_below: float = 0.0
+    max_boxes: int = 8
 
     def __post_init__(self) -> None:
         KORNIA_CHECK(int(self.n_templates) >= 1 and int(self.n_hypotheses) >= 1 and int(self.n_keep) >= 1,
@@ -159,6 +163,7 @@ class CascadeSettings:
         KORNIA_CHECK(0.0 <= float(self.retry_margin) <= 1.0, f"CascadeSettings.retry_margin must be in [0, 1], got {self.retry_margin}")
         KORNIA_CHECK(0.0 <= float(self.reidentify_below) <= 1.0,
                      f"CascadeSettings.reidentify_below must be in [0, 1], got {self.reidentify_below}")
+        KORNIA_CHECK(int(self.max_boxes) >= 0, f"CascadeSettings.max_boxes must be >= 0, got {self.max_boxes}")
         KORNIA_CHECK(float(self.spin_step_deg) >= 0, f"CascadeSettings.spin_step_deg must be >= 0, got {self.spin_step_deg}")
         KORNIA_CHECK(all(0.0 < float(a) < 90.0 for a in self.tilt_deg),
                      f"CascadeSettings.tilt_deg must be angles in (0, 90) deg, got {self.tilt_deg}")

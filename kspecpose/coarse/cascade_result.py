@@ -1,0 +1,105 @@
+"""``CascadeResult``: the training-free cascade's verified poses, and how results over parts of a batch are put together.
+
+A busy image gives the cascade many boxes (the identity runs every box as two parts), and the cascade's memory grows
+with its batch (about 60 MB per box and candidate part, BENCHMARKS.md): :class:`~kspecpose.coarse.TemplateCascade`
+poses at most ``CascadeSettings.max_boxes`` boxes at a time and joins their results here (:func:`concat_results`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+from kornia.core.check import KORNIA_CHECK
+
+from kspecpose.coarse.verify import Verification
+
+
+@dataclass
+class CascadeResult:
+    """The verified pose of each of B boxes.
+
+    Attributes:
+        R: (B, 3, 3), t: (B, 3) object-to-camera, mm.
+        score: (B,) calibrated verification score in [0, 1]; verification: all its terms.
+        R_iters: (T, B, 3, 3), t_iters: (T, B, 3): the best hypothesis after each stage (0: the top
+            template, then the coarse alignment, the look-alike turns, the tilts, the spins, and each fine crop size).
+        stages: the T stage names.
+        stage_s: (T,) wall seconds each stage took for the whole batch (the template match, each alignment with
+            its verification, the spins' verification).
+        n_hypotheses: (B,) long, hypotheses verified per box in all.
+    """
+
+    R: torch.Tensor
+    t: torch.Tensor
+    score: torch.Tensor
+    verification: Verification
+    R_iters: torch.Tensor
+    t_iters: torch.Tensor
+    stages: list[str] = field(default_factory=list)
+    stage_s: list[float] = field(default_factory=list)
+    n_hypotheses: torch.Tensor | None = None
+
+
+def select_results(res: CascadeResult, rows: torch.Tensor) -> CascadeResult:
+    """The rows ``rows`` ((M,) long) of a result: its boxes' poses, scores and per-stage poses, with the same stages.
+
+    The stage times stay those of the whole batch.
+    """
+    return dataclasses.replace(
+        res, R=res.R[rows], t=res.t[rows], score=res.score[rows], verification=res.verification.select(rows),
+        R_iters=res.R_iters[:, rows], t_iters=res.t_iters[:, rows], stage_s=list(res.stage_s),
+        n_hypotheses=None if res.n_hypotheses is None else res.n_hypotheses[rows.cpu()],
+    )
+
+
+def concat_results(parts: list[CascadeResult], stages: list[str]) -> CascadeResult:
+    """The results of consecutive parts of a batch as one result, its stages ``stages``.
+
+    A part can skip a stage that another has (no box of it holds a part with look-alike turns): each of ``stages``
+    takes a part's pose of that stage, or of the last one before it that the part has
+    (:func:`~kspecpose.coarse.second_look.stage_steps`), and the stage times are summed stage by stage.
+
+    Args:
+        parts: results over consecutive boxes, at least one.
+        stages: the stage names of the joined result; every part's stages must be among them, in their order.
+
+    Example:
+        >>> import torch
+        >>> from kspecpose.coarse.verify import Verification
+        >>> def part(n, names):
+        ...     v = Verification(*(torch.full((n,), 0.5) for _ in range(5)))
+        ...     T = len(names)
+        ...     return CascadeResult(torch.eye(3).repeat(n, 1, 1), torch.zeros(n, 3), v.score, v,
+        ...                          torch.eye(3).repeat(T, n, 1, 1), torch.zeros(T, n, 3), names, [1.0] * T)
+        >>> r = concat_results([part(2, ["template", "turns", "fine"]), part(3, ["template", "fine"])], ["template", "turns", "fine"])
+        >>> r.R.shape[0], r.R_iters.shape[:2], r.stage_s
+        (5, torch.Size([3, 5]), [2.0, 1.0, 2.0])
+    """
+    from kspecpose.coarse.second_look import add_stage_times, stage_steps
+
+    KORNIA_CHECK(len(parts) >= 1, "concat_results: no results to join")
+    stages = list(stages)
+    for p in parts:
+        where = [stages.index(s) for s in p.stages if s in stages]
+        KORNIA_CHECK(len(where) == len(p.stages) and where == sorted(where),
+                     f"concat_results: a part's stages {p.stages} are not among {stages} in their order")
+    if len(parts) == 1 and parts[0].stages == stages:
+        return parts[0]
+    R_iters, t_iters, stage_s = [], [], [0.0] * len(stages)
+    for p in parts:
+        idx = stage_steps(stages, p.stages)
+        R_iters.append(p.R_iters[idx])
+        t_iters.append(p.t_iters[idx])
+        add_stage_times(stages, stage_s, p.stages, p.stage_s)
+    n_hyp = None if any(p.n_hypotheses is None for p in parts) else torch.cat([p.n_hypotheses for p in parts])
+    ver = Verification.cat([p.verification for p in parts])
+    return CascadeResult(
+        R=torch.cat([p.R for p in parts]), t=torch.cat([p.t for p in parts]), score=ver.score, verification=ver,
+        R_iters=torch.cat(R_iters, dim=1), t_iters=torch.cat(t_iters, dim=1), stages=stages, stage_s=stage_s,
+        n_hypotheses=n_hyp,
+    )
+
+
+__all__ = ["CascadeResult", "concat_results", "select_results"]
