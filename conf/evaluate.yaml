@@ -41,5 +41,8 @@ add_threshold: 0.1
 add_s_threshold: 0.01
 seed: 0
 device: null
+workers: 1               # cascade / rough / template: processes that estimate the images side by side, each with
+                         # (torch threads) / workers threads (2 on 2 cores: about 1.8x the images per hour, BENCHMARKS.md)
+resume: true             # read back the images a stopped run with the same settings estimated (output_dir/.journal)
 output_dir: eval/${mode}
 title: null

@@ -74,30 +74,134 @@ def _template_settings(cfg: DictConfig) -> dict:
     return tpl
 
 
-def run(cfg: DictConfig):
-    """Run one evaluation as configured (``conf/evaluate.yaml``); returns the :class:`EvaluationReport`."""
-    import torch
-
+def _dataset_and_models(cfg: DictConfig):
+    """The split and the models it is scored on (``objects``: the dataset's own names or ids)."""
     from kspecpose.data.bop import BopDataset, resolve_obj_ids
-    from kspecpose.evaluation.report import EvaluationReport, write_bop19_csv, write_report
-    from kspecpose.evaluation.runner import NoiseProtocol, evaluate_cascade, evaluate_noisy_init, predict_split
-    from kspecpose.pipeline import PoseEstimator
 
-    if cfg.mode not in MODES:
-        raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {cfg.mode!r}")
-    predict_only = bool(cfg.get("predict_only", False))
-    if predict_only and (cfg.mode not in PREDICT_MODES or cfg.boxes != "detector"):
-        raise ValueError(f"predict_only=true: needs mode={' or '.join(PREDICT_MODES)} with boxes=detector (the other modes start from ground truth)")
     dataset = BopDataset(cfg.data_root, cfg.split)
     models = dataset.models
     if cfg.objects is not None:
         # Names are the dataset's own: built-in names mean nothing on T-LESS.
         wanted = set(resolve_obj_ids(list(cfg.objects), dataset.models_dir))
         models = {k: v for k, v in models.items() if k in wanted}
+    return dataset, models
+
+
+# Settings that change what is run or written, not the estimates: a run that differs only in these resumes.
+_RUN_ONLY = ("output_dir", "title", "max_images", "workers", "resume", "add_threshold", "add_s_threshold", "num_points")
+
+
+def _journal(cfg: DictConfig, ckpt: Path | None):
+    """The estimate journal of this evaluation in ``output_dir/.journal`` (emptied first with ``resume=false``)."""
+    import kspecpose
+    from kspecpose.evaluation.journal import EstimateJournal, settings_fingerprint
+
+    settings = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in _RUN_ONLY}
+    # The checkpoints by size and time: a retrained detector gives other estimates.
+    files = sorted(ckpt.glob("*.ckpt")) if ckpt is not None and ckpt.is_dir() else []
+    settings["checkpoints"] = {f.name: [f.stat().st_size, f.stat().st_mtime_ns] for f in files}
+    settings["version"] = kspecpose.__version__
+    folder = Path(cfg.output_dir) / ".journal"
+    if not bool(cfg.get("resume", True)):
+        EstimateJournal(folder, "").remove()
+    return EstimateJournal(folder, settings_fingerprint(settings))
+
+
+def _warm_templates(est) -> None:
+    """Builds or loads the template cache once before the workers start (each would otherwise build a cold one)."""
+    matcher = getattr(getattr(est, "rough", None), "matcher", None)
+    if matcher is not None and hasattr(matcher, "prepare"):
+        matcher.prepare()
+
+
+def _estimate_share(payload: dict, queue, threads: int) -> None:
+    """A worker of ``workers=N``: builds the estimator as the parent did and estimates the images it takes."""
+    import torch
+
+    from kspecpose.evaluation.journal import EstimateJournal
+    from kspecpose.evaluation.runner import estimate_images
+    from kspecpose.evaluation.workers import image_queue
+
+    torch.set_num_threads(int(threads))
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    cfg = OmegaConf.create(payload["cfg"])
+    dataset, models = _dataset_and_models(cfg)
+    est, _ = _pose_estimator(cfg, models, Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None)
+    journal = EstimateJournal(payload["journal"], payload["fingerprint"])
+    boxes = "gt" if cfg.mode == "rough" else cfg.boxes
+    estimate_images(est, dataset, models, journal, image_queue(queue), boxes=boxes, min_visib_fract=float(cfg.min_visib_fract))
+
+
+def _pose_estimator(cfg: DictConfig, models: dict, ckpt: Path | None):
+    """The estimator of ``mode=cascade | rough | template`` and what it runs (for the log and the table title)."""
+    from kspecpose.occlusion import HIDDEN_BELOW
+    from kspecpose.pipeline import PoseEstimator
+
+    hidden_below = float(cfg.get("hidden_below", HIDDEN_BELOW))
+    if cfg.mode == "template":
+        if cfg.boxes not in ("gt", "detector"):
+            raise ValueError(f"boxes: expected gt or detector, got {cfg.boxes!r}")
+        if cfg.boxes == "detector" and (ckpt is None or not (ckpt / "detect.ckpt").is_file()):
+            raise FileNotFoundError(f"mode=template boxes=detector needs {ckpt}/detect.ckpt (or boxes=gt)")
+        refine_ckpt = ckpt / "refine.ckpt" if ckpt is not None else None
+        learned = bool(cfg.get("template_refiner", False))
+        if learned and (refine_ckpt is None or not refine_ckpt.is_file()):
+            raise FileNotFoundError(f"mode=template template_refiner=true needs {refine_ckpt} (a trained refiner)")
+        est = PoseEstimator.from_checkpoints(
+            detector=(ckpt / "detect.ckpt") if cfg.boxes == "detector" else None,
+            identifier=_identifier(cfg, ckpt),
+            rough="template",
+            refiner=refine_ckpt if learned else None,
+            objects=models,
+            n_iter=cfg.n_iter,
+            render_backend=cfg.render_backend,
+            device=cfg.device,
+            score_threshold=cfg.get("score_threshold"),
+            detector_inference=_detector_inference(cfg),
+            hidden_below=hidden_below,
+            template=_template_settings(cfg),
+        )
+        stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> tilts -> spins -> verification"
+        if learned:
+            stages += f" -> refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)} (kept only where it verifies better)"
+    else:
+        refine_ckpt = ckpt / "refine.ckpt"
+        est = PoseEstimator.from_checkpoints(
+            detector=(ckpt / "detect.ckpt") if cfg.mode == "cascade" and cfg.boxes == "detector" else None,
+            identifier=_identifier(cfg, ckpt) if cfg.mode == "cascade" else None,
+            rough=ckpt / "rough.ckpt",
+            refiner=refine_ckpt if cfg.mode == "cascade" and refine_ckpt.is_file() else None,
+            objects=models,
+            n_iter=cfg.n_iter,
+            edge_align=bool(cfg.edge_align) and cfg.mode == "cascade",
+            render_backend=cfg.render_backend,
+            device=cfg.device,
+            score_threshold=cfg.get("score_threshold"),
+            detector_inference=_detector_inference(cfg),
+            hidden_below=hidden_below,
+        )
+        stages = _cascade_stages(cfg, est, refine_ckpt)
+    return est, stages
+
+
+def run(cfg: DictConfig):
+    """Run one evaluation as configured (``conf/evaluate.yaml``); returns the :class:`EvaluationReport`."""
+    import torch
+
+    from kspecpose.evaluation.report import EvaluationReport, write_bop19_csv, write_report
+    from kspecpose.evaluation.runner import NoiseProtocol, evaluate_cascade, evaluate_noisy_init, predict_split
+
+    if cfg.mode not in MODES:
+        raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {cfg.mode!r}")
+    predict_only = bool(cfg.get("predict_only", False))
+    if predict_only and (cfg.mode not in PREDICT_MODES or cfg.boxes != "detector"):
+        raise ValueError(f"predict_only=true: needs mode={' or '.join(PREDICT_MODES)} with boxes=detector (the other modes start from ground truth)")
+    dataset, models = _dataset_and_models(cfg)
     ckpt = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
     names = {k: getattr(m, "name", f"obj_{k:06d}") for k, m in models.items()}
     kw = dict(max_images=cfg.max_images, min_visib_fract=float(cfg.min_visib_fract), num_points=int(cfg.num_points))
     stages = ""
+    journal = None
     if cfg.mode == "results":
         from kspecpose.evaluation.replay import ResultsReplay
 
@@ -112,52 +216,7 @@ def run(cfg: DictConfig):
             log.warning("%s: %d images are not in %s/%s (or beyond max_images) and were not scored",
                         cfg.results, len(unused), cfg.data_root, cfg.split)
     elif cfg.mode in ("cascade", "rough", "template"):
-        from kspecpose.occlusion import HIDDEN_BELOW
-
-        hidden_below = float(cfg.get("hidden_below", HIDDEN_BELOW))
-        if cfg.mode == "template":
-            if cfg.boxes not in ("gt", "detector"):
-                raise ValueError(f"boxes: expected gt or detector, got {cfg.boxes!r}")
-            if cfg.boxes == "detector" and (ckpt is None or not (ckpt / "detect.ckpt").is_file()):
-                raise FileNotFoundError(f"mode=template boxes=detector needs {ckpt}/detect.ckpt (or boxes=gt)")
-            refine_ckpt = ckpt / "refine.ckpt" if ckpt is not None else None
-            learned = bool(cfg.get("template_refiner", False))
-            if learned and (refine_ckpt is None or not refine_ckpt.is_file()):
-                raise FileNotFoundError(f"mode=template template_refiner=true needs {refine_ckpt} (a trained refiner)")
-            est = PoseEstimator.from_checkpoints(
-                detector=(ckpt / "detect.ckpt") if cfg.boxes == "detector" else None,
-                identifier=_identifier(cfg, ckpt),
-                rough="template",
-                refiner=refine_ckpt if learned else None,
-                objects=models,
-                n_iter=cfg.n_iter,
-                render_backend=cfg.render_backend,
-                device=cfg.device,
-                score_threshold=cfg.get("score_threshold"),
-                detector_inference=_detector_inference(cfg),
-                hidden_below=hidden_below,
-                template=_template_settings(cfg),
-            )
-            stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> tilts -> spins -> verification"
-            if learned:
-                stages += f" -> refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)} (kept only where it verifies better)"
-        else:
-            refine_ckpt = ckpt / "refine.ckpt"
-            est = PoseEstimator.from_checkpoints(
-                detector=(ckpt / "detect.ckpt") if cfg.mode == "cascade" and cfg.boxes == "detector" else None,
-                identifier=_identifier(cfg, ckpt) if cfg.mode == "cascade" else None,
-                rough=ckpt / "rough.ckpt",
-                refiner=refine_ckpt if cfg.mode == "cascade" and refine_ckpt.is_file() else None,
-                objects=models,
-                n_iter=cfg.n_iter,
-                edge_align=bool(cfg.edge_align) and cfg.mode == "cascade",
-                render_backend=cfg.render_backend,
-                device=cfg.device,
-                score_threshold=cfg.get("score_threshold"),
-                detector_inference=_detector_inference(cfg),
-                hidden_below=hidden_below,
-            )
-            stages = _cascade_stages(cfg, est, refine_ckpt)
+        est, stages = _pose_estimator(cfg, models, ckpt)
         log.info("kspecpose evaluate: %s", stages)
         if est.occlusion is not None:
             log.info("kspecpose evaluate: a pose less than %.0f %% visible in front of the image's other poses is dropped (hidden_below)",
@@ -172,7 +231,22 @@ def run(cfg: DictConfig):
             log.info("predict_only: %d estimates in %d images, not scored", sum(len(i.estimates) for i in images), len(images))
             return EvaluationReport()
         boxes = "gt" if cfg.mode == "rough" else cfg.boxes
-        tables = evaluate_cascade(est, dataset, models, boxes=boxes, **kw)
+        journal = _journal(cfg, ckpt)
+        workers = int(cfg.get("workers", 1))
+        n_images = len(dataset) if cfg.max_images is None else min(len(dataset), int(cfg.max_images))
+        done = set(journal.done())
+        todo = [i for i in range(n_images) if i not in done]
+        if len(todo) < n_images:
+            log.info("kspecpose evaluate: %d of %d images read back from %s (a resumed run)", n_images - len(todo), n_images, journal.folder)
+        if workers > 1 and todo:
+            from kspecpose.evaluation.workers import run_workers
+
+            _warm_templates(est)
+            threads = max(1, torch.get_num_threads() // workers)
+            log.info("kspecpose evaluate: %d workers of %d thread(s) each", workers, threads)
+            payload = {"cfg": OmegaConf.to_container(cfg, resolve=True), "journal": str(journal.folder), "fingerprint": journal.fingerprint}
+            run_workers(_estimate_share, payload, journal, todo, workers, threads)
+        tables = evaluate_cascade(est, dataset, models, boxes=boxes, journal=journal, **kw)
     else:
         from kspecpose.refine import EdgeAlignRefiner
 
@@ -197,6 +271,8 @@ def run(cfg: DictConfig):
     ran = f" [{stages}]" if stages else ""
     title = f"{cfg.title}{ran}" if cfg.title else f"kspecpose evaluate: mode={cfg.mode}{ran}, {cfg.data_root}/{cfg.split}"
     rep = write_report(cfg.output_dir, tables, names, float(cfg.add_threshold), float(cfg.add_s_threshold), title=title)
+    if journal is not None:
+        journal.remove()  # the report holds every estimate now (results_bop19.csv)
     return rep
 
 
@@ -208,10 +284,12 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in ("-h", "--help"):
         print("usage: kspecpose evaluate [key=value ...]   (see conf/evaluate.yaml)")
         return 0
+    from kspecpose.evaluation.workers import WorkerError
+
     try:
         cfg = compose_config(argv, config_name="evaluate")
         rep = run(cfg)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, WorkerError) as exc:
         print(f"kspecpose evaluate: {exc}", file=sys.stderr)
         return 2
     if cfg.get("predict_only", False):

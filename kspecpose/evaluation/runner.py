@@ -179,6 +179,63 @@ def match_estimates(
     return out
 
 
+def _scored(scene: Any, models: Mapping[int, Any], min_visib_fract: float) -> list[int]:
+    # The GT instances of an image that are scored: of a known object and visible enough.
+    return [g for g in range(scene.num_instances) if int(scene.obj_ids[g]) in models and _usable(scene, g, min_visib_fract)]
+
+
+def _estimate_image(estimator: Any, scene: Any, keep: list[int], boxes: str, replay: bool = False) -> ImageEstimates:
+    # One image's estimates as evaluate_cascade scores them: from the GT visible boxes of ``keep`` (exact), or the
+    # estimator's own detections, or a replayed results file's.
+    import time
+
+    start = time.perf_counter()
+    if boxes == "gt":
+        if scene.bbox_visib is None:
+            raise ValueError(f"scene {scene.scene_id} image {scene.im_id}: boxes='gt' needs scene_gt_info.json")
+        ests = estimator.estimate(scene.image, scene.K, boxes=scene.bbox_visib[keep], obj_ids=scene.obj_ids[keep], exact_boxes=True)
+    else:
+        ests = estimator.estimate_scene(scene) if replay else estimator.estimate(scene.image, scene.K)
+    elapsed = time.perf_counter() - start
+    if replay:
+        elapsed = sum(e.time_s for e in ests) if ests and all(e.time_s >= 0 for e in ests) else -1.0
+    return ImageEstimates(scene.scene_id, scene.im_id, list(ests), elapsed)
+
+
+def estimate_images(
+    estimator: Any,
+    dataset: Any,
+    models: Mapping[int, Any],
+    journal: Any,
+    indices: list[int],
+    *,
+    boxes: str = "detector",
+    min_visib_fract: float = 0.1,
+    progress: bool = False,
+) -> int:
+    """Estimates the images ``indices`` of ``dataset`` that ``journal`` lacks and writes each to it, as
+    :func:`evaluate_cascade` would (the share of one of ``kspecpose evaluate``'s ``workers``).
+
+    Returns:
+        the number of images estimated (those already in the journal are skipped; with ``boxes='gt'`` an image with
+        no instance to score is written with no estimates).
+    """
+    _check_annotations(dataset, min_visib_fract)
+    n = 0
+    for idx in tqdm(indices, desc="estimate", disable=not progress):
+        if journal.get(idx) is not None:
+            continue
+        scene = dataset[idx]
+        keep = _scored(scene, models, min_visib_fract)
+        if boxes == "gt" and not keep:
+            # Nothing to score here (evaluate_cascade skips it too): marked done, with no estimates.
+            journal.put(idx, ImageEstimates(scene.scene_id, scene.im_id, [], 0.0))
+            continue
+        journal.put(idx, _estimate_image(estimator, scene, keep, boxes))
+        n += 1
+    return n
+
+
 def evaluate_cascade(
     estimator: Any,
     dataset: Any,
@@ -189,6 +246,7 @@ def evaluate_cascade(
     min_visib_fract: float = 0.1,
     num_points: int = 1000,
     progress: bool = True,
+    journal: Any | None = None,
 ) -> CascadeEvaluation:
     """Run ``estimator.estimate`` on every image and score each GT instance.
 
@@ -201,6 +259,9 @@ def evaluate_cascade(
             stages; each estimate is its box's instance; then only images with a GT instance to score are run).
         min_visib_fract: GT instances less visible than this are not scored (their estimates are still kept
             in :attr:`CascadeEvaluation.images`).
+        journal: an :class:`~kspecpose.evaluation.journal.EstimateJournal`: the images it holds are read from it
+            rather than estimated (a resumed run, or workers' shares, :func:`estimate_images`), and each image
+            estimated here is written to it before it is scored. Not with a replayed results file.
 
     Returns:
         :class:`CascadeEvaluation`: per-object :class:`InstanceErrors` (steps are the rough pose, then each
@@ -211,8 +272,6 @@ def evaluate_cascade(
             ``min_visib_fract > 0``); :func:`predict_split` runs without them.
         ValueError: no GT instance to score.
     """
-    import time
-
     _check_annotations(dataset, min_visib_fract)
     parts: dict[int, list[InstanceErrors]] = defaultdict(list)
     images: list[ImageEstimates] = []
@@ -223,27 +282,27 @@ def evaluate_cascade(
     replay = hasattr(estimator, "estimate_scene")
     if replay and boxes == "gt":
         raise ValueError("evaluate_cascade: a replayed results file has its own boxes; use boxes='detector'")
+    if replay and journal is not None:
+        raise ValueError("evaluate_cascade: a replayed results file is read as it is, without a journal")
     for idx in tqdm(range(n), desc="evaluate", disable=not progress):
         scene = dataset[idx]
-        keep = [g for g in range(scene.num_instances) if int(scene.obj_ids[g]) in models and _usable(scene, g, min_visib_fract)]
+        keep = _scored(scene, models, min_visib_fract)
         if boxes == "gt" and not keep:
             continue
-        start = time.perf_counter()
+        image = journal.get(idx) if journal is not None else None
+        if image is None:
+            image = _estimate_image(estimator, scene, keep, boxes, replay)
+            if journal is not None:
+                journal.put(idx, image)
+        images.append(image)
+        ests = image.estimates
         if boxes == "gt":
-            if scene.bbox_visib is None:
-                raise ValueError(f"scene {scene.scene_id} image {scene.im_id}: boxes='gt' needs scene_gt_info.json")
-            ests = estimator.estimate(scene.image, scene.K, boxes=scene.bbox_visib[keep], obj_ids=scene.obj_ids[keep], exact_boxes=True)
             matched = {keep[i]: e for i, e in enumerate(ests)}
         else:
-            ests = estimator.estimate_scene(scene) if replay else estimator.estimate(scene.image, scene.K)
             matched = match_estimates(
                 ests, scene.obj_ids, scene.R, scene.t, points, diameters,
                 visib_fract=scene.visib_fract, count_visib_fract=min(min_visib_fract, TARGET_VISIB_FRACT),
             )
-        elapsed = time.perf_counter() - start
-        if replay:
-            elapsed = sum(e.time_s for e in ests) if ests and all(e.time_s >= 0 for e in ests) else -1.0
-        images.append(ImageEstimates(scene.scene_id, scene.im_id, ests, elapsed))
         steps = max((e.R_iters.shape[0] for e in ests), default=1)
         for g in keep:
             obj_id = int(scene.obj_ids[g])
@@ -347,7 +406,7 @@ def evaluate_noisy_init(
     points = {i: m.sample_points(num_points, seed=0) for i, m in models.items()}
     for idx in tqdm(range(n), desc="evaluate (noisy init)", disable=not progress):
         scene = dataset[idx]
-        keep = [g for g in range(scene.num_instances) if int(scene.obj_ids[g]) in models and _usable(scene, g, min_visib_fract)]
+        keep = _scored(scene, models, min_visib_fract)
         if not keep:
             continue
         if starts is not None:
