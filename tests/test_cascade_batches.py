@@ -136,3 +136,18 @@ def test_max_boxes_is_checked():
     with pytest.raises(Exception, match="max_boxes"):
         CascadeSettings(max_boxes=-1)
     assert CascadeSettings().max_boxes == 8
+
+
+def test_a_stage_name_that_comes_twice_is_matched_by_its_order():
+    # A fine crop of the coarse crop's size records edge_align@96 twice (conf/device_accuracy_tiny.yaml).
+    from kspecpose.coarse.second_look import add_stage_times
+
+    names = ["template", "edge_align@96", "turns", "edge_align@96"]
+    assert stage_steps(names, ["template", "edge_align@96", "edge_align@96"]) == [0, 1, 1, 2]
+    s = [0.0] * 4
+    add_stage_times(names, s, ["template", "edge_align@96", "edge_align@96"], [1.0, 2.0, 4.0])
+    assert s == [1.0, 2.0, 0.0, 4.0]
+    r = concat_results([fake(1, names), fake(2, ["template", "edge_align@96", "edge_align@96"])], names)
+    assert r.stages == names and r.R_iters.shape[:2] == (4, 3)
+    # The second part's last stage is its fine crop (scaled 3), not its coarse one (scaled 2).
+    torch.testing.assert_close(r.R_iters[:, 1, 0, 0], torch.tensor([1.0, 2.0, 2.0, 3.0]))

@@ -129,3 +129,20 @@ def test_a_failed_worker_is_an_error_naming_it_and_the_journal(tmp_path):
     journal = EstimateJournal(tmp_path / "journal", "x")
     with pytest.raises(WorkerError, match=r"kspecpose-evaluate-0 \(exit code 3\).*journal.*resume"):
         run_workers(failing_worker, None, journal, [0, 1], 1, progress=False, poll_s=0.05)
+
+
+def test_a_journal_entry_of_another_image_is_estimated_again(tmp_path):
+    from kspecpose.evaluation.journal import EstimateJournal
+    from kspecpose.evaluation.runner import ImageEstimates
+
+    j = EstimateJournal(tmp_path / "j", "x")
+    j.put(0, ImageEstimates(scene_id=4, im_id=2, estimates=[], time_s=1.0))
+    assert j.get(0, 4, 2).time_s == 1.0
+    assert j.get(0, 4, 3) is None and j.get(0, 5, 2) is None
+
+
+def test_an_output_dir_that_cannot_hold_the_journal_is_a_clear_error(data, tmp_path, capsys, one_thread):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert evaluate(data, blocker) == 2
+    assert "journal" in capsys.readouterr().err

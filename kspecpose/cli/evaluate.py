@@ -53,7 +53,7 @@ def _cascade_stages(cfg: DictConfig, est, refine_ckpt: Path) -> str:
     return " -> ".join(parts)
 
 
-def _template_settings(cfg: DictConfig) -> dict:
+def _template_settings(cfg: DictConfig, quiet: bool = False) -> dict:
     """``cfg.template`` as the estimator's dict, with ``verify.working_range: auto`` resolved from the split's
     ``kspecpose_generate.json`` (:func:`~kspecpose.data.generated_working_range`; no range for a dataset not
     generated here)."""
@@ -64,7 +64,9 @@ def _template_settings(cfg: DictConfig) -> dict:
     if verify.get("working_range") == "auto":
         wr = generated_working_range(cfg.data_root, cfg.split)
         verify["working_range"] = None if wr is None else list(wr)
-        if wr is None:
+        if quiet:
+            pass
+        elif wr is None:
             log.info("template.verify.working_range=auto: %s/%s was not written by kspecpose generate, so no working range "
                      "(set template.verify.working_range=[z_min,z_max] in mm)", cfg.data_root, cfg.split)
         else:
@@ -87,24 +89,57 @@ def _dataset_and_models(cfg: DictConfig):
     return dataset, models
 
 
-# Settings that change what is run or written, not the estimates: a run that differs only in these resumes.
+# Settings of the scoring and the run, not of the estimates: a stopped run started again with other values of these
+# still reads its journal back.
 _RUN_ONLY = ("output_dir", "title", "max_images", "workers", "resume", "add_threshold", "add_s_threshold", "num_points")
+_CHECKPOINTS = ("detect.ckpt", "identify.ckpt", "rough.ckpt", "refine.ckpt")
+
+
+def _files_stamp(paths) -> list:
+    # Name, size and modification time of each file: a retrained checkpoint or a split written again is another.
+    return [[str(p), p.stat().st_size, p.stat().st_mtime_ns] for p in sorted(paths) if p.is_file()]
+
+
+def _source_digest() -> str:
+    """A digest of the package's own source files: estimates of other code are not read back."""
+    import hashlib
+
+    import kspecpose
+
+    h = hashlib.blake2b(digest_size=12)
+    root = Path(kspecpose.__file__).resolve().parent
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def _journal(cfg: DictConfig, ckpt: Path | None):
-    """The estimate journal of this evaluation in ``output_dir/.journal`` (emptied first with ``resume=false``)."""
-    import kspecpose
+    """The estimate journal of this evaluation in ``output_dir/.journal`` (emptied first with ``resume=false``).
+
+    Its fingerprint holds every setting but ``_RUN_ONLY`` (the template settings as resolved: ``working_range: auto``
+    is the split's range), the checkpoints and the split's annotation files by size and time, and the package's
+    source: a stopped run resumes only with the same estimator on the same images.
+    """
     from kspecpose.evaluation.journal import EstimateJournal, settings_fingerprint
 
     settings = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in _RUN_ONLY}
-    # The checkpoints by size and time: a retrained detector gives other estimates.
-    files = sorted(ckpt.glob("*.ckpt")) if ckpt is not None and ckpt.is_dir() else []
-    settings["checkpoints"] = {f.name: [f.stat().st_size, f.stat().st_mtime_ns] for f in files}
-    settings["version"] = kspecpose.__version__
+    if cfg.mode == "template":
+        settings["template"] = _template_settings(cfg, quiet=True)
+    settings["checkpoints"] = _files_stamp([ckpt / n for n in _CHECKPOINTS]) if ckpt is not None else []
+    from kspecpose.data.bop import find_models_dir
+
+    split = Path(cfg.data_root) / str(cfg.split)
+    settings["split"] = _files_stamp([*split.glob("*/scene_gt*.json"), *split.glob("*/scene_camera.json"),
+                                      *find_models_dir(cfg.data_root).glob("*")])
+    settings["source"] = _source_digest()
     folder = Path(cfg.output_dir) / ".journal"
-    if not bool(cfg.get("resume", True)):
-        EstimateJournal(folder, "").remove()
-    return EstimateJournal(folder, settings_fingerprint(settings))
+    try:
+        if not bool(cfg.get("resume", True)):
+            EstimateJournal(folder, "").remove()
+        return EstimateJournal(folder, settings_fingerprint(settings))
+    except OSError as exc:
+        raise ValueError(f"output_dir: cannot write the evaluation's journal {folder} ({exc})") from exc
 
 
 def _warm_templates(est) -> None:
@@ -238,6 +273,9 @@ def run(cfg: DictConfig):
         todo = [i for i in range(n_images) if i not in done]
         if len(todo) < n_images:
             log.info("kspecpose evaluate: %d of %d images read back from %s (a resumed run)", n_images - len(todo), n_images, journal.folder)
+        if workers > 1 and str(getattr(est, "device", "cpu")).startswith("cuda"):
+            raise ValueError(f"workers={workers}: several workers on one GPU compete for it; use workers=1 there "
+                             "(workers are for CPU cores)")
         if workers > 1 and todo:
             from kspecpose.evaluation.workers import run_workers
 

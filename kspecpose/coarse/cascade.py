@@ -418,7 +418,11 @@ class TemplateCascade:
                 parts.append(self._look_again(res, *rows, ids[c], exact_boxes) if second_look else res)
         if len(parts) == 1:
             return parts[0]
-        return concat_results(parts, [n for n in self.stage_names() if any(n in p.stages for p in parts)])
+        from kspecpose.coarse.second_look import stage_keys
+
+        had = {k for p in parts for k in stage_keys(p.stages)}
+        names = self.stage_names()
+        return concat_results(parts, [n for n, k in zip(names, stage_keys(names)) if k in had])
 
     def stage_names(self) -> list[str]:
         """Every stage a run can record, in order (a batch skips the turns, tilts or spins where no part of it has them)."""
@@ -435,7 +439,14 @@ class TemplateCascade:
         # The image, K and box rows of one batch; the whole batch as given (no copy) where it is one.
         if c.numel() == box.shape[0]:
             return image, K, box
-        return image[c.to(image.device)], K[c.to(K.device)], box[c.to(box.device)]
+
+        def rows(x: torch.Tensor) -> torch.Tensor:
+            # One image repeated for every box (an expanded view) stays a view: slicing it copies nothing.
+            if x.shape[0] > 0 and x.stride(0) == 0:
+                return x[: c.numel()]
+            return x[c.to(x.device)]
+
+        return rows(image), rows(K), box[c.to(box.device)]
 
     def look_again(
         self, res: CascadeResult, image: torch.Tensor, K: torch.Tensor, box: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool

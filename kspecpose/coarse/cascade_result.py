@@ -45,11 +45,11 @@ class CascadeResult:
 def select_results(res: CascadeResult, rows: torch.Tensor) -> CascadeResult:
     """The rows ``rows`` ((M,) long) of a result: its boxes' poses, scores and per-stage poses, with the same stages.
 
-    The stage times stay those of the whole batch.
+    The stage times stay those of the whole batch (copies: the selection's lists are its own).
     """
     return dataclasses.replace(
         res, R=res.R[rows], t=res.t[rows], score=res.score[rows], verification=res.verification.select(rows),
-        R_iters=res.R_iters[:, rows], t_iters=res.t_iters[:, rows], stage_s=list(res.stage_s),
+        R_iters=res.R_iters[:, rows], t_iters=res.t_iters[:, rows], stages=list(res.stages), stage_s=list(res.stage_s),
         n_hypotheses=None if res.n_hypotheses is None else res.n_hypotheses[rows.cpu()],
     )
 
@@ -77,13 +77,15 @@ def concat_results(parts: list[CascadeResult], stages: list[str]) -> CascadeResu
         >>> r.R.shape[0], r.R_iters.shape[:2], r.stage_s
         (5, torch.Size([3, 5]), [2.0, 1.0, 2.0])
     """
-    from kspecpose.coarse.second_look import add_stage_times, stage_steps
+    from kspecpose.coarse.second_look import add_stage_times, stage_keys, stage_steps
 
     KORNIA_CHECK(len(parts) >= 1, "concat_results: no results to join")
     stages = list(stages)
+    keys = stage_keys(stages)
     for p in parts:
-        where = [stages.index(s) for s in p.stages if s in stages]
-        KORNIA_CHECK(len(where) == len(p.stages) and where == sorted(where),
+        # A stage name can come twice (a fine crop of the coarse crop's size): names are matched with their order.
+        where = [keys.index(k) for k in stage_keys(p.stages) if k in keys]
+        KORNIA_CHECK(len(where) == len(p.stages) and where == sorted(where) and len(set(where)) == len(where),
                      f"concat_results: a part's stages {p.stages} are not among {stages} in their order")
     if len(parts) == 1 and parts[0].stages == stages:
         return parts[0]

@@ -76,11 +76,28 @@ def stage_steps(stages: list[str], other: list[str]) -> list[int]:
         >>> stage_steps(["template", "turns", "edge_align@160"], ["template", "edge_align@160"])
         [0, 0, 1]
     """
+    theirs = stage_keys(other)
     step, idx = 0, []
-    for name in stages:
-        step = other.index(name) if name in other else step
+    for key in stage_keys(stages):
+        step = theirs.index(key) if key in theirs else step
         idx.append(step)
     return idx
+
+
+def stage_keys(stages: list[str]) -> list[tuple[str, int]]:
+    """Each stage name with how many times it came before: a fine crop of the coarse crop's size records a second
+    ``edge_align@S``, and the two are told apart by their order.
+
+    Example:
+        >>> stage_keys(["template", "edge_align@96", "edge_align@96"])
+        [('template', 0), ('edge_align@96', 0), ('edge_align@96', 1)]
+    """
+    seen: dict[str, int] = {}
+    out = []
+    for name in stages:
+        out.append((name, seen.get(name, 0)))
+        seen[name] = seen.get(name, 0) + 1
+    return out
 
 
 def add_stage_times(stages: list[str], stage_s: list[float], other: list[str], other_s: list[float]) -> None:
@@ -94,9 +111,9 @@ def add_stage_times(stages: list[str], stage_s: list[float], other: list[str], o
         >>> s
         [1.75, 3.0]
     """
-    k = 0
-    for name, sec in zip(other, other_s):
-        k = stages.index(name) if name in stages else k
+    ours, k = stage_keys(stages), 0
+    for key, sec in zip(stage_keys(other), other_s):
+        k = ours.index(key) if key in ours else k
         stage_s[k] += sec
 
 
@@ -195,4 +212,4 @@ def keep_better_answers(res: Any, rows: torch.Tensor, again: Any, ver2: Verifica
     return res
 
 
-__all__ = ["add_stage_times", "answer_boxes", "keep_better_answers", "second_look", "stage_steps", "wider_look"]
+__all__ = ["add_stage_times", "answer_boxes", "keep_better_answers", "second_look", "stage_keys", "stage_steps", "wider_look"]

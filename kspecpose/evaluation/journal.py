@@ -84,18 +84,23 @@ class EstimateJournal:
     def _path(self, index: int) -> Path:
         return self.folder / f"image_{int(index):06d}.pt"
 
-    def get(self, index: int) -> Any | None:
-        """The estimates of image ``index``, or ``None`` if it was not estimated (or its file cannot be read: it is
-        then estimated again)."""
+    def get(self, index: int, scene_id: int | None = None, im_id: int | None = None) -> Any | None:
+        """The estimates of image ``index``, or ``None`` if it was not estimated, its file cannot be read, or it holds
+        another image than ``scene_id`` / ``im_id`` (a split written again): the image is then estimated again."""
         path = self._path(index)
         if not path.is_file():
             return None
         try:
             # The journal's own files (dataclasses of tensors), written by this library.
-            return torch.load(path, map_location="cpu", weights_only=False)
+            got = torch.load(path, map_location="cpu", weights_only=False)
         except Exception as exc:  # noqa: BLE001 - a damaged file is estimated again, not fatal
             log.warning("%s: unreadable (%s); the image is estimated again", path, exc)
             return None
+        if (scene_id is not None and int(got.scene_id) != int(scene_id)) or (im_id is not None and int(got.im_id) != int(im_id)):
+            log.warning("%s holds scene %s image %s, not scene %s image %s; the image is estimated again",
+                        path, got.scene_id, got.im_id, scene_id, im_id)
+            return None
+        return got
 
     def put(self, index: int, estimates: Any) -> None:
         """Writes image ``index``'s estimates (atomically: a reader never sees half a file)."""

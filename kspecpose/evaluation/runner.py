@@ -223,9 +223,9 @@ def estimate_images(
     _check_annotations(dataset, min_visib_fract)
     n = 0
     for idx in tqdm(indices, desc="estimate", disable=not progress):
-        if journal.get(idx) is not None:
-            continue
         scene = dataset[idx]
+        if journal.get(idx, scene.scene_id, scene.im_id) is not None:
+            continue
         keep = _scored(scene, models, min_visib_fract)
         if boxes == "gt" and not keep:
             # Nothing to score here (evaluate_cascade skips it too): marked done, with no estimates.
@@ -289,7 +289,7 @@ def evaluate_cascade(
         keep = _scored(scene, models, min_visib_fract)
         if boxes == "gt" and not keep:
             continue
-        image = journal.get(idx) if journal is not None else None
+        image = journal.get(idx, scene.scene_id, scene.im_id) if journal is not None else None
         if image is None:
             image = _estimate_image(estimator, scene, keep, boxes, replay)
             if journal is not None:

@@ -62,7 +62,8 @@ def run_workers(
     procs = []
     try:
         for r in range(workers):
-            p = ctx.Process(target=entry, args=(payload, queue, int(threads)), name=f"kspecpose-evaluate-{r}")
+            # Daemons: a parent that exits (an error, Ctrl-C) takes its workers with it.
+            p = ctx.Process(target=entry, args=(payload, queue, int(threads)), name=f"kspecpose-evaluate-{r}", daemon=True)
             p.start()
             procs.append(p)
     finally:
@@ -85,6 +86,9 @@ def run_workers(
         bar.close()
         for p in procs:
             p.join()
+        # Indices no worker took (the workers failed) must not keep the parent's feeder thread waiting at exit.
+        queue.cancel_join_thread()
+        queue.close()
     failed = [f"{p.name} (exit code {p.exitcode})" for p in procs if p.exitcode != 0]
     if failed:
         done = len(wanted.intersection(journal.done()))
