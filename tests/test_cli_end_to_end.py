@@ -198,6 +198,32 @@ def test_evaluate_split_without_gt_fails_or_predicts_only(trained, tmp_path, cap
     assert kspecpose_main([*common, "predict_only=true", f"output_dir={out}"]) == 0
     assert (out / "results_bop19.csv").read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
     assert not (out / "table.md").exists()
+    # A long challenge split resumes, and runs in workers, as the scored modes do; the poses are the same.
+    import kspecpose.evaluation.runner as runner
+
+    def poses(d):
+        return [(r["scene_id"], r["im_id"], r["obj_id"], r["R"], r["t"]) for r in _rows(d / "results_bop19.csv")]
+
+    real = runner._estimate_image
+    calls = []
+
+    def stop_after_one(*a, **k):
+        if calls:
+            raise RuntimeError("stopped")
+        calls.append(1)
+        return real(*a, **k)
+
+    runner._estimate_image = stop_after_one
+    try:
+        with pytest.raises(RuntimeError, match="stopped"):
+            kspecpose_main([*common, "predict_only=true", f"output_dir={tmp_path / 'c'}"])
+    finally:
+        runner._estimate_image = real
+    assert len(list((tmp_path / "c" / ".journal").glob("image_*.pt"))) == 1
+    assert kspecpose_main([*common, "predict_only=true", f"output_dir={tmp_path / 'c'}"]) == 0
+    assert poses(tmp_path / "c") == poses(out) and not (tmp_path / "c" / ".journal").exists()
+    assert kspecpose_main([*common, "predict_only=true", "workers=2", f"output_dir={tmp_path / 'd'}"]) == 0
+    assert len(poses(tmp_path / "d")) == len(poses(out))
 
 
 def test_evaluate_template_mode_needs_no_checkpoint(trained, tmp_path, monkeypatch):

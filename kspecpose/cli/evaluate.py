@@ -260,11 +260,6 @@ def run(cfg: DictConfig):
         if net is not None and hasattr(net, "set_inference"):
             log.info("kspecpose evaluate: detector at test scales %s, box voting %s, mirrored pass %s",
                      list(net.test_scales), net.box_voting, net.test_flip)
-        if predict_only:
-            images = predict_split(est, dataset, max_images=cfg.max_images)
-            write_bop19_csv(Path(cfg.output_dir) / "results_bop19.csv", images)
-            log.info("predict_only: %d estimates in %d images, not scored", sum(len(i.estimates) for i in images), len(images))
-            return EvaluationReport()
         boxes = "gt" if cfg.mode == "rough" else cfg.boxes
         journal = _journal(cfg, ckpt)
         workers = int(cfg.get("workers", 1))
@@ -284,6 +279,12 @@ def run(cfg: DictConfig):
             log.info("kspecpose evaluate: %d workers of %d thread(s) each", workers, threads)
             payload = {"cfg": OmegaConf.to_container(cfg, resolve=True), "journal": str(journal.folder), "fingerprint": journal.fingerprint}
             run_workers(_estimate_share, payload, journal, todo, workers, threads)
+        if predict_only:
+            images = predict_split(est, dataset, max_images=cfg.max_images, journal=journal)
+            write_bop19_csv(Path(cfg.output_dir) / "results_bop19.csv", images)
+            log.info("predict_only: %d estimates in %d images, not scored", sum(len(i.estimates) for i in images), len(images))
+            journal.remove()
+            return EvaluationReport()
         tables = evaluate_cascade(est, dataset, models, boxes=boxes, journal=journal, **kw)
     else:
         from kspecpose.refine import EdgeAlignRefiner

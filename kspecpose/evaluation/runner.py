@@ -84,21 +84,28 @@ def _check_scored(parts: Mapping[int, list[InstanceErrors]], models: Mapping[int
         )
 
 
-def predict_split(estimator: Any, dataset: Any, *, max_images: int | None = None, progress: bool = True) -> list[ImageEstimates]:
+def predict_split(
+    estimator: Any, dataset: Any, *, max_images: int | None = None, progress: bool = True, journal: Any | None = None
+) -> list[ImageEstimates]:
     """Run ``estimator.estimate`` on every image of a split (no ground truth needed: a BOP test split will do).
+
+    Args:
+        journal: an :class:`~kspecpose.evaluation.journal.EstimateJournal`: images it holds are read back, and each
+            image estimated here is written to it (a long split resumes; ``kspecpose evaluate predict_only=true``).
 
     Returns:
         one :class:`ImageEstimates` per image, for :func:`~kspecpose.evaluation.report.write_bop19_csv`.
     """
-    import time
-
     n = len(dataset) if max_images is None else min(len(dataset), int(max_images))
     out = []
     for idx in tqdm(range(n), desc="predict", disable=not progress):
         scene = dataset[idx]
-        start = time.perf_counter()
-        ests = estimator.estimate(scene.image, scene.K)
-        out.append(ImageEstimates(scene.scene_id, scene.im_id, ests, time.perf_counter() - start))
+        image = journal.get(idx, scene.scene_id, scene.im_id) if journal is not None else None
+        if image is None:
+            image = _estimate_image(estimator, scene, [], "detector")
+            if journal is not None:
+                journal.put(idx, image)
+        out.append(image)
     return out
 
 
@@ -220,13 +227,14 @@ def estimate_images(
         the number of images estimated (those already in the journal are skipped; with ``boxes='gt'`` an image with
         no instance to score is written with no estimates).
     """
-    _check_annotations(dataset, min_visib_fract)
+    if boxes == "gt":
+        _check_annotations(dataset, min_visib_fract)  # the boxes are the annotations'; the detector needs none
     n = 0
     for idx in tqdm(indices, desc="estimate", disable=not progress):
         scene = dataset[idx]
         if journal.get(idx, scene.scene_id, scene.im_id) is not None:
             continue
-        keep = _scored(scene, models, min_visib_fract)
+        keep = _scored(scene, models, min_visib_fract) if boxes == "gt" else []
         if boxes == "gt" and not keep:
             # Nothing to score here (evaluate_cascade skips it too): marked done, with no estimates.
             journal.put(idx, ImageEstimates(scene.scene_id, scene.im_id, [], 0.0))
