@@ -25,6 +25,7 @@ SCRIPTS = [
     ("cascade.py", ["--quick"], []),
     ("template_cascade.py", ["--quick"], []),
     ("template_matching.py", ["--quick"], []),
+    ("cascade_memory.py", ["--boxes", "8", "--max-boxes", "0", "4"], []),
     ("occlusion.py", ["--images", "10"], []),
 ]
 
