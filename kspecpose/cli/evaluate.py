@@ -64,12 +64,10 @@ def _template_settings(cfg: DictConfig, quiet: bool = False) -> dict:
     if verify.get("working_range") == "auto":
         wr = generated_working_range(cfg.data_root, cfg.split)
         verify["working_range"] = None if wr is None else list(wr)
-        if quiet:
-            pass
-        elif wr is None:
+        if wr is None and not quiet:
             log.info("template.verify.working_range=auto: %s/%s was not written by kspecpose generate, so no working range "
                      "(set template.verify.working_range=[z_min,z_max] in mm)", cfg.data_root, cfg.split)
-        else:
+        elif not quiet:
             log.info("template.verify.working_range=auto: poses verify only at %.0f-%.0f mm (the split's camera distances "
                      "/ and x %g)", *wr, WORKING_RANGE_MARGIN)
         tpl["verify"] = verify
@@ -121,23 +119,20 @@ def _journal(cfg: DictConfig, ckpt: Path | None):
     is the split's range), the checkpoints and the split's annotation files by size and time, and the package's
     source: a stopped run resumes only with the same estimator on the same images.
     """
+    from kspecpose.data.bop import find_models_dir
     from kspecpose.evaluation.journal import EstimateJournal, settings_fingerprint
 
     settings = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in _RUN_ONLY}
     if cfg.mode == "template":
         settings["template"] = _template_settings(cfg, quiet=True)
     settings["checkpoints"] = _files_stamp([ckpt / n for n in _CHECKPOINTS]) if ckpt is not None else []
-    from kspecpose.data.bop import find_models_dir
-
     split = Path(cfg.data_root) / str(cfg.split)
     settings["split"] = _files_stamp([*split.glob("*/scene_gt*.json"), *split.glob("*/scene_camera.json"),
                                       *find_models_dir(cfg.data_root).glob("*")])
     settings["source"] = _source_digest()
     folder = Path(cfg.output_dir) / ".journal"
     try:
-        if not bool(cfg.get("resume", True)):
-            EstimateJournal(folder, "").remove()
-        return EstimateJournal(folder, settings_fingerprint(settings))
+        return EstimateJournal(folder, settings_fingerprint(settings), fresh=not bool(cfg.get("resume", True)))
     except OSError as exc:
         raise ValueError(f"output_dir: cannot write the evaluation's journal {folder} ({exc})") from exc
 
@@ -163,8 +158,12 @@ def _estimate_share(payload: dict, queue, threads: int) -> None:
     dataset, models = _dataset_and_models(cfg)
     est, _ = _pose_estimator(cfg, models, Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None)
     journal = EstimateJournal(payload["journal"], payload["fingerprint"])
-    boxes = "gt" if cfg.mode == "rough" else cfg.boxes
-    estimate_images(est, dataset, models, journal, image_queue(queue), boxes=boxes, min_visib_fract=float(cfg.min_visib_fract))
+    estimate_images(est, dataset, models, journal, image_queue(queue), boxes=_boxes(cfg), min_visib_fract=float(cfg.min_visib_fract))
+
+
+def _boxes(cfg: DictConfig) -> str:
+    """Where the poses of ``mode=cascade | rough | template`` start: ``'gt'`` or ``'detector'`` (rough: always GT)."""
+    return "gt" if cfg.mode == "rough" else cfg.boxes
 
 
 def _pose_estimator(cfg: DictConfig, models: dict, ckpt: Path | None):
@@ -260,7 +259,7 @@ def run(cfg: DictConfig):
         if net is not None and hasattr(net, "set_inference"):
             log.info("kspecpose evaluate: detector at test scales %s, box voting %s, mirrored pass %s",
                      list(net.test_scales), net.box_voting, net.test_flip)
-        boxes = "gt" if cfg.mode == "rough" else cfg.boxes
+        boxes = _boxes(cfg)
         journal = _journal(cfg, ckpt)
         workers = int(cfg.get("workers", 1))
         n_images = len(dataset) if cfg.max_images is None else min(len(dataset), int(cfg.max_images))

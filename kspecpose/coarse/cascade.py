@@ -34,7 +34,7 @@ from kornia.core.check import KORNIA_CHECK
 
 from kspecpose.coarse.duel import duel_scores
 from kspecpose.coarse.hypotheses import pose_nms, rod_axis, spin_angles, spin_poses, tilt_poses
-from kspecpose.coarse.cascade_result import CascadeResult, concat_results, select_results
+from kspecpose.coarse.cascade_result import CascadeResult, concat_results, put_results, select_results
 from kspecpose.coarse.cascade_settings import CascadeSettings
 from kspecpose.coarse.crop_memo import CropMemo, crop_keys
 from kspecpose.coarse.matcher import TemplateMatcher
@@ -416,13 +416,7 @@ class TemplateCascade:
                 rows = self._rows(c, image, K, box)
                 res = self._run(*rows, ids[c], exact_boxes)
                 parts.append(self._look_again(res, *rows, ids[c], exact_boxes) if second_look else res)
-        if len(parts) == 1:
-            return parts[0]
-        from kspecpose.coarse.second_look import stage_keys
-
-        had = {k for p in parts for k in stage_keys(p.stages)}
-        names = self.stage_names()
-        return concat_results(parts, [n for n, k in zip(names, stage_keys(names)) if k in had])
+        return parts[0] if len(parts) == 1 else concat_results(parts, self.stage_names())
 
     def stage_names(self) -> list[str]:
         """Every stage a run can record, in order (a batch skips the turns, tilts or spins where no part of it has them)."""
@@ -464,15 +458,7 @@ class TemplateCascade:
                 cr = c.to(res.R.device)
                 sub = select_results(res, cr)
                 sub.stage_s = [0.0] * len(res.stages)
-                sub = self._look_again(sub, *self._rows(c, image, K, box), ids[c], exact_boxes)
-                res.R[cr], res.t[cr] = sub.R, sub.t
-                res.R_iters[:, cr], res.t_iters[:, cr] = sub.R_iters, sub.t_iters
-                for f in dataclasses.fields(Verification):
-                    getattr(res.verification, f.name)[cr] = getattr(sub.verification, f.name)
-                if res.n_hypotheses is not None:
-                    res.n_hypotheses[c] = sub.n_hypotheses
-                res.stage_s = [a + b for a, b in zip(res.stage_s, sub.stage_s)]
-            res.score = res.verification.score
+                put_results(res, cr, self._look_again(sub, *self._rows(c, image, K, box), ids[c], exact_boxes))
             return res
 
     def _look_again(

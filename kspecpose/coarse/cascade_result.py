@@ -54,16 +54,32 @@ def select_results(res: CascadeResult, rows: torch.Tensor) -> CascadeResult:
     )
 
 
-def concat_results(parts: list[CascadeResult], stages: list[str]) -> CascadeResult:
-    """The results of consecutive parts of a batch as one result, its stages ``stages``.
+def put_results(res: CascadeResult, rows: torch.Tensor, sub: CascadeResult) -> CascadeResult:
+    """Writes ``sub`` (a result of the same stages over the boxes ``rows`` of ``res``, e.g. a :func:`select_results`
+    searched again) into those rows of ``res``, in place, its stage times added; returns ``res``."""
+    KORNIA_CHECK(sub.stages == res.stages, f"put_results: stages {sub.stages} are not the result's {res.stages}")
+    res.R[rows], res.t[rows] = sub.R, sub.t
+    res.R_iters[:, rows], res.t_iters[:, rows] = sub.R_iters, sub.t_iters
+    for f in dataclasses.fields(Verification):
+        getattr(res.verification, f.name)[rows] = getattr(sub.verification, f.name)
+    res.score = res.verification.score
+    if res.n_hypotheses is not None and sub.n_hypotheses is not None:
+        res.n_hypotheses[rows.cpu()] = sub.n_hypotheses
+    res.stage_s = [a + b for a, b in zip(res.stage_s, sub.stage_s)]
+    return res
 
-    A part can skip a stage that another has (no box of it holds a part with look-alike turns): each of ``stages``
-    takes a part's pose of that stage, or of the last one before it that the part has
+
+def concat_results(parts: list[CascadeResult], stages: list[str]) -> CascadeResult:
+    """The results of consecutive parts of a batch as one result, with those of ``stages`` that some part has.
+
+    A part can skip a stage that another has (no box of it holds a part with look-alike turns): each stage of the
+    joined result takes a part's pose of that stage, or of the last one before it that the part has
     (:func:`~kspecpose.coarse.second_look.stage_steps`), and the stage times are summed stage by stage.
 
     Args:
         parts: results over consecutive boxes, at least one.
-        stages: the stage names of the joined result; every part's stages must be among them, in their order.
+        stages: every stage name a part can have, in order (``TemplateCascade.stage_names``); every part's stages
+            must be among them, in their order.
 
     Example:
         >>> import torch
@@ -87,6 +103,8 @@ def concat_results(parts: list[CascadeResult], stages: list[str]) -> CascadeResu
         where = [keys.index(k) for k in stage_keys(p.stages) if k in keys]
         KORNIA_CHECK(len(where) == len(p.stages) and where == sorted(where) and len(set(where)) == len(where),
                      f"concat_results: a part's stages {p.stages} are not among {stages} in their order")
+    had = {k for p in parts for k in stage_keys(p.stages)}
+    stages = [name for name, k in zip(stages, keys) if k in had]
     if len(parts) == 1 and parts[0].stages == stages:
         return parts[0]
     R_iters, t_iters, stage_s = [], [], [0.0] * len(stages)
@@ -104,4 +122,4 @@ def concat_results(parts: list[CascadeResult], stages: list[str]) -> CascadeResu
     )
 
 
-__all__ = ["CascadeResult", "concat_results", "select_results"]
+__all__ = ["CascadeResult", "concat_results", "put_results", "select_results"]

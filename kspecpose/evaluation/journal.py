@@ -48,6 +48,7 @@ class EstimateJournal:
         folder: the journal's folder (created).
         fingerprint: :func:`settings_fingerprint` of the settings the estimates depend on. A folder written under
             another fingerprint is emptied (its estimates are of other settings), with a log line.
+        fresh: empty the folder whatever its fingerprint (``kspecpose evaluate resume=false``).
 
     Example:
         >>> import tempfile
@@ -61,13 +62,13 @@ class EstimateJournal:
         True
     """
 
-    def __init__(self, folder: str | Path, fingerprint: str) -> None:
+    def __init__(self, folder: str | Path, fingerprint: str, fresh: bool = False) -> None:
         self.folder = Path(folder)
         self.fingerprint = str(fingerprint)
         stamp = self.folder / _FINGERPRINT
         if self.folder.is_dir():
             old = None
-            if stamp.is_file():
+            if stamp.is_file() and not fresh:
                 try:
                     old = json.loads(stamp.read_text()).get("fingerprint")
                 except (OSError, ValueError):
@@ -75,7 +76,7 @@ class EstimateJournal:
             if old != self.fingerprint:
                 n = len(list(self.folder.glob("image_*.pt")))
                 if n:
-                    log.info("%s: %d estimated images of other settings removed (a fresh start)", self.folder, n)
+                    log.info("%s: %d estimated images of other settings (or resume=false) removed: a fresh start", self.folder, n)
                 shutil.rmtree(self.folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         if not stamp.is_file():

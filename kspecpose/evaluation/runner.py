@@ -100,12 +100,7 @@ def predict_split(
     out = []
     for idx in tqdm(range(n), desc="predict", disable=not progress):
         scene = dataset[idx]
-        image = journal.get(idx, scene.scene_id, scene.im_id) if journal is not None else None
-        if image is None:
-            image = _estimate_image(estimator, scene, [], "detector")
-            if journal is not None:
-                journal.put(idx, image)
-        out.append(image)
+        out.append(_read_or_estimate(journal, idx, scene, lambda: _estimate_image(estimator, scene, [], "detector")))
     return out
 
 
@@ -191,6 +186,16 @@ def _scored(scene: Any, models: Mapping[int, Any], min_visib_fract: float) -> li
     return [g for g in range(scene.num_instances) if int(scene.obj_ids[g]) in models and _usable(scene, g, min_visib_fract)]
 
 
+def _read_or_estimate(journal: Any | None, idx: int, scene: Any, estimate: Callable[[], ImageEstimates]) -> ImageEstimates:
+    # Image ``idx``'s estimates from the journal, or estimated now and written to it (no journal: estimated).
+    image = journal.get(idx, scene.scene_id, scene.im_id) if journal is not None else None
+    if image is None:
+        image = estimate()
+        if journal is not None:
+            journal.put(idx, image)
+    return image
+
+
 def _estimate_image(estimator: Any, scene: Any, keep: list[int], boxes: str, replay: bool = False) -> ImageEstimates:
     # One image's estimates as evaluate_cascade scores them: from the GT visible boxes of ``keep`` (exact), or the
     # estimator's own detections, or a replayed results file's.
@@ -230,17 +235,19 @@ def estimate_images(
     if boxes == "gt":
         _check_annotations(dataset, min_visib_fract)  # the boxes are the annotations'; the detector needs none
     n = 0
-    for idx in tqdm(indices, desc="estimate", disable=not progress):
-        scene = dataset[idx]
-        if journal.get(idx, scene.scene_id, scene.im_id) is not None:
-            continue
+
+    def estimate(scene: Any) -> ImageEstimates:
+        nonlocal n
         keep = _scored(scene, models, min_visib_fract) if boxes == "gt" else []
         if boxes == "gt" and not keep:
             # Nothing to score here (evaluate_cascade skips it too): marked done, with no estimates.
-            journal.put(idx, ImageEstimates(scene.scene_id, scene.im_id, [], 0.0))
-            continue
-        journal.put(idx, _estimate_image(estimator, scene, keep, boxes))
+            return ImageEstimates(scene.scene_id, scene.im_id, [], 0.0)
         n += 1
+        return _estimate_image(estimator, scene, keep, boxes)
+
+    for idx in tqdm(indices, desc="estimate", disable=not progress):
+        scene = dataset[idx]
+        _read_or_estimate(journal, idx, scene, lambda: estimate(scene))
     return n
 
 
@@ -297,11 +304,7 @@ def evaluate_cascade(
         keep = _scored(scene, models, min_visib_fract)
         if boxes == "gt" and not keep:
             continue
-        image = journal.get(idx, scene.scene_id, scene.im_id) if journal is not None else None
-        if image is None:
-            image = _estimate_image(estimator, scene, keep, boxes, replay)
-            if journal is not None:
-                journal.put(idx, image)
+        image = _read_or_estimate(journal, idx, scene, lambda: _estimate_image(estimator, scene, keep, boxes, replay))
         images.append(image)
         ests = image.estimates
         if boxes == "gt":
