@@ -9,6 +9,7 @@ pipeline reads as detect -> identify -> pose -> refine.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -32,7 +33,8 @@ class BoxIdentity:
     _identifier: Any
 
     def identify(
-        self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, candidates: torch.Tensor | None = None, exact_boxes: bool = False
+        self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, candidates: torch.Tensor | None = None, exact_boxes: bool = False,
+        counts: Mapping[int, int] | None = None,
     ) -> Identity:
         """Which known object each box holds: the training-free cascade of every object in every box, in one batch.
 
@@ -41,6 +43,9 @@ class BoxIdentity:
             candidates: optional (N, C) obj_ids to verify per box (e.g. the detector's best labels), -1 for none;
                 every row needs at least one. ``None``: every known object, screened as below.
             exact_boxes: the boxes are exact (ground truth); as :meth:`~kspecpose.coarse.TemplateCascade.__call__`.
+            counts: the image's known contents ``{obj_id: n}`` (:mod:`kspecpose.known_counts`): the boxes are named
+                jointly, at most ``n`` per object (:func:`~kspecpose.known_counts.assign_counted`), and
+                ``Identity.kept`` marks those that got an instance. The candidates should be the counted objects.
 
         With ``cascade.identify_top`` = k (default 2) of fewer than the candidates (every known object, or the given
         ones), every candidate is first screened by :meth:`~kspecpose.coarse.TemplateCascade.coarse_scores` and only
@@ -48,8 +53,9 @@ class BoxIdentity:
         docs/accuracy.md).
 
         Returns:
-            :class:`Identity`: per box the object whose verified pose scores best (``CascadeResult.score``), the
-            runner-up among the candidates, and the winner's cascade result.
+            :class:`Identity`: per box the object whose verified pose scores best (``CascadeResult.score``; with
+            ``counts`` the one the joint naming gives it), the runner-up among the candidates, and the winner's cascade
+            result.
         """
         from kspecpose.coarse import TemplateCascade, TemplateMatcher
 
@@ -62,10 +68,11 @@ class BoxIdentity:
         img, Kd, bx = image.to(self.device), K.to(self.device), boxes.to(self.device)
         with self._identifier.memo.active():
             # Every candidate of a box reads the same crops: their edges are computed once for the screen and the cascade.
-            return self._identify(img, Kd, bx, ids, candidates, exact_boxes)
+            return self._identify(img, Kd, bx, ids, candidates, exact_boxes, counts)
 
     def _identify(
-        self, img: torch.Tensor, Kd: torch.Tensor, bx: torch.Tensor, ids: torch.Tensor, candidates: torch.Tensor | None, exact_boxes: bool
+        self, img: torch.Tensor, Kd: torch.Tensor, bx: torch.Tensor, ids: torch.Tensor, candidates: torch.Tensor | None, exact_boxes: bool,
+        counts: Mapping[int, int] | None = None,
     ) -> Identity:
         N, M = bx.shape[0], ids.numel()
         # Candidates per box, (N, C) indices into ids (-1: none): every object, or the best few by the cheap coarse
@@ -107,6 +114,17 @@ class BoxIdentity:
         order = torch.argsort(score + 1e-6 * raw, dim=1, descending=True, stable=True)
         n = torch.arange(N)
         best = order[:, 0]
+        kept = None
+        if counts is not None:
+            from kspecpose.known_counts import assign_counted
+
+            cand_ids = torch.where(cand >= 0, ids[cand.clamp(min=0)], torch.full_like(cand, -1))
+            named = assign_counted(score + 1e-6 * raw, cand_ids, counts)
+            kept = named >= 0
+            best = torch.where(kept, named, best)
+            # The runner-up is the best of the other candidates: the named one first, then the rest in score order.
+            order = torch.cat([best[:, None], order], 1)
+            order = torch.stack([row[torch.cat([torch.ones(1, dtype=torch.bool), row[1:] != row[0]])] for row in order])
         runner_ids = torch.full((N,), -1, dtype=torch.long)
         runner_scores = torch.zeros(N)
         if C > 1:
@@ -120,16 +138,31 @@ class BoxIdentity:
             runner_up_ids=runner_ids,
             runner_up_scores=runner_scores,
             result=select_results(res, pos[n, best].to(res.R.device)),
+            kept=kept,
         )
 
-    def _identify_detections(self, x: torch.Tensor, K: torch.Tensor, b: torch.Tensor, ids: torch.Tensor, probs: torch.Tensor | None) -> Identity | None:
+    def _identify_detections(
+        self, x: torch.Tensor, K: torch.Tensor, b: torch.Tensor, ids: torch.Tensor, probs: torch.Tensor | None,
+        counts: Mapping[int, int] | None = None,
+    ) -> Identity | None:
         """The identity of the boxes whose label is missing (-1) or unsure (probability below ``label_trust``).
 
         A sure box keeps its label as its only candidate, so that the template path still gets every box's pose
-        from one cascade batch; with a learned rough stage only the unsure boxes are verified.
+        from one cascade batch; with a learned rough stage only the unsure boxes are verified. With the image's
+        ``counts`` every box is verified as each counted object (the detector's likelier labels first) and the boxes
+        are named jointly.
         """
         from kspecpose.coarse import CascadeSettings, TemplateCascade
 
+        if counts is not None:
+            counted = torch.tensor(sorted(counts), dtype=torch.long)
+            cand = counted.expand(b.shape[0], -1).clone()
+            if probs is not None:
+                # Ties in the verification go to the earlier candidate: the detector's likelier label.
+                col = torch.tensor([sorted(self.objects).index(int(i)) for i in counted.tolist()], dtype=torch.long)
+                rank = torch.argsort(probs.cpu()[:, col], dim=1, descending=True, stable=True)
+                cand = counted[rank]
+            return self.identify(x, K, b, candidates=cand, counts=counts)
         if probs is None:
             return self.identify(x, K, b) if bool((ids < 0).any()) else None
         # The identity cascade's settings, without building its matcher when no box turns out unsure.

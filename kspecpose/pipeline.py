@@ -17,6 +17,7 @@ from kspecpose.estimates import Identity, PoseEstimate, known_label_probs
 from kspecpose.estimator_inputs import PoseEstimatorInputError, distortion_to_tensor, image_to_tensor, intrinsics_to_tensor
 from kspecpose.occlusion import HIDDEN_BELOW, OcclusionCheck
 from kspecpose.geometry import crop_and_resize, square_box
+from kspecpose.known_counts import check_counts
 from kspecpose.refine.refiner import refine_in_boxes
 
 __all__ = [
@@ -273,7 +274,6 @@ class PoseEstimator(BoxIdentity):
         return det.boxes[keep].float(), det.scores[keep].float(), labels[keep], None if probs is None else probs[keep]
 
     @torch.no_grad()
-    @torch.no_grad()
     def rough_poses(
         self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -307,6 +307,7 @@ class PoseEstimator(BoxIdentity):
         scores: Sequence[float] | torch.Tensor | None = None,
         exact_boxes: bool = False,
         dist: Sequence[float] | torch.Tensor | None = None,
+        counts: Mapping[int, int] | None = None,
     ) -> list[PoseEstimate]:
         """Poses of the objects in one image.
 
@@ -324,18 +325,31 @@ class PoseEstimator(BoxIdentity):
                 ``K`` kept before anything else (:func:`kspecpose.geometry.distortion.undistort_image`), and external
                 ``boxes`` (in the photo's pixels) with it; the poses are the camera's, and the estimates' boxes are
                 those of the undistorted image, where the poses project with ``K`` alone.
+            counts: the image's known contents, ``{obj_id: number of instances}`` (BOP19's test targets; a kitting
+                tray's bill of materials), for the detector's boxes: every box is verified as each counted object and
+                the boxes are named jointly, at most ``n`` per object, by the largest sum of verification scores
+                (:mod:`kspecpose.known_counts`); a box left without an instance (a duplicate, a piece of a part, a
+                false detection) returns no pose. ``None``: each box named on its own, as any known object.
 
         Returns:
             one :class:`PoseEstimate` per detection (empty when nothing is detected).
 
         Raises:
-            PoseEstimatorInputError: bad image or K, or boxes without obj_ids.
+            PoseEstimatorInputError: bad image or K, boxes without obj_ids, or counts that are not ``{known obj_id:
+                n >= 0}`` or come with external boxes (which carry their own obj_ids).
         """
         import time
 
         start = time.perf_counter()
         x = image_to_tensor(image)
         Km = intrinsics_to_tensor(K, x.shape[-2], x.shape[-1])
+        if counts is not None:
+            if boxes is not None:
+                raise PoseEstimatorInputError("counts: apply to the detector's boxes; external boxes carry their own obj_ids")
+            try:
+                counts = check_counts(counts, self.objects)
+            except ValueError as e:
+                raise PoseEstimatorInputError(str(e)) from None
         if boxes is not None:
             b = torch.as_tensor(boxes, dtype=torch.float32).reshape(-1, 4)
             if obj_ids is None:
@@ -365,16 +379,24 @@ class PoseEstimator(BoxIdentity):
             return []
         from kspecpose.coarse import TemplateCascade, keep_better
 
-        N = b.shape[0]
-        Kb = Km[None].expand(N, 3, 3).to(self.device)
-        imgs = x[None].expand(N, -1, -1, -1).to(self.device)
         start_ver = None
         # The cascade's memo, open for this image: the identity's crops are the second looks' and the guard view's.
         memo = self.rough.memo if isinstance(self.rough, TemplateCascade) else None
         with memo.active() if memo is not None else contextlib.nullcontext():
-            identity = self._identify_detections(x, Km, b, ids, probs)
+            identity = self._identify_detections(x, Km, b, ids, probs, counts)
+            if identity is not None and identity.kept is not None and not bool(identity.kept.all()):
+                # The image's counts left these boxes without an instance: no pose for them.
+                keep = identity.kept.cpu()
+                b, s = b[keep.to(b.device)], s[keep.to(s.device)]
+                probs = None if probs is None else probs[keep.to(probs.device)]
+                identity = identity.select(keep)
+                if b.shape[0] == 0:
+                    return []
             if identity is not None:
                 ids = identity.obj_ids
+            N = b.shape[0]
+            Kb = Km[None].expand(N, 3, 3).to(self.device)
+            imgs = x[None].expand(N, -1, -1, -1).to(self.device)
             if identity is not None and identity.result is not None and memo is not None:
                 # The identity already ran this cascade for the winning object: its pose, given its second looks, is the answer.
                 res = self.rough.look_again(identity.result, imgs, Kb, b.to(self.device), ids.to(self.device), exact)

@@ -87,6 +87,27 @@ def _dataset_and_models(cfg: DictConfig):
     return dataset, models
 
 
+def _counts_source(cfg: DictConfig, models: dict):
+    """``known_counts=true``: each image's known contents for ``PoseEstimator.estimate(counts=)``, or ``None``.
+
+    An annotated split gives its targets as BOP19 counts them (the instances at least 10 % visible, as the matching
+    counts them); ``predict_only=true`` reads ``data_root/test_targets_bop19.json``. Only the detector's boxes are
+    named by them: GT boxes carry their ids.
+    """
+    if not bool(cfg.get("known_counts", False)):
+        return None
+    if _boxes(cfg) != "detector" or cfg.mode not in ("cascade", "template"):
+        raise ValueError(f"known_counts=true: names the detector's boxes (mode=cascade or template with boxes=detector), not mode={cfg.mode} "
+                         f"boxes={_boxes(cfg)}")
+    from kspecpose.evaluation.runner import TARGET_VISIB_FRACT
+    from kspecpose.known_counts import read_targets, scene_counts
+
+    if bool(cfg.get("predict_only", False)):
+        targets = read_targets(Path(cfg.data_root) / "test_targets_bop19.json")
+        return lambda scene: {o: n for o, n in targets.get((scene.scene_id, scene.im_id), {}).items() if o in models and n > 0}
+    return lambda scene: scene_counts(scene.obj_ids, scene.visib_fract, models, TARGET_VISIB_FRACT)
+
+
 # Settings of the scoring and the run, not of the estimates: a stopped run started again with other values of these
 # still reads its journal back.
 _RUN_ONLY = ("output_dir", "title", "max_images", "workers", "resume", "add_threshold", "add_s_threshold", "num_points")
@@ -128,7 +149,7 @@ def _journal(cfg: DictConfig, ckpt: Path | None):
     settings["checkpoints"] = _files_stamp([ckpt / n for n in _CHECKPOINTS]) if ckpt is not None else []
     split = Path(cfg.data_root) / str(cfg.split)
     settings["split"] = _files_stamp([*split.glob("*/scene_gt*.json"), *split.glob("*/scene_camera.json"),
-                                      *find_models_dir(cfg.data_root).glob("*")])
+                                      *find_models_dir(cfg.data_root).glob("*"), Path(cfg.data_root) / "test_targets_bop19.json"])
     settings["source"] = _source_digest()
     folder = Path(cfg.output_dir) / ".journal"
     try:
@@ -158,7 +179,8 @@ def _estimate_share(payload: dict, queue, threads: int) -> None:
     dataset, models = _dataset_and_models(cfg)
     est, _ = _pose_estimator(cfg, models, Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None)
     journal = EstimateJournal(payload["journal"], payload["fingerprint"])
-    estimate_images(est, dataset, models, journal, image_queue(queue), boxes=_boxes(cfg), min_visib_fract=float(cfg.min_visib_fract))
+    estimate_images(est, dataset, models, journal, image_queue(queue), boxes=_boxes(cfg), min_visib_fract=float(cfg.min_visib_fract),
+                    counts=_counts_source(cfg, models))
 
 
 def _boxes(cfg: DictConfig) -> str:
@@ -251,6 +273,9 @@ def run(cfg: DictConfig):
                         cfg.results, len(unused), cfg.data_root, cfg.split)
     elif cfg.mode in ("cascade", "rough", "template"):
         est, stages = _pose_estimator(cfg, models, ckpt)
+        counts = _counts_source(cfg, models)
+        if counts is not None:
+            stages += " (each image's counts known: the boxes named to fit them)"
         log.info("kspecpose evaluate: %s", stages)
         if est.occlusion is not None:
             log.info("kspecpose evaluate: a pose less than %.0f %% visible in front of the image's other poses is dropped (hidden_below)",
@@ -279,12 +304,12 @@ def run(cfg: DictConfig):
             payload = {"cfg": OmegaConf.to_container(cfg, resolve=True), "journal": str(journal.folder), "fingerprint": journal.fingerprint}
             run_workers(_estimate_share, payload, journal, todo, workers, threads)
         if predict_only:
-            images = predict_split(est, dataset, max_images=cfg.max_images, journal=journal)
+            images = predict_split(est, dataset, max_images=cfg.max_images, journal=journal, counts=counts)
             write_bop19_csv(Path(cfg.output_dir) / "results_bop19.csv", images)
             log.info("predict_only: %d estimates in %d images, not scored", sum(len(i.estimates) for i in images), len(images))
             journal.remove()
             return EvaluationReport()
-        tables = evaluate_cascade(est, dataset, models, boxes=boxes, journal=journal, **kw)
+        tables = evaluate_cascade(est, dataset, models, boxes=boxes, journal=journal, counts=counts, **kw)
     else:
         from kspecpose.refine import EdgeAlignRefiner
 

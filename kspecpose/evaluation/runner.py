@@ -85,13 +85,16 @@ def _check_scored(parts: Mapping[int, list[InstanceErrors]], models: Mapping[int
 
 
 def predict_split(
-    estimator: Any, dataset: Any, *, max_images: int | None = None, progress: bool = True, journal: Any | None = None
+    estimator: Any, dataset: Any, *, max_images: int | None = None, progress: bool = True, journal: Any | None = None,
+    counts: Callable[[Any], Mapping[int, int]] | None = None,
 ) -> list[ImageEstimates]:
     """Run ``estimator.estimate`` on every image of a split (no ground truth needed: a BOP test split will do).
 
     Args:
         journal: an :class:`~kspecpose.evaluation.journal.EstimateJournal`: images it holds are read back, and each
             image estimated here is written to it (a long split resumes; ``kspecpose evaluate predict_only=true``).
+        counts: ``scene -> {obj_id: n}``, each image's known contents (BOP19's targets), passed to
+            ``estimator.estimate(counts=)``; an image with none gets no estimate. ``None``: not known.
 
     Returns:
         one :class:`ImageEstimates` per image, for :func:`~kspecpose.evaluation.report.write_bop19_csv`.
@@ -100,7 +103,7 @@ def predict_split(
     out = []
     for idx in tqdm(range(n), desc="predict", disable=not progress):
         scene = dataset[idx]
-        out.append(_read_or_estimate(journal, idx, scene, lambda: _estimate_image(estimator, scene, [], "detector")))
+        out.append(_read_or_estimate(journal, idx, scene, lambda: _estimate_image(estimator, scene, [], "detector", counts=counts)))
     return out
 
 
@@ -196,9 +199,11 @@ def _read_or_estimate(journal: Any | None, idx: int, scene: Any, estimate: Calla
     return image
 
 
-def _estimate_image(estimator: Any, scene: Any, keep: list[int], boxes: str, replay: bool = False) -> ImageEstimates:
+def _estimate_image(
+    estimator: Any, scene: Any, keep: list[int], boxes: str, replay: bool = False, counts: Callable[[Any], Mapping[int, int]] | None = None
+) -> ImageEstimates:
     # One image's estimates as evaluate_cascade scores them: from the GT visible boxes of ``keep`` (exact), or the
-    # estimator's own detections, or a replayed results file's.
+    # estimator's own detections (named to fit the image's counts where they are known), or a replayed results file's.
     import time
 
     start = time.perf_counter()
@@ -206,8 +211,13 @@ def _estimate_image(estimator: Any, scene: Any, keep: list[int], boxes: str, rep
         if scene.bbox_visib is None:
             raise ValueError(f"scene {scene.scene_id} image {scene.im_id}: boxes='gt' needs scene_gt_info.json")
         ests = estimator.estimate(scene.image, scene.K, boxes=scene.bbox_visib[keep], obj_ids=scene.obj_ids[keep], exact_boxes=True)
+    elif replay:
+        ests = estimator.estimate_scene(scene)
+    elif counts is not None:
+        known = counts(scene)
+        ests = estimator.estimate(scene.image, scene.K, counts=known) if known else []
     else:
-        ests = estimator.estimate_scene(scene) if replay else estimator.estimate(scene.image, scene.K)
+        ests = estimator.estimate(scene.image, scene.K)
     elapsed = time.perf_counter() - start
     if replay:
         elapsed = sum(e.time_s for e in ests) if ests and all(e.time_s >= 0 for e in ests) else -1.0
@@ -224,6 +234,7 @@ def estimate_images(
     boxes: str = "detector",
     min_visib_fract: float = 0.1,
     progress: bool = False,
+    counts: Callable[[Any], Mapping[int, int]] | None = None,
 ) -> int:
     """Estimates the images ``indices`` of ``dataset`` that ``journal`` lacks and writes each to it, as
     :func:`evaluate_cascade` would (the share of one of ``kspecpose evaluate``'s ``workers``).
@@ -243,7 +254,7 @@ def estimate_images(
             # Nothing to score here (evaluate_cascade skips it too): marked done, with no estimates.
             return ImageEstimates(scene.scene_id, scene.im_id, [], 0.0)
         n += 1
-        return _estimate_image(estimator, scene, keep, boxes)
+        return _estimate_image(estimator, scene, keep, boxes, counts=counts)
 
     for idx in tqdm(indices, desc="estimate", disable=not progress):
         scene = dataset[idx]
@@ -262,6 +273,7 @@ def evaluate_cascade(
     num_points: int = 1000,
     progress: bool = True,
     journal: Any | None = None,
+    counts: Callable[[Any], Mapping[int, int]] | None = None,
 ) -> CascadeEvaluation:
     """Run ``estimator.estimate`` on every image and score each GT instance.
 
@@ -277,6 +289,8 @@ def evaluate_cascade(
         journal: an :class:`~kspecpose.evaluation.journal.EstimateJournal`: the images it holds are read from it
             rather than estimated (a resumed run, or workers' shares, :func:`estimate_images`), and each image
             estimated here is written to it before it is scored. Not with a replayed results file.
+        counts: with ``boxes='detector'``, ``scene -> {obj_id: n}``: each image's known contents (e.g.
+            :func:`~kspecpose.known_counts.scene_counts`, BOP19's targets), passed to ``estimator.estimate(counts=)``.
 
     Returns:
         :class:`CascadeEvaluation`: per-object :class:`InstanceErrors` (steps are the rough pose, then each
@@ -299,12 +313,14 @@ def evaluate_cascade(
         raise ValueError("evaluate_cascade: a replayed results file has its own boxes; use boxes='detector'")
     if replay and journal is not None:
         raise ValueError("evaluate_cascade: a replayed results file is read as it is, without a journal")
+    if counts is not None and (replay or boxes == "gt"):
+        raise ValueError("evaluate_cascade: counts name the detector's boxes; GT boxes carry their ids and a results file its estimates")
     for idx in tqdm(range(n), desc="evaluate", disable=not progress):
         scene = dataset[idx]
         keep = _scored(scene, models, min_visib_fract)
         if boxes == "gt" and not keep:
             continue
-        image = _read_or_estimate(journal, idx, scene, lambda: _estimate_image(estimator, scene, keep, boxes, replay))
+        image = _read_or_estimate(journal, idx, scene, lambda: _estimate_image(estimator, scene, keep, boxes, replay, counts))
         images.append(image)
         ests = image.estimates
         if boxes == "gt":
