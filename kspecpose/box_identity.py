@@ -43,9 +43,10 @@ class BoxIdentity:
             candidates: optional (N, C) obj_ids to verify per box (e.g. the detector's best labels), -1 for none;
                 every row needs at least one. ``None``: every known object, screened as below.
             exact_boxes: the boxes are exact (ground truth); as :meth:`~kspecpose.coarse.TemplateCascade.__call__`.
-            counts: the image's known contents ``{obj_id: n}`` (:mod:`kspecpose.known_counts`): the boxes are named
-                jointly, at most ``n`` per object (:func:`~kspecpose.known_counts.assign_counted`), and
-                ``Identity.kept`` marks those that got an instance. The candidates should be the counted objects.
+            counts: the image's known contents ``{obj_id: n}`` (:mod:`kspecpose.known_counts`): the identity also
+                keeps its runner-ups' poses (``Identity.runner_up_result``), which
+                :func:`~kspecpose.known_counts.fit_counts` gives a box one past its object's count. The candidates
+                should be the counted objects.
 
         With ``cascade.identify_top`` = k (default 2) of fewer than the candidates (every known object, or the given
         ones), every candidate is first screened by :meth:`~kspecpose.coarse.TemplateCascade.coarse_scores` and only
@@ -53,9 +54,8 @@ class BoxIdentity:
         docs/accuracy.md).
 
         Returns:
-            :class:`Identity`: per box the object whose verified pose scores best (``CascadeResult.score``; with
-            ``counts`` the one the joint naming gives it), the runner-up among the candidates, and the winner's cascade
-            result.
+            :class:`Identity`: per box the object whose verified pose scores best (``CascadeResult.score``), the
+            runner-up among the candidates, and the winner's cascade result.
         """
         from kspecpose.coarse import TemplateCascade, TemplateMatcher
 
@@ -114,17 +114,6 @@ class BoxIdentity:
         order = torch.argsort(score + 1e-6 * raw, dim=1, descending=True, stable=True)
         n = torch.arange(N)
         best = order[:, 0]
-        kept = None
-        if counts is not None:
-            from kspecpose.known_counts import assign_counted
-
-            cand_ids = torch.where(cand >= 0, ids[cand.clamp(min=0)], torch.full_like(cand, -1))
-            named = assign_counted(score + 1e-6 * raw, cand_ids, counts)
-            kept = named >= 0
-            best = torch.where(kept, named, best)
-            # The runner-up is the best of the other candidates: the named one first, then the rest in score order.
-            order = torch.cat([best[:, None], order], 1)
-            order = torch.stack([row[torch.cat([torch.ones(1, dtype=torch.bool), row[1:] != row[0]])] for row in order])
         runner_ids = torch.full((N,), -1, dtype=torch.long)
         runner_scores = torch.zeros(N)
         if C > 1:
@@ -138,7 +127,8 @@ class BoxIdentity:
             runner_up_ids=runner_ids,
             runner_up_scores=runner_scores,
             result=select_results(res, pos[n, best].to(res.R.device)),
-            kept=kept,
+            runner_up_result=select_results(res, torch.where(runner_ids >= 0, pos[n, order[:, min(1, C - 1)]], pos[n, best]).to(res.R.device))
+            if counts is not None else None,
         )
 
     def _identify_detections(
@@ -149,8 +139,7 @@ class BoxIdentity:
 
         A sure box keeps its label as its only candidate, so that the template path still gets every box's pose
         from one cascade batch; with a learned rough stage only the unsure boxes are verified. With the image's
-        ``counts`` every box is verified as each counted object (the detector's likelier labels first) and the boxes
-        are named jointly.
+        ``counts`` every box is verified as each counted object (the detector's likelier labels first).
         """
         from kspecpose.coarse import CascadeSettings, TemplateCascade
 

@@ -81,8 +81,9 @@ class Identity:
         runner_up_ids: (N,) long, the second best (-1 with one known object); runner_up_scores: (N,) (0 then).
         result: the :class:`~kspecpose.coarse.CascadeResult` of the winners (poses, verification, per-stage poses);
             ``None`` where only the detector's unsure boxes were verified (a learned rough stage then poses them).
-        kept: with the image's counts (:mod:`kspecpose.known_counts`), (N,) bool: the boxes that were given one of its
-            instances (the others return no pose); ``None`` without counts.
+        runner_up_result: the :class:`~kspecpose.coarse.CascadeResult` of the runner-ups (rows of boxes without one
+            repeat the winner's); kept where the image's counts may rename a box (:mod:`kspecpose.known_counts`),
+            ``None`` otherwise.
     """
 
     obj_ids: torch.Tensor
@@ -90,23 +91,7 @@ class Identity:
     runner_up_ids: torch.Tensor
     runner_up_scores: torch.Tensor
     result: Any
-    kept: torch.Tensor | None = None
-
-    def select(self, rows: torch.Tensor) -> "Identity":
-        """The identity of the boxes ``rows`` ((R,) long indices or (N,) bool), in that order."""
-        from kspecpose.coarse.cascade_result import select_results
-
-        rows = torch.as_tensor(rows).cpu()
-        rows = rows.nonzero().flatten() if rows.dtype == torch.bool else rows.long().reshape(-1)
-        result = None if self.result is None else select_results(self.result, rows.to(self.result.R.device))
-        return Identity(
-            obj_ids=self.obj_ids[rows.to(self.obj_ids.device)],
-            scores=self.scores[rows.to(self.scores.device)],
-            runner_up_ids=self.runner_up_ids[rows.to(self.runner_up_ids.device)],
-            runner_up_scores=self.runner_up_scores[rows.to(self.runner_up_scores.device)],
-            result=result,
-            kept=None if self.kept is None else self.kept[rows.to(self.kept.device)],
-        )
+    runner_up_result: Any = None
 
 
 def known_label_probs(label_scores: torch.Tensor, obj_ids: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

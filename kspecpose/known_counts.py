@@ -4,20 +4,25 @@ BOP19's task gives a method each test image's targets, the number of instances o
 (``test_targets_bop19.json``: ``inst_count``), and a kitting cell or a sorted bin knows its contents the same way.
 Such counts settle what verification alone cannot: where the pulley and the pulley_with_screw look alike (the screw
 hidden), an image that holds only pulleys names every box a pulley, and an image that holds one of each gives each name
-to one box. :meth:`~kspecpose.pipeline.PoseEstimator.estimate` takes them as ``counts=``; the boxes are then named
-jointly (:func:`assign_counted`: the largest sum of verification scores with at most ``n`` boxes per object), and a box
-left without a slot (a duplicate, a piece of a part, a false detection) returns no pose.
+to one box. :meth:`~kspecpose.pipeline.PoseEstimator.estimate` takes them as ``counts=``: each box is verified as the
+counted objects only and posed as the best of them; once the image's poses are known (and those hidden behind others
+dropped), :func:`fit_counts` keeps at most ``n`` per object, the surest first, gives a box one past its object's count
+its runner-up object's pose where that object has an instance left, and drops the rest (a duplicate, a piece of a
+part, a false detection).
+
+Naming the boxes jointly before posing them (the largest sum of scores within the counts) was measured and lost:
+a sum trades a sure box's name for a filled slot (docs/accuracy.md, session 37).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
-from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
+from kornia.core.check import KORNIA_CHECK
 
 
 def check_counts(counts: Any, known: Iterable[int], what: str = "counts") -> dict[int, int]:
@@ -55,56 +60,49 @@ def check_counts(counts: Any, known: Iterable[int], what: str = "counts") -> dic
     return dict(sorted(out.items()))
 
 
-def assign_counted(scores: torch.Tensor, cand_ids: torch.Tensor, counts: Mapping[int, int]) -> torch.Tensor:
-    """Names N boxes jointly: the largest sum of scores with at most ``counts[o]`` boxes named ``o``.
+def fit_counts(estimates: Sequence[Any], counts: Mapping[int, int], alternates: Sequence[Any | None] | None = None) -> list[Any]:
+    """At most ``counts[o]`` estimates of each object ``o``, the surest first.
+
+    In score order each estimate keeps its object while that object has an instance left. One past its object's
+    count is replaced by its box's alternate (the same box posed as its runner-up object) where that object still has
+    an instance left once every estimate has been placed, the surer alternates first; otherwise it is dropped, as is
+    an estimate of an uncounted object.
 
     Args:
-        scores: (N, C) each box's verification score as each of its candidates (``-inf``: not verified).
-        cand_ids: (N, C) long obj_ids of the candidates (-1: none).
+        estimates: objects with ``obj_id`` and ``score`` (e.g. ``PoseEstimate``).
         counts: ``{obj_id: n}`` (:func:`check_counts`).
+        alternates: per estimate the alternate (same fields) or ``None``; ``None``: no alternates.
 
     Returns:
-        (N,) long: per box the column of ``cand_ids`` it is named by, -1 for a box left without a slot (more boxes
-        than instances, or no candidate with a free slot). Ties go to the lower column, as the unconstrained choice.
+        the estimates and alternates kept, in the order of the boxes they came from.
 
     Example:
-        >>> s = torch.tensor([[0.80, 0.70], [0.85, 0.84]])       # both boxes verify better as object 1
-        >>> ids = torch.tensor([[1, 5], [1, 5]])
-        >>> assign_counted(s, ids, {1: 1, 5: 1}).tolist()         # one of each: the second box loses least as object 5
-        [0, 1]
-        >>> assign_counted(s, ids, {1: 2}).tolist()
-        [0, 0]
-        >>> assign_counted(s, ids, {5: 1}).tolist()               # one instance for two boxes: the better one keeps it
-        [-1, 1]
+        >>> from types import SimpleNamespace as E
+        >>> a, b = E(obj_id=5, score=0.85), E(obj_id=5, score=0.80)    # two boxes both surest as object 5 ...
+        >>> b_as_1 = E(obj_id=1, score=0.79)                            # ... the second nearly as sure as object 1
+        >>> [e.obj_id for e in fit_counts([a, b], {1: 1, 5: 1}, [None, b_as_1])]
+        [5, 1]
+        >>> [e.score for e in fit_counts([a, b], {5: 1})]              # one instance: the surer box keeps it
+        [0.85]
     """
-    from scipy.optimize import linear_sum_assignment
-
-    KORNIA_CHECK_SHAPE(scores, ["N", "C"])
-    KORNIA_CHECK(tuple(cand_ids.shape) == tuple(scores.shape), f"assign_counted: cand_ids {tuple(cand_ids.shape)} != scores {tuple(scores.shape)}")
-    N, C = scores.shape
-    out = torch.full((N,), -1, dtype=torch.long)
-    slots = [(obj, k) for obj, n in sorted(counts.items()) for k in range(int(n))]
-    if N == 0 or not slots:
-        return out
-    s = scores.detach().cpu().double()
-    ids = cand_ids.detach().cpu().long()
-    forbidden = -1e9
-    gain = torch.full((N, len(slots)), forbidden, dtype=torch.float64)
-    col = torch.full((N, len(slots)), -1, dtype=torch.long)
-    for j, (obj, k) in enumerate(slots):
-        hit = (ids == obj) & torch.isfinite(s)
-        has = hit.any(1)
-        # The first column naming obj (a box lists an object once); a later slot of the same object is worth a hair
-        # less, so that equal boxes fill an object's slots in order and the solution does not depend on the solver.
-        first = torch.where(hit, torch.arange(C)[None].expand(N, C), C).amin(1)
-        g = s.gather(1, first.clamp(max=C - 1)[:, None])[:, 0] - 1e-9 * k - 1e-12 * first.double()
-        gain[:, j] = torch.where(has, g, torch.full_like(g, forbidden))
-        col[:, j] = torch.where(has, first, torch.full_like(first, -1))
-    rows, cols = linear_sum_assignment(gain.numpy(), maximize=True)
-    for r, c in zip(rows.tolist(), cols.tolist()):
-        if float(gain[r, c]) > forbidden / 2:
-            out[r] = col[r, c]
-    return out
+    alternates = list(alternates) if alternates is not None else [None] * len(estimates)
+    KORNIA_CHECK(len(alternates) == len(estimates), f"fit_counts: {len(alternates)} alternates for {len(estimates)} estimates")
+    left = {int(o): int(n) for o, n in counts.items()}
+    kept: dict[int, Any] = {}
+    over: list[int] = []
+    for i in sorted(range(len(estimates)), key=lambda i: -float(estimates[i].score)):
+        o = int(estimates[i].obj_id)
+        if left.get(o, 0) > 0:
+            left[o] -= 1
+            kept[i] = estimates[i]
+        else:
+            over.append(i)
+    for i in sorted((i for i in over if alternates[i] is not None), key=lambda i: -float(alternates[i].score)):
+        o = int(alternates[i].obj_id)
+        if left.get(o, 0) > 0:
+            left[o] -= 1
+            kept[i] = alternates[i]
+    return [kept[i] for i in sorted(kept)]
 
 
 def scene_counts(obj_ids: torch.Tensor, visib_fract: torch.Tensor | None, known: Iterable[int], min_visib_fract: float = 0.1) -> dict[int, int]:
@@ -147,4 +145,4 @@ def read_targets(path: str | Path) -> dict[tuple[int, int], dict[int, int]]:
     return out
 
 
-__all__ = ["assign_counted", "check_counts", "read_targets", "scene_counts"]
+__all__ = ["check_counts", "fit_counts", "read_targets", "scene_counts"]

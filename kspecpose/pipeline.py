@@ -17,7 +17,7 @@ from kspecpose.estimates import Identity, PoseEstimate, known_label_probs
 from kspecpose.estimator_inputs import PoseEstimatorInputError, distortion_to_tensor, image_to_tensor, intrinsics_to_tensor
 from kspecpose.occlusion import HIDDEN_BELOW, OcclusionCheck
 from kspecpose.geometry import crop_and_resize, square_box
-from kspecpose.known_counts import check_counts
+from kspecpose.known_counts import check_counts, fit_counts
 from kspecpose.refine.refiner import refine_in_boxes
 
 __all__ = [
@@ -326,10 +326,11 @@ class PoseEstimator(BoxIdentity):
                 ``boxes`` (in the photo's pixels) with it; the poses are the camera's, and the estimates' boxes are
                 those of the undistorted image, where the poses project with ``K`` alone.
             counts: the image's known contents, ``{obj_id: number of instances}`` (BOP19's test targets; a kitting
-                tray's bill of materials), for the detector's boxes: every box is verified as each counted object and
-                the boxes are named jointly, at most ``n`` per object, by the largest sum of verification scores
-                (:mod:`kspecpose.known_counts`); a box left without an instance (a duplicate, a piece of a part, a
-                false detection) returns no pose. ``None``: each box named on its own, as any known object.
+                tray's bill of materials), for the detector's boxes: every box is verified as the counted objects only,
+                and at most ``n`` poses of each come back, the surest first; a box one past its object's count takes
+                its runner-up object's pose where that object has an instance left, else it returns no pose (a
+                duplicate, a piece of a part, a false detection; :func:`~kspecpose.known_counts.fit_counts`).
+                ``None``: each box named on its own, as any known object.
 
         Returns:
             one :class:`PoseEstimate` per detection (empty when nothing is detected).
@@ -384,14 +385,6 @@ class PoseEstimator(BoxIdentity):
         memo = self.rough.memo if isinstance(self.rough, TemplateCascade) else None
         with memo.active() if memo is not None else contextlib.nullcontext():
             identity = self._identify_detections(x, Km, b, ids, probs, counts)
-            if identity is not None and identity.kept is not None and not bool(identity.kept.all()):
-                # The image's counts left these boxes without an instance: no pose for them.
-                keep = identity.kept.cpu()
-                b, s = b[keep.to(b.device)], s[keep.to(s.device)]
-                probs = None if probs is None else probs[keep.to(probs.device)]
-                identity = identity.select(keep)
-                if b.shape[0] == 0:
-                    return []
             if identity is not None:
                 ids = identity.obj_ids
             N = b.shape[0]
@@ -460,7 +453,33 @@ class PoseEstimator(BoxIdentity):
             )
             for i in range(N)
         ]
-        return self._drop_hidden(estimates, ids, R, t, Km, tuple(x.shape[-2:]))
+        kept = self._drop_hidden(estimates, ids, R, t, Km, tuple(x.shape[-2:]))
+        if counts is None:
+            return kept
+        # The image's counts: at most n per object, the surest first; a box one past its object's count takes its
+        # runner-up object's pose from the identity (without the second looks) where that object has one left.
+        alternates = self._alternates(identity, estimates, s, b, elapsed)
+        by_id = {id(e): a for e, a in zip(estimates, alternates)}
+        return fit_counts(kept, counts, [by_id[id(e)] for e in kept])
+
+    def _alternates(self, identity: Identity | None, estimates: list[PoseEstimate], s: torch.Tensor, b: torch.Tensor,
+                    elapsed: float) -> list[PoseEstimate | None]:
+        """Per estimate its box posed as its runner-up object (``Identity.runner_up_result``), or ``None``."""
+        alt = None if identity is None else identity.runner_up_result
+        if alt is None:
+            return [None] * len(estimates)
+        out: list[PoseEstimate | None] = []
+        for i, e in enumerate(estimates):
+            rid = int(identity.runner_up_ids[i])
+            if rid < 0:
+                out.append(None)
+                continue
+            out.append(PoseEstimate(
+                obj_id=rid, R=alt.R[i].cpu(), t=alt.t[i].cpu(), score=float(alt.score[i]), detection_score=float(s[i]), box=b[i].cpu(),
+                R_iters=alt.R_iters[:, i].cpu(), t_iters=alt.t_iters[:, i].cpu(), time_s=elapsed, runner_up_id=e.obj_id,
+                runner_up_score=e.score, label_prob=None,
+            ))
+        return out
 
     def _drop_hidden(self, estimates: list[PoseEstimate], ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor,
                      image_size: tuple[int, int]) -> list[PoseEstimate]:

@@ -7,7 +7,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from kspecpose.known_counts import assign_counted, check_counts, read_targets, scene_counts
+from kspecpose.known_counts import check_counts, fit_counts, read_targets, scene_counts
 from kspecpose.pipeline import PoseEstimator, PoseEstimatorInputError
 from test_pipeline import SMALL_TEMPLATES, AgnosticDetector, _two_parts_image
 
@@ -20,18 +20,20 @@ def test_check_counts_drops_zeros_and_names_what_is_wrong():
             check_counts(bad, [2, 3, 4])
 
 
-def test_assign_counted_maximises_the_sum_within_the_counts():
-    s = torch.tensor([[0.9, 0.8, -float("inf")], [0.7, 0.2, 0.6], [0.5, 0.45, 0.1]])
-    ids = torch.tensor([[1, 5, -1], [1, 5, 3], [1, 5, 3]])
-    # Unconstrained each box would be object 1; one of each object: box 0 keeps 1, box 1 takes 3, box 2 takes 5.
-    assert assign_counted(s, ids, {1: 1, 3: 1, 5: 1}).tolist() == [0, 2, 1]
-    # Two slots of object 1, none else: the two best boxes as object 1, the third without a slot.
-    assert assign_counted(s, ids, {1: 2}).tolist() == [0, 0, -1]
-    # An object a box was not verified as (box 0 and object 3) is not given to it.
-    assert assign_counted(s[:1], ids[:1], {3: 1}).tolist() == [-1]
-    assert assign_counted(torch.zeros(0, 2), torch.zeros(0, 2, dtype=torch.long), {1: 1}).tolist() == []
-    with pytest.raises(Exception, match="cand_ids"):
-        assign_counted(s, ids[:, :2], {1: 1})
+def test_fit_counts_keeps_the_surest_and_renames_one_past_its_count():
+    from types import SimpleNamespace as E
+
+    a, b, c = E(obj_id=5, score=0.9), E(obj_id=5, score=0.8), E(obj_id=1, score=0.7)
+    b_as_3, c_as_5 = E(obj_id=3, score=0.6), E(obj_id=5, score=0.65)
+    # Two instances of 5: both kept, the uncounted object 1 dropped (its alternate as 5 finds no instance left).
+    assert fit_counts([a, b, c], {5: 2}, [None, b_as_3, c_as_5]) == [a, b]
+    # One of 5, one of 3: the box one past its count takes its alternate; the boxes' order is kept.
+    assert fit_counts([a, b, c], {5: 1, 3: 1}, [None, b_as_3, c_as_5]) == [a, b_as_3]
+    # The surer estimate keeps the instance whatever the boxes' order, and no alternates: dropped.
+    assert fit_counts([b, a], {5: 1}) == [a]
+    assert fit_counts([], {5: 1}) == []
+    with pytest.raises(Exception, match="alternates"):
+        fit_counts([a], {5: 1}, [])
 
 
 def test_scene_counts_and_targets_file(tmp_path):
@@ -63,7 +65,7 @@ def two_parts(tmp_path_factory):
         os.environ["KSPECPOSE_CACHE_DIR"] = old
 
 
-def test_counts_name_the_boxes_jointly_and_drop_those_without_an_instance(two_parts):
+def test_counts_name_the_boxes_and_keep_at_most_that_many(two_parts):
     est, image, boxes, Ki = two_parts  # the housing (2) left, the shaft (4) right
     free = est.estimate(image, Ki)
     assert [p.obj_id for p in free] == [2, 4]
@@ -71,19 +73,44 @@ def test_counts_name_the_boxes_jointly_and_drop_those_without_an_instance(two_pa
     both = est.estimate(image, Ki, counts={2: 1, 4: 1})
     assert [p.obj_id for p in both] == [2, 4]
     for a, b in zip(free, both):
-        torch.testing.assert_close(a.R, b.R, atol=1e-3, rtol=0)
-        torch.testing.assert_close(a.t, b.t, atol=0.05, rtol=0)
-    # Only a shaft: both boxes are verified as the shaft, and the shaft's own box keeps the one instance.
+        torch.testing.assert_close(a.R, b.R, atol=1e-5, rtol=0)
+        torch.testing.assert_close(a.t, b.t, atol=1e-3, rtol=0)
+    # Only a shaft: both boxes are posed as the shaft and the surer keeps the one instance (with these tiny
+    # templates the housing's box explains a shaft's pose about as well as the shaft's own: which box wins is the
+    # verification's call, as on any image).
     shaft = est.estimate(image, Ki, counts={4: 1})
     assert [p.obj_id for p in shaft] == [4]
-    torch.testing.assert_close(shaft[0].box, boxes[1])
-    # The same pose within the batch's rounding (a box posed in a batch of other size aligns a hair differently).
-    torch.testing.assert_close(shaft[0].t, free[1].t, atol=1.0, rtol=0)
     assert shaft[0].runner_up_id is None  # one candidate: nothing to be second to
-    # Two housings: both boxes named housing, each with its verification as the housing.
+    as_shaft = [p for p in est.estimate(image, Ki, counts={4: 2})]
+    assert [p.obj_id for p in as_shaft] == [4, 4] and shaft[0].score == pytest.approx(max(p.score for p in as_shaft), abs=1e-6)
+    # Two housings: both boxes named housing.
     housings = est.estimate(image, Ki, counts={2: 2})
     assert [p.obj_id for p in housings] == [2, 2] and all(0.0 <= p.score <= 1.0 for p in housings)
     torch.testing.assert_close(housings[0].t, free[0].t, atol=1.0, rtol=0)
+
+
+def test_a_box_one_past_its_count_takes_its_runner_up_or_no_pose(two_parts):
+    est, image, boxes, Ki = two_parts
+    free = est.estimate(image, Ki)
+    # The housing found twice (a second box 2 px off) beside the shaft: the duplicate, one past the housing's count,
+    # would be a shaft, whose one instance the shaft's own box holds: no pose for it.
+    dup = torch.cat([boxes, boxes[:1] + torch.tensor([2.0, 1.0, 2.0, 1.0])])
+    est.detector.out = type(est.detector.out)(dup, torch.tensor([0.9, 0.8, 0.7]), torch.tensor([1, 1, 1]))
+    try:
+        out = est.estimate(image, Ki, counts={2: 1, 4: 1})
+        assert sorted(p.obj_id for p in out) == [2, 4]
+        assert len(est.estimate(image, Ki)) == 3  # without the counts, three poses
+        # Only the two housing boxes: the less sure one is one past the housing's count and takes its runner-up,
+        # the shaft, posed in its box by the identity.
+        est.detector.out = type(est.detector.out)(dup[[0, 2]], torch.tensor([0.9, 0.7]), torch.tensor([1, 1]))
+        two = est.estimate(image, Ki, counts={2: 1, 4: 1})
+        assert sorted(p.obj_id for p in two) == [2, 4]
+        renamed = next(p for p in two if p.obj_id == 4)
+        assert renamed.runner_up_id == 2 and 0.0 <= renamed.score <= 1.0 and renamed.R_iters.shape[1:] == (3, 3)
+        assert torch.isfinite(renamed.t).all()
+    finally:
+        est.detector.out = type(est.detector.out)(boxes, torch.tensor([0.9, 0.8]), torch.tensor([1, 1]))
+    assert [p.obj_id for p in est.estimate(image, Ki)] == [p.obj_id for p in free]
 
 
 def test_counts_are_checked(two_parts):
@@ -132,3 +159,16 @@ def test_evaluate_passes_each_images_targets(tmp_path):
         [{"scene_id": s0.scene_id, "im_id": s0.im_id, "obj_id": o, "inst_count": 1} for o in (*ds.models, 99)]))
     targets = _counts_source(OmegaConf.create({**cfg, "predict_only": True}), ds.models)
     assert targets(s0) == {o: 1 for o in sorted(ds.models)} and targets(ds[1]) == {}
+
+
+def test_predict_counts_by_name_or_id():
+    from types import SimpleNamespace as M
+
+    from kspecpose.cli.predict import PredictError, parse_counts
+
+    objects = {1: M(name="pulley"), 5: M(name="pulley_with_screw")}
+    assert parse_counts("pulley:1,5:2,pulley:1", objects) == {1: 2, 5: 2}
+    for bad, match in (("pulley", "PART:N"), ("pulley:x", "PART:N"), ("bolt:1", "unknown part 'bolt'"), ("7:1", r"unknown obj_ids \[7\]"),
+                       ("pulley:0", "no instance")):
+        with pytest.raises(PredictError, match=match):
+            parse_counts(bad, objects)

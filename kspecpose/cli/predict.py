@@ -58,6 +58,33 @@ def read_image(path: str) -> np.ndarray:
         raise PredictError(f"{p}: cannot read the image ({exc})") from exc
 
 
+def parse_counts(text: str, objects: dict) -> dict[int, int]:
+    """``--counts`` as ``{obj_id: n}``: ``PART:N`` pairs, PART an object id or name of ``objects``.
+
+    Example:
+        >>> from types import SimpleNamespace as M
+        >>> parse_counts("pulley:2, 3:1", {1: M(name="pulley"), 3: M(name="nut")})
+        {1: 2, 3: 1}
+    """
+    from kspecpose.known_counts import check_counts
+
+    names = {str(getattr(m, "name", k)): int(k) for k, m in objects.items()}
+    out: dict[int, int] = {}
+    for item in (i.strip() for i in text.split(",") if i.strip()):
+        part, sep, n = item.rpartition(":")
+        if not sep or not n.strip().isdigit():
+            raise PredictError(f"--counts: expected PART:N pairs (N a whole number), got {item!r}")
+        part = part.strip()
+        obj = names.get(part, int(part) if part.isdigit() else None)
+        if obj is None:
+            raise PredictError(f"--counts: unknown part {part!r}; known: {', '.join(sorted(names))}")
+        out[obj] = out.get(obj, 0) + int(n)
+    try:
+        return check_counts(out, objects, what="--counts")
+    except ValueError as exc:
+        raise PredictError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kspecpose predict", description="Estimate 6D poses in one RGB image.")
     ap.add_argument("image", help="RGB image (png, jpg, ...)")
@@ -71,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "before the poses are found, --box is read in the photo's pixels, and the overlay is drawn on the undistorted image")
     ap.add_argument("--box", default=None, help="x1,y1,x2,y2 of one object (skips the detector); needs --obj-id")
     ap.add_argument("--obj-id", type=int, default=None, help="object id of --box")
+    ap.add_argument("--counts", default=None, metavar="PART:N[,PART:N...]",
+                    help="what the image holds, by object id or name (a kitting tray's contents, BOP19's targets): the "
+                         "detector's boxes are named jointly to fit the counts, and a box left over returns no pose")
     ap.add_argument("--n-iter", type=int, default=None, help="refiner iterations")
     ap.add_argument("--edge-align", action="store_true", help="run the edge-alignment refiner after the cascade")
     ap.add_argument("--working-range", default=None, metavar="ZMIN,ZMAX",
@@ -170,7 +200,10 @@ def _run(args: argparse.Namespace) -> int:
         template=template,
         hidden_below=hidden_below,
     )
-    poses = est.estimate(image, K, boxes=boxes, obj_ids=obj_ids, dist=dist)
+    counts = parse_counts(args.counts, est.objects) if args.counts else None
+    if counts is not None and boxes is not None:
+        raise PredictError("--counts: names the detector's boxes; --box comes with its --obj-id")
+    poses = est.estimate(image, K, boxes=boxes, obj_ids=obj_ids, dist=dist, counts=counts)
     print(json.dumps({"image": str(args.image), "undistorted": dist is not None, "poses": [p.to_json() for p in poses]}, indent=2))
     if args.out:
         from kspecpose.viz import draw_pose_overlay
