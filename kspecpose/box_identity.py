@@ -143,22 +143,27 @@ class BoxIdentity:
         """
         from kspecpose.coarse import CascadeSettings, TemplateCascade
 
+        if self._identifier is not None:
+            settings = self._identifier.settings
+        else:
+            # The identity cascade's settings, without building its matcher when no box turns out unsure.
+            settings = CascadeSettings.from_dict(dict(self._template or {}).get("cascade") or {})
         if counts is not None:
             counted = torch.tensor(sorted(counts), dtype=torch.long)
             cand = counted.expand(b.shape[0], -1).clone()
             if probs is not None:
-                # Ties in the verification go to the earlier candidate: the detector's likelier label.
+                # Ties in the verification go to the earlier candidate: the detector's likelier label. A sure label of a
+                # counted object is the box's only candidate, as without counts.
                 col = torch.tensor([sorted(self.objects).index(int(i)) for i in counted.tolist()], dtype=torch.long)
-                rank = torch.argsort(probs.cpu()[:, col], dim=1, descending=True, stable=True)
+                p = probs.cpu()[:, col]
+                rank = torch.argsort(p, dim=1, descending=True, stable=True)
                 cand = counted[rank]
+                sure = p.gather(1, rank[:, :1])[:, 0] >= float(settings.label_trust)
+                sure = sure & (cand[:, 0] == ids.cpu())
+                cand[sure, 1:] = -1
             return self.identify(x, K, b, candidates=cand, counts=counts)
         if probs is None:
             return self.identify(x, K, b) if bool((ids < 0).any()) else None
-        # The identity cascade's settings, without building its matcher when no box turns out unsure.
-        if self._identifier is not None:
-            settings = self._identifier.settings
-        else:
-            settings = CascadeSettings.from_dict(dict(self._template or {}).get("cascade") or {})
         k = int(settings.identify_top)
         # identify_top 0 means every known object, as for a class-agnostic box.
         top_p, top_j = probs.cpu().topk(probs.shape[1] if k <= 0 else min(k, probs.shape[1]), dim=1)

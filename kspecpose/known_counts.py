@@ -105,6 +105,29 @@ def fit_counts(estimates: Sequence[Any], counts: Mapping[int, int], alternates: 
     return [kept[i] for i in sorted(kept)]
 
 
+def runner_up_estimates(identity: Any, estimates: Sequence[Any]) -> list[Any]:
+    """Per estimate its box posed as its runner-up object (``Identity.runner_up_result``: the identity's cascade,
+    without the second looks), for :func:`fit_counts`; ``None`` where the box has no runner-up.
+
+    Args:
+        identity: the :class:`~kspecpose.estimates.Identity` of the boxes the estimates came from (row ``i`` is
+            estimate ``i``'s box), or ``None``.
+        estimates: the :class:`~kspecpose.estimates.PoseEstimate` of each box.
+    """
+    from kspecpose.estimates import PoseEstimate
+
+    alt = None if identity is None else identity.runner_up_result
+    out: list[Any] = []
+    for i, e in enumerate(estimates):
+        rid = -1 if alt is None else int(identity.runner_up_ids[i])
+        out.append(None if rid < 0 else PoseEstimate(
+            obj_id=rid, R=alt.R[i].cpu(), t=alt.t[i].cpu(), score=float(alt.score[i]), box=e.box, R_iters=alt.R_iters[:, i].cpu(),
+            t_iters=alt.t_iters[:, i].cpu(), time_s=e.time_s, detection_score=e.detection_score, runner_up_id=int(e.obj_id),
+            runner_up_score=float(e.score),
+        ))
+    return out
+
+
 def scene_counts(obj_ids: torch.Tensor, visib_fract: torch.Tensor | None, known: Iterable[int], min_visib_fract: float = 0.1) -> dict[int, int]:
     """An annotated image's targets as BOP19 counts them: its instances of the known objects at least ``min_visib_fract``
     visible (every instance without visible fractions).
@@ -145,4 +168,4 @@ def read_targets(path: str | Path) -> dict[tuple[int, int], dict[int, int]]:
     return out
 
 
-__all__ = ["check_counts", "fit_counts", "read_targets", "scene_counts"]
+__all__ = ["check_counts", "fit_counts", "read_targets", "runner_up_estimates", "scene_counts"]

@@ -17,7 +17,7 @@ from kspecpose.estimates import Identity, PoseEstimate, known_label_probs
 from kspecpose.estimator_inputs import PoseEstimatorInputError, distortion_to_tensor, image_to_tensor, intrinsics_to_tensor
 from kspecpose.occlusion import HIDDEN_BELOW, OcclusionCheck
 from kspecpose.geometry import crop_and_resize, square_box
-from kspecpose.known_counts import check_counts, fit_counts
+from kspecpose.known_counts import check_counts, fit_counts, runner_up_estimates
 from kspecpose.refine.refiner import refine_in_boxes
 
 __all__ = [
@@ -458,28 +458,8 @@ class PoseEstimator(BoxIdentity):
             return kept
         # The image's counts: at most n per object, the surest first; a box one past its object's count takes its
         # runner-up object's pose from the identity (without the second looks) where that object has one left.
-        alternates = self._alternates(identity, estimates, s, b, elapsed)
-        by_id = {id(e): a for e, a in zip(estimates, alternates)}
+        by_id = {id(e): a for e, a in zip(estimates, runner_up_estimates(identity, estimates))}
         return fit_counts(kept, counts, [by_id[id(e)] for e in kept])
-
-    def _alternates(self, identity: Identity | None, estimates: list[PoseEstimate], s: torch.Tensor, b: torch.Tensor,
-                    elapsed: float) -> list[PoseEstimate | None]:
-        """Per estimate its box posed as its runner-up object (``Identity.runner_up_result``), or ``None``."""
-        alt = None if identity is None else identity.runner_up_result
-        if alt is None:
-            return [None] * len(estimates)
-        out: list[PoseEstimate | None] = []
-        for i, e in enumerate(estimates):
-            rid = int(identity.runner_up_ids[i])
-            if rid < 0:
-                out.append(None)
-                continue
-            out.append(PoseEstimate(
-                obj_id=rid, R=alt.R[i].cpu(), t=alt.t[i].cpu(), score=float(alt.score[i]), detection_score=float(s[i]), box=b[i].cpu(),
-                R_iters=alt.R_iters[:, i].cpu(), t_iters=alt.t_iters[:, i].cpu(), time_s=elapsed, runner_up_id=e.obj_id,
-                runner_up_score=e.score, label_prob=None,
-            ))
-        return out
 
     def _drop_hidden(self, estimates: list[PoseEstimate], ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor,
                      image_size: tuple[int, int]) -> list[PoseEstimate]:
