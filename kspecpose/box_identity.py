@@ -161,6 +161,11 @@ class BoxIdentity:
                 sure = p.gather(1, rank[:, :1])[:, 0] >= float(settings.label_trust)
                 sure = sure & (cand[:, 0] == ids.cpu())
                 cand[sure, 1:] = -1
+            else:
+                # A detector's label without probabilities is trusted, as without counts, where it is counted.
+                sure = (ids.cpu()[:, None] == counted[None]).any(1)
+                cand[sure, 0] = ids.cpu()[sure]
+                cand[sure, 1:] = -1
             return self.identify(x, K, b, candidates=cand, counts=counts)
         if probs is None:
             return self.identify(x, K, b) if bool((ids < 0).any()) else None

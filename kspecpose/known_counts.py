@@ -49,7 +49,7 @@ def check_counts(counts: Any, known: Iterable[int], what: str = "counts") -> dic
         except (TypeError, ValueError):
             raise ValueError(f"{what}: expected integer obj_id -> integer count, got {k!r}: {v!r}") from None
         if n != v or n < 0:
-            raise ValueError(f"{what}[{obj}]: expected a count >= 0, got {v!r}")
+            raise ValueError(f"{what}[{obj}]: expected a whole number >= 0, got {v!r}")
         if n > 0:
             out[obj] = n
     unknown = sorted(set(out) - {int(i) for i in known})
@@ -123,7 +123,7 @@ def runner_up_estimates(identity: Any, estimates: Sequence[Any]) -> list[Any]:
         out.append(None if rid < 0 else PoseEstimate(
             obj_id=rid, R=alt.R[i].cpu(), t=alt.t[i].cpu(), score=float(alt.score[i]), box=e.box, R_iters=alt.R_iters[:, i].cpu(),
             t_iters=alt.t_iters[:, i].cpu(), time_s=e.time_s, detection_score=e.detection_score, runner_up_id=int(e.obj_id),
-            runner_up_score=float(e.score),
+            runner_up_score=float(e.score), visible_fraction=e.visible_fraction,
         ))
     return out
 

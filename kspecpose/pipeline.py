@@ -459,7 +459,12 @@ class PoseEstimator(BoxIdentity):
         # The image's counts: at most n per object, the surest first; a box one past its object's count takes its
         # runner-up object's pose from the identity (without the second looks) where that object has one left.
         by_id = {id(e): a for e, a in zip(estimates, runner_up_estimates(identity, estimates))}
-        return fit_counts(kept, counts, [by_id[id(e)] for e in kept])
+        fitted = fit_counts(kept, counts, [by_id[id(e)] for e in kept])
+        if self.occlusion is None or all(any(f is e for e in kept) for f in fitted):
+            return fitted
+        # A box renamed to its runner-up has a new pose: the occlusion check again, on the poses that come back.
+        return self._drop_hidden(fitted, torch.tensor([f.obj_id for f in fitted]), torch.stack([f.R for f in fitted]),
+                                 torch.stack([f.t for f in fitted]), Km, tuple(x.shape[-2:]))
 
     def _drop_hidden(self, estimates: list[PoseEstimate], ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor,
                      image_size: tuple[int, int]) -> list[PoseEstimate]:

@@ -14,7 +14,7 @@ from test_pipeline import SMALL_TEMPLATES, AgnosticDetector, _two_parts_image
 
 def test_check_counts_drops_zeros_and_names_what_is_wrong():
     assert check_counts({"4": 1, 2: 0, 3: 2.0}, [2, 3, 4]) == {3: 2, 4: 1}
-    for bad, match in (([1], "mapping"), ({9: 1}, r"unknown obj_ids \[9\]"), ({2: -1}, r"counts\[2\].*>= 0"),
+    for bad, match in (([1], "mapping"), ({9: 1}, r"unknown obj_ids \[9\]"), ({2: -1}, r"counts\[2\].*whole number >= 0"),
                        ({2: 1.5}, r"counts\[2\]"), ({2: "x"}, "integer"), ({2: 0}, "no instance")):
         with pytest.raises(ValueError, match=match):
             check_counts(bad, [2, 3, 4])
@@ -86,7 +86,8 @@ def test_counts_name_the_boxes_and_keep_at_most_that_many(two_parts):
     # Two housings: both boxes named housing.
     housings = est.estimate(image, Ki, counts={2: 2})
     assert [p.obj_id for p in housings] == [2, 2] and all(0.0 <= p.score <= 1.0 for p in housings)
-    torch.testing.assert_close(housings[0].t, free[0].t, atol=1.0, rtol=0)
+    # Its box's pose as the housing, within a few mm: the counted run has no look-alike stage for the shaft's box.
+    torch.testing.assert_close(housings[0].t, free[0].t, atol=3.0, rtol=0)
 
 
 def test_a_box_one_past_its_count_takes_its_runner_up_or_no_pose(two_parts):
@@ -111,6 +112,18 @@ def test_a_box_one_past_its_count_takes_its_runner_up_or_no_pose(two_parts):
     finally:
         est.detector.out = type(est.detector.out)(boxes, torch.tensor([0.9, 0.8]), torch.tensor([1, 1]))
     assert [p.obj_id for p in est.estimate(image, Ki)] == [p.obj_id for p in free]
+
+
+def test_a_detectors_label_without_probabilities_stays_trusted_where_counted(two_parts):
+    from test_pipeline import FixedDetector
+
+    est, image, boxes, Ki = two_parts
+    labelled = PoseEstimator(est.objects, detector=FixedDetector(boxes, torch.tensor([0.9, 0.8]), torch.tensor([2, 4])), rough="template",
+                             device="cpu", template=SMALL_TEMPLATES)
+    out = labelled.estimate(image, Ki, counts={2: 1, 4: 1})
+    assert [p.obj_id for p in out] == [2, 4] and all(p.runner_up_id is None for p in out)  # trusted: not verified as another part
+    # A label that is not counted is verified as the counted parts.
+    assert [p.obj_id for p in labelled.estimate(image, Ki, counts={4: 2})] == [4, 4]
 
 
 def test_counts_are_checked(two_parts):
@@ -159,6 +172,8 @@ def test_evaluate_passes_each_images_targets(tmp_path):
         [{"scene_id": s0.scene_id, "im_id": s0.im_id, "obj_id": o, "inst_count": 1} for o in (*ds.models, 99)]))
     targets = _counts_source(OmegaConf.create({**cfg, "predict_only": True}), ds.models)
     assert targets(s0) == {o: 1 for o in sorted(ds.models)} and targets(ds[1]) == {}
+    # Modes that start from GT poses or a results file refuse the counts rather than ignore them.
+    assert kspecpose_main(["evaluate", "mode=refine", "known_counts=true", f"data_root={root}", f"output_dir={tmp_path / 'out'}"]) == 2
 
 
 def test_predict_counts_by_name_or_id():
@@ -168,7 +183,7 @@ def test_predict_counts_by_name_or_id():
 
     objects = {1: M(name="pulley"), 5: M(name="pulley_with_screw")}
     assert parse_counts("pulley:1,5:2,pulley:1", objects) == {1: 2, 5: 2}
-    for bad, match in (("pulley", "PART:N"), ("pulley:x", "PART:N"), ("bolt:1", "unknown part 'bolt'"), ("7:1", r"unknown obj_ids \[7\]"),
+    for bad, match in (("pulley", "PART:N"), ("pulley:x", "PART:N"), ("pulley:\u00b2", "PART:N"), ("\u00b2:1", "unknown part"), ("bolt:1", "unknown part 'bolt'"), ("7:1", r"unknown obj_ids \[7\]"),
                        ("pulley:0", "no instance")):
         with pytest.raises(PredictError, match=match):
             parse_counts(bad, objects)

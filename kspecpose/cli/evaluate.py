@@ -149,7 +149,8 @@ def _journal(cfg: DictConfig, ckpt: Path | None):
     settings["checkpoints"] = _files_stamp([ckpt / n for n in _CHECKPOINTS]) if ckpt is not None else []
     split = Path(cfg.data_root) / str(cfg.split)
     settings["split"] = _files_stamp([*split.glob("*/scene_gt*.json"), *split.glob("*/scene_camera.json"),
-                                      *find_models_dir(cfg.data_root).glob("*"), Path(cfg.data_root) / "test_targets_bop19.json"])
+                                      *find_models_dir(cfg.data_root).glob("*"),
+                                      *([Path(cfg.data_root) / "test_targets_bop19.json"] if cfg.get("known_counts", False) else [])])
     settings["source"] = _source_digest()
     folder = Path(cfg.output_dir) / ".journal"
     try:
@@ -252,6 +253,8 @@ def run(cfg: DictConfig):
     predict_only = bool(cfg.get("predict_only", False))
     if predict_only and (cfg.mode not in PREDICT_MODES or cfg.boxes != "detector"):
         raise ValueError(f"predict_only=true: needs mode={' or '.join(PREDICT_MODES)} with boxes=detector (the other modes start from ground truth)")
+    if bool(cfg.get("known_counts", False)) and cfg.mode not in ("cascade", "template"):
+        raise ValueError(f"known_counts=true: names the detector's boxes (mode=cascade or template with boxes=detector), not mode={cfg.mode}")
     dataset, models = _dataset_and_models(cfg)
     ckpt = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
     names = {k: getattr(m, "name", f"obj_{k:06d}") for k, m in models.items()}

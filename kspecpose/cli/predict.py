@@ -72,10 +72,10 @@ def parse_counts(text: str, objects: dict) -> dict[int, int]:
     out: dict[int, int] = {}
     for item in (i.strip() for i in text.split(",") if i.strip()):
         part, sep, n = item.rpartition(":")
-        if not sep or not n.strip().isdigit():
+        if not sep or not n.strip().isdecimal() or not n.strip().isascii():
             raise PredictError(f"--counts: expected PART:N pairs (N a whole number), got {item!r}")
         part = part.strip()
-        obj = names.get(part, int(part) if part.isdigit() else None)
+        obj = names.get(part, int(part) if part.isdecimal() and part.isascii() else None)
         if obj is None:
             raise PredictError(f"--counts: unknown part {part!r}; known: {', '.join(sorted(names))}")
         out[obj] = out.get(obj, 0) + int(n)
@@ -100,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--obj-id", type=int, default=None, help="object id of --box")
     ap.add_argument("--counts", default=None, metavar="PART:N[,PART:N...]",
                     help="what the image holds, by object id or name (a kitting tray's contents, BOP19's targets): the "
-                         "detector's boxes are named jointly to fit the counts, and a box left over returns no pose")
+                         "detector's boxes are posed as the counted parts only and at most N poses of each come back, "
+                         "the surest first (a box one past its part's count may take its runner-up part)")
     ap.add_argument("--n-iter", type=int, default=None, help="refiner iterations")
     ap.add_argument("--edge-align", action="store_true", help="run the edge-alignment refiner after the cascade")
     ap.add_argument("--working-range", default=None, metavar="ZMIN,ZMAX",
