@@ -25,7 +25,7 @@ identifier: true         # boxes=detector: label the boxes with checkpoint_dir/i
 results: null           # mode=results: a BOP19 results CSV to score (matched to the GT as bop_toolkit matches)
 predict_only: false      # cascade only: write results_bop19.csv without scoring (splits without scene_gt.json)
 known_counts: false      # boxes=detector: each image's contents are known (BOP19's targets: its instances >= 10 % visible;
-                         # predict_only: data_root/test_targets_bop19.json), and the boxes are named to fit them
+                         # predict_only: data_root/test_targets_bop19.json): boxes posed as the counted parts, at most that many of each
 n_iter: null             # refiner iterations (null: the checkpoint's setting)
 edge_align: false        # cascade only: run EdgeAlignRefiner after the refiner
 template_refiner: false  # template only: then run checkpoint_dir/refine.ckpt (iterations.csv: template step 0, then each

@@ -116,19 +116,20 @@ class BoxIdentity:
         best = order[:, 0]
         runner_ids = torch.full((N,), -1, dtype=torch.long)
         runner_scores = torch.zeros(N)
+        runner_pos = pos[n, best]  # a box without a runner-up repeats its winner's row
         if C > 1:
             second = order[:, 1]
             has = torch.isfinite(score[n, second])
             runner_ids = torch.where(has, ids[cand[n, second].clamp(min=0)], runner_ids)
             runner_scores = torch.where(has, score[n, second], runner_scores)
+            runner_pos = torch.where(has, pos[n, second], runner_pos)
         return Identity(
             obj_ids=ids[cand[n, best]],
             scores=score[n, best],
             runner_up_ids=runner_ids,
             runner_up_scores=runner_scores,
             result=select_results(res, pos[n, best].to(res.R.device)),
-            runner_up_result=select_results(res, torch.where(runner_ids >= 0, pos[n, order[:, min(1, C - 1)]], pos[n, best]).to(res.R.device))
-            if counts is not None else None,
+            runner_up_result=select_results(res, runner_pos.to(res.R.device)) if counts is not None else None,
         )
 
     def _identify_detections(

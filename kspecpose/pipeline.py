@@ -460,7 +460,8 @@ class PoseEstimator(BoxIdentity):
         # runner-up object's pose from the identity (without the second looks) where that object has one left.
         by_id = {id(e): a for e, a in zip(estimates, runner_up_estimates(identity, estimates))}
         fitted = fit_counts(kept, counts, [by_id[id(e)] for e in kept])
-        if self.occlusion is None or all(any(f is e for e in kept) for f in fitted):
+        primaries = {id(e) for e in kept}
+        if self.occlusion is None or all(id(f) in primaries for f in fitted):
             return fitted
         # A box renamed to its runner-up has a new pose: the occlusion check again, on the poses that come back.
         return self._drop_hidden(fitted, torch.tensor([f.obj_id for f in fitted]), torch.stack([f.R for f in fitted]),

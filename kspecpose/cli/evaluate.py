@@ -253,9 +253,8 @@ def run(cfg: DictConfig):
     predict_only = bool(cfg.get("predict_only", False))
     if predict_only and (cfg.mode not in PREDICT_MODES or cfg.boxes != "detector"):
         raise ValueError(f"predict_only=true: needs mode={' or '.join(PREDICT_MODES)} with boxes=detector (the other modes start from ground truth)")
-    if bool(cfg.get("known_counts", False)) and cfg.mode not in ("cascade", "template"):
-        raise ValueError(f"known_counts=true: names the detector's boxes (mode=cascade or template with boxes=detector), not mode={cfg.mode}")
     dataset, models = _dataset_and_models(cfg)
+    counts = _counts_source(cfg, models)  # checks known_counts for every mode
     ckpt = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
     names = {k: getattr(m, "name", f"obj_{k:06d}") for k, m in models.items()}
     kw = dict(max_images=cfg.max_images, min_visib_fract=float(cfg.min_visib_fract), num_points=int(cfg.num_points))
@@ -276,9 +275,8 @@ def run(cfg: DictConfig):
                         cfg.results, len(unused), cfg.data_root, cfg.split)
     elif cfg.mode in ("cascade", "rough", "template"):
         est, stages = _pose_estimator(cfg, models, ckpt)
-        counts = _counts_source(cfg, models)
         if counts is not None:
-            stages += " (each image's counts known: the boxes named to fit them)"
+            stages += " (each image's counts known: at most that many poses of each part)"
         log.info("kspecpose evaluate: %s", stages)
         if est.occlusion is not None:
             log.info("kspecpose evaluate: a pose less than %.0f %% visible in front of the image's other poses is dropped (hidden_below)",

@@ -152,6 +152,8 @@ def _run(args: argparse.Namespace) -> int:
         if boxes.shape != (1, 4):
             raise PredictError(f"--box: expected 4 numbers, got {boxes.numel()}")
         obj_ids = [args.obj_id]
+        if args.counts:
+            raise PredictError("--counts: names the detector's boxes; --box comes with its --obj-id")
     elif not det.is_file():
         raise PredictError(f"{det} not found: train the detector (python train.py stage=detect checkpoint_dir={ckpt}) or pass --box/--obj-id")
     dist = None
@@ -201,9 +203,8 @@ def _run(args: argparse.Namespace) -> int:
         template=template,
         hidden_below=hidden_below,
     )
+    # The names of --counts are the estimator's objects' (a checkpoint's own, or --objects).
     counts = parse_counts(args.counts, est.objects) if args.counts else None
-    if counts is not None and boxes is not None:
-        raise PredictError("--counts: names the detector's boxes; --box comes with its --obj-id")
     poses = est.estimate(image, K, boxes=boxes, obj_ids=obj_ids, dist=dist, counts=counts)
     print(json.dumps({"image": str(args.image), "undistorted": dist is not None, "poses": [p.to_json() for p in poses]}, indent=2))
     if args.out:
