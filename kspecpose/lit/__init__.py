@@ -11,6 +11,7 @@ _LAZY = {
     "IoUGateCallback": "kspecpose.lit.iou_gate",
     "DetectorModule": "kspecpose.lit.detector_module",
     "IdentityModule": "kspecpose.lit.identity_module",
+    "BoxRefinerModule": "kspecpose.lit.box_refiner_module",
     "CpuTimeCheckpoints": "kspecpose.lit.cpu_time_checkpoints",
     "BudgetLR": "kspecpose.lit.budget_lr",
     "budget_lr_factor": "kspecpose.lit.budget_lr",

@@ -12,7 +12,6 @@ Convention:
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -24,7 +23,7 @@ from torchmetrics.detection import MeanAveragePrecision
 
 from kspecpose.lit.checkpoint_objects import object_set_or_none, save_object_set, verify_object_set
 from kspecpose.lit.object_tensors import as_object_models
-from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, build_optimizers
+from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, net_optimizers
 from kspecpose.models.detector import Detections, boxes_from_torchvision, boxes_to_torchvision, build_detector
 
 
@@ -328,13 +327,7 @@ class DetectorModule(pl.LightningModule):
         self._log_epoch_metrics("test")
 
     def configure_optimizers(self) -> Any:
-        return build_optimizers(
-            [p for p in self.net.parameters() if p.requires_grad],
-            self.optimizer_factory or functools.partial(torch.optim.AdamW, lr=1e-3, weight_decay=1e-4),
-            self.scheduler_factory,
-            self.hparams.scheduler_interval,
-            self.hparams.scheduler_monitor,
-        )
+        return net_optimizers(self, self.hparams.scheduler_monitor)
 
 
 __all__ = ["DetectorModule", "Detections", "check_images", "detector_num_classes"]

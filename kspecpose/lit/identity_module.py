@@ -11,7 +11,6 @@ Convention:
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -24,7 +23,7 @@ from torchvision.ops import box_iou
 from kspecpose.lit.checkpoint_objects import object_set_or_none, save_object_set, verify_object_set
 from kspecpose.lit.detector_module import _unpack
 from kspecpose.lit.object_tensors import as_object_models
-from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, build_optimizers
+from kspecpose.lit.optimizers import OptimizerFactory, SchedulerFactory, net_optimizers
 from kspecpose.models.part_classifier import PartClassifier
 
 
@@ -223,12 +222,7 @@ class IdentityModule(pl.LightningModule):
         self._eval_step(batch, "test")
 
     def configure_optimizers(self) -> Any:
-        return build_optimizers(
-            [p for p in self.net.parameters() if p.requires_grad],
-            self.optimizer_factory or functools.partial(torch.optim.AdamW, lr=1e-3, weight_decay=1e-4),
-            self.scheduler_factory,
-            self.hparams.scheduler_interval,
-        )
+        return net_optimizers(self)
 
 
 __all__ = ["IdentityModule", "background_boxes", "jitter_boxes"]

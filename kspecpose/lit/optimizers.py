@@ -45,4 +45,19 @@ def build_optimizers(
     return {"optimizer": opt, "lr_scheduler": sched}
 
 
-__all__ = ["OptimizerFactory", "SchedulerFactory", "build_optimizers"]
+def net_optimizers(module: Any, monitor: str | None = None) -> Any:
+    """:func:`build_optimizers` for a stage module that trains ``module.net``: its trainable parameters, its
+    ``optimizer_factory`` (default ``AdamW(lr=1e-3, weight_decay=1e-4)``), ``scheduler_factory`` and
+    ``hparams.scheduler_interval``."""
+    import functools
+
+    return build_optimizers(
+        [p for p in module.net.parameters() if p.requires_grad],
+        module.optimizer_factory or functools.partial(torch.optim.AdamW, lr=1e-3, weight_decay=1e-4),
+        module.scheduler_factory,
+        module.hparams.scheduler_interval,
+        monitor,
+    )
+
+
+__all__ = ["OptimizerFactory", "SchedulerFactory", "build_optimizers", "net_optimizers"]

@@ -20,6 +20,8 @@ _LAZY = {
     "CenterNet": "kspecpose.models.centernet",
     "PartClassifier": "kspecpose.models.part_classifier",
     "IdentifiedDetector": "kspecpose.models.part_classifier",
+    "BoxRefiner": "kspecpose.models.box_refiner",
+    "ReboxedDetector": "kspecpose.models.box_refiner",
 }
 
 __all__ = sorted(_LAZY)
