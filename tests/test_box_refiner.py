@@ -169,3 +169,34 @@ def test_fast_dev_run_stage_rebox_writes_a_checkpoint_the_pipeline_uses(tmp_path
     # Without it, the detector's boxes as they are.
     plain = PoseEstimator.from_checkpoint_dir(tmp_path / "ckpt", objects=["nut", "shaft"], rough="template", reboxer=None)
     assert not isinstance(plain.detector, ReboxedDetector)
+
+
+class _ThresholdRefiner(BoxRefiner):
+    """Reads the extent of the crop's bright pixels exactly: a net that commutes with the crop's mirrors."""
+
+    def __init__(self) -> None:
+        super().__init__(crop_size=32)
+
+    def forward(self, crops):
+        out = []
+        for c in crops:
+            ys, xs = torch.nonzero(c[0] > 0.5, as_tuple=True)
+            s = c.shape[-1]
+            out.append(torch.tensor([float(xs.min()), float(ys.min()), float(xs.max()) + 1, float(ys.max()) + 1]) / s)
+        return torch.stack(out)
+
+
+def test_mirrored_reads_map_back_onto_the_plain_read():
+    net = _ThresholdRefiner()
+    crops = torch.zeros(2, 3, 32, 32)
+    crops[0, :, 4:10, 3:20] = 1.0  # an off-centre rectangle: each mirror moves it
+    crops[1, :, 20:30, 12:14] = 1.0
+    plain, mirrored = net.read_sides(crops), net.read_sides(crops, mirrored=True)
+    assert torch.allclose(plain, torch.tensor([[3 / 32, 4 / 32, 20 / 32, 10 / 32], [12 / 32, 20 / 32, 14 / 32, 30 / 32]]))
+    assert torch.allclose(mirrored, plain, atol=1e-6)
+    img = torch.zeros(3, 40, 40)
+    img[:, 10:20, 5:30] = 1.0
+    box = torch.tensor([[6.0, 12.0, 26.0, 19.0]])  # too small: the refiner reads the rectangle's extent back
+    # Pixels 5..29 x 10..19 hug [4.5, 9.5, 29.5, 19.5]; the crop's pixels are 30 / 32 of the image's.
+    assert float((net.refine(img, box) - torch.tensor([[4.5, 9.5, 29.5, 19.5]])).abs().max()) < 1.0
+    assert torch.allclose(net.refine(img, box, mirrored=True), net.refine(img, box), atol=1e-4)

@@ -142,14 +142,27 @@ class BoxRefiner(nn.Module):
         """The net's input for the boxes of one image: (N, 3, S, S) (see :func:`~kspecpose.models.part_classifier.box_crops`)."""
         return box_crops(image, boxes, self.crop_size, self.pad)
 
+    def read_sides(self, crops: torch.Tensor, mirrored: bool = False) -> torch.Tensor:
+        """(N, 3, S, S) crops -> (N, 4) sides as fractions of the crop; ``mirrored``: the mean of the crop's read
+        and its left-right and up-down mirrors' reads, mapped back (a test-time average over the crop's symmetries)."""
+        if not mirrored:
+            return self(crops)
+        n = crops.shape[0]
+        r = self(torch.cat([crops, crops.flip(-1), crops.flip(-2)]))
+        lr, ud = r[n : 2 * n], r[2 * n :]
+        lr = torch.stack([1 - lr[:, 2], lr[:, 1], 1 - lr[:, 0], lr[:, 3]], dim=1)
+        ud = torch.stack([ud[:, 0], 1 - ud[:, 3], ud[:, 2], 1 - ud[:, 1]], dim=1)
+        return (r[:n] + lr + ud) / 3.0
+
     @torch.no_grad()
-    def refine(self, image: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
-        """The boxes (N, 4) of one (3, H, W) image, each side read again from its crop: (N, 4) in the image."""
+    def refine(self, image: torch.Tensor, boxes: torch.Tensor, mirrored: bool = False) -> torch.Tensor:
+        """The boxes (N, 4) of one (3, H, W) image, each side read again from its crop (``mirrored``: see
+        :meth:`read_sides`): (N, 4) in the image."""
         KORNIA_CHECK_SHAPE(boxes, ["N", "4"])
         if boxes.shape[0] == 0:
             return boxes.clone()
         b = boxes.to(image)
-        out = crop_to_image_boxes(self(self.crops(image, b)), self.squares(b))
+        out = crop_to_image_boxes(self.read_sides(self.crops(image, b), mirrored), self.squares(b))
         # A side read past its opposite (a crop with no part in it) keeps the detector's box.
         bad = (out[:, 2:] - out[:, :2] < 1.0).any(dim=1, keepdim=True)
         return torch.where(bad, b, out)
