@@ -22,7 +22,7 @@ detector_inference:      # boxes=detector, a CenterNet: how it runs (CenterNet.s
   nms_thresh: null
 hidden_below: 0.15        # drop a pose less than this share of whose silhouette lies in front of the image's other poses (0: keep all)
 identifier: true         # boxes=detector: label the boxes with checkpoint_dir/identify.ckpt (stage=identify) when it exists
-rebox: true              # boxes=detector: read each box again with checkpoint_dir/rebox.ckpt (stage=rebox) when it exists
+box_refiner: true        # boxes=detector: read each box again with checkpoint_dir/box_refine.ckpt (stage=box_refine) when it exists
 results: null           # mode=results: a BOP19 results CSV to score (matched to the GT as bop_toolkit matches)
 predict_only: false      # cascade only: write results_bop19.csv without scoring (splits without scene_gt.json)
 known_counts: false      # boxes=detector: each image's contents are known (BOP19's targets: its instances >= 10 % visible;

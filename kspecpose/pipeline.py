@@ -147,7 +147,7 @@ class PoseEstimator(BoxIdentity):
         identifier: str | Path | None = None,
         detector_inference: Mapping[str, Any] | None = None,
         hidden_below: float = HIDDEN_BELOW,
-        reboxer: str | Path | None = None,
+        box_refiner: str | Path | None = None,
     ) -> "PoseEstimator":
         """Build the cascade from stage checkpoints written by ``python train.py stage=S checkpoint_dir=DIR``.
 
@@ -170,9 +170,9 @@ class PoseEstimator(BoxIdentity):
                 (:meth:`~kspecpose.models.centernet.CenterNet.set_inference`: ``test_scales``, ``box_voting``,
                 ``vote_iou``, ``test_flip``, ``nms_thresh``), in place of its checkpoint's settings.
             hidden_below: poses hidden behind the image's other poses are dropped (see :class:`PoseEstimator`).
-            reboxer: a ``rebox.ckpt`` (``python train.py stage=rebox``): the box refiner that reads each of the
+            box_refiner: a ``box_refine.ckpt`` (``python train.py stage=box_refine``): the box refiner that reads each of the
                 detector's boxes again at the image's own resolution
-                (:class:`~kspecpose.models.box_refiner.ReboxedDetector`), before the box classifier labels them.
+                (:class:`~kspecpose.models.box_refiner.RefinedBoxDetector`), before the box classifier labels them.
 
         Raises:
             ObjectSetMismatchError: ``objects`` holds an object a checkpoint was not trained on, or one with a
@@ -180,7 +180,7 @@ class PoseEstimator(BoxIdentity):
         """
         from kspecpose.lit.checkpoint_objects import checkpoint_models
 
-        ckpts = [p for p in (detector, reboxer, identifier, None if str(rough) == "template" else rough, refiner) if p is not None]
+        ckpts = [p for p in (detector, box_refiner, identifier, None if str(rough) == "template" else rough, refiner) if p is not None]
         models = checkpoint_models(ckpts, _resolve_objects(objects))
         map_location = torch.device("cpu")
         det = None
@@ -194,13 +194,13 @@ class PoseEstimator(BoxIdentity):
                 det.net.set_inference(**dict(detector_inference))
         if score_threshold is None:
             score_threshold = float(det.hparams.score_threshold) if det is not None else 0.5
-        if reboxer is not None:
-            KORNIA_CHECK(det is not None, "from_checkpoints: reboxer refines a detector's boxes; give the detector too")
+        if box_refiner is not None:
+            KORNIA_CHECK(det is not None, "from_checkpoints: box_refiner refines a detector's boxes; give the detector too")
             from kspecpose.lit import BoxRefinerModule
-            from kspecpose.models.box_refiner import ReboxedDetector
+            from kspecpose.models.box_refiner import RefinedBoxDetector
 
-            rebox = BoxRefinerModule.load_from_checkpoint(_existing(reboxer, "reboxer"), map_location=map_location, objects=models)
-            det = ReboxedDetector(det, rebox.net)
+            refiner_module = BoxRefinerModule.load_from_checkpoint(_existing(box_refiner, "box_refiner"), map_location=map_location, objects=models)
+            det = RefinedBoxDetector(det, refiner_module.net)
         if identifier is not None:
             KORNIA_CHECK(det is not None, "from_checkpoints: identifier labels a detector's boxes; give the detector too")
             from kspecpose.lit import IdentityModule
@@ -235,13 +235,13 @@ class PoseEstimator(BoxIdentity):
     @classmethod
     def from_checkpoint_dir(cls, checkpoint_dir: str | Path, objects: Any = None, **kwargs: Any) -> "PoseEstimator":
         """``DIR/detect.ckpt``, ``DIR/rough.ckpt`` and ``DIR/refine.ckpt`` (the last two optional if absent), with
-        ``DIR/rebox.ckpt`` and ``DIR/identify.ckpt`` beside the detector where they exist."""
+        ``DIR/box_refine.ckpt`` and ``DIR/identify.ckpt`` beside the detector where they exist."""
         d = Path(checkpoint_dir)
         if not d.is_dir():
             raise PoseEstimatorInputError(f"checkpoint dir {d} not found")
         det = d / "detect.ckpt"
         ident = d / "identify.ckpt"
-        rebox = d / "rebox.ckpt"
+        box_ref = d / "box_refine.ckpt"
         rough = kwargs.pop("rough", None) or d / "rough.ckpt"
         ref = d / "refine.ckpt"
         if not ref.is_file():
@@ -249,7 +249,7 @@ class PoseEstimator(BoxIdentity):
         return cls.from_checkpoints(
             detector=det if det.is_file() else None,
             identifier=ident if det.is_file() and ident.is_file() and "identifier" not in kwargs else kwargs.pop("identifier", None),
-            reboxer=rebox if det.is_file() and rebox.is_file() and "reboxer" not in kwargs else kwargs.pop("reboxer", None),
+            box_refiner=box_ref if det.is_file() and box_ref.is_file() and "box_refiner" not in kwargs else kwargs.pop("box_refiner", None),
             rough=rough,
             refiner=ref if ref.is_file() else None,
             objects=objects,

@@ -1,4 +1,4 @@
-"""The box refiner (stage 1c): side read-out, box frames, a learning check, the detector wrapper and ``stage=rebox``."""
+"""The box refiner (stage 1c): side read-out, box frames, a learning check, the detector wrapper and ``stage=box_refine``."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from kspecpose.lit.box_refiner_module import BoxRefinerModule, side_errors
-from kspecpose.models.box_refiner import BoxRefiner, ReboxedDetector, crop_to_image_boxes, edge_soft_argmax, image_to_crop_boxes
+from kspecpose.models.box_refiner import BoxRefiner, RefinedBoxDetector, crop_to_image_boxes, edge_soft_argmax, image_to_crop_boxes
 from kspecpose.models.detector import Detections
 from kspecpose.training import compose_config, train
 
@@ -103,16 +103,16 @@ class _ShiftRefiner(BoxRefiner):
         return boxes + torch.tensor([2.0, 0.0, 2.0, 0.0])
 
 
-def test_reboxed_detector_moves_boxes_and_keeps_labels_scores_and_agnosticism():
+def test_refined_box_detector_moves_boxes_and_keeps_labels_scores_and_agnosticism():
     det = Detections(torch.tensor([[0.0, 0, 10, 10], [5, 5, 20, 20]]), torch.tensor([0.9, 0.8]), torch.tensor([1, 1]),
                      torch.tensor([[0.2, 0.8], [0.6, 0.4]]))
-    wrapped = ReboxedDetector(_FixedDetector(det), _ShiftRefiner())
+    wrapped = RefinedBoxDetector(_FixedDetector(det), _ShiftRefiner())
     assert wrapped.class_agnostic
     out = wrapped.detect([torch.rand(3, 32, 32)])[0]
     assert torch.allclose(out.boxes, det.boxes + torch.tensor([2.0, 0.0, 2.0, 0.0]))
     assert torch.equal(out.scores, det.scores) and torch.equal(out.labels, det.labels) and torch.equal(out.label_scores, det.label_scores)
     empty = Detections(torch.zeros(0, 4), torch.zeros(0), torch.zeros(0, dtype=torch.long), None)
-    assert len(ReboxedDetector(_FixedDetector(empty), _ShiftRefiner()).detect([torch.rand(3, 32, 32)])[0]) == 0
+    assert len(RefinedBoxDetector(_FixedDetector(empty), _ShiftRefiner()).detect([torch.rand(3, 32, 32)])[0]) == 0
 
 
 def test_refine_keeps_a_box_whose_sides_cross():
@@ -129,7 +129,7 @@ def test_refine_keeps_a_box_whose_sides_cross():
 
 
 TINY = [
-    "stage=rebox",
+    "stage=box_refine",
     "debug=fast_dev_run",
     "data.image_size=[96,128]",
     "data.num_train=2",
@@ -145,12 +145,12 @@ TINY = [
 ]
 
 
-def test_fast_dev_run_stage_rebox_writes_a_checkpoint_the_pipeline_uses(tmp_path, monkeypatch):
+def test_fast_dev_run_stage_box_refine_writes_a_checkpoint_the_pipeline_uses(tmp_path, monkeypatch):
     monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path / "cache"))
     cfg = compose_config([*TINY, f"paths.output_dir={tmp_path}", f"checkpoint_dir={tmp_path / 'ckpt'}"])
-    assert cfg.stage_name == "rebox" and cfg.data.stage == "rebox" and cfg.monitor == "val/side_err"
+    assert cfg.stage_name == "box_refine" and cfg.data.stage == "box_refine" and cfg.monitor == "val/side_err"
     result = train(cfg)
-    assert result.checkpoint is not None and result.checkpoint.name == "rebox.ckpt"
+    assert result.checkpoint is not None and result.checkpoint.name == "box_refine.ckpt"
     assert "train/loss" in result.metrics and "val/side_err" in result.metrics and "val/side_err_in" in result.metrics
     module = BoxRefinerModule.load_from_checkpoint(result.checkpoint)
     assert module.net.crop_size == 32 and module.net.width == 16
@@ -161,14 +161,14 @@ def test_fast_dev_run_stage_rebox_writes_a_checkpoint_the_pipeline_uses(tmp_path
     from kspecpose.pipeline import PoseEstimator
 
     est = PoseEstimator.from_checkpoint_dir(tmp_path / "ckpt", objects=["nut", "shaft"], rough="template")
-    assert isinstance(est.detector, ReboxedDetector)
+    assert isinstance(est.detector, RefinedBoxDetector)
     image = torch.rand(3, 96, 128)
     raw = est.detector.detector.detect([image], score_threshold=0.0)[0]
     dets = est.detector.detect([image], score_threshold=0.0)[0]
     assert len(dets) == len(raw) and torch.equal(dets.scores, raw.scores) and bool(torch.isfinite(dets.boxes).all())
     # Without it, the detector's boxes as they are.
-    plain = PoseEstimator.from_checkpoint_dir(tmp_path / "ckpt", objects=["nut", "shaft"], rough="template", reboxer=None)
-    assert not isinstance(plain.detector, ReboxedDetector)
+    plain = PoseEstimator.from_checkpoint_dir(tmp_path / "ckpt", objects=["nut", "shaft"], rough="template", box_refiner=None)
+    assert not isinstance(plain.detector, RefinedBoxDetector)
 
 
 class _ThresholdRefiner(BoxRefiner):

@@ -33,11 +33,11 @@ def _detector_inference(cfg: DictConfig) -> dict | None:
 
 
 def _box_stage(cfg: DictConfig, ckpt: Path | None, key: str) -> Path | None:
-    """``checkpoint_dir/identify.ckpt`` (``key='identifier'``, the box classifier) or ``rebox.ckpt`` (``'rebox'``, the
+    """``checkpoint_dir/identify.ckpt`` (``key='identifier'``, the box classifier) or ``box_refine.ckpt`` (``'box_refiner'``, the
     box refiner) where the detector's boxes are used, ``cfg[key]`` is on and the checkpoint exists."""
     if ckpt is None or cfg.boxes != "detector" or not cfg.get(key, True):
         return None
-    path = ckpt / {"identifier": "identify.ckpt", "rebox": "rebox.ckpt"}[key]
+    path = ckpt / {"identifier": "identify.ckpt", "box_refiner": "box_refine.ckpt"}[key]
     return path if path.is_file() else None
 
 
@@ -45,8 +45,8 @@ def _identifier(cfg: DictConfig, ckpt: Path | None) -> Path | None:
     return _box_stage(cfg, ckpt, "identifier")
 
 
-def _reboxer(cfg: DictConfig, ckpt: Path | None) -> Path | None:
-    return _box_stage(cfg, ckpt, "rebox")
+def _box_refiner(cfg: DictConfig, ckpt: Path | None) -> Path | None:
+    return _box_stage(cfg, ckpt, "box_refiner")
 
 
 def _cascade_stages(cfg: DictConfig, est, refine_ckpt: Path) -> str:
@@ -120,7 +120,7 @@ def _counts_source(cfg: DictConfig, models: dict):
 # Settings of the scoring and the run, not of the estimates: a stopped run started again with other values of these
 # still reads its journal back.
 _RUN_ONLY = ("output_dir", "title", "max_images", "workers", "resume", "add_threshold", "add_s_threshold", "num_points")
-_CHECKPOINTS = ("detect.ckpt", "rebox.ckpt", "identify.ckpt", "rough.ckpt", "refine.ckpt")
+_CHECKPOINTS = ("detect.ckpt", "box_refine.ckpt", "identify.ckpt", "rough.ckpt", "refine.ckpt")
 
 
 def _files_stamp(paths) -> list:
@@ -216,7 +216,7 @@ def _pose_estimator(cfg: DictConfig, models: dict, ckpt: Path | None):
         est = PoseEstimator.from_checkpoints(
             detector=(ckpt / "detect.ckpt") if cfg.boxes == "detector" else None,
             identifier=_identifier(cfg, ckpt),
-            reboxer=_reboxer(cfg, ckpt),
+            box_refiner=_box_refiner(cfg, ckpt),
             rough="template",
             refiner=refine_ckpt if learned else None,
             objects=models,
@@ -228,7 +228,7 @@ def _pose_estimator(cfg: DictConfig, models: dict, ckpt: Path | None):
             hidden_below=hidden_below,
             template=_template_settings(cfg),
         )
-        stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box refiner" if _reboxer(cfg, ckpt) else "")
+        stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box refiner" if _box_refiner(cfg, ckpt) else "")
                   + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> tilts -> spins -> verification"
         if learned:
             stages += f" -> refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)} (kept only where it verifies better)"
@@ -237,7 +237,7 @@ def _pose_estimator(cfg: DictConfig, models: dict, ckpt: Path | None):
         est = PoseEstimator.from_checkpoints(
             detector=(ckpt / "detect.ckpt") if cfg.mode == "cascade" and cfg.boxes == "detector" else None,
             identifier=_identifier(cfg, ckpt) if cfg.mode == "cascade" else None,
-            reboxer=_reboxer(cfg, ckpt) if cfg.mode == "cascade" else None,
+            box_refiner=_box_refiner(cfg, ckpt) if cfg.mode == "cascade" else None,
             rough=ckpt / "rough.ckpt",
             refiner=refine_ckpt if cfg.mode == "cascade" and refine_ckpt.is_file() else None,
             objects=models,

@@ -21,8 +21,8 @@ from kspecpose.data.scenes import SceneParams, resolve_models
 
 log = logging.getLogger(__name__)
 
-# identify (the box classifier) and rebox (the box refiner) train on the detector's batches: images and labelled boxes.
-STAGES = {"detect": "detect", "detection": "detect", "identify": "detect", "rebox": "detect", "rough": "rough", "refine": "refine", "refine_pretrain": "refine"}
+# identify (the box classifier) and box_refine (the box refiner) train on the detector's batches: images and labelled boxes.
+STAGES = {"detect": "detect", "detection": "detect", "identify": "detect", "box_refine": "detect", "rough": "rough", "refine": "refine", "refine_pretrain": "refine"}
 _VAL_SEED_OFFSET = 1_000_003
 _TEST_SEED_OFFSET = 2_000_003
 
@@ -56,7 +56,7 @@ class PoseDataModule(pl.LightningDataModule):
 
     Args:
         stage: ``'detect'``, ``'rough'``, ``'refine'`` (``'refine_pretrain'`` = refine; ``'identify'``, the box
-            classifier, and ``'rebox'``, the box refiner, = detect).
+            classifier, and ``'box_refine'``, the box refiner, = detect).
         source: ``'synthetic'`` or ``'bop'``.
         root: BOP dataset folder (``source='bop'``).
         objects: part names or obj_ids (``None`` = all built-in parts / all models of the BOP set); with

@@ -21,7 +21,7 @@ _LAZY = {
     "PartClassifier": "kspecpose.models.part_classifier",
     "IdentifiedDetector": "kspecpose.models.part_classifier",
     "BoxRefiner": "kspecpose.models.box_refiner",
-    "ReboxedDetector": "kspecpose.models.box_refiner",
+    "RefinedBoxDetector": "kspecpose.models.box_refiner",
 }
 
 __all__ = sorted(_LAZY)

@@ -168,7 +168,7 @@ class BoxRefiner(nn.Module):
         return torch.where(bad, b, out)
 
 
-class ReboxedDetector(nn.Module):
+class RefinedBoxDetector(nn.Module):
     """A detector whose boxes are read again by a :class:`BoxRefiner` (labels, scores and probabilities kept).
 
     Args:
@@ -200,4 +200,4 @@ class ReboxedDetector(nn.Module):
         return out
 
 
-__all__ = ["BoxRefiner", "ReboxedDetector", "crop_to_image_boxes", "edge_soft_argmax", "image_to_crop_boxes"]
+__all__ = ["BoxRefiner", "RefinedBoxDetector", "crop_to_image_boxes", "edge_soft_argmax", "image_to_crop_boxes"]
