@@ -200,7 +200,8 @@ class PoseEstimator(BoxIdentity):
             from kspecpose.models.box_refiner import RefinedBoxDetector
 
             refiner_module = BoxRefinerModule.load_from_checkpoint(_existing(box_refiner, "box_refiner"), map_location=map_location, objects=models)
-            det = RefinedBoxDetector(det, refiner_module.net)
+            # Boxes below the estimator's threshold are dropped after detection: they are not read again.
+            det = RefinedBoxDetector(det, refiner_module.net, min_score=score_threshold)
         if identifier is not None:
             KORNIA_CHECK(det is not None, "from_checkpoints: identifier labels a detector's boxes; give the detector too")
             from kspecpose.lit import IdentityModule

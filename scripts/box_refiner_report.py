@@ -70,6 +70,7 @@ def main() -> None:
     ap.add_argument("--test-scales", type=float, nargs="*", default=None, help="the CenterNet's test scales (default: its checkpoint's)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--examples", type=int, default=12)
+    ap.add_argument("--device", default=None, help="torch device (default: a GPU when present)")
     args = ap.parse_args()
 
     ds = BopDataset(args.data_root, args.split)
@@ -79,7 +80,7 @@ def main() -> None:
             raise SystemExit(f"{ck / name} not found: this report needs a detector and a box refiner (python train.py stage=box_refine)")
     inference = {"test_scales": args.test_scales} if args.test_scales else None
     est = PoseEstimator.from_checkpoints(detector=ck / "detect.ckpt", box_refiner=ck / "box_refine.ckpt", rough="template",
-                                         objects=ds.models, detector_inference=inference)
+                                         objects=ds.models, detector_inference=inference, device=args.device)
     detector, refiner = est.detector.detector, est.detector.refiner.eval()
     names = {o: m.name for o, m in ds.models.items()}
     errors: dict[int, list[torch.Tensor]] = defaultdict(list)
@@ -89,13 +90,14 @@ def main() -> None:
         det = detector.detect([scene.image], score_threshold=est.score_threshold)[0]
         if not len(det):
             continue
-        boxes = det.boxes.float()
-        variants = (boxes, refiner.refine(scene.image, boxes), refiner.refine(scene.image, boxes, mirrored=True))
+        boxes = det.boxes.float().to(est.device)
+        image = scene.image.to(est.device)
+        variants = tuple(v.cpu() for v in (boxes, refiner.refine(image, boxes), refiner.refine(image, boxes, mirrored=True)))
         for g in range(scene.num_instances):
             if float(scene.visib_fract[g]) < args.min_visib:
                 continue
             gt = scene.bbox_visib[g].float()[None]
-            iou = box_iou(gt, boxes)[0]
+            iou = box_iou(gt, variants[0])[0]
             j = int(iou.argmax())
             if float(iou[j]) < args.iou:
                 continue

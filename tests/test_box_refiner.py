@@ -8,6 +8,7 @@ import torch
 from kspecpose.lit.box_refiner_module import BoxRefinerModule, side_errors
 from kspecpose.models.box_refiner import BoxRefiner, RefinedBoxDetector, crop_to_image_boxes, edge_soft_argmax, image_to_crop_boxes
 from kspecpose.models.detector import Detections
+from kspecpose.models.part_classifier import IdentifiedDetector, PartClassifier
 from kspecpose.training import compose_config, train
 
 
@@ -21,7 +22,8 @@ def test_edge_soft_argmax_convention_and_gradcheck():
     assert torch.allclose(out[0], torch.tensor([2.5 / 8, 1.5 / 6, 5.5 / 8, 4.5 / 6], dtype=torch.float64), atol=1e-9)
     # Flat maps read the middle; every read-out lies inside the map.
     assert torch.allclose(out[1], torch.full((4,), 0.5, dtype=torch.float64))
-    assert bool(((edge_soft_argmax(torch.randn(5, 4, 3, 7) * 10) > 0) & (edge_soft_argmax(torch.randn(5, 4, 3, 7) * 10) < 1)).all())
+    r = edge_soft_argmax(torch.randn(5, 4, 3, 7) * 10)
+    assert bool(((r > 0) & (r < 1)).all())
     x = torch.randn(1, 4, 3, 5, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(edge_soft_argmax, (x,))
     with pytest.raises(Exception):
@@ -37,14 +39,19 @@ def test_crop_frames_round_trip_and_side_errors():
 
 
 def test_box_refiner_refuses_bad_settings():
-    with pytest.raises(Exception, match="multiple of 32"):
-        BoxRefiner(crop_size=48)
+    with pytest.raises(Exception, match="multiple of 16"):
+        BoxRefiner(crop_size=40)
+    assert BoxRefiner(crop_size=48).eval()(torch.rand(1, 3, 48, 48)).shape == (1, 4)
     with pytest.raises(Exception, match="pad"):
         BoxRefiner(crop_size=32, pad=1.0)
     with pytest.raises(Exception, match="arch"):
         BoxRefiner(crop_size=32, arch="vgg11")
     with pytest.raises(Exception, match="samples_per_box"):
         BoxRefinerModule(BoxRefiner(crop_size=32), samples_per_box=0)
+    with pytest.raises(Exception, match="jitter_scale"):
+        BoxRefinerModule(BoxRefiner(crop_size=32), jitter_scale=-0.1)
+    with pytest.raises(Exception, match="min_score"):
+        RefinedBoxDetector(_FixedDetector(None), BoxRefiner(crop_size=32), min_score=2.0)
 
 
 def _square_scene(seed: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -99,7 +106,7 @@ class _ShiftRefiner(BoxRefiner):
     def __init__(self) -> None:
         super().__init__(crop_size=32)
 
-    def refine(self, image, boxes):
+    def refine(self, image, boxes, mirrored=False, min_iou=0.5):
         return boxes + torch.tensor([2.0, 0.0, 2.0, 0.0])
 
 
@@ -165,7 +172,20 @@ def test_fast_dev_run_stage_box_refine_writes_a_checkpoint_the_pipeline_uses(tmp
     image = torch.rand(3, 96, 128)
     raw = est.detector.detector.detect([image], score_threshold=0.0)[0]
     dets = est.detector.detect([image], score_threshold=0.0)[0]
-    assert len(dets) == len(raw) and torch.equal(dets.scores, raw.scores) and bool(torch.isfinite(dets.boxes).all())
+    assert len(raw) > 0 and len(dets) == len(raw) and torch.equal(dets.scores, raw.scores)
+    # The boxes at or above the estimator's threshold are the refiner's reads, the rest the detector's own.
+    assert est.detector.min_score == pytest.approx(est.score_threshold)
+    sel = raw.scores >= est.detector.min_score
+    expected = raw.boxes.clone()
+    if bool(sel.any()):
+        expected[sel] = est.detector.refiner.refine(image, raw.boxes[sel].float()).to(expected)
+    assert torch.allclose(dets.boxes, expected, atol=1e-4)
+    from kspecpose.cli.evaluate import _box_stage
+
+    ecfg = compose_config(["boxes=detector"], config_name="evaluate")
+    assert _box_stage(ecfg, tmp_path / "ckpt", "box_refiner") == tmp_path / "ckpt" / "box_refine.ckpt"
+    ecfg.box_refiner = False
+    assert _box_stage(ecfg, tmp_path / "ckpt", "box_refiner") is None
     # Without it, the detector's boxes as they are.
     plain = PoseEstimator.from_checkpoint_dir(tmp_path / "ckpt", objects=["nut", "shaft"], rough="template", box_refiner=None)
     assert not isinstance(plain.detector, RefinedBoxDetector)
@@ -182,6 +202,9 @@ class _ThresholdRefiner(BoxRefiner):
         for c in crops:
             ys, xs = torch.nonzero(c[0] > 0.5, as_tuple=True)
             s = c.shape[-1]
+            if xs.numel() == 0:  # nothing bright: every side at the middle, a collapsed read
+                out.append(torch.full((4,), 0.5))
+                continue
             out.append(torch.tensor([float(xs.min()), float(ys.min()), float(xs.max()) + 1, float(ys.max()) + 1]) / s)
         return torch.stack(out)
 
@@ -200,3 +223,74 @@ def test_mirrored_reads_map_back_onto_the_plain_read():
     # Pixels 5..29 x 10..19 hug [4.5, 9.5, 29.5, 19.5]; the crop's pixels are 30 / 32 of the image's.
     assert float((net.refine(img, box) - torch.tensor([[4.5, 9.5, 29.5, 19.5]])).abs().max()) < 1.0
     assert torch.allclose(net.refine(img, box, mirrored=True), net.refine(img, box), atol=1e-4)
+
+
+def test_refine_keeps_collapsed_and_jumping_reads_per_box_and_clips_to_the_image():
+    net = _ThresholdRefiner()
+    img = torch.zeros(3, 60, 60)
+    img[:, 10:20, 5:30] = 1.0  # a bright bar
+    img[:, 40:60, 50:60] = 1.0  # a block at the image's corner
+    boxes = torch.tensor([
+        [6.0, 12.0, 26.0, 19.0],   # on the bar, too small: read onto it
+        [35.0, 30.0, 45.0, 36.0],  # on nothing: the read collapses, the box is kept
+        [20.0, 20.5, 26.0, 26.5],  # beside the bar: the read jumps onto it (IoU < 0.5), the box is kept
+        [48.0, 42.0, 58.0, 58.0],  # on the corner block: the read is clipped to the image
+    ])
+    out = net.refine(img, boxes)
+    assert float((out[0] - torch.tensor([4.5, 9.5, 29.5, 19.5])).abs().max()) < 1.0
+    assert torch.equal(out[1], boxes[1]) and torch.equal(out[2], boxes[2])
+    assert float(out[3, 2]) <= 59.5 + 1e-6 and float(out[3, 3]) <= 59.5 + 1e-6 and float((out[3, :2] - torch.tensor([49.5, 39.5])).abs().max()) < 1.0
+    # float64 boxes come back as float64 from the float32 net.
+    assert net.refine(img.double(), boxes.double()).dtype == torch.float64
+
+
+class _RecordingClassifier(PartClassifier):
+    def __init__(self) -> None:
+        super().__init__([1, 2], crop_size=16)
+        self.seen = []
+
+    def classify(self, image, boxes):
+        self.seen.append(boxes.clone())
+        return torch.tensor([[0.0, 0.9, 0.1]]).expand(boxes.shape[0], 3)
+
+
+def test_the_box_classifier_labels_the_refined_boxes_and_low_scores_are_not_read():
+    det = Detections(torch.tensor([[0.0, 0, 10, 10], [5, 5, 20, 20]]), torch.tensor([0.9, 0.2]), torch.tensor([1, 1]), None)
+    refined = RefinedBoxDetector(_FixedDetector(det), _ShiftRefiner(), min_score=0.3)
+    clf = _RecordingClassifier()
+    out = IdentifiedDetector(refined, clf).detect([torch.rand(3, 32, 32)], score_threshold=0.0)[0]
+    moved = torch.tensor([[2.0, 0, 12, 10], [5, 5, 20, 20]])  # the second box scores below min_score: as detected
+    assert torch.allclose(clf.seen[0], moved) and torch.allclose(out.boxes, moved) and out.labels.tolist() == [1, 1]
+
+
+def test_predict_passes_the_box_refiner_beside_the_detector(tmp_path, monkeypatch):
+    """``kspecpose predict`` reads the detector's boxes with box_refine.ckpt where it exists (as evaluate does)."""
+    import numpy as np
+    from PIL import Image
+
+    from kspecpose.cli import predict
+    from kspecpose.pipeline import PoseEstimator
+
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    for name in ("detect.ckpt", "box_refine.ckpt"):
+        (ckpt / name).write_bytes(b"")
+    Image.fromarray(np.zeros((48, 64, 3), dtype=np.uint8)).save(tmp_path / "im.png")
+    seen = {}
+
+    class _Stop(Exception):
+        pass
+
+    def fake(**kwargs):
+        seen.update(kwargs)
+        raise _Stop
+
+    monkeypatch.setattr(PoseEstimator, "from_checkpoints", staticmethod(fake))
+    argv = [str(tmp_path / "im.png"), "--K", "500,500,32,24", "--checkpoint-dir", str(ckpt), "--rough", "template"]
+    with pytest.raises(_Stop):
+        predict.main(argv)
+    assert seen["box_refiner"] == ckpt / "box_refine.ckpt" and seen["detector"] == ckpt / "detect.ckpt"
+    (ckpt / "box_refine.ckpt").unlink()
+    with pytest.raises(_Stop):
+        predict.main(argv)
+    assert seen["box_refiner"] is None

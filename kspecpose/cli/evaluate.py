@@ -49,9 +49,11 @@ def _box_refiner(cfg: DictConfig, ckpt: Path | None) -> Path | None:
     return _box_stage(cfg, ckpt, "box_refiner")
 
 
-def _cascade_stages(cfg: DictConfig, est, refine_ckpt: Path) -> str:
+def _cascade_stages(cfg: DictConfig, est, refine_ckpt: Path, ckpt: Path | None = None) -> str:
     """What the cascade runs, for the log and the table title (a missing refine.ckpt must not pass as a cascade)."""
-    parts = ["GT boxes" if cfg.mode == "rough" or cfg.boxes == "gt" else "detector", "rough net"]
+    detector = "detector" + (" + box refiner" if est.detector is not None and _box_refiner(cfg, ckpt) else "") + (
+        " + box classifier" if est.detector is not None and _identifier(cfg, ckpt) else "")
+    parts = ["GT boxes" if cfg.mode == "rough" or cfg.boxes == "gt" else detector, "rough net"]
     if est.refiner is not None:
         parts.append(f"refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)}")
     elif cfg.mode == "cascade":
@@ -249,7 +251,7 @@ def _pose_estimator(cfg: DictConfig, models: dict, ckpt: Path | None):
             detector_inference=_detector_inference(cfg),
             hidden_below=hidden_below,
         )
-        stages = _cascade_stages(cfg, est, refine_ckpt)
+        stages = _cascade_stages(cfg, est, refine_ckpt, ckpt)
     return est, stages
 
 
@@ -293,7 +295,10 @@ def run(cfg: DictConfig):
         if est.occlusion is not None:
             log.info("kspecpose evaluate: a pose less than %.0f %% visible in front of the image's other poses is dropped (hidden_below)",
                      100 * est.occlusion.hidden_below)
-        net = getattr(getattr(est, "detector", None), "net", None)
+        inner = getattr(est, "detector", None)
+        while inner is not None and not hasattr(inner, "net") and hasattr(inner, "detector"):
+            inner = inner.detector  # the CenterNet under a box refiner or classifier
+        net = getattr(inner, "net", None)
         if net is not None and hasattr(net, "set_inference"):
             log.info("kspecpose evaluate: detector at test scales %s, box voting %s, mirrored pass %s",
                      list(net.test_scales), net.box_voting, net.test_flip)

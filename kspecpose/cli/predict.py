@@ -89,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="kspecpose predict", description="Estimate 6D poses in one RGB image.")
     ap.add_argument("image", help="RGB image (png, jpg, ...)")
     ap.add_argument("--K", required=True, help="fx,fy,cx,cy | 9 numbers | a BOP scene_camera.json[:im_id]")
-    ap.add_argument("--checkpoint-dir", default="checkpoints", help="folder with detect.ckpt, identify.ckpt, rough.ckpt, refine.ckpt")
+    ap.add_argument("--checkpoint-dir", default="checkpoints", help="folder with detect.ckpt, rough.ckpt, refine.ckpt (and identify.ckpt, box_refine.ckpt where trained)")
     ap.add_argument("--out", default=None, help="overlay PNG to write")
     ap.add_argument("--objects", default=None, help="comma-separated built-in names/ids or mesh files, or a BOP models folder (default: the objects the checkpoints were trained on)")
     ap.add_argument("--rough", default=None, choices=["net", "template"], help="rough stage: the trained net (default) or edge templates")
@@ -193,6 +193,8 @@ def _run(args: argparse.Namespace) -> int:
         detector=det if boxes is None else None,
         # The box classifier (python train.py stage=identify) labels the detector's boxes where it was trained.
         identifier=(ckpt / "identify.ckpt") if boxes is None and (ckpt / "identify.ckpt").is_file() else None,
+        # So does the box refiner (python train.py stage=box_refine) read the detector's boxes again.
+        box_refiner=(ckpt / "box_refine.ckpt") if boxes is None and (ckpt / "box_refine.ckpt").is_file() else None,
         rough=rough,
         refiner=refine if refine.is_file() and args.rough != "template" else None,
         objects=objects,

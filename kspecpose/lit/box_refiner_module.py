@@ -62,7 +62,7 @@ class BoxRefinerModule(pl.LightningModule):
         net_config: :class:`BoxRefiner` arguments, saved so that ``load_from_checkpoint(path)`` rebuilds the net.
 
     Logs:
-        ``train/loss`` (L1 in fractions of the box's longer side); per split ``<split>/side_err`` (the refined
+        ``train/loss`` (L1 in fractions of the jittered box's longer side); per split ``<split>/side_err`` (the refined
         boxes' mean side error, fractions of the longer side), ``<split>/side_err_in`` (the jittered boxes' own,
         the same draw every epoch) and ``<split>/side_err/obj_XX``.
 
@@ -93,9 +93,12 @@ class BoxRefinerModule(pl.LightningModule):
         net_config: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        KORNIA_CHECK(jitter_shift >= 0 and jitter_scale >= 0, f"BoxRefinerModule: jitter must be >= 0, got {jitter_shift}, {jitter_scale}")
+        KORNIA_CHECK(jitter_shift >= 0 and jitter_scale >= 0,
+                     f"BoxRefinerModule: jitter_shift and jitter_scale must be >= 0, got jitter_shift={jitter_shift}, jitter_scale={jitter_scale}")
         KORNIA_CHECK(int(samples_per_box) >= 1, f"BoxRefinerModule: samples_per_box must be >= 1, got {samples_per_box}")
-        KORNIA_CHECK(scheduler_interval in ("epoch", "step"), f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
+        KORNIA_CHECK(float(min_side) >= 0, f"BoxRefinerModule: min_side must be >= 0 px, got {min_side}")
+        KORNIA_CHECK(scheduler_interval in ("epoch", "step"),
+                     f"BoxRefinerModule: scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
         if net is None:
             net = BoxRefiner(**dict(net_config or {"crop_size": int(crop_size), "pad": float(pad), "arch": str(arch), "width": int(width)}))
         net_config = {"crop_size": net.crop_size, "pad": net.pad, "arch": net.arch, "width": net.width}
@@ -141,7 +144,7 @@ class BoxRefinerModule(pl.LightningModule):
         crops, rel = self.training_crops(images, targets)
         if crops.shape[0] == 0:
             return None
-        # In fractions of the box's longer side (a crop is pad times that side): every box size weighs the same.
+        # In fractions of the jittered box's longer side (a crop is pad times that side): every box size weighs the same.
         loss = F.l1_loss(self.net(crops), rel) * self.net.pad
         self.log("train/loss", loss, prog_bar=True, batch_size=crops.shape[0])
         return loss

@@ -20,12 +20,14 @@ Convention:
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from torch import nn
+from torchvision.ops import box_iou
 
 from kspecpose.models.part_classifier import _MEAN, _STD, box_crops, square_boxes
 
@@ -93,7 +95,7 @@ class BoxRefiner(nn.Module):
     """A box read again from a crop about it: a ResNet trunk, a feature pyramid to stride 4, four side maps.
 
     Args:
-        crop_size: crop side ``S`` (a multiple of 32).
+        crop_size: crop side ``S`` (a multiple of 16, the trunk's stride, and at least 32).
         pad: crop side over the box's longer side; room for a box that is too small by ``(pad - 1) / 2`` of its
             longer side on each side.
         arch: ``resnet18`` or ``resnet34`` (torchvision, no pretrained weights).
@@ -112,7 +114,7 @@ class BoxRefiner(nn.Module):
         super().__init__()
         import torchvision
 
-        KORNIA_CHECK(int(crop_size) >= 32 and int(crop_size) % 32 == 0, f"BoxRefiner: crop_size must be a multiple of 32, got {crop_size}")
+        KORNIA_CHECK(int(crop_size) >= 32 and int(crop_size) % 16 == 0, f"BoxRefiner: crop_size must be a multiple of 16 and >= 32, got {crop_size}")
         KORNIA_CHECK(float(pad) > 1.0, f"BoxRefiner: pad must be > 1 (room about the box), got {pad}")
         KORNIA_CHECK(arch in ("resnet18", "resnet34"), f"BoxRefiner: arch must be resnet18 or resnet34, got {arch!r}")
         KORNIA_CHECK(int(width) >= 8, f"BoxRefiner: width must be >= 8, got {width}")
@@ -155,46 +157,65 @@ class BoxRefiner(nn.Module):
         return (r[:n] + lr + ud) / 3.0
 
     @torch.no_grad()
-    def refine(self, image: torch.Tensor, boxes: torch.Tensor, mirrored: bool = False) -> torch.Tensor:
+    def refine(self, image: torch.Tensor, boxes: torch.Tensor, mirrored: bool = False, min_iou: float = 0.5) -> torch.Tensor:
         """The boxes (N, 4) of one (3, H, W) image, each side read again from its crop (``mirrored``: see
-        :meth:`read_sides`): (N, 4) in the image."""
+        :meth:`read_sides`): (N, 4) in the image, on the boxes' device and dtype.
+
+        A read whose sides cross (a crop with no part in it) or whose box overlaps the given one by IoU below
+        ``min_iou`` (a read that jumped to a neighbouring part; training moves no box that far) keeps the given
+        box. Reads are clipped to the image.
+        """
+        KORNIA_CHECK_SHAPE(image, ["3", "H", "W"])
         KORNIA_CHECK_SHAPE(boxes, ["N", "4"])
         if boxes.shape[0] == 0:
             return boxes.clone()
-        b = boxes.to(image)
-        out = crop_to_image_boxes(self.read_sides(self.crops(image, b), mirrored), self.squares(b))
-        # A side read past its opposite (a crop with no part in it) keeps the detector's box.
-        bad = (out[:, 2:] - out[:, :2] < 1.0).any(dim=1, keepdim=True)
-        return torch.where(bad, b, out)
+        p = next(self.parameters())
+        im, b = image.to(p), boxes.to(p)
+        out = crop_to_image_boxes(self.read_sides(self.crops(im, b), mirrored), self.squares(b))
+        h, w = image.shape[-2:]
+        lo, hi = out.new_tensor([-0.5, -0.5, -0.5, -0.5]), out.new_tensor([w - 0.5, h - 0.5, w - 0.5, h - 0.5])
+        out = torch.maximum(torch.minimum(out, hi), lo)
+        bad = (out[:, 2:] - out[:, :2] < 1.0).any(dim=1)
+        bad = bad | (box_iou(out, b).diagonal() < float(min_iou))
+        return torch.where(bad[:, None], b, out).to(boxes)
 
 
 class RefinedBoxDetector(nn.Module):
     """A detector whose boxes are read again by a :class:`BoxRefiner` (labels, scores and probabilities kept).
 
     Args:
-        detector: anything with ``detect(images, score_threshold=None) -> list[Detections]``.
+        detector: anything with ``detect(images[, score_threshold]) -> list[Detections]``.
         refiner: the trained box refiner.
+        min_score: boxes scored below it are returned as the detector gave them (the pipeline asks for every box
+            and drops those below its own threshold afterwards: reading those again would be wasted).
+        mirrored: read each crop with its mirrors too (:meth:`BoxRefiner.read_sides`).
 
     It keeps the detector's ``class_agnostic`` flag, so :class:`~kspecpose.pipeline.PoseEstimator` identifies the
     boxes as it would the detector's own.
     """
 
-    def __init__(self, detector: nn.Module, refiner: BoxRefiner) -> None:
+    def __init__(self, detector: nn.Module, refiner: BoxRefiner, min_score: float = 0.0, mirrored: bool = False) -> None:
         super().__init__()
+        KORNIA_CHECK(0.0 <= float(min_score) <= 1.0, f"RefinedBoxDetector: min_score must be in [0, 1], got {min_score}")
         self.detector = detector
         self.refiner = refiner
+        self.min_score = float(min_score)
+        self.mirrored = bool(mirrored)
         self.class_agnostic = bool(getattr(detector, "class_agnostic", False))
+        self._takes_threshold = "score_threshold" in inspect.signature(detector.detect).parameters
 
     @torch.no_grad()
     def detect(self, images: Sequence[torch.Tensor] | torch.Tensor, score_threshold: float | None = None) -> list:
         """The detector's detections of B images with each box read again (see the class docstring)."""
         images_list = list(images.unbind(0)) if torch.is_tensor(images) and images.ndim == 4 else ([images] if torch.is_tensor(images) else list(images))
-        dets = self.detector.detect(images_list, score_threshold=score_threshold)
+        dets = self.detector.detect(images_list, **({"score_threshold": score_threshold} if self._takes_threshold else {}))
         self.refiner.eval()
         out = []
         for im, det in zip(images_list, dets):
-            if len(det):
-                boxes = self.refiner.refine(im.to(det.boxes.device), det.boxes.float()).to(det.boxes)
+            sel = (det.scores >= self.min_score).nonzero().flatten() if len(det) else None
+            if sel is not None and sel.numel():
+                boxes = det.boxes.clone()
+                boxes[sel] = self.refiner.refine(im, det.boxes[sel].float(), mirrored=self.mirrored).to(boxes)
                 det = type(det)(boxes, det.scores, det.labels, det.label_scores)
             out.append(det)
         return out
