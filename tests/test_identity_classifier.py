@@ -97,6 +97,9 @@ def test_classifier_learns_to_tell_a_disc_from_a_square_and_background():
         probs = module.net.classify(img, t["boxes"])
         right += int((probs.argmax(1) == t["labels"]).sum())
     assert right >= 10, right  # of 12
+    # A float64 image and boxes are classified by the float32 net as the float32 ones are.
+    img, t = test[0]
+    assert torch.allclose(module.net.classify(img.double(), t["boxes"].double()), module.net.classify(img, t["boxes"]), atol=1e-5)
 
 
 class _FixedDetector(torch.nn.Module):

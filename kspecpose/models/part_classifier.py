@@ -128,10 +128,12 @@ class PartClassifier(nn.Module):
 
     @torch.no_grad()
     def classify(self, image: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
-        """Class probabilities of the boxes of one image: (N, len(obj_ids) + 1), column 0 "no part"."""
+        """Class probabilities of the boxes of one image: (N, len(obj_ids) + 1), column 0 "no part", on the boxes'
+        device (the crops are cut on the net's device and dtype, whatever the image's)."""
         if boxes.shape[0] == 0:
-            return image.new_zeros(0, self.num_classes)
-        return self(self.crops(image, boxes)).softmax(dim=1)
+            return boxes.new_zeros(0, self.num_classes, dtype=torch.float32)
+        p = next(self.parameters())
+        return self(self.crops(image.to(p), boxes.to(p))).softmax(dim=1).float().to(boxes.device)
 
     def label_scores(self, probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Classifier probabilities -> (label_scores, p_no_part).
