@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import inspect
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -18,6 +17,7 @@ from kspecpose.estimator_inputs import PoseEstimatorInputError, distortion_to_te
 from kspecpose.occlusion import HIDDEN_BELOW, OcclusionCheck
 from kspecpose.geometry import crop_and_resize, square_box
 from kspecpose.known_counts import check_counts, fit_counts, runner_up_estimates
+from kspecpose.models.detector import detect_images
 from kspecpose.refine.refiner import refine_in_boxes
 
 __all__ = [
@@ -272,8 +272,7 @@ class PoseEstimator(BoxIdentity):
             raise PoseEstimatorInputError("no detector: pass boxes= to estimate() or build the estimator with a detector")
         # The estimator's threshold decides: a DetectorModule would otherwise first cut at its own default, and a
         # lower estimator threshold (evaluate score_threshold=...) would never see the boxes between the two.
-        takes_threshold = "score_threshold" in inspect.signature(self.detector.detect).parameters
-        det = self.detector.detect([image.to(self.device)], **({"score_threshold": 0.0} if takes_threshold else {}))[0]
+        det = detect_images(self.detector, [image.to(self.device)], 0.0)[0]
         # A box clipped to nothing at the image border (an untrained net's) holds no part to pose.
         keep = (det.scores >= self.score_threshold) & ((det.boxes[:, 2:] - det.boxes[:, :2]) >= 1.0).all(dim=1)
         if self.class_agnostic:  # labels say "part"; identify() tells which

@@ -49,11 +49,16 @@ def _box_refiner(cfg: DictConfig, ckpt: Path | None) -> Path | None:
     return _box_stage(cfg, ckpt, "box_refiner")
 
 
-def _cascade_stages(cfg: DictConfig, est, refine_ckpt: Path, ckpt: Path | None = None) -> str:
+def _boxes_title(cfg: DictConfig, ckpt: Path | None) -> str:
+    """Where the boxes come from, for the log and the table title: GT boxes, or the detector and its box stages."""
+    if cfg.mode == "rough" or cfg.boxes == "gt":
+        return "GT boxes"
+    return "detector" + (" + box refiner" if _box_refiner(cfg, ckpt) else "") + (" + box classifier" if _identifier(cfg, ckpt) else "")
+
+
+def _cascade_stages(cfg: DictConfig, est, refine_ckpt: Path, ckpt: Path | None) -> str:
     """What the cascade runs, for the log and the table title (a missing refine.ckpt must not pass as a cascade)."""
-    detector = "detector" + (" + box refiner" if est.detector is not None and _box_refiner(cfg, ckpt) else "") + (
-        " + box classifier" if est.detector is not None and _identifier(cfg, ckpt) else "")
-    parts = ["GT boxes" if cfg.mode == "rough" or cfg.boxes == "gt" else detector, "rough net"]
+    parts = [_boxes_title(cfg, ckpt), "rough net"]
     if est.refiner is not None:
         parts.append(f"refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)}")
     elif cfg.mode == "cascade":
@@ -230,8 +235,7 @@ def _pose_estimator(cfg: DictConfig, models: dict, ckpt: Path | None):
             hidden_below=hidden_below,
             template=_template_settings(cfg),
         )
-        stages = ("GT boxes" if cfg.boxes == "gt" else "detector" + (" + box refiner" if _box_refiner(cfg, ckpt) else "")
-                  + (" + box classifier" if _identifier(cfg, ckpt) else "")) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> tilts -> spins -> verification"
+        stages = _boxes_title(cfg, ckpt) + " -> training-free: templates -> EdgeAlign -> look-alike turns -> tilts -> spins -> verification"
         if learned:
             stages += f" -> refiner x{est.refiner.n_iter}{_refine_note(refine_ckpt)} (kept only where it verifies better)"
     else:

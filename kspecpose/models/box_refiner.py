@@ -20,7 +20,6 @@ Convention:
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Sequence
 
 import torch
@@ -29,6 +28,7 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from torch import nn
 from torchvision.ops import box_iou
 
+from kspecpose.models.detector import detect_images, image_list
 from kspecpose.models.part_classifier import _MEAN, _STD, box_crops, square_boxes
 
 
@@ -202,18 +202,17 @@ class RefinedBoxDetector(nn.Module):
         self.min_score = float(min_score)
         self.mirrored = bool(mirrored)
         self.class_agnostic = bool(getattr(detector, "class_agnostic", False))
-        self._takes_threshold = "score_threshold" in inspect.signature(detector.detect).parameters
 
     @torch.no_grad()
     def detect(self, images: Sequence[torch.Tensor] | torch.Tensor, score_threshold: float | None = None) -> list:
         """The detector's detections of B images with each box read again (see the class docstring)."""
-        images_list = list(images.unbind(0)) if torch.is_tensor(images) and images.ndim == 4 else ([images] if torch.is_tensor(images) else list(images))
-        dets = self.detector.detect(images_list, **({"score_threshold": score_threshold} if self._takes_threshold else {}))
+        images_list = image_list(images)
+        dets = detect_images(self.detector, images_list, score_threshold)
         self.refiner.eval()
         out = []
         for im, det in zip(images_list, dets):
-            sel = (det.scores >= self.min_score).nonzero().flatten() if len(det) else None
-            if sel is not None and sel.numel():
+            sel = det.scores >= self.min_score
+            if bool(sel.any()):
                 boxes = det.boxes.clone()
                 boxes[sel] = self.refiner.refine(im, det.boxes[sel].float(), mirrored=self.mirrored).to(boxes)
                 det = type(det)(boxes, det.scores, det.labels, det.label_scores)

@@ -31,6 +31,7 @@ Convention:
 
 from __future__ import annotations
 
+import inspect
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
@@ -118,6 +119,25 @@ class Detections:
 
     def to(self, device: torch.device | str) -> "Detections":
         return Detections(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device) for f in fields(self)})
+
+
+def image_list(images: Sequence[torch.Tensor] | torch.Tensor) -> list[torch.Tensor]:
+    """B images as a list: one ``(B, 3, H, W)`` or ``(3, H, W)`` tensor split, a sequence as given.
+
+    Example:
+        >>> len(image_list(torch.zeros(2, 3, 8, 8))), len(image_list(torch.zeros(3, 8, 8)))
+        (2, 1)
+    """
+    if torch.is_tensor(images):
+        return list(images.unbind(0)) if images.ndim == 4 else [images]
+    return list(images)
+
+
+def detect_images(detector: Any, images: list[torch.Tensor], score_threshold: float | None = None) -> list[Any]:
+    """``detector.detect(images, score_threshold=...)``, the threshold passed only where ``detect`` takes one (a
+    user's detector may not): the detections of each image."""
+    takes = "score_threshold" in inspect.signature(detector.detect).parameters
+    return detector.detect(images, **({"score_threshold": score_threshold} if takes else {}))
 
 
 # ----------------------------------------------------------------------------------------- boxes
@@ -490,4 +510,5 @@ def _plain(v: Any) -> Any:
     return v
 
 
-__all__ = ["DEFAULT_ARCH", "DETECTOR_ARCHS", "Detections", "boxes_from_torchvision", "boxes_to_torchvision", "build_detector"]
+__all__ = ["DEFAULT_ARCH", "DETECTOR_ARCHS", "Detections", "boxes_from_torchvision", "boxes_to_torchvision", "build_detector", "detect_images",
+           "image_list"]

@@ -22,6 +22,8 @@ from kornia.core.check import KORNIA_CHECK, KORNIA_CHECK_SHAPE
 from torch import nn
 from torchvision.ops import roi_align
 
+from kspecpose.models.detector import detect_images, image_list
+
 # Crops are normalised to roughly zero mean, unit spread, as the detector's input (padding is then neutral).
 _MEAN, _STD = 0.45, 0.25
 
@@ -183,8 +185,8 @@ class IdentifiedDetector(nn.Module):
     @torch.no_grad()
     def detect(self, images: Sequence[torch.Tensor] | torch.Tensor, score_threshold: float | None = None) -> list:
         """The detector's boxes of B images, labelled by the classifier (see the class docstring)."""
-        images_list = list(images.unbind(0)) if torch.is_tensor(images) and images.ndim == 4 else ([images] if torch.is_tensor(images) else list(images))
-        dets = self.detector.detect(images_list, score_threshold=score_threshold)
+        images_list = image_list(images)
+        dets = detect_images(self.detector, images_list, score_threshold)
         self.classifier.eval()
         out = []
         for im, det in zip(images_list, dets):
