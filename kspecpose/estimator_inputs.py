@@ -18,7 +18,7 @@ def image_to_tensor(image: Any, name: str = "image") -> torch.Tensor:
     Accepts an ``H x W x 3`` uint8 array (numpy or torch) or a ``(3, H, W)`` tensor (uint8, or float in [0, 1]).
 
     Raises:
-        PoseEstimatorInputError: wrong shape, dtype or value range, non-finite values, or an all-black image.
+        PoseEstimatorInputError: wrong shape, dtype or value range, non-finite values, or an all-black or flat image.
     """
     if isinstance(image, np.ndarray):
         if image.ndim != 3 or image.shape[2] != 3:
@@ -51,6 +51,9 @@ def image_to_tensor(image: Any, name: str = "image") -> torch.Tensor:
         raise PoseEstimatorInputError(f"{name}: image too small ({x.shape[-2]}x{x.shape[-1]}); expected at least 16x16")
     if float(x.max()) <= 1.0 / 255.0:
         raise PoseEstimatorInputError(f"{name}: the image is all black")
+    if float(x.max() - x.min()) < 1.0 / 255.0:
+        # A blank or clipped frame (a 16-bit file read as 8 bits saturates to white) has no edge to pose by.
+        raise PoseEstimatorInputError(f"{name}: the image is one flat value ({float(x.max()):.3g}): a blank or saturated frame")
     return x.contiguous()
 
 

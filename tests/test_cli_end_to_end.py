@@ -404,3 +404,24 @@ def test_plot_mask_iou_losses_panel(tmp_path):
     assert [s for s, _ in train] == [1, 2, 3]
     assert [v for _, v in train] == pytest.approx([1.0, 0.75, 0.25])
     assert val == [(3, pytest.approx(0.7))]
+
+
+def test_predict_reads_a_16_bit_photo_as_its_8_bit_twin(tmp_path):
+    """A mono camera's 16-bit PNG is read at its own bit depth, not clipped to a white frame by PIL's convert."""
+    import numpy as np
+    from PIL import Image
+
+    from kspecpose.cli.predict import PredictError, read_image
+
+    rng = np.random.default_rng(0)
+    gray8 = rng.integers(0, 256, (24, 32)).astype(np.uint8)
+    Image.fromarray(gray8).save(tmp_path / "g8.png")
+    Image.fromarray(gray8.astype(np.uint16) * 257).save(tmp_path / "g16.png")
+    Image.fromarray(gray8.astype(np.uint16) * 16).save(tmp_path / "g12.png")  # 12 bits, low bits first
+    want = read_image(str(tmp_path / "g8.png"))
+    assert want.shape == (24, 32, 3) and (want[..., 0] == gray8).all()
+    for name in ("g16.png", "g12.png"):
+        got = read_image(str(tmp_path / name))
+        assert got.dtype == np.uint8 and np.abs(got.astype(int) - want.astype(int)).max() <= 1, name
+    with pytest.raises(PredictError, match="not found"):
+        read_image(str(tmp_path / "missing.png"))

@@ -22,6 +22,8 @@ from kspecpose.data.bop import (
     load_scene_gt_info,
     mask_bbox_xywh,
     read_depth,
+    read_image,
+    read_image_uint8,
     save_json,
     scene_camera_entry,
     scene_gt_entry,
@@ -178,3 +180,29 @@ def test_bop_dataset_errors(tmp_path):
         ds[1]
     with pytest.raises(IndexError):
         ds[5]
+
+
+@pytest.mark.parametrize(
+    "pixels, expect",
+    [
+        (np.array([[0, 65535], [32768, 16384]], np.uint16), [[0, 255], [128, 64]]),  # a full 16-bit frame
+        (np.array([[0, 4095], [2048, 1024]], np.uint16), [[0, 255], [128, 64]]),  # a 12-bit frame, low bits first
+        (np.array([[0, 1023], [512, 256]], np.uint16), [[0, 255], [128, 64]]),  # 10 bits
+        (np.array([[0, 255], [128, 64]], np.uint8), [[0, 255], [128, 64]]),
+    ],
+)
+def test_read_image_scales_by_the_bits_in_use(tmp_path, pixels, expect):
+    f = tmp_path / "frame.png"
+    Image.fromarray(pixels).save(f)
+    gray = read_image_uint8(f)
+    assert gray.shape == (2, 2, 3) and gray.dtype == np.uint8
+    assert np.abs(gray[..., 0].astype(int) - np.array(expect)).max() <= 1
+    assert (gray[..., 0] == gray[..., 2]).all()
+    assert np.allclose(read_image(f)[..., 1], gray[..., 1] / 255.0, atol=1 / 255)
+
+
+def test_read_image_names_the_file(tmp_path):
+    f = tmp_path / "broken.png"
+    f.write_bytes(b"not a png")
+    with pytest.raises(ValueError, match="broken.png"):
+        read_image_uint8(f)

@@ -113,6 +113,7 @@ def test_no_detection_gives_empty_list(models, estimator):
     "image, match",
     [
         (np.zeros((96, 128, 3), np.uint8), "all black"),
+        (np.full((96, 128, 3), 255, np.uint8), "flat value"),
         (np.ones((96, 128), np.uint8), "H x W x 3"),
         (np.ones((96, 128, 3), np.float32), "uint8"),
         (torch.full((3, 96, 128), 2.0), r"\[0, 1\]"),

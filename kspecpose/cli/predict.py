@@ -46,15 +46,15 @@ def parse_K(value: str) -> np.ndarray:
 
 
 def read_image(path: str) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
+    """The photo as ``(H, W, 3)`` uint8: 8-16-bit, gray or RGB(A), by :func:`kspecpose.data.bop.read_image_uint8`."""
+    from kspecpose.data.bop import read_image_uint8
 
     p = Path(path)
     if not p.is_file():
         raise PredictError(f"{p}: image not found")
     try:
-        with Image.open(p) as im:
-            return np.asarray(im.convert("RGB"))
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        return read_image_uint8(p)
+    except ValueError as exc:
         raise PredictError(f"{p}: cannot read the image ({exc})") from exc
 
 

@@ -79,13 +79,21 @@ def _pixels(p: Path, what: str) -> np.ndarray:
 
 
 def read_image(path: str | Path) -> np.ndarray:
-    """Read an RGB or gray image (png/jpg/tif, 8 or 16 bit) as ``(H, W, 3)`` float32 in [0, 1]."""
+    """Read an RGB or gray image (png/jpg/tif, 8 to 16 bit) as ``(H, W, 3)`` float32 in [0, 1].
+
+    Convention:
+        A 16-bit image is scaled by the smallest of 2^10, 2^12, 2^14, 2^16 (minus one) that holds its largest value:
+        machine-vision cameras store 10-14-bit frames in 16-bit files, low bits first, and read as 16 bits such a
+        frame would be 1/4-1/64 of its exposure. (A 16-bit frame that dark is brightened the same way.)
+    """
     p = Path(path)
     arr = _pixels(p, "image")
     if arr.dtype == np.uint8:
         img = arr.astype(np.float32) / 255.0
     elif arr.dtype in (np.uint16, np.int32, np.int16):
-        img = arr.astype(np.float32) / 65535.0
+        top = float(max(int(arr.max(initial=0)), 0))
+        full = next(float(2**b - 1) for b in (10, 12, 14, 16, 31) if top <= 2**b - 1)
+        img = np.clip(arr.astype(np.float32) / full, 0.0, 1.0)
     elif arr.dtype == bool:
         img = arr.astype(np.float32)
     else:
@@ -97,6 +105,21 @@ def read_image(path: str | Path) -> np.ndarray:
     if img.ndim != 3 or img.shape[2] not in (3, 4):
         raise BopFormatError(f"{p}: expected a gray or RGB image, got array of shape {arr.shape}")
     return np.ascontiguousarray(img[:, :, :3])
+
+
+def read_image_uint8(path: str | Path) -> np.ndarray:
+    """:func:`read_image` as ``(H, W, 3)`` uint8, the form a user's photo takes in ``PoseEstimator.estimate``.
+
+    Example:
+        >>> import tempfile
+        >>> from PIL import Image
+        >>> f = Path(tempfile.mkdtemp()) / "mono12.png"
+        >>> Image.fromarray(np.array([[0, 2048], [4095, 1024]], np.uint16)).save(f)   # a 12-bit frame, low bits first
+        >>> read_image_uint8(f)[..., 0].tolist()
+        [[0, 128], [255, 64]]
+    """
+    img = read_image(path)
+    return np.round(img * 255.0).astype(np.uint8)
 
 
 def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:

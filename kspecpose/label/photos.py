@@ -51,14 +51,13 @@ def load_photos(images_dir: str | Path, K: np.ndarray, dist: Sequence[float] | N
     With ``dist`` (OpenCV distortion coefficients) the photos are undistorted with K kept,
     so the written BOP images match BOP's distortion-free ``cam_K``.
     """
-    from PIL import Image
+    from kspecpose.data.bop import read_image_uint8
 
     out: list[Photo] = []
     for p in list_images(images_dir):
         try:
-            with Image.open(p) as im:
-                img = np.array(im.convert("RGB"))
-        except (OSError, ValueError) as exc:
+            img = read_image_uint8(p)
+        except ValueError as exc:
             raise LabelError(f"{p}: could not read the image ({exc})") from None
         if out and img.shape != out[0].image.shape:
             raise LabelError(f"{p}: image is {img.shape[1]}x{img.shape[0]}, but {out[0].path.name} is {out[0].image.shape[1]}x{out[0].image.shape[0]}; one camera setting per run")

@@ -86,14 +86,12 @@ def procedural_environment(seed: int = 0, height: int = 128, width: int = 256) -
 
 
 def _read_image(path: Path) -> np.ndarray:
-    from PIL import Image
+    from kspecpose.data.bop import read_image
 
     try:
-        with Image.open(path) as im:
-            arr = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
-    except Exception as exc:
-        raise ValueError(f"{path}: could not read image ({type(exc).__name__}: {exc})") from exc
-    return arr
+        return read_image(path)
+    except ValueError as exc:
+        raise ValueError(f"{path}: could not read image ({exc})") from exc
 
 
 def _pick_file(path: Path, seed: int, what: str) -> Path:
