@@ -19,5 +19,7 @@ evaluate_images: 16
 generate_overrides: []
 evaluate_overrides: []
 template_table: true      # also print `evaluate mode=template boxes=gt` (the training-free cascade) beside the cascade
+diagnose: true            # then where the cascade's poses are lost: the rough net alone from GT boxes (`mode=rough`),
+                          # each refiner iteration, what the detector found (kspecpose.evaluation.diagnosis)
 output_dir: outputs/demo
 seed: 0

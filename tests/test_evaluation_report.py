@@ -72,3 +72,34 @@ def test_concat_pads_steps():
     c = InstanceErrors.concat([a, b])
     assert c.add.shape == (3, 2)
     assert torch.allclose(c.add[:, 0], a.add[0].expand(3))
+
+
+def test_found_share_and_the_diagnosis_of_a_cascade():
+    """The demo's diagnosis reads what the detector found and each step's ADD-S from real report rows."""
+    from kspecpose.evaluation.diagnosis import RANDOM_ROTATION_DEG, diagnose_cascade
+
+    m = _cube()
+    d = m.diameter
+    I = 4
+    R = torch.eye(3).expand(2, I, 3, 3)
+    t_gt = torch.tensor([[0.0, 0.0, 400.0]]).expand(I, 3)
+    # Step 0 (the rough pose) is right for two instances; the refiner's step 1 moves them 0.5 d off.
+    off = torch.tensor([[0.0, 0.0, 0.5 * d, 0.5 * d], [0.5 * d, 0.5 * d, 0.5 * d, 0.5 * d]])
+    t = t_gt + torch.stack([off, torch.zeros_like(off), torch.zeros_like(off)], -1)
+    found = torch.tensor([True, True, True, False])
+    e = instance_errors(m, R, t, R[0], t_gt, K, found=found, points=m.sample_points(200))
+    cascade = build_report({7: e}, {7: "cube"})
+    assert cascade.rows[0]["found"] == pytest.approx(75.0) and cascade.rows[-1]["found"] == pytest.approx(75.0)
+    rough = build_report({7: _errors(m, [0.0, 0.5 * d], steps=1)}, {7: "cube"})
+    diag = diagnose_cascade(cascade, rough, None, {"rough": 90.0, "refine": 30.0})
+    assert diag.instances == 4 and diag.found == pytest.approx(75.0)
+    assert diag.cascade_steps == pytest.approx([50.0, 0.0])
+    assert diag.rough_adds == pytest.approx(50.0) and diag.rough_te_mm == pytest.approx(0.25 * d, rel=1e-3)
+    assert diag.first_loss().startswith("the refiner")
+    text = diag.text()
+    assert "75.0 %" in text and "50.0 -> 0.0" in text and "2.0 in all" in text
+    assert f"{RANDOM_ROTATION_DEG:.0f} deg" in text and RANDOM_ROTATION_DEG == pytest.approx(126.47, abs=0.01)
+    # A detector that finds little is named first, whatever the later stages do.
+    lost = build_report({7: instance_errors(m, R[:1], t[:1], R[0], t_gt, K, found=torch.tensor([True, False, False, False]),
+                                            points=m.sample_points(200))}, {7: "cube"})
+    assert diagnose_cascade(lost).first_loss().startswith("the detector")

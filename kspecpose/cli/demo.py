@@ -3,7 +3,9 @@
 1. generate a synthetic specular BOP dataset of the five built-in parts (train and test splits);
 2. train the detector, the box classifier that labels its boxes, the rough stage and the refiner
    (``experiment=cpu_quick``), writing ``checkpoints/<stage>.ckpt``;
-3. evaluate the cascade on the test split (paper Table I: ADD@0.1d, ADD-S@0.01d, ...);
+3. evaluate the cascade on the test split (paper Table I: ADD@0.1d, ADD-S@0.01d, ...), the training-free cascade
+   on the same images, and where the cascade's poses are lost (the rough net alone from GT boxes, each refiner
+   iteration, what the detector found: :mod:`kspecpose.evaluation.diagnosis`);
 4. predict one test image and write an overlay picture.
 """
 
@@ -20,6 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 from kspecpose.atomic import atomic_write
 
 if TYPE_CHECKING:
+    from kspecpose.evaluation.report import EvaluationReport
     from kspecpose.training import TrainResult
 
 log = logging.getLogger("kspecpose.demo")
@@ -86,6 +89,11 @@ def stage_overrides(cfg: DictConfig, stage: str, extra: list[str] | None = None)
 
 def evaluate_mode(cfg: DictConfig, mode: str = "cascade", boxes: str = "detector") -> Path:
     """``kspecpose evaluate`` on the test split into ``output_dir/eval/<mode>[_gt_boxes]/``; returns that folder."""
+    return evaluate_report(cfg, mode, boxes)[0]
+
+
+def evaluate_report(cfg: DictConfig, mode: str = "cascade", boxes: str = "detector") -> tuple[Path, EvaluationReport]:
+    """:func:`evaluate_mode`, and the report it printed."""
     from kspecpose.cli.evaluate import run as run_evaluate
     from kspecpose.training import compose_config
 
@@ -109,7 +117,7 @@ def evaluate_mode(cfg: DictConfig, mode: str = "cascade", boxes: str = "detector
     rep = run_evaluate(ecfg)
     print(f"[demo] mode={mode} boxes={boxes} ({out / 'table.md'})")
     print(rep.markdown())
-    return out
+    return out, rep
 
 
 def draw_overlay(cfg: DictConfig) -> Path:
@@ -135,16 +143,29 @@ def draw_overlay(cfg: DictConfig) -> Path:
 
 def run(cfg: DictConfig) -> None:
     start = time.perf_counter()
+    from kspecpose.evaluation.diagnosis import diagnose_cascade
+
     generate_splits(cfg)
+    train_s: dict[str, float] = {}
     for stage in cfg.stages:
+        kept = (Path(cfg.checkpoint_dir) / f"{stage}.ckpt").is_file()
+        t0 = time.perf_counter()
         train_stage(cfg, str(stage))
-    table = evaluate_mode(cfg)
+        if not kept:
+            train_s[str(stage)] = time.perf_counter() - t0
+    table, cascade = evaluate_report(cfg)
     # Beside the learned cascade (far from trained on a CPU budget), the training-free cascade on the same images:
     # what a CPU user can rely on today.
-    template = evaluate_mode(cfg, "template", "gt") if cfg.template_table else None
+    template = evaluate_report(cfg, "template", "gt") if cfg.template_table else None
+    if cfg.get("diagnose", True):
+        # A Table I of zeros says nothing of which stage lost the poses: the rough net alone from exact boxes, and
+        # the cascade's own steps, tell them apart.
+        rough = evaluate_report(cfg, "rough", "gt")[1] if "rough" in cfg.stages else None
+        diag = diagnose_cascade(cascade, rough, template[1] if template else None, train_s)
+        print("[demo] " + diag.text())
     overlay = draw_overlay(cfg)
     print(f"[demo] done in {(time.perf_counter() - start) / 60:.1f} min: table {table / 'table.md'}"
-          + (f", training-free {template / 'table.md'}" if template else "") + f", overlay {overlay}")
+          + (f", training-free {template[0] / 'table.md'}" if template else "") + f", overlay {overlay}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,13 +33,14 @@ class EvaluationReport:
     """What ``kspecpose evaluate`` measured. Percentages are 0..100.
 
     Attributes:
-        rows: one dict per object (and a final ``mean`` row) with :data:`TABLE_COLUMNS`. ``ADD_ceiling`` is
+        rows: one dict per object (and a final ``mean`` row) with :data:`TABLE_COLUMNS`, and ``found``: the share
+            of instances with an estimate (pooled over the instances in the ``mean`` row). ``ADD_ceiling`` is
             100 / (number of discrete symmetries + 1): the best plain ADD a method can reach when the GT
             rotation is any of the look-alike equivalents (plain ADD is not symmetry-aware; continuous
             symmetries give 0).
         size_rows: :data:`SIZE_COLUMNS` per object and apparent-size bucket (:data:`SIZE_BUCKETS`).
-        iteration_rows: ``{"step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d"}`` per step and object
-            (step 0 is the initial pose; the last is the final one).
+        iteration_rows: ``{"step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d", "ADD-S@0.1d", "instances"}`` per
+            step and object (step 0 is the initial pose; the last is the final one).
         add_threshold, add_s_threshold: fractions of the diameter used.
     """
 
@@ -97,6 +98,8 @@ def build_report(tables: ObjectErrorTables, names: dict[int, str], add_threshold
             "ADD-S@0.1d": float(success_rate(adds_f, d, 0.1)) * 100.0,
             "MSSD@0.1d": float(success_rate(e.mssd[-1].double(), d, 0.1)) * 100.0,
             "ADD_ceiling": add_ceiling(e.symmetries),
+            # Not a table column: the share of instances with any estimate, what the detector found.
+            "found": float(e.found.float().mean()) * 100.0 if e.num_instances else float("nan"),
         }
         rep.rows.append(row)
         for c in acc:
@@ -109,14 +112,30 @@ def build_report(tables: ObjectErrorTables, names: dict[int, str], add_threshold
                     "object": row["object"],
                     "ADD@0.1d": float(success_rate(e.add[k].double(), d, add_threshold)) * 100.0,
                     "ADD-S@0.01d": float(success_rate(e.add_s[k].double(), d, add_s_threshold)) * 100.0,
+                    "ADD-S@0.1d": float(success_rate(e.add_s[k].double(), d, 0.1)) * 100.0,
+                    "instances": e.num_instances,
                 }
             )
     rep.size_rows = _size_rows(tables, names, add_threshold, add_s_threshold)
     if rep.rows:
         mean: dict[str, object] = {"object": "mean", "obj_id": "-", "instances": sum(int(r["instances"]) for r in rep.rows)}  # type: ignore[arg-type]
         mean.update({c: sum(v) / len(v) for c, v in acc.items()})
+        mean["found"] = pooled(rep.rows, "found")
         rep.rows.append(mean)
     return rep
+
+
+def pooled(rows: Sequence[Mapping[str, object]], column: str) -> float:
+    """A percentage over every instance of ``rows`` (each row weighted by its ``instances``), not a mean of parts.
+
+    Example:
+        >>> pooled([{"instances": 3, "found": 100.0}, {"instances": 1, "found": 0.0}], "found")
+        75.0
+    """
+    n = sum(int(r["instances"]) for r in rows if r.get("object") != "mean")  # type: ignore[call-overload]
+    if n == 0:
+        return float("nan")
+    return sum(float(r[column]) * int(r["instances"]) for r in rows if r.get("object") != "mean") / n  # type: ignore[arg-type, call-overload]
 
 
 def add_ceiling(symmetries: dict | None) -> float:
@@ -241,7 +260,7 @@ def write_report(
     atomic_write_text(out / "table.csv", _csv_text(rep.rows, list(TABLE_COLUMNS)))
     atomic_write_text(out / "table_by_size.md", header + rep.size_markdown())
     atomic_write_text(out / "table_by_size.csv", _csv_text(rep.size_rows, list(SIZE_COLUMNS)))
-    atomic_write_text(out / "iterations.csv", _csv_text(rep.iteration_rows, ["step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d"]))
+    atomic_write_text(out / "iterations.csv", _csv_text(rep.iteration_rows, ["step", "obj_id", "object", "ADD@0.1d", "ADD-S@0.01d", "ADD-S@0.1d"]))
     write_per_instance_csv(out / "per_instance.csv", tables)
     write_bop19_csv(out / "results_bop19.csv", results)
     return rep
