@@ -425,3 +425,12 @@ def test_predict_reads_a_16_bit_photo_as_its_8_bit_twin(tmp_path):
         assert got.dtype == np.uint8 and np.abs(got.astype(int) - want.astype(int)).max() <= 1, name
     with pytest.raises(PredictError, match="not found"):
         read_image(str(tmp_path / "missing.png"))
+
+
+@pytest.mark.parametrize("override, message", [("mode=[a", "no viable alternative"), ("no_such_key=3", "no_such_key")])
+def test_a_bad_override_is_one_line(override, message, capsys):
+    from kspecpose.cli.main import main
+
+    assert main(["evaluate", override]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("kspecpose evaluate: ") and message in err and "Traceback" not in err

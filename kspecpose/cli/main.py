@@ -31,7 +31,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"kspecpose: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    from hydra.errors import HydraException
+
+    try:
+        return int(module.main(rest) or 0)
+    except HydraException as exc:
+        # A mistyped override (or a config Hydra cannot build) is the user's to fix: the message, not a traceback.
+        print(f"kspecpose {name}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
