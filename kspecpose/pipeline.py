@@ -51,7 +51,8 @@ class PoseEstimator(BoxIdentity):
     """The full cascade on one RGB image: detect, crop, rough pose, iterative refinement.
 
     Args:
-        objects: ``obj_id -> ObjectModel``.
+        objects: ``obj_id -> ObjectModel``, built-in names or ids, mesh files, or a BOP models folder (as
+            :meth:`from_checkpoints` takes them).
         detector: a ``DetectorModule`` (or any object with ``detect(images) -> list[Detections]``); ``None``
             means boxes must be given to :meth:`estimate`.
         rough: a ``RoughPoseModule``; ``'template'`` or a :class:`~kspecpose.coarse.TemplateCascade` for the
@@ -71,7 +72,8 @@ class PoseEstimator(BoxIdentity):
             refiner then never returns a pose that explains the image worse than its start, and a tie keeps the start);
             False returns the refined pose.
         refiner: a :class:`~kspecpose.refine.Refiner` (its net already loaded), or ``None`` to stop at the rough pose.
-        edge_refiner: an :class:`~kspecpose.refine.EdgeAlignRefiner` run after the refiner (or alone).
+        edge_refiner: an :class:`~kspecpose.refine.EdgeAlignRefiner` run after the refiner (or alone), or
+            ``'edge_align'`` for one built here on the objects.
         score_threshold: detections below it are dropped.
         hidden_below: a pose less than this share of whose silhouette lies in front of the image's other poses is
             dropped (:class:`~kspecpose.occlusion.OcclusionCheck`: a box found twice, whole and in pieces, gives a
@@ -80,7 +82,11 @@ class PoseEstimator(BoxIdentity):
         device: where the nets run (default: CUDA when available, else CPU).
 
     Convention:
-        Poses are object-to-camera, mm; ``K`` is the image's OpenCV intrinsics.
+        Poses are object-to-camera, mm; ``K`` is the image's OpenCV intrinsics. They are the poses of each mesh's
+        own frame, wherever its origin lies. Where every pose stage is built here (``rough='template'``, no learned
+        refiner), a mesh whose origin lies away from the part (CAD in assembly coordinates) is posed internally
+        re-centred on its bounding box (:attr:`stage_objects`, :meth:`ObjectModel.centered`), since the
+        templates' depth and the alignment's rotations are about the origin, and its poses come back in its frame.
     """
 
     def __init__(
@@ -96,10 +102,15 @@ class PoseEstimator(BoxIdentity):
         guard: bool = True,
         hidden_below: float = HIDDEN_BELOW,
     ) -> None:
-        KORNIA_CHECK(len(objects) > 0, "PoseEstimator: no objects given")
+        KORNIA_CHECK(objects is not None, "PoseEstimator: no objects given")
         KORNIA_CHECK(rough is not None, "PoseEstimator: a rough stage (RoughPoseModule or 'template') is required")
         self.device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        self.objects = dict(objects)
+        self.objects = dict(objects) if isinstance(objects, Mapping) else (_resolve_objects(objects) or {})
+        KORNIA_CHECK(bool(self.objects), "PoseEstimator: no objects given")
+        # The frames the stages pose in: see the class's Convention.
+        builds_stages = isinstance(rough, str) and refiner is None and (edge_refiner is None or isinstance(edge_refiner, str))
+        self._centres = _far_origins(self.objects) if builds_stages else {}
+        self.stage_objects = {k: (m.centered() if k in self._centres else m) for k, m in self.objects.items()}
         self.detector = detector.to(self.device).eval() if isinstance(detector, torch.nn.Module) else detector
         from kspecpose.coarse import PoseVerifier, TemplateCascade, TemplateMatcher
 
@@ -108,13 +119,18 @@ class PoseEstimator(BoxIdentity):
             tc = dict(template or {})
             unknown = sorted(set(tc) - {"cascade", "verify", "match", "templates"})
             KORNIA_CHECK(not unknown, f"template: unknown group(s) {unknown}; expected cascade, verify, match, templates")
-            matcher = TemplateMatcher(self.objects, settings=tc.get("templates"), match_settings=tc.get("match"))
-            rough = TemplateCascade(self.objects, matcher, settings=tc.get("cascade"), verify=tc.get("verify"))
+            matcher = TemplateMatcher(self.stage_objects, settings=tc.get("templates"), match_settings=tc.get("match"))
+            rough = TemplateCascade(self.stage_objects, matcher, settings=tc.get("cascade"), verify=tc.get("verify"))
         elif isinstance(rough, TemplateMatcher) and refiner is None and edge_refiner is None:
             # A template alone is only bin-accurate: the bare matcher path ends with edge alignment.
             from kspecpose.refine import EdgeAlignRefiner
 
             edge_refiner = EdgeAlignRefiner(self.objects)
+        if isinstance(edge_refiner, str):
+            KORNIA_CHECK(edge_refiner == "edge_align", f"edge_refiner: expected an EdgeAlignRefiner or 'edge_align', got {edge_refiner!r}")
+            from kspecpose.refine import EdgeAlignRefiner
+
+            edge_refiner = EdgeAlignRefiner(self.stage_objects)
         # One verification for every path: the template group's settings (a working range too) score a learned pose.
         self.verifier = rough.verifier if isinstance(rough, TemplateCascade) else PoseVerifier(self.objects, dict(template or {}).get("verify"))
         self.rough = rough.to(self.device).eval() if isinstance(rough, torch.nn.Module) else rough
@@ -223,13 +239,8 @@ class PoseEstimator(BoxIdentity):
 
             module = RefinerModule.load_from_checkpoint(_existing(refiner, "refiner"), map_location=map_location, objects=models)
             ref = module.make_refiner(n_iter=n_iter, render_backend=render_backend)
-        edge = None
-        if edge_align:
-            from kspecpose.refine import EdgeAlignRefiner
-
-            edge = EdgeAlignRefiner(models)
         return cls(
-            models, detector=det, rough=rough_stage, refiner=ref, edge_refiner=edge, device=device,
+            models, detector=det, rough=rough_stage, refiner=ref, edge_refiner="edge_align" if edge_align else None, device=device,
             score_threshold=score_threshold, template=template, hidden_below=hidden_below,
         )
 
@@ -299,7 +310,7 @@ class PoseEstimator(BoxIdentity):
         if isinstance(self.rough, TemplateCascade):
             res = self.rough(image[None].expand(N, -1, -1, -1).to(self.device), Kb, boxes.to(self.device), obj_ids.to(self.device),
                              exact_boxes=exact_boxes)
-            return res.R, res.t
+            return res.R, self._model_frame_t(obj_ids, res.R, res.t)
         if not isinstance(self.rough, torch.nn.Module):
             # A TemplateMatcher: the best template per box.
             imgs = image[None].expand(N, -1, -1, -1).to(self.device)
@@ -310,6 +321,24 @@ class PoseEstimator(BoxIdentity):
         crops = crop_and_resize(image[None].expand(N, -1, -1, -1).to(self.device), crop_box, int(hp.crop_size))
         out = self.rough(crops)
         return self.rough.decode(out, crop_box, Kb, obj_ids.to(self.device))
+
+    def _model_frame_t(self, obj_ids: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Translations (..., 3) of poses of :attr:`stage_objects` as poses of the objects' own frames: ``t - R c``."""
+        if not self._centres:
+            return t
+        c = torch.stack([self._centres.get(int(i), torch.zeros(3, dtype=torch.float64)) for i in obj_ids.reshape(-1).tolist()])
+        c = c.reshape(*obj_ids.shape, 3).to(R)
+        return t - (R @ c[..., None])[..., 0]
+
+    def _to_model_frame(self, e: PoseEstimate) -> PoseEstimate:
+        c = self._centres.get(int(e.obj_id))
+        if c is None:
+            return e
+        c = c.to(e.R)
+        e.t = e.t - e.R @ c
+        if e.R_iters.numel():
+            e.t_iters = e.t_iters - (e.R_iters @ c[:, None])[..., 0]
+        return e
 
     @torch.no_grad()
     def estimate(
@@ -353,6 +382,12 @@ class PoseEstimator(BoxIdentity):
             PoseEstimatorInputError: bad image or K, boxes without obj_ids, or counts that are not ``{known obj_id:
                 n >= 0}`` or come with external boxes (which carry their own obj_ids).
         """
+        estimates = self._estimate(image, K, boxes, obj_ids, scores, exact_boxes, dist, counts)
+        return [self._to_model_frame(e) for e in estimates]
+
+    def _estimate(self, image: Any, K: Any, boxes: Any, obj_ids: Any, scores: Any, exact_boxes: bool, dist: Any,
+                  counts: Mapping[int, int] | None) -> list[PoseEstimate]:
+        """:meth:`estimate` with the poses of :attr:`stage_objects`."""
         import time
 
         start = time.perf_counter()
@@ -486,12 +521,25 @@ class PoseEstimator(BoxIdentity):
         """The estimates that the image's other estimates do not hide, with their visible shares."""
         if self.occlusion is None:
             return estimates
-        hidden, vis = self.occlusion(self.objects, ids.cpu(), R.cpu(), t.cpu(), K.cpu(), image_size, scores=[e.score for e in estimates])
+        hidden, vis = self.occlusion(self.stage_objects, ids.cpu(), R.cpu(), t.cpu(), K.cpu(), image_size, scores=[e.score for e in estimates])
         for e, v in zip(estimates, vis.tolist()):
             e.visible_fraction = float(v)
         if bool(hidden.any()):
             log.debug("PoseEstimator: %d of %d poses hidden behind the image's others, dropped", int(hidden.sum()), len(estimates))
         return [e for e, h in zip(estimates, hidden.tolist()) if not h]
+
+
+def _far_origins(objects: Mapping[int, Any]) -> dict[int, torch.Tensor]:
+    """``obj_id -> c`` (3,) float64 mm: the bounding-box centre of each mesh whose origin lies more than 1e-3 of
+    its diameter from it (the built-in parts are centred: none of them)."""
+    out: dict[int, torch.Tensor] = {}
+    for k, m in objects.items():
+        if not (hasattr(m, "center") and hasattr(m, "centered")):
+            continue
+        c = torch.as_tensor(m.center, dtype=torch.float64).reshape(3)
+        if float(c.norm()) > 1e-3 * float(m.diameter):
+            out[int(k)] = c
+    return out
 
 
 def _existing(path: str | Path, what: str) -> str:

@@ -402,3 +402,20 @@ def test_the_estimators_threshold_decides_not_the_detectors_default(models):
     assert scores.tolist() == pytest.approx([0.9, 0.35])
     high = PoseEstimator(models, detector=det, rough="template", device="cpu", score_threshold=0.6)
     assert high.detect(image)[1].tolist() == pytest.approx([0.9])
+
+
+def test_objects_by_name_and_paths_that_are_not_meshes(tmp_path):
+    """PoseEstimator takes what from_checkpoints takes; a path that is not a mesh says what is wrong with it."""
+    from kspecpose.data.scenes import resolve_models
+
+    est = PoseEstimator(["nut", 4], rough="template", device="cpu")
+    assert sorted(est.objects) == [3, 4] and est.objects[3].name == "nut"
+    (tmp_path / "part.glb").write_bytes(b"glTF")
+    with pytest.raises(ValueError, match=r"part\.glb: unsupported mesh format '\.glb'"):
+        resolve_models([str(tmp_path / "part.glb")])
+    with pytest.raises(ValueError, match="no such file"):
+        resolve_models([str(tmp_path / "missing.obj2")])
+    with pytest.raises(ValueError, match="is a folder"):
+        resolve_models([tmp_path])
+    with pytest.raises(ValueError, match="unknown builtin"):
+        resolve_models(["no_such_part"])

@@ -10,7 +10,7 @@ from conftest import bracket_model, random_rotations
 
 from kspecpose.coarse import CascadeSettings, PoseVerifier, TemplateCascade, TemplateMatcher, TemplateSettings, VerifySettings, pose_nms
 from kspecpose.coarse.clean_renders import shade_depth
-from kspecpose.metrics import add_s, rotation_error_deg
+from kspecpose.metrics import add, add_s, rotation_error_deg
 from kspecpose.geometry import symmetry_transforms
 from kspecpose.objects import ObjectModel, builtin, near_symmetries
 from kspecpose.pipeline import PoseEstimator, PoseEstimatorInputError
@@ -456,3 +456,56 @@ def test_the_wider_look_stops_after_its_coarse_stage_where_nothing_new_comes_nea
     view = retry.verifier.view(img[1:], Kb[1:], box[1:])
     again = retry.verifier(view, torch.arange(1), ids[1:], out.R[1:], out.t[1:])
     assert abs(float(again.score[0]) - float(out.score[1])) < 1e-4
+
+
+def test_a_mesh_whose_origin_lies_far_from_the_part(tmp_path, monkeypatch):
+    """CAD in assembly coordinates: the L-bracket with its origin 300 mm away is posed as well as the centred one
+    (internally re-centred), and the poses come back in the mesh's own frame."""
+    monkeypatch.setenv("KSPECPOSE_CACHE_DIR", str(tmp_path / "cache"))
+    centred = bracket_model(obj_id=9)
+    mesh = centred.mesh.copy()
+    mesh.apply_translation([300.0, -120.0, 40.0])
+    far = ObjectModel.from_trimesh(mesh, obj_id=9, name="bracket_far")
+    settings = {"templates": dataclasses.asdict(TEMPLATES), "cascade": dataclasses.asdict(CASCADE)}
+    est = PoseEstimator({9: far}, rough="template", template=settings, device="cpu")
+    ref = PoseEstimator({9: centred}, rough="template", template=settings, device="cpu")
+    assert est.objects[9] is far and est.stage_objects[9].center.tolist() == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
+    assert ref.stage_objects[9] is centred
+    shift = torch.as_tensor(far.center - centred.center, dtype=torch.float32)
+    R_gt = random_rotations(2, torch.Generator().manual_seed(5)).float()
+    errs = []
+    for i in range(2):
+        img, box, t_gt = scene(far, R_gt[i : i + 1])
+        assert float(t_gt[0].norm()) > 250.0  # the origin's place, far from the part's
+        p = est.estimate(img[0], K, boxes=box, obj_ids=[9], exact_boxes=True)[0]
+        q = ref.estimate(img[0], K, boxes=box, obj_ids=[9], exact_boxes=True)[0]
+        # The same answer as the centred mesh's, in the far mesh's frame: x_far = x_centred + shift.
+        assert float(rotation_error_deg(p.R[None], q.R[None])) < 1.0
+        assert torch.allclose(p.t, q.t - q.R @ shift, atol=1.0), (p.t, q.t - q.R @ shift)
+        assert torch.allclose(p.t_iters[-1], p.t, atol=1e-3) and abs(p.score - q.score) < 0.02
+        errs.append(float(add(p.R[None], p.t[None], R_gt[i : i + 1], t_gt, far.sample_points(300))) / far.diameter)
+    assert min(errs) < 0.1, errs  # and it is right where the centred mesh is (the other view is the L's half turn)
+
+
+def test_centred_copy_keeps_the_symmetries_true():
+    """A box 100 mm off its origin, with its half turn about the box's own axis: the re-centred copy's symmetry still
+    maps the copy onto itself, and a continuous axis's offset moves with the frame."""
+    from kspecpose.geometry import symmetry_transforms
+
+    mesh = trimesh.creation.box((10.0, 20.0, 30.0))
+    mesh.apply_translation([100.0, 0.0, 5.0])
+    m = ObjectModel.from_trimesh(mesh, obj_id=4)
+    # The half turn about z through the box's centre (100, 0, 5), in the file's frame.
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
+    T[:3, 3] = torch.tensor([200.0, 0.0, 0.0], dtype=torch.float64)
+    m.symmetries = {"symmetries_discrete": [T.reshape(-1).tolist()], "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [100.0, 0.0, 0.0]}]}
+    c = m.centered()
+    Rs, ts = symmetry_transforms({"symmetries_discrete": c.symmetries["symmetries_discrete"]})
+    v = torch.as_tensor(c.vertices, dtype=torch.float64)
+    for R, t in zip(Rs, ts):
+        moved = v @ torch.as_tensor(R, dtype=torch.float64).T + torch.as_tensor(t, dtype=torch.float64)
+        d = torch.cdist(moved, v).min(dim=1).values
+        assert float(d.max()) < 1e-6
+    assert c.symmetries["symmetries_continuous"][0]["offset"] == pytest.approx([0.0, 0.0, -5.0])
+    assert m.symmetries["symmetries_continuous"][0]["offset"] == pytest.approx([100.0, 0.0, 0.0])  # the original's untouched

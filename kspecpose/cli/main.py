@@ -32,11 +32,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module = importlib.import_module(COMMANDS[name][0])
     from hydra.errors import HydraException
+    from kornia.core.exceptions import BaseError as KorniaCheckError
 
     try:
         return int(module.main(rest) or 0)
-    except HydraException as exc:
-        # A mistyped override (or a config Hydra cannot build) is the user's to fix: the message, not a traceback.
+    except (HydraException, KorniaCheckError) as exc:
+        # A mistyped override (or a config Hydra cannot build), or an input a public boundary refused
+        # (KORNIA_CHECK's message names the field): the user's to fix, so the message and not a traceback.
         print(f"kspecpose {name}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
 

@@ -16,6 +16,7 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -305,7 +306,10 @@ def sample_layout(models: Mapping[int, Any], distractors: Mapping[int, Any], rng
         extra.append(TABLE_ID)
         extra_R.append(np.eye(3))
         extra_t.append(np.array([0.0, 0.0, -5.0]))
-    centre = np.array([*T_all[:n, :2].mean(axis=0), 0.0]) if n else np.zeros(3)
+    # Where the parts' bounding-box centres lie, not their mesh origins: a CAD origin far from its part would pull
+    # the camera off the scene (for a centred mesh, the built-in parts', the two are the same).
+    mids = [R @ np.asarray(getattr(m, "center", np.zeros(3)), dtype=np.float64) + t for (m, _), R, t in zip(things[:n], rots[:n], t_all[:n])]
+    centre = np.array([*np.stack(mids)[:, :2].mean(axis=0), 0.0]) if n else np.zeros(3)
     return SceneLayout(
         obj_ids=obj_ids,
         R_w=R_all[:n],
@@ -372,13 +376,19 @@ def sample_camera(layout: SceneLayout, rng: np.random.Generator, params: ScenePa
         cam = CameraSample(R_w2c=R, t_w2c=t, K=K)
         if models is None or not layout.obj_ids:
             break
-        pc = layout.t_w @ R.T + t
+        pc = _part_centres(layout, models) @ R.T + t
         uv = pc[:, :2] / pc[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
         inside = (pc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= params.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= params.height - 1)
         if inside.any():
             break
     assert cam is not None
     return cam
+
+
+def _part_centres(layout: SceneLayout, models: Mapping[int, Any]) -> np.ndarray:
+    """(N, 3) world points of the parts' bounding-box centres (their origins for centred meshes)."""
+    c = np.stack([np.asarray(getattr(models.get(i), "center", np.zeros(3)), dtype=np.float64) for i in layout.obj_ids])
+    return np.einsum("nij,nj->ni", layout.R_w, c) + layout.t_w
 
 
 def poses_in_camera(R_w: np.ndarray, t_w: np.ndarray, cam: CameraSample) -> tuple[np.ndarray, np.ndarray]:
@@ -433,6 +443,7 @@ def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None) -> d
     out: dict[int, Any] = {}
     files = []
     for o in objects:
+        o = str(o) if isinstance(o, Path) else o
         if isinstance(o, (int, np.integer)) or (isinstance(o, str) and o.isdigit()):
             idx = int(o)
             if not 1 <= idx <= len(BUILTIN_NAMES):
@@ -441,6 +452,14 @@ def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None) -> d
         elif isinstance(o, str) and o.lower().endswith(MESH_SUFFIXES):
             files.append(o)
             continue
+        elif isinstance(o, str) and (Path(o).suffix or "/" in o or "\\" in o):
+            # A path, not a built-in name: say what is wrong with the file rather than list the built-in parts.
+            path = Path(o)
+            if path.is_dir():
+                raise ValueError(f"objects: {o} is a folder; pass a BOP models folder as the objects themselves, or mesh files")
+            if not path.exists():
+                raise ValueError(f"objects: {o}: no such file")
+            raise ValueError(f"objects: {o}: unsupported mesh format {path.suffix!r}; expected one of {', '.join(MESH_SUFFIXES)}")
         else:
             m = builtin(str(o))
         out[int(m.obj_id)] = m

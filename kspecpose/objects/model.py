@@ -139,6 +139,22 @@ def sample_surface(triangles: np.ndarray, n: int, rng: np.random.Generator) -> t
     return np.einsum("nk,nkd->nd", w, tri[idx]), idx.astype(np.int64)
 
 
+def _shifted_symmetries(symmetries: dict[str, Any] | None, c: np.ndarray) -> dict[str, Any]:
+    """BOP symmetries of a model expressed in its frame moved by ``-c`` (see :meth:`ObjectModel.centered`)."""
+    out = copy.deepcopy(dict(symmetries or {}))
+    c = np.asarray(c, dtype=np.float64).reshape(3)
+    shifted = []
+    for s in out.get("symmetries_discrete", []) or []:
+        T = np.asarray(s, dtype=np.float64).reshape(4, 4)
+        T[:3, 3] = T[:3, :3] @ c + T[:3, 3] - c
+        shifted.append([float(v) for v in T.reshape(-1)])
+    if "symmetries_discrete" in out:
+        out["symmetries_discrete"] = shifted
+    for s in out.get("symmetries_continuous", []) or []:
+        s["offset"] = [float(v) for v in np.asarray(s.get("offset", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(3) - c]
+    return out
+
+
 @dataclass
 class ObjectModel:
     """A rigid object: triangle mesh in mm plus what pose estimation needs of it.
@@ -277,13 +293,28 @@ class ObjectModel:
         return 0.5 * (lo + hi)
 
     def centered(self) -> "ObjectModel":
-        """A copy re-centred on its bounding-box centre (records the old origin in ``origin_offset``)."""
+        """A copy re-centred on its bounding-box centre (records the old origin in ``origin_offset``).
+
+        Convention:
+            With ``c`` = :attr:`center`, a point ``x`` of this model is ``x - c`` of the copy, and a pose ``(R, t_c)``
+            of the copy is ``(R, t_c - R c)`` of this model. The symmetries move with the frame: a discrete
+            ``x -> R_s x + t_s`` becomes ``x -> R_s x + (R_s c + t_s - c)``, a continuous axis's offset ``o - c``.
+
+        Example:
+            >>> import trimesh
+            >>> box = trimesh.creation.box((10.0, 20.0, 30.0))
+            >>> _ = box.apply_translation([100.0, 0.0, 0.0])
+            >>> c = ObjectModel.from_trimesh(box, obj_id=3).centered()
+            >>> c.center.round(6).tolist(), c.origin_offset.tolist()
+            ([0.0, 0.0, 0.0], [-100.0, 0.0, 0.0])
+        """
         c = self.center
         m = self.mesh.copy()
         m.apply_translation(-c)
         out = copy.copy(self)
         out.mesh = m
         out.origin_offset = self.origin_offset - c
+        out.symmetries = _shifted_symmetries(self.symmetries, c)
         return out
 
     # ------------------------------------------------------------------ samples
