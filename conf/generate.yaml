@@ -7,6 +7,7 @@ num_scenes: 10
 images_per_scene: 5
 # Built-in part names (pulley, housing, nut, shaft, pulley_with_screw), their obj_ids 1..5, or mesh files (.ply/.obj/.stl, mm).
 objects: [pulley, housing, nut, shaft, pulley_with_screw]
+units: auto         # of the mesh files: auto (mm, or m when the part is under 1 unit across) | mm | cm | in | m
 seed: 0
 width: 640
 height: 480

@@ -434,3 +434,18 @@ def test_a_bad_override_is_one_line(override, message, capsys):
     assert main(["evaluate", override]) == 2
     err = capsys.readouterr().err
     assert err.startswith("kspecpose evaluate: ") and message in err and "Traceback" not in err
+
+
+def test_predict_messages_for_a_bad_image_id_and_no_rough_net(tmp_path, capsys):
+    """`--K FILE:abc` names --K; without rough.ckpt the message points at the training-free path."""
+    from kspecpose.cli.predict import main as predict
+
+    img = tmp_path / "good.png"
+    Image.fromarray((np.random.default_rng(0).random((96, 128, 3)) * 255).astype(np.uint8)).save(img)
+    cam = tmp_path / "scene_camera.json"
+    cam.write_text(json.dumps({"0": {"cam_K": [600.0, 0.0, 64.0, 0.0, 600.0, 48.0, 0.0, 0.0, 1.0], "depth_scale": 1.0}}))
+    assert predict([str(img), "--K", f"{cam}:abc", "--checkpoint-dir", str(tmp_path)]) == 2
+    assert "--K: expected FILE.json:IM_ID" in capsys.readouterr().err
+    assert predict([str(img), "--K", f"{cam}:0", "--box", "10,10,40,40", "--obj-id", "3", "--checkpoint-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "rough.ckpt not found" in err and "--rough template" in err

@@ -146,3 +146,21 @@ def test_models_info_symmetries_copied(box):
     sym["symmetries_discrete"].clear()
     assert len(m.models_info["symmetries_discrete"]) == 1
     assert "symmetries_continuous" not in m.models_info
+
+
+def test_units_in_inches_and_centimetres_and_a_small_auto_read(tmp_path, caplog):
+    """"auto" tells mm from m only; a file in inches or cm is read when named, and a small "auto" read warns."""
+    import logging
+
+    f = tmp_path / "bracket_in.stl"
+    trimesh.creation.box((44.0 / 25.4, 30.0 / 25.4, 20.0 / 25.4)).export(f)
+    inch = ObjectModel.from_file(f, units="in")
+    assert inch.mesh.extents.tolist() == pytest.approx([44.0, 30.0, 20.0], rel=1e-6)
+    cm = ObjectModel.from_file(f, units="cm")
+    assert cm.diameter == pytest.approx(10.0 * inch.diameter / 25.4, rel=1e-6)
+    with caplog.at_level(logging.WARNING):
+        auto = ObjectModel.from_file(f, units="auto")
+    assert auto.diameter == pytest.approx(inch.diameter / 25.4, rel=1e-6)
+    assert "inches or centimetres" in caplog.text and "bracket_in.stl" in caplog.text
+    with pytest.raises(ObjectModelError, match="units must be one of"):
+        ObjectModel.from_file(f, units="ft")

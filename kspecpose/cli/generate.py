@@ -15,7 +15,7 @@ USAGE = """usage: kspecpose generate [key=value ...]
 
 Write a synthetic dataset of specular parts in the BOP format (resumable: rerun to finish).
 Keys (defaults in conf/generate.yaml): output_dir, split, num_scenes, images_per_scene,
-objects=[pulley,housing,nut,shaft,pulley_with_screw], seed, width, height, image_format=jpg|png,
+objects=[pulley,housing,nut,shaft,pulley_with_screw], units=auto|mm|cm|in|m, seed, width, height, image_format=jpg|png,
 num_workers, backend=gl|torch, progress, scene.<SceneParams field>=...
 Example: kspecpose generate output_dir=data/synth num_scenes=100 images_per_scene=10 objects=[pulley,nut]
 """
@@ -53,6 +53,7 @@ def run(cfg: DictConfig):
         num_workers=int(cfg.num_workers),
         backend=str(cfg.backend),
         progress=bool(cfg.progress),
+        units=str(cfg.get("units", "auto")),
     )
 
 

@@ -29,7 +29,10 @@ def parse_K(value: str) -> np.ndarray:
         cams = load_scene_camera(p)
         if not cams:
             raise PredictError(f"--K: {p} holds no cameras")
-        im_id = int(value.rsplit(":", 1)[1]) if ":" in value and not Path(value).exists() else sorted(cams)[0]
+        tail = value.rsplit(":", 1)[1] if ":" in value and not Path(value).exists() else None
+        if tail is not None and not tail.strip().isdecimal():
+            raise PredictError(f"--K: expected FILE.json:IM_ID with an integer image id, got {tail!r} after the ':'")
+        im_id = int(tail) if tail is not None else sorted(cams)[0]
         if im_id not in cams:
             raise PredictError(f"--K: {p} has no camera for image {im_id}")
         return np.asarray(cams[im_id]["cam_K"], dtype=np.float64).reshape(3, 3)
@@ -97,7 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the lens's OpenCV distortion coefficients (4, 5, 8, 12 or 14): the image is undistorted with K kept "
                          "before the poses are found, --box is read in the photo's pixels, and the overlay is drawn on the undistorted image")
     ap.add_argument("--box", default=None, help="x1,y1,x2,y2 of one object (skips the detector); needs --obj-id")
-    ap.add_argument("--obj-id", type=int, default=None, help="object id of --box")
+    ap.add_argument("--obj-id", type=int, default=None,
+                    help="object id of --box: a built-in part's (1-5), or a mesh file's of --objects, numbered 6, 7, ... in the order given")
+    ap.add_argument("--units", default="auto", choices=["auto", "mm", "cm", "in", "m"],
+                    help="units of the mesh files in --objects (default auto: mm, or m for a part under 1 unit across)")
     ap.add_argument("--counts", default=None, metavar="PART:N[,PART:N...]",
                     help="what the image holds, by object id or name (a kitting tray's contents, BOP19's targets): the "
                          "detector's boxes are posed as the counted parts only and at most N poses of each come back, "
@@ -139,6 +145,10 @@ def _run(args: argparse.Namespace) -> int:
     objects = None
     if args.objects:
         objects = args.objects if Path(args.objects).is_dir() else [o.strip() for o in args.objects.split(",") if o.strip()]
+        if args.units != "auto" and not isinstance(objects, str):
+            from kspecpose.data.scenes import resolve_models
+
+            objects = resolve_models(objects, units=args.units)
     ckpt = Path(args.checkpoint_dir)
     det = ckpt / "detect.ckpt"
     boxes = obj_ids = None
@@ -182,6 +192,9 @@ def _run(args: argparse.Namespace) -> int:
         template = {"verify": {"working_range": list(wr)}}
     rough = "template" if args.rough == "template" else ckpt / "rough.ckpt"
     refine = ckpt / "refine.ckpt"
+    if args.rough != "template" and not (ckpt / "rough.ckpt").is_file():
+        raise PredictError(f"{ckpt / 'rough.ckpt'} not found: train it (python train.py stage=rough), or pose without "
+                           "training: --rough template")
     if args.rough != "template" and not refine.is_file():
         log.warning("%s not found: poses are the rough stage's, unrefined", refine)
     from kspecpose.occlusion import HIDDEN_BELOW

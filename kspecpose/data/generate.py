@@ -291,6 +291,7 @@ def generate_dataset(
     backend: str = "gl",
     progress: bool = True,
     start_method: str | None = None,
+    units: str = "auto",
 ) -> GenerateResult:
     """Write (or finish) a synthetic BOP dataset.
 
@@ -311,6 +312,8 @@ def generate_dataset(
         start_method: multiprocessing start method of the workers; default ``'fork'`` where
             available (fast start; the renderer makes its GL context lazily in each worker and
             this process renders nothing), else ``'spawn'``.
+        units: the units of the mesh files in ``objects``: ``'auto'`` (mm or m, detected), ``'mm'``, ``'cm'``,
+            ``'in'`` or ``'m'``.
 
     Returns:
         :class:`GenerateResult` (with ``images_per_second``).
@@ -322,7 +325,7 @@ def generate_dataset(
     if image_format not in ("jpg", "jpeg", "png"):
         raise ValueError(f"generate_dataset: image_format must be 'jpg' or 'png', got {image_format!r}")
     params = params if isinstance(params, SceneParams) else SceneParams(**dict(params or {}))
-    models = resolve_models(objects)
+    models = resolve_models(objects, units=units)
     root = Path(output_dir)
     split_dir = root / split
     split_dir.mkdir(parents=True, exist_ok=True)

@@ -420,13 +420,14 @@ def scene_materials(ids: Sequence[int], rng: np.random.Generator) -> list[Any]:
 MESH_SUFFIXES = (".ply", ".obj", ".stl")
 
 
-def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None) -> dict[int, Any]:
+def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None, units: str = "auto") -> dict[int, Any]:
     """``{obj_id: ObjectModel}`` from built-in part names or ids, mesh files, or a ready mapping.
 
     ``None`` means all built-in parts. Mesh files get the ids after the built-in ones, in the
     order given, and their symmetries from :func:`kspecpose.objects.detect_symmetries`, so a
     user's part works like a built-in. Their units are detected (``units='auto'``: a part in
-    metres is scaled to mm, with a warning; an implausible size raises, naming the file).
+    metres is scaled to mm, with a warning; an implausible size raises, naming the file), or as ``units`` names
+    them (``'mm'``, ``'cm'``, ``'in'``, ``'m'``).
 
     Example:
         >>> sorted(resolve_models(["nut", 1]))
@@ -465,7 +466,7 @@ def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None) -> d
         out[int(m.obj_id)] = m
     next_id = len(BUILTIN_NAMES) + 1
     for f in files:
-        m = ObjectModel.from_file(f, units="auto", obj_id=next_id)
+        m = ObjectModel.from_file(f, units=units, obj_id=next_id)
         m.symmetries = detect_symmetries(m)
         out[next_id] = m
         next_id += 1

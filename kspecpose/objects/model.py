@@ -17,6 +17,10 @@ log = logging.getLogger(__name__)
 
 # Plausible part sizes (diameter, mm) when guessing units: from a 1 mm screw to a 3 m fixture.
 _MM_RANGE = (1.0, 3000.0)
+# File units -> mm. "auto" tells only mm from m (a factor of 1000 apart); inches and centimetres must be named.
+UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "in": 25.4, "m": 1000.0}
+# Under this diameter (mm) an "auto" read warns: a part this small may be a file in inches or centimetres.
+_SMALL_MM = 10.0
 
 
 def mesh_sharp_edges(mesh: trimesh.Trimesh, min_angle_deg: float = 40.0) -> np.ndarray:
@@ -195,8 +199,9 @@ class ObjectModel:
 
         Args:
             path: mesh file.
-            units: ``'mm'``, ``'m'`` (scaled by 1000) or ``'auto'`` (metres if the
-                diameter is below 1, else mm; implausible sizes raise).
+            units: ``'mm'``, ``'cm'``, ``'in'``, ``'m'`` (scaled by 1, 10, 25.4, 1000) or ``'auto'`` (metres if the
+                diameter is below 1, else mm, with a warning below 10 mm, where a file in inches or centimetres
+                would land; implausible sizes raise).
 
         Raises:
             ObjectModelError: missing, empty, corrupt or non-triangle file, or
@@ -229,8 +234,8 @@ class ObjectModel:
     ) -> "ObjectModel":
         """Wrap a trimesh mesh: merges duplicate vertices, validates, converts units."""
         where = source or name
-        if units not in ("mm", "m", "auto"):
-            raise ObjectModelError(f"{where}: units must be 'mm', 'm' or 'auto', got {units!r}")
+        if units not in (*UNIT_SCALE, "auto"):
+            raise ObjectModelError(f"{where}: units must be one of {', '.join(UNIT_SCALE)} or 'auto', got {units!r}")
         if not isinstance(mesh, trimesh.Trimesh):
             raise ObjectModelError(f"{where}: expected a trimesh.Trimesh, got {type(mesh).__name__}")
         faces = np.asarray(mesh.faces)
@@ -255,14 +260,17 @@ class ObjectModel:
                 log.warning("%s: extent %s (diameter %g) in file units: read as metres and scaled to mm", where, ext, d)
             elif _MM_RANGE[0] <= d <= _MM_RANGE[1]:
                 units = "mm"
+                if d < _SMALL_MM:
+                    log.warning("%s: diameter %g in file units, read as mm; if the file is in inches or centimetres, "
+                                "pass units='in' or 'cm' (kspecpose predict --units, generate units=)", where, d)
             else:
                 raise ObjectModelError(
                     f"{where}: implausible size for units='auto' (diameter {d:g} in file units); "
                     f"expected {_MM_RANGE[0]:g}..{_MM_RANGE[1]:g} mm or the same in metres; pass units='mm' or 'm'"
                 )
-        if units == "m":
-            m.apply_scale(1000.0)
-            d *= 1000.0
+        if UNIT_SCALE[units] != 1.0:
+            m.apply_scale(UNIT_SCALE[units])
+            d *= UNIT_SCALE[units]
         if d <= 0:
             raise ObjectModelError(f"{where}: the mesh has zero size")
         sym = copy.deepcopy(symmetries or {})
