@@ -404,7 +404,10 @@ class PoseEstimator(BoxIdentity):
             b = torch.as_tensor(boxes, dtype=torch.float32).reshape(-1, 4)
             if obj_ids is None:
                 raise PoseEstimatorInputError("boxes given without obj_ids: pass one object id per box")
-            ids = torch.as_tensor(obj_ids, dtype=torch.long).reshape(-1)
+            raw = torch.as_tensor(obj_ids).reshape(-1)
+            if raw.is_floating_point() and not bool((raw == raw.round()).all()):
+                raise PoseEstimatorInputError(f"obj_ids: expected integer object ids, got {raw.tolist()}")
+            ids = raw.to(torch.long)
             if ids.numel() != b.shape[0]:
                 raise PoseEstimatorInputError(f"obj_ids: {ids.numel()} ids for {b.shape[0]} boxes")
             unknown = sorted({int(i) for i in ids.tolist()} - set(self.objects))

@@ -410,6 +410,8 @@ def test_objects_by_name_and_paths_that_are_not_meshes(tmp_path):
 
     est = PoseEstimator(["nut", 4], rough="template", device="cpu")
     assert sorted(est.objects) == [3, 4] and est.objects[3].name == "nut"
+    with pytest.raises(PoseEstimatorInputError, match="integer object ids"):
+        est.estimate(_image(), K, boxes=[[10.0, 10.0, 40.0, 40.0]], obj_ids=[3.7])
     (tmp_path / "part.glb").write_bytes(b"glTF")
     with pytest.raises(ValueError, match=r"part\.glb: unsupported mesh format '\.glb'"):
         resolve_models([str(tmp_path / "part.glb")])
