@@ -294,3 +294,18 @@ def test_predict_passes_the_box_refiner_beside_the_detector(tmp_path, monkeypatc
     with pytest.raises(_Stop):
         predict.main(argv)
     assert seen["box_refiner"] is None
+
+
+def test_a_validation_with_no_box_to_read_says_so():
+    """Every validation box under min_side: a message naming model.min_side, not a checkpoint monitor error."""
+    from types import SimpleNamespace
+
+    module = BoxRefinerModule(BoxRefiner(crop_size=32), min_side=100.0)
+    module._trainer = SimpleNamespace(sanity_checking=False)
+    img, target = _square_scene(0)
+    module.on_validation_epoch_start()
+    module.validation_step(([img], [target]), 0)
+    with pytest.raises(ValueError, match="model.min_side=100"):
+        module.on_validation_epoch_end()
+    module._val_crops = 1  # a box read: the epoch ends quietly
+    module.on_validation_epoch_end()

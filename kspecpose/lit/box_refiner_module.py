@@ -107,6 +107,7 @@ class BoxRefinerModule(pl.LightningModule):
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.object_set = object_set_or_none(as_object_models(objects))
+        self._val_crops = 0
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         save_object_set(checkpoint, self.object_set)
@@ -154,6 +155,8 @@ class BoxRefinerModule(pl.LightningModule):
         # The same jitter every epoch, so that the curve compares like with like.
         g = torch.Generator().manual_seed(1000 + batch_idx)
         crops, start, gt, obj = self._pairs(images, targets, 1, g)
+        if split == "val":
+            self._val_crops += int(crops.shape[0])
         if crops.shape[0] == 0:
             return
         out = crop_to_image_boxes(self.net(crops), self.net.squares(start))
@@ -167,6 +170,17 @@ class BoxRefinerModule(pl.LightningModule):
 
     def validation_step(self, batch: Any, batch_idx: int) -> None:
         self._eval_step(batch, batch_idx, "val")
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_crops = 0
+
+    def on_validation_epoch_end(self) -> None:
+        # Without a box to read, val/side_err is never logged and the checkpoint callback fails on its monitor
+        # with a message about logging; say what the data lack instead.
+        if self._val_crops == 0 and not self.trainer.sanity_checking:
+            raise ValueError(f"BoxRefinerModule: no validation box is at least model.min_side={float(self.hparams.min_side):g} px "
+                             "on its longer side, so val/side_err cannot be measured: lower model.min_side, or validate on "
+                             "images whose parts are larger")
 
     def test_step(self, batch: Any, batch_idx: int) -> None:
         self._eval_step(batch, batch_idx, "test")
