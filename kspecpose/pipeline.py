@@ -110,6 +110,13 @@ class PoseEstimator(BoxIdentity):
         # The frames the stages pose in: see the class's Convention.
         builds_stages = isinstance(rough, str) and refiner is None and (edge_refiner is None or isinstance(edge_refiner, str))
         self._centres = _far_origins(self.objects) if builds_stages else {}
+        if not builds_stages:
+            for k, c in _far_origins(self.objects).items():
+                if float(c.norm()) > 0.25 * float(self.objects[k].diameter):
+                    # Learned stages pose each mesh about its origin, as they were trained; they cannot be re-centred here.
+                    log.warning("object %d: its mesh origin lies %.0f mm from the part's centre (diameter %.0f mm); the learned "
+                                "stages pose about the origin, which costs accuracy: re-centre the mesh (ObjectModel.centered) "
+                                "before training, or pose it with rough='template'", k, float(c.norm()), float(self.objects[k].diameter))
         self.stage_objects = {k: (m.centered() if k in self._centres else m) for k, m in self.objects.items()}
         self.detector = detector.to(self.device).eval() if isinstance(detector, torch.nn.Module) else detector
         from kspecpose.coarse import PoseVerifier, TemplateCascade, TemplateMatcher
