@@ -38,6 +38,9 @@ class BoxIdentity:
     ) -> Identity:
         """Which known object each box holds: the training-free cascade of every object in every box, in one batch.
 
+        Its poses (``Identity.result``, ``runner_up_result``) are of each mesh's own frame, as :meth:`estimate`'s
+        (:meth:`_stage_identify` gives them in the frames the stages pose in).
+
         Args:
             image: (3, H, W) float in [0, 1]; K: (3, 3); boxes: (N, 4) ``(x1, y1, x2, y2)``, N >= 1.
             candidates: optional (N, C) obj_ids to verify per box (e.g. the detector's best labels), -1 for none;
@@ -57,6 +60,18 @@ class BoxIdentity:
             :class:`Identity`: per box the object whose verified pose scores best (``CascadeResult.score``), the
             runner-up among the candidates, and the winner's cascade result.
         """
+        return self._identity_in_model_frames(self._stage_identify(image, K, boxes, candidates, exact_boxes, counts))
+
+    def _identity_in_model_frames(self, identity: Identity) -> Identity:
+        """The identity's poses in each mesh's own frame (here the stages' frames are the meshes')."""
+        return identity
+
+    def _stage_identify(
+        self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, candidates: torch.Tensor | None = None, exact_boxes: bool = False,
+        counts: Mapping[int, int] | None = None,
+    ) -> Identity:
+        """:meth:`identify` with the poses of the frames the stages pose in (what :meth:`_identify_detections` and
+        the cascade's second looks take)."""
         from kspecpose.coarse import TemplateCascade, TemplateMatcher
 
         if self._identifier is None:
@@ -167,9 +182,9 @@ class BoxIdentity:
                 sure = (ids.cpu()[:, None] == counted[None]).any(1)
                 cand[sure, 0] = ids.cpu()[sure]
                 cand[sure, 1:] = -1
-            return self.identify(x, K, b, candidates=cand, counts=counts)
+            return self._stage_identify(x, K, b, candidates=cand, counts=counts)
         if probs is None:
-            return self.identify(x, K, b) if bool((ids < 0).any()) else None
+            return self._stage_identify(x, K, b) if bool((ids < 0).any()) else None
         k = int(settings.identify_top)
         # identify_top 0 means every known object, as for a class-agnostic box.
         top_p, top_j = probs.cpu().topk(probs.shape[1] if k <= 0 else min(k, probs.shape[1]), dim=1)
@@ -187,9 +202,9 @@ class BoxIdentity:
         cand[~unsure, 1:] = -1
         cand[:, 0] = ids.cpu()
         if template_path:
-            return self._reidentify_doubtful(x, K, b, self.identify(x, K, b, candidates=cand), cand, float(settings.reidentify_below), ranged)
+            return self._reidentify_doubtful(x, K, b, self._stage_identify(x, K, b, candidates=cand), cand, float(settings.reidentify_below), ranged)
         sub = unsure.nonzero().flatten()
-        part = self.identify(x, K, b[sub.to(b.device)], candidates=cand[sub])
+        part = self._stage_identify(x, K, b[sub.to(b.device)], candidates=cand[sub])
         out_ids = ids.cpu().clone()
         out_ids[sub] = part.obj_ids
         runner_ids = torch.full_like(out_ids, -1)
@@ -221,7 +236,7 @@ class BoxIdentity:
         rows, others = rows[has], others[has]
         if rows.numel() == 0:
             return identity
-        again = self.identify(x, K, b[rows.to(b.device)], candidates=others)
+        again = self._stage_identify(x, K, b[rows.to(b.device)], candidates=others)
         return merge_identity(identity, rows, again)
 
 

@@ -12,6 +12,10 @@ class PoseEstimatorInputError(ValueError):
     """An image or camera matrix the cascade cannot use; the message says which and what was expected."""
 
 
+class BlankImageError(PoseEstimatorInputError):
+    """An image with nothing to pose by: all black, or one flat value (a dropped or saturated frame)."""
+
+
 def image_to_tensor(image: Any, name: str = "image") -> torch.Tensor:
     """A user image as (3, H, W) float32 in [0, 1].
 
@@ -50,10 +54,10 @@ def image_to_tensor(image: Any, name: str = "image") -> torch.Tensor:
     if x.shape[-1] < 16 or x.shape[-2] < 16:
         raise PoseEstimatorInputError(f"{name}: image too small ({x.shape[-2]}x{x.shape[-1]}); expected at least 16x16")
     if float(x.max()) <= 1.0 / 255.0:
-        raise PoseEstimatorInputError(f"{name}: the image is all black")
+        raise BlankImageError(f"{name}: the image is all black")
     if float(x.max() - x.min()) < 1.0 / 255.0:
         # A blank or clipped frame (a 16-bit file read as 8 bits saturates to white) has no edge to pose by.
-        raise PoseEstimatorInputError(f"{name}: the image is one flat value ({float(x.max()):.3g}): a blank or saturated frame")
+        raise BlankImageError(f"{name}: the image is one flat value ({float(x.max()):.3g}): a blank or saturated frame")
     return x.contiguous()
 
 

@@ -309,7 +309,8 @@ class PoseEstimator(BoxIdentity):
     def rough_poses(
         self, image: torch.Tensor, K: torch.Tensor, boxes: torch.Tensor, obj_ids: torch.Tensor, exact_boxes: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rough poses (N, 3, 3), (N, 3) for N boxes in one image (``exact_boxes`` as :meth:`estimate`)."""
+        """Rough poses (N, 3, 3), (N, 3) for N boxes in one image (``exact_boxes`` as :meth:`estimate`), of each
+        mesh's own frame."""
         N = boxes.shape[0]
         Kb = K[None].expand(N, 3, 3).to(self.device)
         from kspecpose.coarse import TemplateCascade
@@ -336,6 +337,22 @@ class PoseEstimator(BoxIdentity):
         c = torch.stack([self._centres.get(int(i), torch.zeros(3, dtype=torch.float64)) for i in obj_ids.reshape(-1).tolist()])
         c = c.reshape(*obj_ids.shape, 3).to(R)
         return t - (R @ c[..., None])[..., 0]
+
+    def _identity_in_model_frames(self, identity: Identity) -> Identity:
+        if not self._centres:
+            return identity
+        import dataclasses
+
+        def move(res: Any, ids: torch.Tensor) -> Any:
+            if res is None:
+                return None
+            return dataclasses.replace(res, t=self._model_frame_t(ids.cpu(), res.R, res.t),
+                                       t_iters=self._model_frame_t(ids.cpu()[None].expand(res.R_iters.shape[0], -1), res.R_iters, res.t_iters))
+
+        # A box without a runner-up repeats the winner's pose in runner_up_result: it moves with the winner's id.
+        alt_ids = torch.where(identity.runner_up_ids >= 0, identity.runner_up_ids, identity.obj_ids)
+        return dataclasses.replace(identity, result=move(identity.result, identity.obj_ids),
+                                   runner_up_result=move(identity.runner_up_result, alt_ids))
 
     def _to_model_frame(self, e: PoseEstimate) -> PoseEstimate:
         c = self._centres.get(int(e.obj_id))

@@ -449,3 +449,5 @@ def test_predict_messages_for_a_bad_image_id_and_no_rough_net(tmp_path, capsys):
     assert predict([str(img), "--K", f"{cam}:0", "--box", "10,10,40,40", "--obj-id", "3", "--checkpoint-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "rough.ckpt not found" in err and "--rough template" in err
+    assert predict([str(img), "--K", f"{cam}:0", "--units", "in", "--checkpoint-dir", str(tmp_path)]) == 2
+    assert "--units: applies to the mesh files" in capsys.readouterr().err

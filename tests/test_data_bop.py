@@ -198,7 +198,9 @@ def test_read_image_scales_by_the_bits_in_use(tmp_path, pixels, expect):
     assert gray.shape == (2, 2, 3) and gray.dtype == np.uint8
     assert np.abs(gray[..., 0].astype(int) - np.array(expect)).max() <= 1
     assert (gray[..., 0] == gray[..., 2]).all()
-    assert np.allclose(read_image(f)[..., 1], gray[..., 1] / 255.0, atol=1 / 255)
+    assert np.allclose(read_image(f, bit_depth="auto")[..., 1], gray[..., 1] / 255.0, atol=1 / 255)
+    if pixels.dtype == np.uint16:  # a dataset's frames are read alike, by 2^16 - 1
+        assert np.allclose(read_image(f)[..., 0], pixels / 65535.0, atol=1e-6)
 
 
 def test_read_image_names_the_file(tmp_path):

@@ -91,7 +91,7 @@ def test_found_share_and_the_diagnosis_of_a_cascade():
     cascade = build_report({7: e}, {7: "cube"})
     assert cascade.rows[0]["found"] == pytest.approx(75.0) and cascade.rows[-1]["found"] == pytest.approx(75.0)
     rough = build_report({7: _errors(m, [0.0, 0.5 * d], steps=1)}, {7: "cube"})
-    diag = diagnose_cascade(cascade, rough, None, {"rough": 90.0, "refine": 30.0})
+    diag = diagnose_cascade(cascade, rough, None, {"rough": 90.0, "refine": 30.0}, estimates=4)
     assert diag.instances == 4 and diag.found == pytest.approx(75.0)
     assert diag.cascade_steps == pytest.approx([50.0, 0.0])
     assert diag.rough_adds == pytest.approx(50.0) and diag.rough_te_mm == pytest.approx(0.25 * d, rel=1e-3)
@@ -99,7 +99,31 @@ def test_found_share_and_the_diagnosis_of_a_cascade():
     text = diag.text()
     assert "75.0 %" in text and "50.0 -> 0.0" in text and "2.0 in all" in text
     assert f"{RANDOM_ROTATION_DEG:.0f} deg" in text and RANDOM_ROTATION_DEG == pytest.approx(126.47, abs=0.01)
-    # A detector that finds little is named first, whatever the later stages do.
+    assert "4 poses returned; 75.0 %" in text
+    # A detector that returns few poses is named first, whatever the later stages do; without the count, the few
+    # matches are the detector's or the poses'.
     lost = build_report({7: instance_errors(m, R[:1], t[:1], R[0], t_gt, K, found=torch.tensor([True, False, False, False]),
                                             points=m.sample_points(200))}, {7: "cube"})
-    assert diagnose_cascade(lost).first_loss().startswith("the detector")
+    assert diagnose_cascade(lost, estimates=1).first_loss().startswith("the detector: its boxes gave 1 poses for 4")
+    assert diagnose_cascade(lost).first_loss().startswith("the detector or the poses")
+    assert diagnose_cascade(lost, rough, estimates=9).first_loss().startswith("no single stage")  # many poses, all off
+
+
+def test_a_blank_frame_in_a_split_scores_as_misses_and_the_run_goes_on(caplog):
+    import logging
+    from types import SimpleNamespace
+
+    from kspecpose.estimator_inputs import BlankImageError, image_to_tensor
+    from kspecpose.evaluation.runner import _estimate_image
+
+    class Estimator:
+        def estimate(self, image, K, **kw):
+            image_to_tensor(image)  # the estimator's own check refuses the frame
+            raise AssertionError("not reached")
+
+    scene = SimpleNamespace(scene_id=3, im_id=7, image=torch.full((3, 32, 32), 0.5), K=K, bbox_visib=None, obj_ids=None)
+    with pytest.raises(BlankImageError):
+        image_to_tensor(scene.image)
+    with caplog.at_level(logging.WARNING):
+        out = _estimate_image(Estimator(), scene, [], "detector")
+    assert out.estimates == [] and "scene 3 image 7" in caplog.text and "flat value" in caplog.text

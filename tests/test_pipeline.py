@@ -419,5 +419,9 @@ def test_objects_by_name_and_paths_that_are_not_meshes(tmp_path):
         resolve_models([str(tmp_path / "missing.obj2")])
     with pytest.raises(ValueError, match="is a folder"):
         resolve_models([tmp_path])
+    with pytest.raises(ValueError, match="unsupported mesh format"):
+        resolve_models(tmp_path / "part.glb")  # a bare Path, as a bare name
+    with pytest.raises(ValueError, match="units: expected one of"):
+        resolve_models(["nut"], units="ft")
     with pytest.raises(ValueError, match="unknown builtin"):
         resolve_models(["no_such_part"])

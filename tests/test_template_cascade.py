@@ -484,6 +484,10 @@ def test_a_mesh_whose_origin_lies_far_from_the_part(tmp_path, monkeypatch):
         assert torch.allclose(p.t, q.t - q.R @ shift, atol=1.0), (p.t, q.t - q.R @ shift)
         assert torch.allclose(p.t_iters[-1], p.t, atol=1e-3) and abs(p.score - q.score) < 0.02
         errs.append(float(add(p.R[None], p.t[None], R_gt[i : i + 1], t_gt, far.sample_points(300))) / far.diameter)
+    # identify's poses are in the same frame as estimate's.
+    a, b = est.identify(img[0], K, box, exact_boxes=True).result, ref.identify(img[0], K, box, exact_boxes=True).result
+    assert torch.allclose(a.t, b.t - (b.R @ shift[:, None])[..., 0], atol=1.0)
+    assert torch.allclose(a.t_iters[-1], a.t, atol=1e-3)
     assert min(errs) < 0.1, errs  # and it is right where the centred mesh is (the other view is the L's half turn)
 
 

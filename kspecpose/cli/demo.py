@@ -161,7 +161,9 @@ def run(cfg: DictConfig) -> None:
         # A Table I of zeros says nothing of which stage lost the poses: the rough net alone from exact boxes, and
         # the cascade's own steps, tell them apart.
         rough = evaluate_report(cfg, "rough", "gt")[1] if "rough" in cfg.stages else None
-        diag = diagnose_cascade(cascade, rough, template[1] if template else None, train_s)
+        with open(table / "results_bop19.csv") as f:
+            returned = max(0, sum(1 for line in f if line.strip()) - 1)  # the header
+        diag = diagnose_cascade(cascade, rough, template[1] if template else None, train_s, estimates=returned)
         print("[demo] " + diag.text())
     overlay = draw_overlay(cfg)
     print(f"[demo] done in {(time.perf_counter() - start) / 60:.1f} min: table {table / 'table.md'}"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 COMMANDS = {
@@ -39,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     except (HydraException, KorniaCheckError) as exc:
         # A mistyped override (or a config Hydra cannot build), or an input a public boundary refused
         # (KORNIA_CHECK's message names the field): the user's to fix, so the message and not a traceback.
+        # KSPECPOSE_DEBUG=1 shows the traceback (a check that fails inside the library is a bug to report).
+        if os.environ.get("KSPECPOSE_DEBUG"):
+            raise
         print(f"kspecpose {name}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
 

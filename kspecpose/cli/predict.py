@@ -143,6 +143,8 @@ def _run(args: argparse.Namespace) -> int:
     image = read_image(args.image)
     K = intrinsics_to_tensor(parse_K(args.K), image.shape[0], image.shape[1])
     objects = None
+    if args.units != "auto" and not (args.objects and not Path(args.objects).is_dir()):
+        raise PredictError("--units: applies to the mesh files of --objects (a BOP models folder is in mm by definition)")
     if args.objects:
         objects = args.objects if Path(args.objects).is_dir() else [o.strip() for o in args.objects.split(",") if o.strip()]
         if args.units != "auto" and not isinstance(objects, str):

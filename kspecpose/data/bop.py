@@ -78,21 +78,29 @@ def _pixels(p: Path, what: str) -> np.ndarray:
         raise BopFormatError(f"{p}: could not read {what} ({exc})") from exc
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Read an RGB or gray image (png/jpg/tif, 8 to 16 bit) as ``(H, W, 3)`` float32 in [0, 1].
+def read_image(path: str | Path, bit_depth: str = "16") -> np.ndarray:
+    """Read an RGB or gray image (png/jpg/tif; 8-bit, or 16-bit gray) as ``(H, W, 3)`` float32 in [0, 1].
+
+    Args:
+        bit_depth: how a 16-bit gray image is scaled: ``'16'`` by 2^16 - 1 (a dataset's frames, all alike), or
+            ``'auto'`` (one photo) by the smallest of 2^10, 2^12, 2^14, 2^16 (minus one) that holds its largest
+            value: machine-vision cameras store 10-14-bit frames in 16-bit files, low bits first, and read as 16 bits
+            such a frame would be 1/4-1/64 of its exposure (a 16-bit frame that dark is brightened the same way).
 
     Convention:
-        A 16-bit image is scaled by the smallest of 2^10, 2^12, 2^14, 2^16 (minus one) that holds its largest value:
-        machine-vision cameras store 10-14-bit frames in 16-bit files, low bits first, and read as 16 bits such a
-        frame would be 1/4-1/64 of its exposure. (A 16-bit frame that dark is brightened the same way.)
+        PIL opens a 48-bit colour PNG as 8-bit RGB (the high bytes): such a frame is read at 8 bits, and a 12-bit
+        colour frame stored low bits first reads dark (the verification's exposure floor lifts it).
     """
     p = Path(path)
+    if bit_depth not in ("16", "auto"):
+        raise ValueError(f"read_image: bit_depth must be '16' or 'auto', got {bit_depth!r}")
     arr = _pixels(p, "image")
     if arr.dtype == np.uint8:
         img = arr.astype(np.float32) / 255.0
     elif arr.dtype in (np.uint16, np.int32, np.int16):
         top = float(max(int(arr.max(initial=0)), 0))
-        full = next(float(2**b - 1) for b in (10, 12, 14, 16, 31) if top <= 2**b - 1)
+        bits = (10, 12, 14, 16, 31) if bit_depth == "auto" else (16, 31)
+        full = next(float(2**b - 1) for b in bits if top <= 2**b - 1)
         img = np.clip(arr.astype(np.float32) / full, 0.0, 1.0)
     elif arr.dtype == bool:
         img = arr.astype(np.float32)
@@ -108,7 +116,8 @@ def read_image(path: str | Path) -> np.ndarray:
 
 
 def read_image_uint8(path: str | Path) -> np.ndarray:
-    """:func:`read_image` as ``(H, W, 3)`` uint8, the form a user's photo takes in ``PoseEstimator.estimate``.
+    """:func:`read_image` of one photo (``bit_depth='auto'``) as ``(H, W, 3)`` uint8, the form a user's photo takes
+    in ``PoseEstimator.estimate``.
 
     Example:
         >>> import tempfile
@@ -118,7 +127,7 @@ def read_image_uint8(path: str | Path) -> np.ndarray:
         >>> read_image_uint8(f)[..., 0].tolist()
         [[0, 128], [255, 64]]
     """
-    img = read_image(path)
+    img = read_image(path, bit_depth="auto")
     return np.round(img * 255.0).astype(np.uint8)
 
 

@@ -439,7 +439,11 @@ def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None, unit
 
     if objects is None:
         return dict(builtin_models(None))
-    if isinstance(objects, (str, int)):
+    from kspecpose.objects.model import UNIT_SCALE
+
+    if units not in (*UNIT_SCALE, "auto"):
+        raise ValueError(f"units: expected one of {', '.join(UNIT_SCALE)} or 'auto', got {units!r}")
+    if isinstance(objects, (str, int, Path)):
         objects = [objects]
     out: dict[int, Any] = {}
     files = []

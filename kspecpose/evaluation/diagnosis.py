@@ -4,6 +4,10 @@ The main job trains the learned stages for minutes on a CPU, and its Table I rea
 which stage failed, so :func:`diagnose_cascade` sets the evaluations it ran side by side: what the detector found,
 what the rough net gets from exact boxes, what each refiner iteration does to the rough poses, and what the
 training-free cascade gets from the same boxes with no training at all.
+
+An instance counts as matched where an estimate of its object lies within half a diameter of it (bop_toolkit's
+matching); an estimate farther off is a false positive. So the detector's share is read from how many poses the
+cascade returned, and the matched share says how many of them were near any instance.
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ class CascadeDiagnosis:
 
     Attributes:
         instances: GT instances scored.
-        found: share of them that the detector (with its box stages) gave any estimate.
+        found: share of them matched to an estimate within half a diameter (bop_toolkit's matching).
+        estimates: poses the cascade returned on those images (any error; false positives too), or None.
         cascade_steps: ADD-S@0.1d of the cascade after the rough net (step 0) and after each refiner iteration.
         cascade_add: plain ADD@0.1d of the cascade's final poses.
         rough_adds, rough_te_mm, rough_re_deg: the rough net alone from GT boxes: ADD-S@0.1d, mean translation and
@@ -45,11 +50,15 @@ class CascadeDiagnosis:
     template_adds: float | None = None
     template_add: float | None = None
     train_s: dict[str, float] = field(default_factory=dict)
+    estimates: int | None = None
 
     def first_loss(self) -> str:
         """The stage that loses most, in words: the one to train longer (or to replace by the training-free path)."""
-        if self.found < 50.0:
-            return f"the detector: it found {self.found:.0f} % of the instances, so most instances have no pose at all"
+        if self.estimates is not None and self.estimates < 0.5 * self.instances:
+            return (f"the detector: its boxes gave {self.estimates} poses for {self.instances} instances, so most "
+                    "instances have no pose at all")
+        if self.estimates is None and self.found < 50.0:
+            return f"the detector or the poses: only {self.found:.0f} % of the instances have an estimate within half a diameter"
         if self.rough_adds is not None and self.rough_adds < 10.0:
             return (f"the rough net: from exact boxes {self.rough_adds:.1f} % of its poses pass ADD-S@0.1d "
                     f"(rotation error {self.rough_re_deg:.0f} deg on average; {RANDOM_ROTATION_DEG:.0f} deg is chance)")
@@ -60,7 +69,9 @@ class CascadeDiagnosis:
     def text(self) -> str:
         """A few lines for the terminal."""
         lines = [f"where the learned cascade's poses are lost ({self.instances} instances of the same test images):"]
-        lines.append(f"  detector: an estimate for {self.found:.1f} % of the instances (any pose, matched as bop_toolkit matches)")
+        returned = f"{self.estimates} poses returned; " if self.estimates is not None else ""
+        lines.append(f"  detector: {returned}{self.found:.1f} % of the instances have one within half a diameter "
+                     "(bop_toolkit's matching)")
         if self.rough_adds is not None:
             lines.append(f"  rough net from GT boxes: ADD-S@0.1d {self.rough_adds:.1f} %, mean translation error "
                          f"{self.rough_te_mm:.1f} mm, mean rotation error {self.rough_re_deg:.0f} deg "
@@ -90,6 +101,7 @@ def diagnose_cascade(
     rough: EvaluationReport | None = None,
     template: EvaluationReport | None = None,
     train_s: Mapping[str, float] | None = None,
+    estimates: int | None = None,
 ) -> CascadeDiagnosis:
     """Set a ``mode=cascade`` evaluation beside the stages measured alone on the same images.
 
@@ -98,6 +110,7 @@ def diagnose_cascade(
         rough: ``mode=rough`` (GT boxes, the rough net alone), or None.
         template: ``mode=template boxes=gt`` (the training-free cascade), or None.
         train_s: seconds each stage trained.
+        estimates: how many poses the cascade returned (the rows of its ``results_bop19.csv``).
 
     Example:
         >>> rows = [{"object": "nut", "instances": 4, "found": 50.0, "ADD@0.1d": 0.0, "ADD-S@0.1d": 25.0}]
@@ -119,6 +132,7 @@ def diagnose_cascade(
         cascade_steps=[pooled(by_step[k], "ADD-S@0.1d") for k in sorted(by_step)],
         cascade_add=pooled(objects, "ADD@0.1d"),
         train_s=dict(train_s or {}),
+        estimates=None if estimates is None else int(estimates),
     )
     if rough is not None:
         r_objects = [r for r in rough.rows if r.get("object") != "mean"]

@@ -34,7 +34,8 @@ class EvaluationReport:
 
     Attributes:
         rows: one dict per object (and a final ``mean`` row) with :data:`TABLE_COLUMNS`, and ``found``: the share
-            of instances with an estimate (pooled over the instances in the ``mean`` row). ``ADD_ceiling`` is
+            of instances matched to an estimate (bop_toolkit's matching, within half a diameter; pooled over the
+            instances in the ``mean`` row). ``ADD_ceiling`` is
             100 / (number of discrete symmetries + 1): the best plain ADD a method can reach when the GT
             rotation is any of the look-alike equivalents (plain ADD is not symmetry-aware; continuous
             symmetries give 0).
@@ -98,7 +99,7 @@ def build_report(tables: ObjectErrorTables, names: dict[int, str], add_threshold
             "ADD-S@0.1d": float(success_rate(adds_f, d, 0.1)) * 100.0,
             "MSSD@0.1d": float(success_rate(e.mssd[-1].double(), d, 0.1)) * 100.0,
             "ADD_ceiling": add_ceiling(e.symmetries),
-            # Not a table column: the share of instances with any estimate, what the detector found.
+            # Not a table column: the share of instances matched to an estimate (within half a diameter).
             "found": float(e.found.float().mean()) * 100.0 if e.num_instances else float("nan"),
         }
         rep.rows.append(row)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections import defaultdict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -13,6 +14,8 @@ from tqdm.auto import tqdm
 
 from kspecpose.evaluation.errors import InstanceErrors, ObjectErrorTables, group_by_object, instance_errors
 from kspecpose.refine.refiner import refine_in_boxes
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -206,18 +209,25 @@ def _estimate_image(
     # estimator's own detections (named to fit the image's counts where they are known), or a replayed results file's.
     import time
 
+    from kspecpose.estimator_inputs import BlankImageError
+
     start = time.perf_counter()
-    if boxes == "gt":
-        if scene.bbox_visib is None:
-            raise ValueError(f"scene {scene.scene_id} image {scene.im_id}: boxes='gt' needs scene_gt_info.json")
-        ests = estimator.estimate(scene.image, scene.K, boxes=scene.bbox_visib[keep], obj_ids=scene.obj_ids[keep], exact_boxes=True)
-    elif replay:
-        ests = estimator.estimate_scene(scene)
-    elif counts is not None:
-        known = counts(scene)
-        ests = estimator.estimate(scene.image, scene.K, counts=known) if known else []
-    else:
-        ests = estimator.estimate(scene.image, scene.K)
+    try:
+        if boxes == "gt":
+            if scene.bbox_visib is None:
+                raise ValueError(f"scene {scene.scene_id} image {scene.im_id}: boxes='gt' needs scene_gt_info.json")
+            ests = estimator.estimate(scene.image, scene.K, boxes=scene.bbox_visib[keep], obj_ids=scene.obj_ids[keep], exact_boxes=True)
+        elif replay:
+            ests = estimator.estimate_scene(scene)
+        elif counts is not None:
+            known = counts(scene)
+            ests = estimator.estimate(scene.image, scene.K, counts=known) if known else []
+        else:
+            ests = estimator.estimate(scene.image, scene.K)
+    except BlankImageError as exc:
+        # A dropped or saturated frame in a real split has no pose to give: it scores as misses, and the run goes on.
+        log.warning("scene %d image %d: %s; no estimates for it", scene.scene_id, scene.im_id, exc)
+        ests = []
     elapsed = time.perf_counter() - start
     if replay:
         elapsed = sum(e.time_s for e in ests) if ests and all(e.time_s >= 0 for e in ests) else -1.0

@@ -89,7 +89,7 @@ def _read_image(path: Path) -> np.ndarray:
     from kspecpose.data.bop import read_image
 
     try:
-        return read_image(path)
+        return read_image(path, bit_depth="auto")
     except ValueError as exc:
         raise ValueError(f"{path}: could not read image ({exc})") from exc
 
