@@ -298,8 +298,8 @@ def test_detector_labels_are_trusted_when_sure_and_verified_when_not(tmp_path, m
     rough = RoughPoseModule(RoughPoseNet("resnet18", crop_size=64), objects=parts, crop_size=64, crop_pad=1.2)
     learned = PoseEstimator(parts, detector=det, rough=rough, device="cpu", template=SMALL_TEMPLATES)
     calls = []
-    real = learned.identify
-    monkeypatch.setattr(learned, "identify", lambda *a, **k: calls.append(a[2].shape[0]) or real(*a, **k))
+    real = learned._stage_identify  # what the estimator calls inside; identify() is its model-frame face
+    monkeypatch.setattr(learned, "_stage_identify", lambda *a, **k: calls.append(a[2].shape[0]) or real(*a, **k))
     assert [q.obj_id for q in learned.estimate(image, Ki)] == [2, 4] and calls == [1]
 
 
