@@ -208,3 +208,17 @@ def test_read_image_names_the_file(tmp_path):
     f.write_bytes(b"not a png")
     with pytest.raises(ValueError, match="broken.png"):
         read_image_uint8(f)
+
+
+def test_read_image_keeps_16_bit_colour_and_reads_palettes(tmp_path):
+    """A 48-bit PNG is read at 16 bits (PIL alone would keep the high bytes); a palette PNG as its colours."""
+    import cv2
+
+    rgb = np.random.default_rng(0).integers(0, 4096, (6, 5, 3)).astype(np.uint16)  # a 12-bit colour frame
+    f = tmp_path / "rgb48.png"
+    cv2.imwrite(str(f), rgb[..., ::-1])  # OpenCV writes BGR
+    assert np.allclose(read_image(f), rgb / 65535.0, atol=1e-6)  # a dataset's frame: by 2^16 - 1
+    assert np.abs(read_image_uint8(f).astype(int) - np.round(rgb / 4095.0 * 255)).max() <= 1  # one photo: by its bits
+    pal = Image.fromarray(np.random.default_rng(1).integers(0, 256, (6, 5, 3)).astype(np.uint8)).convert("P")
+    pal.save(tmp_path / "pal.png")
+    assert (read_image_uint8(tmp_path / "pal.png") == np.asarray(pal.convert("RGB"))).all()

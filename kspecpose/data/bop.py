@@ -78,23 +78,44 @@ def _pixels(p: Path, what: str) -> np.ndarray:
         raise BopFormatError(f"{p}: could not read {what} ({exc})") from exc
 
 
+def _image_pixels(p: Path) -> np.ndarray:
+    """An image's pixels as stored: (H, W) gray or (H, W, 3|4) colour, 8 or 16 bits; a palette image as RGB."""
+    try:
+        with Image.open(p) as im:
+            mode, fmt = im.mode, im.format
+            if mode in ("RGB", "RGBA") and fmt in ("PNG", "TIFF"):
+                # PIL opens a 48-bit PNG or TIFF as 8-bit RGB (the high bytes): OpenCV reads what the file holds.
+                import cv2
+
+                arr = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                if arr is not None and arr.ndim == 3 and arr.shape[2] in (3, 4):
+                    return np.ascontiguousarray(arr[..., [2, 1, 0, 3][: arr.shape[2]]])
+                return np.asarray(im)
+            if mode in ("P", "PA", "CMYK", "YCbCr", "LAB", "HSV"):
+                return np.asarray(im.convert("RGB"))
+            if mode == "LA":
+                return np.asarray(im.convert("L"))
+            return np.asarray(im)
+    except (OSError, ValueError) as exc:
+        raise BopFormatError(f"{p}: could not read image ({exc})") from exc
+
+
 def read_image(path: str | Path, bit_depth: str = "16") -> np.ndarray:
-    """Read an RGB or gray image (png/jpg/tif; 8-bit, or 16-bit gray) as ``(H, W, 3)`` float32 in [0, 1].
+    """Read an RGB or gray image (png/jpg/tif, 8 or 16 bits; palette images too) as ``(H, W, 3)`` float32 in [0, 1].
 
     Args:
-        bit_depth: how a 16-bit gray image is scaled: ``'16'`` by 2^16 - 1 (a dataset's frames, all alike), or
+        bit_depth: how a 16-bit image is scaled: ``'16'`` by 2^16 - 1 (a dataset's frames, all alike), or
             ``'auto'`` (one photo) by the smallest of 2^10, 2^12, 2^14, 2^16 (minus one) that holds its largest
             value: machine-vision cameras store 10-14-bit frames in 16-bit files, low bits first, and read as 16 bits
             such a frame would be 1/4-1/64 of its exposure (a 16-bit frame that dark is brightened the same way).
 
     Convention:
-        PIL opens a 48-bit colour PNG as 8-bit RGB (the high bytes): such a frame is read at 8 bits, and a 12-bit
-        colour frame stored low bits first reads dark (the verification's exposure floor lifts it).
+        A colour PNG or TIFF is read by OpenCV, which keeps 16 bits (PIL keeps only the high bytes); a JPEG by PIL.
     """
     p = Path(path)
     if bit_depth not in ("16", "auto"):
         raise ValueError(f"read_image: bit_depth must be '16' or 'auto', got {bit_depth!r}")
-    arr = _pixels(p, "image")
+    arr = _image_pixels(p)
     if arr.dtype == np.uint8:
         img = arr.astype(np.float32) / 255.0
     elif arr.dtype in (np.uint16, np.int32, np.int16):
