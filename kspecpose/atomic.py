@@ -7,6 +7,7 @@ system), which ``os.replace`` then moves over the target; if writing fails the t
 
 from __future__ import annotations
 
+import functools
 import os
 import tempfile
 from collections.abc import Callable
@@ -39,6 +40,8 @@ def atomic_write(path: str | Path, write: Callable[[Path], object], suffix: str 
         ...     pass
         >>> sorted(p.name for p in d.iterdir())  # no temporary file left behind
         ['a.txt']
+        >>> oct((d / "a.txt").stat().st_mode & 0o777) == oct(0o666 & ~_umask())  # as any new file, not mkstemp's 0600
+        True
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -47,10 +50,21 @@ def atomic_write(path: str | Path, write: Callable[[Path], object], suffix: str 
     tmp = Path(name)
     try:
         write(tmp)
+        # mkstemp makes the file 0600; the moved file gets the mode any new file gets (0644 under umask 022), so a
+        # dataset's annotations are as readable as its images.
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+@functools.lru_cache(maxsize=1)
+def _umask() -> int:
+    # Read once: os.umask can only be read by setting it, which is process-wide.
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8") -> Path:

@@ -222,3 +222,15 @@ def test_read_image_keeps_16_bit_colour_and_reads_palettes(tmp_path):
     pal = Image.fromarray(np.random.default_rng(1).integers(0, 256, (6, 5, 3)).astype(np.uint8)).convert("P")
     pal.save(tmp_path / "pal.png")
     assert (read_image_uint8(tmp_path / "pal.png") == np.asarray(pal.convert("RGB"))).all()
+
+
+def test_atomic_writes_get_the_mode_of_any_new_file(tmp_path):
+    """Annotations written atomically are as readable as the images beside them (mkstemp alone makes them 0600)."""
+    import os
+
+    from kspecpose.atomic import atomic_write_text
+
+    atomic_write_text(tmp_path / "scene_gt.json", "{}")
+    (tmp_path / "plain.txt").write_text("x")
+    assert (tmp_path / "scene_gt.json").stat().st_mode & 0o777 == (tmp_path / "plain.txt").stat().st_mode & 0o777
+    assert os.access(tmp_path / "scene_gt.json", os.R_OK)

@@ -117,6 +117,22 @@ def test_mode_results_refuses_a_missing_or_malformed_file(split, tmp_path, capsy
     bad.write_text("scene_id,im_id,obj_id,score,R,t,time\n0,0,3,0.9,1 0 0,0 0 500,1\n")
     assert kspecpose_main(["evaluate", "mode=results", f"results={bad}", f"data_root={split}", "split=train", f"output_dir={tmp_path}"]) == 2
     assert f"{bad}:2" in capsys.readouterr().err
+    # A row must hold a pose: finite numbers, a rotation, an object of the dataset; the header the right columns.
+    ok_R, ok_t = "1 0 0 0 1 0 0 0 1", "0 0 500"
+    for row, message in [
+        (f"0,0,3,nan,{ok_R},{ok_t},1", "must be finite"),
+        (f"0,0,3,0.9,{ok_R},0 nan 500,1", "must be finite"),
+        (f"0,0,3,0.9,2 0 0 0 2 0 0 0 2,{ok_t},1", "R is not a rotation"),
+        (f"0,0,3,0.9,1 0 0 0 1 0 0 0 -1,{ok_t},1", "R is not a rotation"),  # a reflection
+        (f"0,0,42,0.9,{ok_R},{ok_t},1", "obj_id [42]"),
+    ]:
+        bad.write_text(f"scene_id,im_id,obj_id,score,R,t,time\n{row}\n")
+        assert kspecpose_main(["evaluate", "mode=results", f"results={bad}", f"data_root={split}", "split=train", f"output_dir={tmp_path}"]) == 2
+        err = capsys.readouterr().err
+        assert str(bad) in err and message in err, (row, err)
+    bad.write_text("scene_id;im_id;obj_id;score;R;t;time\n0;0;3;0.9;1 0 0 0 1 0 0 0 1;0 0 500;1\n")
+    assert kspecpose_main(["evaluate", "mode=results", f"results={bad}", f"data_root={split}", "split=train", f"output_dir={tmp_path}"]) == 2
+    assert "missing column(s) scene_id" in capsys.readouterr().err
     with pytest.raises(ValueError, match="boxes='detector'"):
         ds = BopDataset(split, "train")
         evaluate_cascade(_Replay(), ds, ds.models, boxes="gt")

@@ -64,7 +64,7 @@ def test_mismatched_objects_are_refused(user_ckpt):
         PoseEstimator.from_checkpoints(rough=user_ckpt, objects={6: other}, device="cpu")
     flat = _part()
     flat.symmetries = {}
-    with pytest.raises(ObjectSetMismatchError, match="symmetries differ"):
+    with pytest.raises(ObjectSetMismatchError, match=r"symmetries differ .*0 discrete, 0 continuous given.*detect_symmetries"):
         PoseEstimator.from_checkpoints(rough=user_ckpt, objects={6: flat}, device="cpu")
     # Loading the module directly (or resuming training) refuses too.
     with pytest.raises(ObjectSetMismatchError, match="RoughPoseModule checkpoint"):
@@ -136,3 +136,15 @@ def test_rng_cloud_and_spiky_sphere_diameters_are_exact():
     v = 50.0 * v / np.linalg.norm(v, axis=1, keepdims=True)
     v = np.concatenate([v, [[0.0, 0.0, 60.0], [0.0, 0.0, -61.0]]])
     assert bop_diameter(v) == pytest.approx(121.0, abs=1e-9)
+
+
+def test_modules_take_names_and_refuse_a_mapping_of_paths():
+    """A LightningModule's objects: {obj_id: ObjectModel} or built-in names / mesh files; {6: 'part.stl'} used to skip
+    the checkpoint's object check."""
+    from kspecpose.lit.object_tensors import as_object_models
+
+    assert sorted(as_object_models(["nut", 4])) == [3, 4] and as_object_models(None) is None
+    with pytest.raises(TypeError, match=r"got str 'part.stl' for obj_id 6"):
+        as_object_models({6: "part.stl"})
+    with pytest.raises(TypeError, match="obj_id 1"):
+        as_object_models({1: "pulley"})

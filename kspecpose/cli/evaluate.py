@@ -283,7 +283,7 @@ def run(cfg: DictConfig):
 
         if not cfg.get("results"):
             raise ValueError("mode=results: set results=PATH, a BOP19 results CSV (scene_id,im_id,obj_id,score,R,t,time)")
-        replay = ResultsReplay(cfg.results)
+        replay = ResultsReplay(cfg.results, obj_ids=dataset.models)  # the dataset's every object: `objects` may select some
         stages = f"results file {cfg.results}"
         log.info("kspecpose evaluate: scoring %s", cfg.results)
         tables = evaluate_cascade(replay, dataset, models, boxes="detector", **kw)

@@ -31,20 +31,38 @@ _TEST_SEED_OFFSET = 2_000_003
 BATCH_AUGMENTED = ("rough", "refine")
 
 
+# At most this share of a training split's samples is held out for validation, so that a small dataset keeps most
+# of its images for training.
+MAX_HOLDOUT_SHARE = 0.2
+
+
 def _holdout(ds: Dataset, n_val: int) -> tuple[list[int], list[int]]:
     """Split a stage dataset into train/val indices at an image boundary (about ``n_val`` val samples).
 
-    Crops of one image never land on both sides, so validation sees unseen images.
+    Crops of one image never land on both sides, so validation sees unseen images. On a small split the hold-out is
+    capped at :data:`MAX_HOLDOUT_SHARE` of the samples (with a warning), and both sides keep at least one image.
+
+    Example:
+        >>> class Crops:  # 10 images of 4 crops each
+        ...     index = [(i // 4, i % 4) for i in range(40)]
+        >>> train, val = _holdout(Crops(), 200)   # more than the split holds: 8 of 40 held out, 2 images
+        >>> len(train), len(val)
+        (32, 8)
     """
     index = getattr(ds, "index", None)
     items = [i for i, _ in index] if index is not None else list(range(len(ds)))  # type: ignore[arg-type]
     n = len(items)
-    if n_val <= 0 or n < 2:
+    images = sorted(set(items))
+    if n_val <= 0 or len(images) < 2:
         return list(range(n)), []
-    cut_item = items[max(n - n_val, 1)]
+    want = min(int(n_val), max(1, int(MAX_HOLDOUT_SHARE * n)))
+    if want < n_val:
+        log.warning("num_val=%d is more than %d %% of the training split's %d samples (%d images): %d held out for "
+                    "validation instead", n_val, round(100 * MAX_HOLDOUT_SHARE), n, len(images), want)
+    cut_item = max(items[n - want], images[1])  # at least one image trains
     train = [k for k, i in enumerate(items) if i < cut_item]
     val = [k for k, i in enumerate(items) if i >= cut_item]
-    return (train, val) if train else (list(range(n)), [])
+    return train, val
 
 
 class PoseDataModule(pl.LightningDataModule):

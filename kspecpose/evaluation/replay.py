@@ -25,6 +25,7 @@ class ResultsReplay:
 
     Args:
         path: a BOP19 results CSV (``scene_id,im_id,obj_id,score,R,t,time``; R row-major, t mm).
+        obj_ids: the dataset's objects, or None: a row of another object is refused, naming the file.
 
     Raises:
         FileNotFoundError / ValueError: no such file, or a malformed row (the message names the file and line).
@@ -46,10 +47,16 @@ class ResultsReplay:
         [(1, 500.0, 0.25)]
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, obj_ids: Any = None) -> None:
         self.path = Path(path)
         self.results = read_bop19_csv(self.path)
         self._seen: set[tuple[int, int]] = set()
+        if obj_ids is not None:
+            known = {int(i) for i in obj_ids}
+            unknown = sorted({r.obj_id for rows in self.results.values() for r in rows} - known)
+            if unknown:
+                raise ValueError(f"{self.path}: rows for obj_id {unknown}, which the dataset's models do not hold "
+                                 f"(obj_ids {sorted(known)}): a results file of another dataset, or other ids")
 
     def estimate_scene(self, scene: Any) -> list[PoseEstimate]:
         """The file's estimates for ``scene`` (anything with ``scene_id`` and ``im_id``)."""

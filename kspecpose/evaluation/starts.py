@@ -8,6 +8,7 @@ The refiner's convergence study starts it from the training-free path's poses, a
 from __future__ import annotations
 
 import csv
+import math
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,15 +46,34 @@ def read_bop19_csv(path: str | Path) -> dict[tuple[int, int], list[ResultPose]]:
         raise FileNotFoundError(f"results file {path} not found (kspecpose evaluate writes results_bop19.csv)")
     out: dict[tuple[int, int], list[ResultPose]] = defaultdict(list)
     with path.open() as f:
-        for line, row in enumerate(csv.DictReader(f), start=2):
+        reader = csv.DictReader(f)
+        missing = [c for c in ("scene_id", "im_id", "obj_id", "score", "R", "t") if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: missing column(s) {', '.join(missing)}; the header reads {reader.fieldnames} (a BOP19 "
+                             "results CSV is comma-separated: scene_id,im_id,obj_id,score,R,t,time)")
+        for line, row in enumerate(reader, start=2):
             try:
                 R = torch.tensor([float(v) for v in row["R"].split()]).reshape(3, 3)
                 t = torch.tensor([float(v) for v in row["t"].split()]).reshape(3)
                 time_s = float(row["time"]) if row.get("time") not in (None, "") else -1.0
-                out[(int(row["scene_id"]), int(row["im_id"]))].append(ResultPose(int(row["obj_id"]), float(row["score"]), R, t, time_s))
+                score = float(row["score"])
+                pose = ResultPose(int(row["obj_id"]), score, R, t, time_s)
             except (KeyError, ValueError, RuntimeError, AttributeError) as e:
                 raise ValueError(f"{path}:{line}: expected scene_id, im_id, obj_id, score, 9 numbers of R and 3 of t ({e})") from e
+            _check_result_row(path, line, score, R, t)
+            out[(int(row["scene_id"]), int(row["im_id"]))].append(pose)
     return dict(out)
+
+
+def _check_result_row(path: Path, line: int, score: float, R: torch.Tensor, t: torch.Tensor, tol: float = 1e-3) -> None:
+    """A row's pose must be a pose: a finite score and translation, and a rotation (R R^T = I, det R = +1)."""
+    if not math.isfinite(score) or not bool(torch.isfinite(R).all()) or not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{path}:{line}: the score, R and t must be finite numbers (a NaN score would rank the row anywhere)")
+    Rd = R.double()
+    off = float((Rd @ Rd.T - torch.eye(3, dtype=torch.float64)).abs().max())
+    det = float(torch.linalg.det(Rd))
+    if off > tol or abs(det - 1.0) > tol:
+        raise ValueError(f"{path}:{line}: R is not a rotation (R R^T = I and det R = +1 to {tol:g}; off by {off:.3g}, det {det:.4g})")
 
 
 def match_to_instances(

@@ -163,8 +163,9 @@ class DetectorModule(pl.LightningModule):
         self.net = net
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
+        objects = as_object_models(objects)
         self.obj_ids = sorted(int(k) for k in objects) if objects else None
-        self.object_set = object_set_or_none(as_object_models(objects))
+        self.object_set = object_set_or_none(objects)
         if class_agnostic:
             KORNIA_CHECK(
                 self.num_classes == 2,

@@ -138,6 +138,7 @@ class IdentityModule(pl.LightningModule):
         net_config: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
+        objects = as_object_models(objects)
         KORNIA_CHECK(jitter_shift >= 0 and jitter_scale >= 0, f"IdentityModule: jitter must be >= 0, got {jitter_shift}, {jitter_scale}")
         KORNIA_CHECK(negatives_per_image >= 0, f"IdentityModule: negatives_per_image must be >= 0, got {negatives_per_image}")
         KORNIA_CHECK(scheduler_interval in ("epoch", "step"), f"scheduler_interval must be 'epoch' or 'step', got {scheduler_interval!r}")
@@ -155,7 +156,7 @@ class IdentityModule(pl.LightningModule):
         self.net = net
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
-        self.object_set = object_set_or_none(as_object_models(objects))
+        self.object_set = object_set_or_none(objects)
         lut = torch.full((max(net.obj_ids) + 1,), -1, dtype=torch.long)
         lut[torch.tensor(net.obj_ids)] = torch.arange(1, len(net.obj_ids) + 1)
         self.register_buffer("class_of_obj", lut, persistent=False)

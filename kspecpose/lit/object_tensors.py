@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -16,14 +17,28 @@ from kspecpose.models.rough_decode import stack_extent_points
 from kspecpose.objects import ObjectModel
 
 
-def as_object_models(objects: Mapping[int, Any] | None) -> dict[int, ObjectModel] | None:
-    """``{obj_id: ObjectModel}`` from a mapping whose values may be Hydra structured configs; ``None`` when empty."""
-    if not objects:
+def as_object_models(objects: Any) -> dict[int, ObjectModel] | None:
+    """``{obj_id: ObjectModel}`` from a mapping whose values may be Hydra structured configs, or from built-in names,
+    ids or mesh files (:func:`~kspecpose.data.scenes.resolve_models`); ``None`` when empty.
+
+    Raises:
+        TypeError: a mapping whose values are names or paths (``{6: "part.stl"}``): the object check of a
+            checkpoint cannot read them.
+    """
+    if objects is None or (hasattr(objects, "__len__") and len(objects) == 0):
         return None
+    if not isinstance(objects, Mapping):
+        from kspecpose.data.scenes import resolve_models
+
+        return resolve_models(objects)
     out = {}
     for k, m in objects.items():
         # hydra.utils.instantiate(cfg, objects=models) turns dataclass kwargs into structured configs.
-        out[int(k)] = OmegaConf.to_object(m) if OmegaConf.is_config(m) else m
+        m = OmegaConf.to_object(m) if OmegaConf.is_config(m) else m
+        if isinstance(m, (str, Path, int)):
+            raise TypeError(f"objects: expected {{obj_id: ObjectModel}} (or a list of built-in names and mesh files), got "
+                            f"{type(m).__name__} {m!r} for obj_id {k}")
+        out[int(k)] = m
     return out
 
 

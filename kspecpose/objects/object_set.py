@@ -216,12 +216,21 @@ def check_object_set(records: Sequence[ObjectRecord], models: Mapping[int, Objec
         elif r.mesh_sha256 != got.mesh_sha256:
             problems.append(f"object {got.obj_id}: given {got.describe()}{_from(got)}, trained on {r.describe()}{_from(r)}: the meshes differ")
         elif not same_symmetries(r.symmetries, got.symmetries):
-            problems.append(f"object {got.obj_id} {got.name!r}: its symmetries differ from those it was trained with")
+            hint = (" (none were given: ObjectModel.from_file sets no symmetries; give detect_symmetries(model)'s, or load "
+                    "the dataset's models folder, whose models_info.json holds those it trained with)"
+                    if not (got.symmetries or {}).get("symmetries_discrete") and not (got.symmetries or {}).get("symmetries_continuous") else "")
+            problems.append(f"object {got.obj_id} {got.name!r}: its symmetries differ from those it was trained with "
+                            f"({_count_syms(r.symmetries)} trained, {_count_syms(got.symmetries)} given){hint}")
     if problems:
         trained = ", ".join(r.describe() for r in records)
         raise ObjectSetMismatchError(
             f"{where}: trained on objects [{trained}]; " + "; ".join(problems) + ". Pass the objects it was trained on (objects=...)"
         )
+
+
+def _count_syms(symmetries: Mapping[str, Any] | None) -> str:
+    s = dict(symmetries or {})
+    return f"{len(s.get('symmetries_discrete') or [])} discrete, {len(s.get('symmetries_continuous') or [])} continuous"
 
 
 def _from(r: ObjectRecord) -> str:
