@@ -451,3 +451,17 @@ def test_predict_messages_for_a_bad_image_id_and_no_rough_net(tmp_path, capsys):
     assert "rough.ckpt not found" in err and "--rough template" in err
     assert predict([str(img), "--K", f"{cam}:0", "--units", "in", "--checkpoint-dir", str(tmp_path)]) == 2
     assert "--units: applies to the mesh files" in capsys.readouterr().err
+
+
+def test_ctrl_c_is_one_line_that_says_how_to_resume(monkeypatch, capsys):
+    import kspecpose.cli.evaluate as evaluate_cli
+    from kspecpose.cli.main import main
+
+    def stop(argv):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate_cli, "main", stop)
+    monkeypatch.delenv("KSPECPOSE_DEBUG", raising=False)
+    assert main(["evaluate", "mode=template"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "kspecpose evaluate: stopped (the same command again resumes where it stopped)"

@@ -16,6 +16,10 @@ COMMANDS = {
 }
 
 
+# Commands whose work is journalled: a stopped run picks up where it stopped.
+RESUMABLE = ("generate", "evaluate", "demo")
+
+
 def _usage() -> str:
     lines = ["usage: kspecpose <command> [args]", "", "commands:"]
     lines += [f"  {name:<10} {doc}" for name, (_, doc) in COMMANDS.items()]
@@ -37,6 +41,12 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(module.main(rest) or 0)
+    except KeyboardInterrupt:
+        if os.environ.get("KSPECPOSE_DEBUG"):
+            raise
+        again = " (the same command again resumes where it stopped)" if name in RESUMABLE else ""
+        print(f"kspecpose {name}: stopped{again}", file=sys.stderr)
+        return 130
     except (HydraException, KorniaCheckError) as exc:
         # A mistyped override (or a config Hydra cannot build), or an input a public boundary refused
         # (KORNIA_CHECK's message names the field): the user's to fix, so the message and not a traceback.

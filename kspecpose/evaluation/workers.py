@@ -63,7 +63,7 @@ def run_workers(
     try:
         for r in range(workers):
             # Daemons: a parent that exits (an error, Ctrl-C) takes its workers with it.
-            p = ctx.Process(target=entry, args=(payload, queue, int(threads)), name=f"kspecpose-evaluate-{r}", daemon=True)
+            p = ctx.Process(target=_run_entry, args=(entry, payload, queue, int(threads)), name=f"kspecpose-evaluate-{r}", daemon=True)
             p.start()
             procs.append(p)
     finally:
@@ -94,6 +94,15 @@ def run_workers(
         done = len(wanted.intersection(journal.done()))
         raise WorkerError(f"{', '.join(failed)} failed; the {done} images estimated so far are kept in {journal.folder}: "
                            "run the same command again to resume from them")
+
+
+def _run_entry(entry: Callable[..., Any], payload: Any, queue: Any, threads: int) -> None:
+    # Ctrl-C reaches the whole process group: the parent stops the workers and says how to resume, so a worker
+    # leaves SIGINT to it instead of printing a traceback of its own.
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    entry(payload, queue, threads)
 
 
 __all__ = ["THREAD_VARIABLES", "WorkerError", "image_queue", "run_workers"]
