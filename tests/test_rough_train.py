@@ -28,3 +28,17 @@ def test_fast_dev_run_stage_rough_and_reload_for_the_pipeline(tmp_path):
     assert result.checkpoint is not None and result.checkpoint.name == "rough.ckpt"
     module = RoughPoseModule.load_from_checkpoint(result.checkpoint)
     assert module.net.config["backbone"] == "resnet18" and module.hparams.crop_size == 64
+
+
+def test_train_py_reports_a_missing_split_in_one_line(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in os.environ.items() if k != "KSPECPOSE_DEBUG"}
+    proc = subprocess.run([sys.executable, str(root / "train.py"), *TINY, "data=bop", f"data.root={tmp_path}",
+                           f"paths.output_dir={tmp_path / 'out'}"], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "train.py: " in proc.stderr and str(tmp_path) in proc.stderr and "Traceback" not in proc.stderr
