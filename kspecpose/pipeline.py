@@ -34,17 +34,11 @@ log = logging.getLogger(__name__)
 
 
 def _resolve_objects(objects: Any) -> dict[int, Any] | None:
-    """``None`` stays ``None`` (the checkpoints then say which objects they were trained on)."""
+    """:func:`~kspecpose.data.scenes.resolve_models`, except that ``None`` stays ``None`` (the checkpoints then say
+    which objects they were trained on)."""
     from kspecpose.data.scenes import resolve_models
 
-    if objects is None:
-        return None
-    if isinstance(objects, (str, Path)) and Path(objects).is_dir():
-        from kspecpose.data.bop import find_models_dir, load_bop_models
-
-        p = Path(objects)
-        return load_bop_models(find_models_dir(p) if not (p / "models_info.json").is_file() else p)
-    return resolve_models(objects)
+    return None if objects is None else resolve_models(objects)
 
 
 class PoseEstimator(BoxIdentity):
@@ -102,10 +96,9 @@ class PoseEstimator(BoxIdentity):
         guard: bool = True,
         hidden_below: float = HIDDEN_BELOW,
     ) -> None:
-        KORNIA_CHECK(objects is not None, "PoseEstimator: no objects given")
         KORNIA_CHECK(rough is not None, "PoseEstimator: a rough stage (RoughPoseModule or 'template') is required")
         self.device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        self.objects = dict(objects) if isinstance(objects, Mapping) else (_resolve_objects(objects) or {})
+        self.objects = _resolve_objects(objects) or {}
         KORNIA_CHECK(bool(self.objects), "PoseEstimator: no objects given")
         # The frames the stages pose in: see the class's Convention.
         builds_stages = isinstance(rough, str) and refiner is None and (edge_refiner is None or isinstance(edge_refiner, str))
@@ -355,13 +348,11 @@ class PoseEstimator(BoxIdentity):
                                    runner_up_result=move(identity.runner_up_result, alt_ids))
 
     def _to_model_frame(self, e: PoseEstimate) -> PoseEstimate:
-        c = self._centres.get(int(e.obj_id))
-        if c is None:
+        if int(e.obj_id) not in self._centres:
             return e
-        c = c.to(e.R)
-        e.t = e.t - e.R @ c
+        e.t = self._model_frame_t(torch.tensor(int(e.obj_id)), e.R, e.t)
         if e.R_iters.numel():
-            e.t_iters = e.t_iters - (e.R_iters @ c[:, None])[..., 0]
+            e.t_iters = self._model_frame_t(torch.full(e.R_iters.shape[:1], int(e.obj_id)), e.R_iters, e.t_iters)
         return e
 
     @torch.no_grad()

@@ -308,8 +308,8 @@ def sample_layout(models: Mapping[int, Any], distractors: Mapping[int, Any], rng
         extra_t.append(np.array([0.0, 0.0, -5.0]))
     # Where the parts' bounding-box centres lie, not their mesh origins: a CAD origin far from its part would pull
     # the camera off the scene (for a centred mesh, the built-in parts', the two are the same).
-    mids = [R @ np.asarray(getattr(m, "center", np.zeros(3)), dtype=np.float64) + t for (m, _), R, t in zip(things[:n], rots[:n], t_all[:n])]
-    centre = np.array([*np.stack(mids)[:, :2].mean(axis=0), 0.0]) if n else np.zeros(3)
+    mids = _part_centres([m for m, _ in things[:n]], R_all[:n], T_all[:n])
+    centre = np.array([*mids[:, :2].mean(axis=0), 0.0]) if n else np.zeros(3)
     return SceneLayout(
         obj_ids=obj_ids,
         R_w=R_all[:n],
@@ -376,7 +376,7 @@ def sample_camera(layout: SceneLayout, rng: np.random.Generator, params: ScenePa
         cam = CameraSample(R_w2c=R, t_w2c=t, K=K)
         if models is None or not layout.obj_ids:
             break
-        pc = _part_centres(layout, models) @ R.T + t
+        pc = _part_centres([models.get(i) for i in layout.obj_ids], layout.R_w, layout.t_w) @ R.T + t
         uv = pc[:, :2] / pc[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
         inside = (pc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= params.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= params.height - 1)
         if inside.any():
@@ -385,10 +385,10 @@ def sample_camera(layout: SceneLayout, rng: np.random.Generator, params: ScenePa
     return cam
 
 
-def _part_centres(layout: SceneLayout, models: Mapping[int, Any]) -> np.ndarray:
-    """(N, 3) world points of the parts' bounding-box centres (their origins for centred meshes)."""
-    c = np.stack([np.asarray(getattr(models.get(i), "center", np.zeros(3)), dtype=np.float64) for i in layout.obj_ids])
-    return np.einsum("nij,nj->ni", layout.R_w, c) + layout.t_w
+def _part_centres(models: Sequence[Any], R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N, 3) points of N posed parts' bounding-box centres (``R c + t``; their origins ``t`` for centred meshes)."""
+    c = np.stack([np.asarray(getattr(m, "center", np.zeros(3)), dtype=np.float64) for m in models]) if len(models) else np.zeros((0, 3))
+    return np.einsum("nij,nj->ni", R, c) + t
 
 
 def poses_in_camera(R_w: np.ndarray, t_w: np.ndarray, cam: CameraSample) -> tuple[np.ndarray, np.ndarray]:
@@ -421,7 +421,8 @@ MESH_SUFFIXES = (".ply", ".obj", ".stl")
 
 
 def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None, units: str = "auto") -> dict[int, Any]:
-    """``{obj_id: ObjectModel}`` from built-in part names or ids, mesh files, or a ready mapping.
+    """``{obj_id: ObjectModel}`` from built-in part names or ids, mesh files, a BOP models folder (or a dataset
+    root holding one), or a ready mapping.
 
     ``None`` means all built-in parts. Mesh files get the ids after the built-in ones, in the
     order given, and their symmetries from :func:`kspecpose.objects.detect_symmetries`, so a
@@ -443,6 +444,11 @@ def resolve_models(objects: Sequence[str | int] | Mapping[int, Any] | None, unit
 
     if units not in (*UNIT_SCALE, "auto"):
         raise ValueError(f"units: expected one of {', '.join(UNIT_SCALE)} or 'auto', got {units!r}")
+    if isinstance(objects, (str, Path)) and Path(objects).is_dir():
+        from kspecpose.data.bop import find_models_dir, load_bop_models
+
+        folder = Path(objects)
+        return load_bop_models(folder if (folder / "models_info.json").is_file() else find_models_dir(folder))
     if isinstance(objects, (str, int, Path)):
         objects = [objects]
     out: dict[int, Any] = {}

@@ -88,10 +88,8 @@ def procedural_environment(seed: int = 0, height: int = 128, width: int = 256) -
 def _read_image(path: Path) -> np.ndarray:
     from kspecpose.data.bop import read_image
 
-    try:
-        return read_image(path, bit_depth="auto")
-    except ValueError as exc:
-        raise ValueError(f"{path}: could not read image ({exc})") from exc
+    # Its error (a BopFormatError, a ValueError) names the file already.
+    return read_image(path, bit_depth="auto")
 
 
 def _pick_file(path: Path, seed: int, what: str) -> Path:
